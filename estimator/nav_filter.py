@@ -48,8 +48,10 @@ older than ``max_delay_s`` is dropped (``late``); after ``reacquire_s`` of rejec
 positions the position is reset to the fix (the filter, not the GPS, was wrong), and
 after ``speed_reacquire_s`` of rejected wheel speeds the speed is reset to the wheels
 (``speed_reacquisitions``); an IMU sample at the accelerometer's or gyro's full scale
-(``imu_saturated``: the MNAV reads +-2 g, the thesis's plant can exceed it in a hard
-transient) adds ``saturated_*_sigma`` of process noise, so the wheels and the GPS take over;
+(``imu_saturated``: the MNAV reads +-2 g and +-200 deg/s, the thesis's plant exceeds both in
+a hard transient) adds ``saturated_*_sigma`` of process noise, so the wheels and the GPS take
+over; a saturated gyro's yaw rate is replaced by the car-like model's v tan(phi) / L when that
+is larger (the true rate is beyond the full scale);
 covariance symmetrised after every step; a step that would produce a non-finite state is
 undone and counted (``numerical_resets``). Health: ``position_ok`` (position sigma below
 ``position_sigma_ok_m`` and a position fix within ``dead_reckoning_limit_s``),
@@ -103,7 +105,7 @@ class NavConfig:
     accel_full_scale_mps2: float = 19.6      # the MNAV100CA: +-2 g, +-200 deg/s
     gyro_full_scale_radps: float = 3.49
     saturated_accel_sigma_mps2: float = 30.0  # what a saturated accelerometer may be hiding
-    saturated_gyro_sigma_radps: float = 3.0
+    saturated_gyro_sigma_radps: float = 0.3   # the car-like model's yaw rate replaces a saturated gyro
     position_sigma_ok_m: float = 3.0
     heading_sigma_ok_rad: float = math.radians(10.0)
     dead_reckoning_limit_s: float = 10.0
@@ -260,6 +262,13 @@ class NavFilter:
         self._gyro_saturated = abs(w_meas) >= 0.999 * c.gyro_full_scale_radps
         if self._accel_saturated or self._gyro_saturated:
             self.counters.imu_saturated += 1     # the true rate is beyond the reading: trust it less
+        if self._gyro_saturated:
+            # the yaw rate is at least the full scale, in the measured direction: take the
+            # car-like model's v tan(phi) / L when it says more (a hard turn at speed)
+            x = self.ekf.x
+            w_model = abs(x[V] * math.tan(x[PHI]) / c.wheelbase_m)
+            w_meas = math.copysign(max(c.gyro_full_scale_radps, w_model), w_meas) + x[BG]
+            w = w_meas - x[BG]
         self.ekf.F = self._F(self.ekf.x, dt, w)
         self.ekf.Q = self._Q(dt)
         self.ekf.predict(u=(dt, w_meas, a_meas))

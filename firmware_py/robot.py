@@ -30,7 +30,7 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -48,6 +48,7 @@ from drivers.radio.tlog import TlogWriter
 from drivers.transport import Transport
 from estimator import leader_predictor
 from firmware_py.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
+from firmware_py.modes import FailsafeConfig, Health, Supervisor
 from firmware_py.params import CONTROLLER_PREFIX, ParamRegistry, ParamSpec, gains_from_params, gains_params
 from firmware_py.safety import SAFE_STOP, guard_command
 
@@ -88,6 +89,7 @@ class RobotSpec:
     params_file: Path | None = None
     start_mode: str | None = None                # None: the role's mode
     start_armed: bool = True
+    failsafe: FailsafeConfig = FailsafeConfig()
 
 
 def build_params(spec: RobotSpec) -> ParamRegistry:
@@ -147,9 +149,11 @@ class Robot:
         self.param_protocol = ParamProtocol(self.params, spec.system_id, persist=self._persist)
         self.schedule = tm.Schedule(spec.telemetry)
         self.events: deque[tuple[int, str]] = deque()
+        self.on_event: Callable[[int, str], None] | None = None
         self.nonfinite = 0
-        self.mode = spec.start_mode or spec.role
+        self.supervisor = Supervisor(spec.failsafe, spec.start_mode or spec.role)
         self.armed = spec.start_armed
+        self.out_of_range = 0
         # the formation controller
         # everything tunable is taken from the parameters (the spec's values and the overrides)
         p = self.params
@@ -247,19 +251,27 @@ class Robot:
             return f"nothing heard from system {self.follows}"
         return None
 
+    @property
+    def mode(self) -> str:
+        """The requested mode (what runs is ``self.supervisor.decision``)."""
+        return self.supervisor.requested
+
     def set_mode(self, mode: str) -> str | None:
-        """Enter ``mode``; the reason it was refused, or None."""
+        """Request ``mode``; the reason it was refused, or None."""
         why = self.why_not(mode)
         if why is not None:
             self.event(f"mode {mode} refused: {why}", MAV.MAV_SEVERITY_WARNING)
             return why
         if mode != self.mode:
             self.event(f"mode {self.mode} -> {mode}")
-            self.mode = mode
+        self.supervisor.request(mode)
         return None
 
     def event(self, text: str, severity: int = MAV.MAV_SEVERITY_INFO) -> None:
+        """Logged (``on_event``: the recorder) and sent to the base station as STATUSTEXT."""
         self.events.append((severity, f"{self.name}: {text}"))
+        if self.on_event is not None:
+            self.on_event(severity, text)
 
     # -- the tick -----------------------------------------------------------------------------
 
@@ -361,18 +373,37 @@ class Robot:
         if reply is not None:
             self._send(port, reply, unix_us)
 
-    def control(self, t_us: int, noise: np.ndarray | None = None) -> tuple[float, float]:
-        """The guarded (drive torque N m, steering command rad) of the current mode."""
+    def health(self, t_us: int) -> Health:
+        """The health of what this robot knows by itself (truth-mode HIL: all well); the
+        runtime passes the sensors' and actuators' own health instead."""
+        return Health(own_ok=self.own is not None, leader_age_s=self.leader_age_s(t_us))
+
+    def leader_age_s(self, t_us: int) -> float | None:
+        if self._direct is not None:
+            return 0.0
+        if self.predictor.last is None:
+            return None
+        return leader_predictor.age_s(self.predictor, t_us)
+
+    def control(self, t_us: int, health: Health | None = None, noise: np.ndarray | None = None) -> tuple[float, float]:
+        """The guarded (drive torque N m, steering command rad) of what the supervisor lets run."""
+        decision = self.supervisor.update(health or self.health(t_us))
+        for text in self.supervisor.events:
+            self.event(text, MAV.MAV_SEVERITY_WARNING if text.startswith("failsafe") else MAV.MAV_SEVERITY_INFO)
+        self.supervisor.events.clear()
         command = DriveCommand(t_us, *SAFE_STOP)
         self.internals = {}
         self.followed = None
-        if self.armed and self.mode == "leader" and self.own is not None:
+        running = self.armed and self.own is not None and decision.action in ("run", "predict")
+        if self.armed and decision.action == "controlled_stop" and self.own is not None:
+            command = self._controlled_stop(t_us)
+        elif running and decision.mode == "leader":
             ref = self.spec.trajectory.reference(t_us * 1e-6, self.spec.model.steer_tau_s)
             out = leader_law.step(self.own, ref, self.spec.model, self.leader_gains, self._leader_memory,
                                   nominal_dt_s=1.0 / self.spec.control_rate_hz)
             self._leader_memory = out.memory
             command = out.command
-        elif self.armed and self.mode == "follower" and self.own is not None:
+        elif running and decision.mode == "follower":
             followed = self._direct
             if followed is None:
                 prediction = leader_predictor.predict(self.predictor, t_us)
@@ -390,11 +421,26 @@ class Robot:
         self.command = self._guard(t_us, command)
         return self.command
 
+    def _controlled_stop(self, t_us: int) -> DriveCommand:
+        """Brake at ``stop_decel_mps2`` (proportionally below 0.5 m/s), wheels straight."""
+        m = self.spec.model
+        v = self.own.speed_mps
+        decel = self.spec.failsafe.stop_decel_mps2 * max(-1.0, min(1.0, v / 0.5))
+        return DriveCommand(t_us, -m.mass_kg * m.wheel_radius_m * decel, 0.0)
+
     def _guard(self, t_us: int, command: DriveCommand) -> tuple[float, float]:
         m = self.spec.model
         dt = 1.0 / self.spec.control_rate_hz if self._last_control_us is None else (t_us - self._last_control_us) * 1e-6
-        tau, u, finite = guard_command(command.tau_drive_n_m, command.steer_cmd_rad, m.drive_torque_limit_n_m,
-                                       m.steer_limit_rad, self._applied_steer, dt, self.spec.steer_rate_limit_radps)
+        tau, u = command.tau_drive_n_m, command.steer_cmd_rad
+        sanity = self.spec.failsafe.command_sanity_factor
+        if math.isfinite(tau) and math.isfinite(u) and (abs(tau) > sanity * m.drive_torque_limit_n_m
+                                                         or abs(u) > sanity * m.steer_limit_rad):
+            self.out_of_range += 1              # not saturation: a fault; the safe stop instead
+            if self.out_of_range == 1 or self.out_of_range % 100 == 0:
+                self.event(f"command out of range ({tau:.3g} N m, {u:.3g} rad): safe stop", MAV.MAV_SEVERITY_WARNING)
+            tau, u = SAFE_STOP
+        tau, u, finite = guard_command(tau, u, m.drive_torque_limit_n_m, m.steer_limit_rad, self._applied_steer, dt,
+                                       self.spec.steer_rate_limit_radps)
         self.nonfinite += not finite
         self._applied_steer = u
         self._last_control_us = t_us
@@ -424,11 +470,16 @@ class Robot:
             got = stats.received if stats else 0
             link = (leader_predictor.age_s(self.predictor, t_us), self.link.rate_hz(t_us),
                     100.0 * lost / max(lost + got, 1))
-        active = self.armed and self.mode in ("leader", "follower")
+        decision = self.supervisor.decision
+        if decision.cause not in (None, "rc_override"):
+            state = MAV.MAV_STATE_CRITICAL
+        elif self.armed and decision.mode in ("leader", "follower"):
+            state = MAV.MAV_STATE_ACTIVE
+        else:
+            state = MAV.MAV_STATE_STANDBY
         sensors = tm.SENSOR_GYRO | tm.SENSOR_ACCEL | tm.SENSOR_GPS | tm.SENSOR_MOTORS | tm.SENSOR_AHRS | tm.SENSOR_XY_CONTROL
         healthy = sensors if own is not None else sensors & ~(tm.SENSOR_GPS | tm.SENSOR_AHRS)
-        return tm.Status(t_us, self.mode, self.armed,
-                         MAV.MAV_STATE_ACTIVE if active else MAV.MAV_STATE_STANDBY,
+        return tm.Status(t_us, decision.mode, self.armed, state,
                          sensors, sensors, healthy, state=own, formation=formation, command=self.command,
                          internal=self.internals.get("w_norm", math.nan), leader_link=link)
 

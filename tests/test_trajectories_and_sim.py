@@ -172,7 +172,7 @@ def test_a_plant_that_runs_away_stops_the_run_cleanly(monkeypatch):
 
         @staticmethod
         def step(follower, leader, setpoint, params, memory, noise=None):
-            return StepResult(DriveCommand(follower.t_us, 1e6, 12.0), memory, {})
+            return StepResult(DriveCommand(follower.t_us, 500.0, 2.0), memory, {})   # saturating, not absurd
 
     monkeypatch.setitem(FORMATION_CONTROLLERS, "offset_p", FullThrottle)
     run = sim.run(scenario.from_dict({"duration_s": 30.0, "followers": [{"name": "f1", "controller": "offset_p"}]}))

@@ -1,0 +1,141 @@
+"""Modes and failsafes: an explicit state machine, pure (health in, decision out).
+
+The operator (base station, or the config at start) *requests* a mode: stop, manual,
+leader or follower. What *runs* is decided every control tick from the robot's health:
+
+| cause | when | action | resume when it clears |
+|---|---|---|---|
+| ``rc_override`` | the MNAV's R/C manual switch is on | manual, at once (the MNAV drives the servos) | the requested mode, at once |
+| ``imu`` | no IMU sample for ``imu_timeout_s`` | stop (neutral outputs) | ``resume_imu`` (default off) |
+| ``actuator`` | the PWM controller's link is down | stop | ``resume_actuator`` (off) |
+| ``estimator`` | no estimate, or its position or heading unhealthy | stop | ``resume_estimator`` (off) |
+| ``gps`` | no fix for ``gps_timeout_s``: dead reckoning; once the filter's position is no longer healthy (its dead-reckoning bound) | run on, then stop | ``resume_gps`` (off) |
+| ``leader`` (followers) | the followed robot's state older than ``leader_stale_s``: predict; older than ``leader_timeout_s``: | predict, then controlled stop (decelerate at ``stop_decel_mps2``, wheels straight) | ``resume_leader`` (on) |
+
+A cause that clears without resume leaves the robot stopped with the request set to stop:
+the operator decides. Before a requested mode has run at all (start-up: no estimate yet, no
+leader heard yet) its causes only hold it; they latch once it has run. Every transition is an event (the runtime sends it as STATUSTEXT and
+records it); the heartbeat shows the running mode, and MAV_STATE_CRITICAL while a cause holds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+MODES = ("stop", "manual", "leader", "follower")
+
+
+@dataclass(frozen=True)
+class FailsafeConfig:
+    imu_timeout_s: float = 0.25
+    gps_timeout_s: float = 1.0
+    leader_stale_s: float = 1.0
+    leader_timeout_s: float = 3.0
+    stop_decel_mps2: float = 1.0
+    resume_leader: bool = True
+    resume_gps: bool = False
+    resume_imu: bool = False
+    resume_actuator: bool = False
+    resume_estimator: bool = False
+    command_sanity_factor: float = 10.0     # a command beyond this times its limit is a fault, not saturation
+
+
+@dataclass(frozen=True)
+class Health:
+    """What the supervisor is told each tick (ages in seconds; inf: never)."""
+
+    own_ok: bool = True                     # an estimate with healthy position and heading
+    imu_age_s: float = 0.0
+    gps_age_s: float = 0.0
+    actuator_ok: bool = True
+    manual_override: bool = False
+    leader_age_s: float | None = 0.0        # followers; None: nothing heard yet
+
+
+@dataclass(frozen=True)
+class Decision:
+    mode: str                               # what runs
+    action: str                             # run | predict | controlled_stop | stop
+    cause: str | None = None
+
+
+RUN = "run"
+
+
+class Supervisor:
+    def __init__(self, config: FailsafeConfig = FailsafeConfig(), requested: str = "stop") -> None:
+        self.cfg = config
+        self.requested = requested
+        self.decision = Decision(requested if requested in ("stop", "manual") else "stop", "stop")
+        self.latched: str | None = None      # a hard cause that stopped the robot
+        self.events: list[str] = []
+        self._dead_reckoning = False
+
+    def request(self, mode: str) -> None:
+        if mode not in MODES:
+            raise ValueError(f"unknown mode {mode!r}; expected one of {MODES}")
+        self.requested = mode
+        self.latched = None
+
+    def _hard_cause(self, h: Health) -> str | None:
+        if h.imu_age_s > self.cfg.imu_timeout_s:
+            return "imu"
+        if not h.actuator_ok:
+            return "actuator"
+        if not h.own_ok:
+            return "gps" if h.gps_age_s > self.cfg.gps_timeout_s else "estimator"
+        return None
+
+    def update(self, h: Health) -> Decision:
+        c = self.cfg
+        if h.gps_age_s > c.gps_timeout_s and not self._dead_reckoning and math.isfinite(h.gps_age_s):
+            self._dead_reckoning = True
+            self.events.append(f"gps lost {h.gps_age_s:.1f} s: dead reckoning")
+        elif h.gps_age_s <= c.gps_timeout_s and self._dead_reckoning:
+            self._dead_reckoning = False
+            self.events.append("gps back")
+        decision = self._decide(h)
+        if decision != self.decision:
+            self._announce(self.decision, decision)
+            self.decision = decision
+        return decision
+
+    def _decide(self, h: Health) -> Decision:
+        if h.manual_override:
+            return Decision("manual", "stop", "rc_override")
+        if self.requested in ("stop", "manual"):
+            return Decision(self.requested, "stop")
+        cause = self._hard_cause(h)
+        if cause is not None:
+            # a failsafe once the mode has run; before that (start-up: no estimate yet) it waits
+            if self.decision.action != "stop" or self.latched is not None:
+                self.latched = cause
+            return Decision("stop", "stop", cause)
+        if self.latched is not None:                       # the latched cause has cleared
+            if getattr(self.cfg, f"resume_{self.latched}"):
+                self.latched = None
+            else:
+                self.events.append(f"{self.latched} recovered: staying stopped until commanded")
+                self.latched = None
+                self.requested = "stop"
+                return Decision("stop", "stop")
+        if self.requested == "follower":
+            age = h.leader_age_s
+            if age is None or age > self.cfg.leader_timeout_s:
+                return Decision("follower", "controlled_stop", "leader")
+            if age > self.cfg.leader_stale_s:
+                return Decision("follower", "predict", "leader")
+        return Decision(self.requested, RUN)
+
+    def _announce(self, old: Decision, new: Decision) -> None:
+        if new.cause == "rc_override":
+            self.events.append("manual override (R/C)")
+        elif new.cause is not None and (new.cause, new.action) != (old.cause, old.action):
+            what = {"stop": "stop", "controlled_stop": "controlled stop", "predict": "predicting",
+                    RUN: "running"}[new.action]
+            self.events.append(f"failsafe {new.cause}: {what}")
+        elif old.cause is not None and new.cause is None:
+            self.events.append(f"{old.cause.replace('rc_override', 'manual override')} cleared: {new.mode}")
+        elif new.mode != old.mode:
+            self.events.append(f"mode {old.mode} -> {new.mode}")
