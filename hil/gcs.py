@@ -38,6 +38,12 @@ class GcsPort:
     def close(self) -> None:
         return None
 
+    def device_output(self) -> bytes:
+        return self.read()
+
+    def device_input(self, data: bytes) -> None:
+        self.write(data)
+
 
 class GcsBridge:
     def __init__(self, url: str) -> None:

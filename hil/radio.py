@@ -59,6 +59,13 @@ class RadioPort:
     def close(self) -> None:
         return None
 
+    # as a sim:// device (drivers.transport.register_sim), for the full-stack runtime
+    def device_output(self) -> bytes:
+        return self.read()
+
+    def device_input(self, data: bytes) -> None:
+        self.write(data)
+
 
 class RadioNetwork:
     def __init__(self, spec: RadioSpec, rng: np.random.Generator) -> None:

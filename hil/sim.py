@@ -2,15 +2,18 @@
 robot runtime (``firmware_py.robot.Robot``: parameters, modes, controller, leader link,
 telemetry).
 
-Every control tick (default 50 Hz) each robot observes its own state (the truth in truth
-mode; its navigation filter's estimate with ``[sensors] mode = "emulated"``, see
-``hil.sensors``), broadcasts it (MAVLink over ``hil.radio``'s channel when the scenario has a
+In truth mode, every control tick (default 50 Hz) each robot observes its own true state,
+broadcasts it (MAVLink over ``hil.radio``'s channel when the scenario has a
 ``[radio]`` table; otherwise the followed robot's state is handed over directly, the thesis's
 ideal link), reads its ports, computes its guarded command (a non-finite command is replaced
 by a safe stop and counted) and reports to the base station (``[gcs]``). Each plant is then
 integrated over the control period with the command held (RK4 at ``plant_step_s``).
 ``realtime`` paces the ticks to the wall clock, so that MAVProxy or QGroundControl can watch
 and tune a run.
+
+With ``[sensors] mode = "emulated"`` the run is full-stack HIL (``hil.fullstack``): each
+robot's whole runtime (``firmware_py.runtime``: drivers, navigation filter, robot core,
+actuator map, recorder) runs against the device emulators at the bytes on a simulated clock.
 
 The scenario's ``noise_fraction`` is the thesis's robustness test (section 5.4), truth mode
 only: Gaussian noise of that fraction of each neural-network input's magnitude, drawn from
@@ -38,10 +41,9 @@ from drivers.radio.tlog import TlogWriter
 from firmware_py.messages import FormationSetpoint, LeaderState, VehicleState
 from firmware_py.robot import Robot, RobotSpec
 from hil import plant as plant_model
-from hil.gps_error import SharedGpsError, profile as gps_profile
 from hil.gcs import GcsBridge
 from hil.radio import RadioNetwork
-from hil.sensors import EmulatedSensors
+from hil.fullstack import SIM_EPOCH_UNIX_US, FullStack
 from hil.scenario import Scenario
 
 SETTLING_SEPARATION_M = 0.05
@@ -140,9 +142,6 @@ def follower_params(scenario: Scenario, follower) -> FollowerParams:
                           scenario.sensors.noise_fraction, nominal_dt_s=1.0 / scenario.control_rate_hz)
 
 
-SIM_EPOCH_UNIX_US = 1_767_225_600_000_000     # 2026-01-01: the wall clock of a simulated run
-
-
 def system_ids(scenario: Scenario) -> dict[str, int]:
     """The leader is system 1, the followers 2, 3, ... in file order."""
     return {name: i + 1 for i, name in enumerate(["leader"] + [f.name for f in scenario.followers])}
@@ -177,12 +176,12 @@ def robot_specs(scenario: Scenario, traj: trajectories.Trajectory) -> list[Robot
 
 
 def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog_dir: str | Path | None = None,
-        inject=None) -> SimRun:
+        inject=None, record_dir: str | Path | None = None) -> SimRun:
     """Run the scenario. ``realtime`` paces the ticks to the wall clock (for a live base
     station); ``tlog_dir`` gets each robot's telemetry log; ``inject(t_us, network)`` is called
-    every tick before the robots read their radios (tests put spoofed frames on the air)."""
+    every tick before the robots read their radios (tests put spoofed frames on the air);
+    ``record_dir`` gets each robot's recorder log (full-stack runs only)."""
     p = scenario.plant
-    model = scenario.controller_model()
     d = p.length_m / 2.0
     dt_c = 1.0 / scenario.control_rate_hz
     substeps = int(round(dt_c / scenario.plant_step_s))
@@ -192,28 +191,30 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
     names = list(states)
     follows = {f.name: f.follows for f in scenario.followers}
 
-    network = RadioNetwork(scenario.radio, np.random.default_rng((scenario.seed, 3))) if scenario.radio else None
-    bridge = GcsBridge(scenario.gcs.url) if scenario.gcs else None
-    robots: dict[str, Robot] = {}
-    for spec in robot_specs(scenario, traj):
-        ports = {}
-        if network is not None:
-            ports["radio"] = network.port(spec.name)
-        if bridge is not None:
-            ports["gcs"] = bridge.port(spec.name)
-        tlog = TlogWriter(Path(tlog_dir) / f"{spec.name}.tlog") if tlog_dir is not None else None
-        robots[spec.name] = Robot(spec, ports, tlog)
-        robots[spec.name].start_steer(states[spec.name][4])      # the servo starts where the wheels are
-
     emulated = scenario.sensors.mode == "emulated"
-    sensors: dict[str, EmulatedSensors] = {}
-    estimation: dict[str, dict[str, list[float]]] = {}
-    if emulated:
-        shared = SharedGpsError(gps_profile(scenario.sensors.gps_profile), np.random.default_rng((scenario.seed, 4)))
-        for idx, n in enumerate(names):
-            sensors[n] = EmulatedSensors((scenario.seed, 5, idx), gps_profile(scenario.sensors.gps_profile), shared,
-                                         model.length_m, model.wheel_radius_m, model.steer_tau_s, p.steer_limit_rad)
-            estimation[n] = {k: [] for k in ("t", "pos", "head", "speed", "steer", "rel")}
+    stack: FullStack | None = None
+    network = bridge = None
+    if emulated:                                       # every robot's whole runtime, at the bytes
+        stack = FullStack(scenario, system_ids(scenario), {n: s[4] for n, s in states.items()},
+                          signing_key=fleet_key(scenario), record_dir=record_dir, tlog_dir=tlog_dir,
+                          realtime_wall_us=(lambda: time.time_ns() // 1000) if realtime else None)
+        network = stack.network
+        robots = {n: rt.robot for n, rt in stack.runtimes.items()}
+    else:                                              # the robot cores on the true states
+        network = RadioNetwork(scenario.radio, np.random.default_rng((scenario.seed, 3))) if scenario.radio else None
+        bridge = GcsBridge(scenario.gcs.url) if scenario.gcs else None
+        robots = {}
+        for spec in robot_specs(scenario, traj):
+            ports = {}
+            if network is not None:
+                ports["radio"] = network.port(spec.name)
+            if bridge is not None:
+                ports["gcs"] = bridge.port(spec.name)
+            tlog = TlogWriter(Path(tlog_dir) / f"{spec.name}.tlog") if tlog_dir is not None else None
+            robots[spec.name] = Robot(spec, ports, tlog)
+            robots[spec.name].start_steer(states[spec.name][4])      # the servo starts where the wheels are
+    estimation: dict[str, dict[str, list[float]]] = {n: {k: [] for k in ("t", "pos", "head", "speed", "steer", "rel")}
+                                                     for n in names} if emulated else {}
     last_cmd = {n: (0.0, states[n][4]) for n in names}
     traces = [FollowerTrace(f.name, f.controller, f.formation, f.follows,
                             FormationSetpoint.from_degrees(f.separation_m, f.bearing_deg)) for f in scenario.followers]
@@ -241,32 +242,33 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
             sampled = {n: _state(t_us, states[n], p) for n in names}
             tick0 = time.perf_counter_ns()
             believed: dict[str, VehicleState | None] = sampled          # what each robot knows of itself
-            if emulated:
+            if stack is not None:
+                rates = {n: plant_model.derivative(states[n], *plant_model.clip_inputs(*last_cmd[n], p), p) for n in names}
+                commands = stack.tick(t_us, states, rates, d)
                 believed = {}
-                for n in names:
-                    rate = plant_model.derivative(states[n], *plant_model.clip_inputs(*last_cmd[n], p), p)
-                    est = sensors[n].step(t_us, states[n], rate, d, last_cmd[n][1])
+                for n, runtime in stack.runtimes.items():
+                    est = runtime.nav.estimate() if runtime.nav.ready else None
                     believed[n] = None if est is None else est.state
                     _record_estimate(estimation[n], t_s, est, sampled[n])
                 for f in scenario.followers:
                     _record_relative(estimation[f.name], believed[f.name], believed[f.follows], sampled[f.name],
                                      sampled[f.follows])
-            for n, robot in robots.items():
-                robot.observe(believed[n])
-                if network is None and n in follows:          # the ideal link
-                    lead = believed[follows[n]]
-                    robot.hear_direct(None if lead is None else LeaderState.from_vehicle(lead))
-            if network is not None:
-                network.advance(t_us)
+            else:
+                for n, robot in robots.items():
+                    robot.observe(sampled[n])
+                    if network is None and n in follows:          # the ideal link
+                        robot.hear_direct(LeaderState.from_vehicle(sampled[follows[n]]))
+                if network is not None:
+                    network.advance(t_us)
+                    for robot in robots.values():
+                        robot.broadcast(t_us, unix_us)
+                    if inject is not None:
+                        inject(t_us, network)
                 for robot in robots.values():
-                    robot.broadcast(t_us, unix_us)
-                if inject is not None:
-                    inject(t_us, network)
-            for robot in robots.values():
-                robot.receive(t_us, unix_us)
-            commands = {n: robot.control(t_us) for n, robot in robots.items()}
-            for robot in robots.values():
-                robot.report(t_us, unix_us)
+                    robot.receive(t_us, unix_us)
+                commands = {n: robot.control(t_us) for n, robot in robots.items()}
+                for robot in robots.values():
+                    robot.report(t_us, unix_us)
             for i, f in enumerate(scenario.followers):
                 if robots[f.name].internals:
                     traces[i].append(k, **robots[f.name].internals)
@@ -307,6 +309,8 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
             if bar is not None and k % 50 == 49:
                 bar.update(50)
     finally:
+        if stack is not None:
+            stack.close()
         for robot in robots.values():
             robot.close()
         if bridge is not None:

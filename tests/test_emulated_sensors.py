@@ -8,8 +8,6 @@ import numpy as np
 import pytest
 
 from hil import scenario, sim
-from hil.gps_error import SharedGpsError, profile
-from hil.sensors import EmulatedSensors
 
 THESIS = Path(__file__).resolve().parents[1] / "hil" / "scenarios" / "thesis-sec7.toml"
 
@@ -51,19 +49,6 @@ def test_emulated_runs_are_deterministic_for_a_seed():
     c = sim.run(thesis("standard", 5.0, seed=2))
     assert np.array_equal(a.positions["f1"], b.positions["f1"])
     assert not np.array_equal(a.positions["f1"], c.positions["f1"])
-
-
-def test_the_estimate_waits_for_position_heading_and_speed():
-    prof = profile("rtk")
-    sensors = EmulatedSensors((1,), prof, SharedGpsError(prof, np.random.default_rng(0)), 0.790575, 0.142875,
-                              0.25, 0.6)
-    state, rate = (0.0, 0.0, 0.0, 5.0, 0.0), (5.0, 0.0, 0.0, 0.0, 0.0)
-    first = sensors.step(0, state, rate, 0.395, 0.0)
-    assert first is None                         # one wheel reading has no time base yet
-    estimates = [sensors.step(k * 20_000, (0.1 * k, 0.0, 0.0, 5.0, 0.0), rate, 0.395, 0.0) for k in range(1, 20)]
-    ready = [e for e in estimates if e is not None]
-    assert ready and abs(ready[-1].state.speed_mps - 5.0) < 0.05
-    assert abs(ready[-1].state.x_m - 1.9) < 0.1
 
 
 def test_gps_profile_without_emulated_sensors_is_an_error():
