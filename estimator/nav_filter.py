@@ -480,12 +480,14 @@ class NavFilter:
         return h
 
     def _update(self, name: str, z: np.ndarray, hx, hjac, r: np.ndarray) -> bool:
-        if not np.all(np.isfinite(z)):
+        if not np.isfinite(z).all():
             self.counters.rejected[name] = self.counters.rejected.get(name, 0) + 1
             return False
         ekf = self.ekf
         h = hjac(ekf.x)
         y = z - hx(ekf.x)
+        if len(z) == 1:
+            return self._update_scalar(name, float(y[0]), h[0], float(r[0, 0]))
         s = h @ ekf.P @ h.T + r
         try:
             d2 = float(y @ np.linalg.solve(s, y))
@@ -499,10 +501,31 @@ class NavFilter:
         self.counters.accepted[name] = self.counters.accepted.get(name, 0) + 1
         return self._finish(x0, p0)
 
+    def _update_scalar(self, name: str, y: float, h: np.ndarray, r: float) -> bool:
+        """A one-row measurement: the same Kalman update as filterpy's (the optimal gain,
+        for which its Joseph form equals P - K h P), without its general matrix path: these
+        run several times per tick (wheel speed, the car-like constraint), the vector GPS
+        update stays filterpy's."""
+        ekf = self.ekf
+        ph = ekf.P @ h
+        s = float(h @ ph) + r
+        if not s > 0.0:
+            self.counters.numerical_resets += 1
+            return False
+        if self.cfg.gate and not y * y / s <= CHI2_999[1]:
+            self.counters.rejected[name] = self.counters.rejected.get(name, 0) + 1
+            return False
+        x0, p0 = ekf.x.copy(), ekf.P.copy()
+        k = ph / s
+        ekf.x = ekf.x + k * y
+        ekf.P = ekf.P - np.outer(k, ph)
+        self.counters.accepted[name] = self.counters.accepted.get(name, 0) + 1
+        return self._finish(x0, p0)
+
     def _finish(self, x0: np.ndarray, p0: np.ndarray) -> bool:
         ekf = self.ekf
-        ekf.P = 0.5 * (ekf.P + ekf.P.T)
-        if not (np.all(np.isfinite(ekf.x)) and np.all(np.isfinite(ekf.P))) or np.any(np.diag(ekf.P) <= 0.0):
+        p = ekf.P = 0.5 * (ekf.P + ekf.P.T)
+        if not (math.isfinite(ekf.x.sum()) and math.isfinite(p.sum())) or p.diagonal().min() <= 0.0:
             ekf.x, ekf.P = x0, p0
             self.counters.numerical_resets += 1
             return False

@@ -325,6 +325,9 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
     nonfinite = {n: r.nonfinite for n, r in robots.items()}
     finals = {n: {"system_id": r.spec.system_id, "mode": r.mode, "armed": r.armed, "controller": r.controller,
                   "params_changed": r.params.changed()} for n, r in robots.items()}
+    if stack is not None:
+        for n, runtime in stack.runtimes.items():
+            finals[n]["runtime"] = runtime.summary()
     sim = SimRun(scenario, t_axis, pos, traces, nonfinite, tick_ns / 1000.0, wall, {}, aborted, radio,
                  {n: {k: np.asarray(v) for k, v in e.items()} for n, e in estimation.items()}, finals)
     sim.result = summarise(sim)
