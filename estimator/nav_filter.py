@@ -93,7 +93,8 @@ class NavConfig:
     wheel_speed_sigma_mps: float = 0.05
     carlike_sigma_radps: float = 0.02
     carlike_min_speed_mps: float = 0.5
-    stationary_speed_mps: float = 0.02        # wheels this slow: the robot stands still
+    stationary_speed_mps: float = 0.02        # wheels this slow ...
+    stationary_hold_s: float = 0.3            # ... for this long: the robot stands still
     stationary_rate_sigma_radps: float = 0.002
     heading_sigma_rad: float = 0.05
     gate: bool = True
@@ -178,6 +179,7 @@ class NavFilter:
         # (t, sum px, sum py, sum theta, sum v, w): the predictions' own motion, for late data
         self._motion: deque[tuple[int, float, float, float, float, float]] = deque()
         self._wheel_mps: float | None = None  # the last wheel speed
+        self._still_since_us: int | None = None   # the wheels have read (almost) 0 since
         self._speed_initialised = False
         self._last_position_us: int | None = None
         self._rejecting_since_us: int | None = None
@@ -364,6 +366,10 @@ class NavFilter:
         if self.t_us is None:
             return
         self._wheel_mps = speed_mps
+        if not abs(speed_mps) < self.cfg.stationary_speed_mps:
+            self._still_since_us = None
+        elif self._still_since_us is None:
+            self._still_since_us = self.t_us
         age = min(max(float(age_s), 0.0), self.cfg.max_delay_s) if math.isfinite(age_s) else 0.0
         dv = self._motion_since(self.t_us - age * 1e6)[3]
         # the reading's own noise, and that of the accelerations integrated since it was true
@@ -406,7 +412,8 @@ class NavFilter:
             return
         x = self.ekf.x
         w_meas = self._w + x[BG]
-        if self._wheel_mps is not None and abs(self._wheel_mps) < self.cfg.stationary_speed_mps:
+        if self._still_since_us is not None and \
+                (self.t_us - self._still_since_us) * 1e-6 >= self.cfg.stationary_hold_s:
             # standing still: the true yaw rate is zero, so the gyro reads its bias
             self._update("stationary", np.array((w_meas,)), lambda x: np.array((x[BG],)),
                          lambda x: self._row({BG: 1.0}), np.array(((self.cfg.stationary_rate_sigma_radps ** 2,),)))
@@ -561,3 +568,20 @@ class NavFilter:
                            float(x[BG]), float(x[KW]),
                            self.initialised_position and fresh and pos_sigma <= c.position_sigma_ok_m,
                            self.initialised_heading and head_sigma <= c.heading_sigma_ok_rad)
+
+
+MAX_EXTRAPOLATION_S = 0.1
+
+
+def extrapolate(state: VehicleState, t_us: int) -> VehicleState:
+    """``state`` carried forward to ``t_us`` at its speed and yaw rate (an arc): the estimate
+    is as of the last IMU sample, and the control tick that uses it comes up to a sample
+    period later (more when the MNAV's packets are late). At most ``MAX_EXTRAPOLATION_S``."""
+    dt = min(max((t_us - state.t_us) * 1e-6, 0.0), MAX_EXTRAPOLATION_S)
+    if dt == 0.0:
+        return state
+    mid = state.heading_rad + 0.5 * state.yaw_rate_radps * dt
+    d = state.speed_mps * dt
+    return VehicleState(t_us, state.x_m + d * math.cos(mid), state.y_m + d * math.sin(mid),
+                        wrap_angle(state.heading_rad + state.yaw_rate_radps * dt), state.speed_mps, state.steer_rad,
+                        state.yaw_rate_radps)

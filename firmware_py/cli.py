@@ -1,6 +1,7 @@
 """Command line: ``python -m firmware_py <command> ...``.
 
-  sim SCENARIO.toml --result R.json [--plots DIR] [--realtime] [--tlogs DIR]   run a scenario (HIL)
+  sim SCENARIO.toml --result R.json [--plots DIR] [--realtime] [--tlogs DIR] [--record DIR]   run a scenario (HIL)
+  run --config robot.toml [--duration S] [--summary J]   the robot's runtime (what systemd starts)
   gcs --url udpin:0.0.0.0:14550 [...]                 the base-station tool (python -m firmware_py gcs -h)
   compare SCENARIO.toml... [--controller NAME]...    a markdown table of controllers per scenario
   tune SCENARIO.toml... --controller NAME            search gains (CMA-ES), write a gains TOML
@@ -12,6 +13,7 @@
   bench codecs [--json OUT]                          decode throughput of every device codec
   bench nav [--json OUT]                             navigation filter cost per IMU sample (EKF vs UKF)
   bench link [--json OUT]                            MAVLink link cost per tick and decode speed vs pymavlink
+  bench runtime [--json OUT]                         on-board cost per tick by phase and controller, start-up, memory
 """
 
 from __future__ import annotations
@@ -36,11 +38,12 @@ def _cmd_gcs(args: list[str]) -> int:
 
 def _cmd_sim(args: argparse.Namespace) -> int:
     from hil import scenario, sim
-    if args.record:
-        raise scenario.NotSupportedYet("--record is not supported yet; the recorder arrives with the runtime issue")
     sc = scenario.load(args.scenario)
+    if args.record and sc.sensors.mode != "emulated":
+        raise scenario.ScenarioError(f"{args.scenario}: --record needs [sensors] mode = \"emulated\" (the recorder "
+                                     f"is the runtime's, which only full-stack HIL runs)")
     out = sim.run(sc, progress=not args.no_progress and sys.stderr.isatty(), realtime=args.realtime,
-                  tlog_dir=args.tlogs)
+                  tlog_dir=args.tlogs, record_dir=args.record, run_dir=args.run_dir)
     _write_json(args.result, out.result)
     if args.plots:
         from hil.plots import write_plots
@@ -56,6 +59,11 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         return 3
     print(f"{sc.duration_s:.0f} s simulated in {out.wall_s:.2f} s ({out.result['realtime_factor']:.0f}x real time)")
     return 0
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from firmware_py import service
+    return service.run(args.config, args.duration, args.summary)
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
@@ -174,6 +182,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         out = bench.nav()
     elif args.what == "link":
         out = bench.link()
+    elif args.what == "runtime":
+        out = bench.runtime()
     else:
         out = bench.riccati(args.scenario or bench.RICCATI_SCENARIO)
     if args.json:
@@ -194,9 +204,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true",
                    help="pace the run to the wall clock (watch and tune it live from a base station)")
     p.add_argument("--tlogs", metavar="DIR", help="write each robot's MAVLink telemetry log (DIR/NAME.tlog)")
-    p.add_argument("--record", metavar="DIR", help="write each robot's recorder log (not yet)")
+    p.add_argument("--record", metavar="DIR", help="write each robot's recorder log (full-stack HIL)")
+    p.add_argument("--run-dir", metavar="DIR",
+                   help="realtime full-stack HIL: the robots' configs, ptys, logs and summaries (default: a temp dir)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_sim)
+
+    p = sub.add_parser("run", help="the robot's runtime (what the systemd unit starts)")
+    p.add_argument("--config", required=True, help="the robot's TOML (deploy/robot.toml is the thesis robot's)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds (default: until SIGTERM/SIGINT)")
+    p.add_argument("--summary", help="write the loop statistics and counters here as JSON on exit")
+    p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("compare", help="compare controllers on scenarios (markdown table)")
     p.add_argument("scenarios", nargs="+")
@@ -243,7 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_dump)
 
     p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["sim", "riccati", "codecs", "nav", "link"])
+    p.add_argument("what", choices=["sim", "riccati", "codecs", "nav", "link", "runtime"])
     p.add_argument("--scenario", help="scenario file (default: the thesis section 5 scenario)")
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--json", help="write the figures as JSON")

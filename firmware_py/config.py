@@ -59,7 +59,7 @@ class DevicesTable:
     mnav: str = "serial:///dev/mnav?baud=38400"
     mnav_run_baud: int = 57600
     mnav_startup: bool = True                 # send scaled mode, sample rate and the baud switch
-    encoder: str = "evdev:///dev/input/rotary-encoder"
+    encoder: str = "evdev:///dev/input/wheel_encoder"
     pwm: str = "serial:///dev/maestro?baud=115200"
     pwm_protocol: Literal["maestro", "ssc32", "mnav-ss"] = "maestro"
     radio: str = "serial:///dev/modem?baud=115200"
@@ -84,6 +84,7 @@ class CalibrationTable:
     steering: ChannelCalibration = ChannelCalibration(1, 1500.0, 1100.0, 1900.0, 1, 0.0)
     encoder_counts_per_rev: int = 2000
     speed_window_s: float = 0.02
+    encoder_edge_latency_s: float = 0.001     # an edge reaches the reader at most this late
 
 
 @dataclass(frozen=True)

@@ -60,7 +60,7 @@ class TaskStats:
         def pct(a, q):
             return float(np.percentile(a, q)) if a.size else None
         return {"runs": self.runs, "overruns": self.overruns, "skipped": self.skipped,
-                "run_us_p50": pct(run, 50), "run_us_p99": pct(run, 99), "run_us_max": pct(run, 100),
+                "run_us_mean": float(run.mean()) if run.size else None, "run_us_p50": pct(run, 50), "run_us_p99": pct(run, 99), "run_us_max": pct(run, 100),
                 "late_us_p50": pct(late, 50), "late_us_p99": pct(late, 99), "late_us_max": pct(late, 100)}
 
 

@@ -166,6 +166,10 @@ class Robot:
         self._select(cmd.CONTROLLERS[int(p.get("FOLL_CTRL"))])
         self.leader_gains = gains_from_params(p, LEADER_PREFIX, spec.leader_gains)
         self._leader_memory = leader_law.LeaderMemory()
+        # the trajectory's own time: runs only while the leader mode drives, so the reference
+        # starts where the robot starts (whatever the clock reads) and waits through a stop
+        self._trajectory_us = 0
+        self._trajectory_last_us: int | None = None
         # the followed robot
         self.follows = int(p.get("FOLL_SYSID"))
         self._predictor_config = spec.predictor or leader_predictor.PredictorConfig(spec.model.length_m)
@@ -395,10 +399,16 @@ class Robot:
         self.internals = {}
         self.followed = None
         running = self.armed and self.own is not None and decision.action in ("run", "predict")
+        leading = running and decision.mode == "leader"
+        if not leading:
+            self._trajectory_last_us = None
+        elif self._trajectory_last_us is not None:
+            self._trajectory_us += t_us - self._trajectory_last_us
         if self.armed and decision.action == "controlled_stop" and self.own is not None:
             command = self._controlled_stop(t_us)
-        elif running and decision.mode == "leader":
-            ref = self.spec.trajectory.reference(t_us * 1e-6, self.spec.model.steer_tau_s)
+        elif leading:
+            self._trajectory_last_us = t_us
+            ref = self.spec.trajectory.reference(self._trajectory_us * 1e-6, self.spec.model.steer_tau_s)
             out = leader_law.step(self.own, ref, self.spec.model, self.leader_gains, self._leader_memory,
                                   nominal_dt_s=1.0 / self.spec.control_rate_hz)
             self._leader_memory = out.memory

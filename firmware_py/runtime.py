@@ -18,6 +18,7 @@ for signing timestamps and logs. Nothing else reads time.
 
 from __future__ import annotations
 
+import gc
 import math
 import time
 from dataclasses import dataclass, field
@@ -32,7 +33,7 @@ from drivers.mnav.driver import DEFAULT_SEQUENCE, MnavDriver
 from drivers.pwm.actuator import ActuatorMap, ActuatorOutput
 from drivers.radio.tlog import TlogWriter
 from drivers.transport import Transport, open_transport
-from estimator.nav_filter import NavFilter
+from estimator.nav_filter import NavFilter, extrapolate
 from firmware_py.clock import Clock
 from firmware_py.config import RobotConfig
 from firmware_py.loop import Loop, Task, apply_realtime
@@ -121,7 +122,8 @@ class Runtime:
                                run_baud=d.mnav_run_baud, startup=DEFAULT_SEQUENCE if d.mnav_startup else ())
         self.encoder = EvdevSource(port("encoder", d.encoder))
         cal, model = config.calibration, config.model
-        self.speed = SpeedEstimator(cal.encoder_counts_per_rev, model.wheel_radius_m, cal.speed_window_s)
+        self.speed = SpeedEstimator(cal.encoder_counts_per_rev, model.wheel_radius_m, cal.speed_window_s,
+                                    edge_latency_s=cal.encoder_edge_latency_s)
         self.actuators = ActuatorOutput(port("pwm", d.pwm), _servo_codec(d.pwm_protocol),
                                         ActuatorMap.for_vehicle(model, cal.drive, cal.steering))
         ports = {"radio": port("radio", d.radio)}
@@ -137,6 +139,7 @@ class Runtime:
         self.last_actuator_failure_us: int | None = None
         self._failures_seen = 0
         self._wheel_readings = 0
+        self._first_imu_us: int | None = None
         self.started_us = clock.now_us()
         self.first_control_us: int | None = None
         lp = config.loop
@@ -174,10 +177,10 @@ class Runtime:
         wheel = self.speed.update(t_us, ticks.count, self.encoder.last_edge_t_us, self.encoder.quality)
         t1 = time.perf_counter_ns()
         self._wheel_readings += 1
-        if self._wheel_readings > 1:            # one reading has no time base
+        if self._wheel_usable(t_us):
             self.nav.wheel_speed(wheel.speed_mps, age_s=wheel.mean_age_s)
         est = self.nav.estimate()
-        own = est.state if est is not None and self.nav.ready else None
+        own = extrapolate(est.state, t_us) if est is not None and self.nav.ready else None
         t2 = time.perf_counter_ns()
         robot = self.robot
         robot.observe(own)
@@ -215,6 +218,17 @@ class Runtime:
         if self.recorder is not None:
             self.recorder.poll(t_us)
 
+    def _wheel_usable(self, t_us: int) -> bool:
+        """A reading with a time base (the estimator's ``timed``: one edge alone has none). A
+        "stopped" reading is evidence only once the encoder has been read for the stop timeout
+        while the filter ran: a robot that boots moving (a restart on the road) reads no edges
+        in its first ticks, and those must not start the speed at 0."""
+        if self._wheel_readings < 2 or not self.speed.timed or self.last_imu_us is None:
+            return False
+        if self._first_imu_us is None:
+            self._first_imu_us = t_us
+        return self.speed.method == "M/T" or (t_us - self._first_imu_us) * 1e-6 >= self.speed.stop_timeout_s
+
     # -- health -------------------------------------------------------------------------------
 
     @staticmethod
@@ -245,6 +259,10 @@ class Runtime:
         self.notes = apply_realtime(self.cfg.realtime)
         for note in self.notes:
             self.robot.event(note)
+        # everything built so far lives as long as the process: out of the collector's sight,
+        # so a collection in the loop only walks what the loop itself allocated
+        gc.collect()
+        gc.freeze()
         try:
             self.loop.run(self.clock, stop, sleep)
         finally:

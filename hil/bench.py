@@ -373,3 +373,59 @@ def link(seconds: float = 30.0) -> dict[str, Any]:
         "decode_frames": n_ours, "decode_us_per_frame_ours": ours / n_ours * 1e6,
         "decode_us_per_frame_pymavlink": theirs / max(n_theirs, 1) * 1e6, "ours_over_pymavlink_ratio": ours / theirs,
     }
+
+
+FULLSTACK_SCENARIO = Path(__file__).parent / "scenarios" / "thesis-fullstack.toml"
+REALTIME_SCENARIO = Path(__file__).parent / "scenarios" / "thesis-realtime.toml"
+
+
+def runtime(seconds: float = 30.0, startup_seconds: float = 5.0) -> dict[str, Any]:
+    """The on-board runtime's cost: ``python -m firmware_py bench runtime``.
+
+    Per controller (both followers of the full-stack thesis scenario running it, in one
+    process on the simulated clock): each follower's control-tick cost split by phase
+    (drivers, estimator, controller, actuators, telemetry, recorder; mean us per tick), the
+    control task's p50/p99 run time, the sensors task's mean, and the CPU share of one core
+    the robot needs on this machine (the phases include the sensor task's share: they are
+    everything done per control period). The ratio is each controller's whole control tick
+    against ``offset_p``'s (the cheapest law) measured in the same process. Then the robot
+    as a process (``thesis-realtime`` in real time, a process per robot): start-up time from
+    exec to READY (the first control tick) and peak resident memory."""
+    import dataclasses
+    import shutil
+    import tempfile
+    base = scenario_mod.load(FULLSTACK_SCENARIO)
+    base = dataclasses.replace(base, duration_s=seconds)
+    rows: dict[str, Any] = {}
+    for name in ("offset_p", "backstepping_nn", "sdre", "sdre_nn", "lyapunov_nn"):
+        run_ = sim.run(base.with_controller(name))
+        follower_rows = []
+        for f in run_.result["followers"]:
+            rt = run_.robots[f["name"]]["runtime"]
+            loop = rt["loop"]
+            phases = rt["phase_us_per_tick"]
+            sensors_us = loop["sensors"]["run_us_mean"] or 0.0
+            control_us = sum(phases.values())      # every phase per control period, the sensor task's reads included
+            cpu = control_us * loop["control"]["runs"] / (seconds * 1e6)
+            follower_rows.append({"phases_us": phases, "control_us_mean": control_us,
+                                  "control_us_p50": loop["control"]["run_us_p50"],
+                                  "control_us_p99": loop["control"]["run_us_p99"],
+                                  "sensors_us_mean": sensors_us, "cpu_fraction": cpu,
+                                  "separation_error_rms_m": f["separation_error_rms_m"]})
+        rows[name] = {"followers": follower_rows,
+                      "control_us_mean": float(np.mean([r["control_us_mean"] for r in follower_rows])),
+                      "cpu_fraction": float(np.mean([r["cpu_fraction"] for r in follower_rows]))}
+    ref = rows["offset_p"]["control_us_mean"]
+    for row in rows.values():
+        row["ratio_to_offset_p"] = row["control_us_mean"] / ref
+    run_dir = Path(tempfile.mkdtemp(prefix="firmware-py-bench-"))
+    try:
+        rt_sc = dataclasses.replace(scenario_mod.load(REALTIME_SCENARIO), duration_s=startup_seconds)
+        live = sim.run(rt_sc, realtime=True, run_dir=run_dir)
+        processes = {n: {"ready_after_s": r["runtime"].get("ready_after_s"), "max_rss_mib": r["runtime"]["max_rss_kib"] / 1024.0,
+                         "startup_to_first_control_s": r["runtime"]["startup_to_first_control_s"]}
+                     for n, r in live.robots.items()}
+    finally:
+        shutil.rmtree(run_dir, ignore_errors=True)
+    return {"simulated_s_per_controller": seconds, "controllers": rows, "robot_processes": processes,
+            "in_process_peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}

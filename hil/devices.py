@@ -71,6 +71,7 @@ class EncoderDevice:
     def __init__(self, wheel_radius_m: float) -> None:
         self.counts_per_m = COUNTS_PER_REV / (2.0 * math.pi * wheel_radius_m)
         self.distance_m = 0.0
+        self.epoch_us = 0          # added to the records' stamps: the reader's CLOCK_MONOTONIC at t = 0
         self._count = 0
         self._last: tuple[int, float] | None = None
         self._out = bytearray()
@@ -87,7 +88,7 @@ class EncoderDevice:
             while done != delta:
                 step = sign * min(MAX_STEP, abs(delta - done))
                 done += step
-                edge_us = t0 + int((t_us - t0) * done / delta)       # the edge of the last count of this step
+                edge_us = self.epoch_us + t0 + int((t_us - t0) * done / delta)   # the last count's edge
                 events += [InputEvent.at(edge_us, EV_REL, REL_X, step), InputEvent.at(edge_us, EV_SYN, SYN_REPORT, 0)]
             self._count = new
             if events:

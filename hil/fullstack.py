@@ -84,14 +84,16 @@ def robot_config(scenario: Scenario, name: str, system_id: int, urls: dict[str, 
     return raw
 
 
-class FullStack:
-    def __init__(self, scenario: Scenario, system_ids: dict[str, int], start_steer: dict[str, float], *,
+class Fleet:
+    """The robots' devices, radio channel, base-station bridge and configurations, whoever
+    runs the runtimes: ``connect(name, kind, device)`` makes a device reachable and returns
+    the URL the robot's config names it by (``sim://`` in one process, a pty's slave for
+    robot processes)."""
+
+    def __init__(self, scenario: Scenario, system_ids: dict[str, int], connect, *, tag: str,
                  signing_key: bytes | None = None, record_dir: str | Path | None = None,
-                 tlog_dir: str | Path | None = None, key_dir: str | Path | None = None, realtime_wall_us=None) -> None:
+                 tlog_dir: str | Path | None = None, key_dir: str | Path | None = None) -> None:
         self.scenario = scenario
-        self.clock = SimClock(0)
-        self.tag = f"hil{next(_RUNS)}"
-        self._registered: list[str] = []
         radio = scenario.radio or RadioSpec()
         self.network = RadioNetwork(radio, np.random.default_rng((scenario.seed, 3)))
         self.bridge = GcsBridge(scenario.gcs.url) if scenario.gcs else None
@@ -101,25 +103,63 @@ class FullStack:
         follows = {f.name: f.follows for f in scenario.followers}
         key_file = ""
         if signing_key is not None:
-            key_path = Path(key_dir or record_dir or tlog_dir or tempfile.gettempdir()) / f".{self.tag}-fleet.key"
+            key_path = Path(key_dir or record_dir or tlog_dir or tempfile.gettempdir()) / f".{tag}-fleet.key"
             key_path.parent.mkdir(parents=True, exist_ok=True)
             key_path.write_text(signing_key.hex() + "\n")
             key_file = str(key_path)
-        wall = realtime_wall_us or (lambda: SIM_EPOCH_UNIX_US + self.clock.now_us())
+        cal = robot_config_mod.CalibrationTable()
+        m = scenario.controller_model()
         self.devices: dict[str, RobotDevices] = {}
+        self.configs: dict[str, dict[str, Any]] = {}
+        for idx, (name, sysid) in enumerate(system_ids.items()):
+            dev = self.devices[name] = RobotDevices((scenario.seed, 5, idx), prof, shared, robot_config_mod.ORIGIN,
+                                                    m.wheel_radius_m, ActuatorMap.for_vehicle(m, cal.drive, cal.steering))
+            urls = {kind: connect(name, kind, device)
+                    for kind, device in (("mnav", dev.mnav), ("encoder", dev.encoder), ("pwm", dev.maestro),
+                                         ("radio", self.network.port(name)))}
+            if self.bridge is not None:
+                urls["gcs"] = connect(name, "gcs", self.bridge.port(name))
+            self.configs[name] = robot_config(scenario, name, sysid, urls,
+                                              follows_system_id=system_ids.get(follows.get(name, "leader"), 1),
+                                              broadcast_rate_hz=radio.rate_hz if name in followed else 0.0,
+                                              signing_key_file=key_file, record_dir=record_dir, tlog_dir=tlog_dir)
+
+    def sense(self, t_us: int, states: dict[str, tuple], rates: dict[str, tuple], lever_m: float) -> None:
+        self.network.advance(t_us)
+        length = self.scenario.plant.length_m
+        for name, dev in self.devices.items():
+            dev.sense(t_us, states[name], rates[name], lever_m, length)
+
+    def plant_inputs(self, t_us: int) -> dict[str, tuple[float, float]]:
+        out = {}
+        for name, dev in self.devices.items():
+            cmd = dev.plant_inputs(t_us)
+            out[name] = (cmd.tau_drive_n_m, cmd.steer_cmd_rad)
+        return out
+
+    def close(self) -> None:
+        if self.bridge is not None:
+            self.bridge.close()
+
+
+class FullStack:
+    """Every runtime in this process on one simulated clock, its devices as ``sim://``."""
+
+    def __init__(self, scenario: Scenario, system_ids: dict[str, int], start_steer: dict[str, float], *,
+                 signing_key: bytes | None = None, record_dir: str | Path | None = None,
+                 tlog_dir: str | Path | None = None, key_dir: str | Path | None = None, realtime_wall_us=None) -> None:
+        self.scenario = scenario
+        self.clock = SimClock(0)
+        self.tag = f"hil{next(_RUNS)}"
+        self._registered: list[str] = []
         self.runtimes: dict[str, Runtime] = {}
+        self.fleet: Fleet | None = None
+        wall = realtime_wall_us or (lambda: SIM_EPOCH_UNIX_US + self.clock.now_us())
         try:
-            for idx, (name, sysid) in enumerate(system_ids.items()):
-                urls = {k: self._register(f"{name}/{k}", dev) for k, dev in self._device_table(name, idx, prof, shared)}
-                urls["radio"] = self._register(f"{name}/radio", self.network.port(name))
-                if self.bridge is not None:
-                    urls["gcs"] = self._register(f"{name}/gcs", self.bridge.port(name))
-                raw = robot_config(scenario, name, sysid, urls,
-                                   follows_system_id=system_ids.get(follows.get(name, "leader"), 1),
-                                   broadcast_rate_hz=radio.rate_hz if name in followed else 0.0,
-                                   signing_key_file=key_file,
-                                   record_dir=None if record_dir is None else Path(record_dir),
-                                   tlog_dir=tlog_dir)
+            self.fleet = Fleet(scenario, system_ids, self._register, tag=self.tag, signing_key=signing_key,
+                               record_dir=record_dir, tlog_dir=tlog_dir, key_dir=key_dir)
+            self.network = self.fleet.network
+            for name, raw in self.fleet.configs.items():
                 cfg = robot_config_mod.from_dict(raw, f"<hil {name}>")
                 runtime = Runtime(cfg, self.clock, wall, recorder_metadata={"scenario": scenario.name, "hil": True})
                 runtime.robot.start_steer(start_steer[name])
@@ -128,16 +168,8 @@ class FullStack:
             self.close()
             raise
 
-    def _device_table(self, name: str, idx: int, prof, shared):
-        cal = robot_config_mod.CalibrationTable()
-        m = self.scenario.controller_model()
-        devices = RobotDevices((self.scenario.seed, 5, idx), prof, shared, robot_config_mod.ORIGIN, m.wheel_radius_m,
-                               ActuatorMap.for_vehicle(m, cal.drive, cal.steering))
-        self.devices[name] = devices
-        return [("mnav", devices.mnav), ("encoder", devices.encoder), ("pwm", devices.maestro)]
-
-    def _register(self, suffix: str, device) -> str:
-        key = f"{self.tag}-{suffix.replace('/', '-')}"
+    def _register(self, name: str, kind: str, device) -> str:
+        key = f"{self.tag}-{name}-{kind}"
         register_sim(key, device)
         self._registered.append(key)
         return f"sim://{key}"
@@ -145,17 +177,10 @@ class FullStack:
     def tick(self, t_us: int, states: dict[str, tuple], rates: dict[str, tuple], lever_m: float) -> dict[str, tuple[float, float]]:
         """One control period's start: sense, run every runtime's due tasks; the plant's inputs."""
         self.clock.set_us(t_us)
-        self.network.advance(t_us)
-        length = self.scenario.plant.length_m
-        for name, dev in self.devices.items():
-            dev.sense(t_us, states[name], rates[name], lever_m, length)
+        self.fleet.sense(t_us, states, rates, lever_m)
         for runtime in self.runtimes.values():
             runtime.loop.run_due(t_us)
-        out = {}
-        for name, dev in self.devices.items():
-            cmd = dev.plant_inputs(t_us)
-            out[name] = (cmd.tau_drive_n_m, cmd.steer_cmd_rad)
-        return out
+        return self.fleet.plant_inputs(t_us)
 
     def close(self) -> None:
         for runtime in self.runtimes.values():
@@ -163,5 +188,5 @@ class FullStack:
         for key in self._registered:
             unregister_sim(key)
         self._registered.clear()
-        if self.bridge is not None:
-            self.bridge.close()
+        if self.fleet is not None:
+            self.fleet.close()

@@ -26,6 +26,7 @@ last 25 % of the run from the true poses.
 from __future__ import annotations
 
 import math
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,6 +51,8 @@ SETTLING_SEPARATION_M = 0.05
 SETTLING_BEARING_DEG = 1.0
 RUNAWAY_SPEED_MPS = 50.0   # a 7 kg robot this fast means the simulated plant has run away
 
+
+PLANT_CHUNKS = 4               # realtime robot processes: the plant reads the pulses every 5 ms at 50 Hz
 
 @dataclass
 class FollowerTrace:
@@ -176,11 +179,13 @@ def robot_specs(scenario: Scenario, traj: trajectories.Trajectory) -> list[Robot
 
 
 def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog_dir: str | Path | None = None,
-        inject=None, record_dir: str | Path | None = None) -> SimRun:
+        inject=None, record_dir: str | Path | None = None, run_dir: str | Path | None = None) -> SimRun:
     """Run the scenario. ``realtime`` paces the ticks to the wall clock (for a live base
     station); ``tlog_dir`` gets each robot's telemetry log; ``inject(t_us, network)`` is called
     every tick before the robots read their radios (tests put spoofed frames on the air);
-    ``record_dir`` gets each robot's recorder log (full-stack runs only)."""
+    ``record_dir`` gets each robot's recorder log (full-stack runs only). A full-stack run in
+    ``realtime`` runs each robot as its own process (``hil.processes``; its configs, logs and
+    summaries in ``run_dir``, default a fresh temporary directory)."""
     p = scenario.plant
     d = p.length_m / 2.0
     dt_c = 1.0 / scenario.control_rate_hz
@@ -194,7 +199,18 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
     emulated = scenario.sensors.mode == "emulated"
     stack: FullStack | None = None
     network = bridge = None
-    if emulated:                                       # every robot's whole runtime, at the bytes
+    if emulated and realtime:                          # a process per robot, over ptys
+        from hil.processes import ProcessStack
+        stack = ProcessStack(scenario, system_ids(scenario), run_dir or tempfile.mkdtemp(prefix="firmware-py-rt-"),
+                             signing_key=fleet_key(scenario), record_dir=record_dir, tlog_dir=tlog_dir)
+        network = stack.network
+        robots = {}
+        try:
+            stack.wait_ready()
+        except BaseException:
+            stack.close()
+            raise
+    elif emulated:                                     # every robot's whole runtime, at the bytes
         stack = FullStack(scenario, system_ids(scenario), {n: s[4] for n, s in states.items()},
                           signing_key=fleet_key(scenario), record_dir=record_dir, tlog_dir=tlog_dir,
                           realtime_wall_us=(lambda: time.time_ns() // 1000) if realtime else None)
@@ -222,6 +238,9 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
     tick_ns = np.empty(n_ticks, dtype=np.int64)
     t_axis = np.arange(n_ticks) * dt_c
 
+    # the plant's inputs are re-read this many times per control period: once in one process
+    # (the runtimes ran at the tick), PLANT_CHUNKS with robot processes writing at their own time
+    chunks = PLANT_CHUNKS if hasattr(stack, "wait_until") and substeps % PLANT_CHUNKS == 0 else 1
     bar = None
     if progress:
         from tqdm import tqdm
@@ -236,9 +255,12 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
             t_us = int(round(t_s * 1e6))
             unix_us = unix0_us + t_us
             if realtime:
-                ahead = wall0 + t_s - time.perf_counter()
-                if ahead > 0:
-                    time.sleep(ahead)
+                if hasattr(stack, "wait_until"):
+                    stack.wait_until(wall0 + t_s, wall0)
+                else:
+                    ahead = wall0 + t_s - time.perf_counter()
+                    if ahead > 0:
+                        time.sleep(ahead)
             sampled = {n: _state(t_us, states[n], p) for n in names}
             tick0 = time.perf_counter_ns()
             believed: dict[str, VehicleState | None] = sampled          # what each robot knows of itself
@@ -250,7 +272,7 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
                     est = runtime.nav.estimate() if runtime.nav.ready else None
                     believed[n] = None if est is None else est.state
                     _record_estimate(estimation[n], t_s, est, sampled[n])
-                for f in scenario.followers:
+                for f in scenario.followers if stack.runtimes else ():
                     _record_relative(estimation[f.name], believed[f.name], believed[f.follows], sampled[f.name],
                                      sampled[f.follows])
             else:
@@ -270,7 +292,7 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
                 for robot in robots.values():
                     robot.report(t_us, unix_us)
             for i, f in enumerate(scenario.followers):
-                if robots[f.name].internals:
+                if f.name in robots and robots[f.name].internals:
                     traces[i].append(k, **robots[f.name].internals)
             tick_ns[k] = time.perf_counter_ns() - tick0
 
@@ -290,11 +312,19 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
                     speed_mps=own.speed_mps, steer_rad=own.steer_rad, yaw_rate_radps=own.yaw_rate_radps,
                     leader_speed_mps=lead.speed_mps, leader_yaw_rate_radps=lead.yaw_rate_radps,
                     tau_n_m=tau, steer_cmd_rad=u)
+            chunk_us = int(round(dt_c * 1e6)) // chunks
+            for j in range(1, chunks):               # robot processes: the plant follows their pulses
+                stack.wait_until(wall0 + t_s + j * chunk_us * 1e-6, wall0)      # as they change
+                now = stack.fleet.plant_inputs(t_us + j * chunk_us)
+                for n in names:
+                    states[n] = plant_model.integrate(states[n], *commands[n], p, scenario.plant_step_s,
+                                                      substeps // chunks)
+                    commands[n] = now[n]
             for n in names:
                 tau, u = commands[n]
                 last_cmd[n] = (tau, u)
                 try:
-                    nxt = plant_model.integrate(states[n], tau, u, p, scenario.plant_step_s, substeps)
+                    nxt = plant_model.integrate(states[n], tau, u, p, scenario.plant_step_s, substeps // chunks)
                 except (ValueError, OverflowError):
                     nxt = (math.nan,) * 5
                 if not (math.isfinite(nxt[0]) and math.isfinite(nxt[1]) and abs(nxt[3]) < RUNAWAY_SPEED_MPS):
@@ -321,16 +351,24 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
 
     pos = {n: np.asarray(v, dtype=float).reshape(-1, 3) for n, v in positions.items()}
     duration = max(len(t_axis) * dt_c, dt_c)
-    radio = {} if network is None else link_report(robots, network, duration)
+    radio = {} if network is None or not robots else link_report(robots, network, duration)
     nonfinite = {n: r.nonfinite for n, r in robots.items()}
+    if stack is not None and not stack.runtimes:           # robot processes: what each one reported
+        nonfinite = {n: s.get("nonfinite_commands", 0) for n, s in stack.summaries.items()}
     finals = {n: {"system_id": r.spec.system_id, "mode": r.mode, "armed": r.armed, "controller": r.controller,
                   "params_changed": r.params.changed()} for n, r in robots.items()}
     if stack is not None:
         for n, runtime in stack.runtimes.items():
             finals[n]["runtime"] = runtime.summary()
+        for n, summary in getattr(stack, "summaries", {}).items():
+            finals[n] = {"system_id": system_ids(scenario)[n], "mode": summary.get("final_mode"),
+                         "runtime": {**summary, "ready_after_s": stack.ready_after_s.get(n)},
+                         "watchdog_pings": stack.watchdog_pings.get(n, 0)}
     sim = SimRun(scenario, t_axis, pos, traces, nonfinite, tick_ns / 1000.0, wall, {}, aborted, radio,
                  {n: {k: np.asarray(v) for k, v in e.items()} for n, e in estimation.items()}, finals)
     sim.result = summarise(sim)
+    if getattr(stack, "baseline", None) is not None:
+        sim.result["machine_baseline"] = stack.baseline      # a bare loop's timing beside the robot processes
     return sim
 
 
@@ -436,7 +474,7 @@ def summarise(sim: SimRun) -> dict[str, Any]:
             "converged": settle is not None,
             "drive_torque_max_abs_n_m": float(np.max(np.abs(trace.array("tau_n_m")))),
             "steer_command_max_abs_rad": float(np.max(np.abs(trace.array("steer_cmd_rad")))),
-            "nonfinite_commands": sim.nonfinite[trace.name],
+            "nonfinite_commands": sim.nonfinite.get(trace.name),   # None: the robot reported nothing
         })
         if sim.radio:
             followers[-1]["radio"] = sim.radio["robots"][trace.name]

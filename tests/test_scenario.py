@@ -102,7 +102,7 @@ def test_cli_reports_errors_with_exit_code_2(tmp_path, capsys):
     assert "typo.toml" in err and "'separation'" in err
     assert not (tmp_path / "r.json").exists()
     assert main(["sim", str(SCENARIOS[0]), "--result", str(tmp_path / "r.json"), "--record", str(tmp_path)]) == 2
-    assert "not supported yet" in capsys.readouterr().err
+    assert "--record needs" in capsys.readouterr().err          # a truth-mode run has no recorder
 
 
 def test_cli_sim_writes_the_result_contract_and_plots(tmp_path):

@@ -112,9 +112,11 @@ class SpeedEstimator:
         self._window_us = window_s * 1e6
         self._max_window_us = max_window_s * 1e6
         self._stop_us = stop_timeout_s * 1e6
+        self.stop_timeout_s = stop_timeout_s
         self.widest_state_counts = widest_state_counts
         self._latency_us = edge_latency_s * 1e6
         self.method = ""
+        self.timed = False        # the last estimate had a time base (see ``update``)
         self._edges: deque[tuple[int, int]] = deque()     # (edge time, count after it)
         self._polls: deque[tuple[int, int]] = deque()     # (update time, count)
         self._last_t_us: int | None = None
@@ -152,6 +154,9 @@ class SpeedEstimator:
             self.method = "M"
             rate_cps, centre_us = self._m_rate(t_us, count)
             since_us = unseen_us = t_us - self._change_t_us
+        # a source that stamps its edges, with one edge seen so far, has no time base yet: the
+        # M-method fallback would spread the first counts over the time before they came
+        self.timed = last_edge_t_us is None or len(self._edges) >= 2 or since_us >= self._stop_us
         if since_us >= self._stop_us:
             rate_cps = 0.0
         elif unseen_us > 0:
