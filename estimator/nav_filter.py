@@ -328,10 +328,8 @@ class NavFilter:
             return
         r_pos = (sigma_m or self.cfg.gps_pos_sigma_m) ** 2
         if not self.initialised_position:
-            self.ekf.x[PX], self.ekf.x[PY] = east_m, north_m
-            self.ekf.P[PX, PX] = self.ekf.P[PY, PY] = r_pos
+            self._reset_position(east_m, north_m, r_pos, t_fix_us)
             self.initialised_position = True
-            self._last_position_us = self.t_us
         else:
             accepted = self._update("gps_position", np.array((east_m, north_m)),
                                     lambda x: self._h_pos(x, t_fix_us), lambda x: self._H_pos(x, t_fix_us),
@@ -343,7 +341,9 @@ class NavFilter:
                 if self._rejecting_since_us is None:
                     self._rejecting_since_us = self.t_us
                 elif (self.t_us - self._rejecting_since_us) * 1e-6 > self.cfg.reacquire_s:
-                    self._reacquire(east_m, north_m, r_pos)
+                    self._reset_position(east_m, north_m, r_pos, t_fix_us)
+                    self.counters.reacquisitions += 1
+                    self._rejecting_since_us = None
         if vel_e_mps is not None and vel_n_mps is not None and math.isfinite(vel_e_mps) and math.isfinite(vel_n_mps):
             speed = math.hypot(vel_e_mps, vel_n_mps)
             if not self.initialised_heading and speed > 1.0:
@@ -539,13 +539,17 @@ class NavFilter:
         ekf.x[TH] = wrap_angle(ekf.x[TH])
         return True
 
-    def _reacquire(self, east_m: float, north_m: float, r_pos: float) -> None:
-        self.ekf.x[PX], self.ekf.x[PY] = east_m, north_m
+    def _reset_position(self, east_m: float, north_m: float, r_pos: float, t_fix_us: int) -> None:
+        """The position from a fix alone: where the fix was, plus the predicted motion since
+        (the fix is ``gps_latency_s`` old: at 5 m/s half a metre), uncorrelated with the rest;
+        its variance also holds what the speed's own uncertainty makes of that motion."""
+        dpx, dpy, _, _, _ = self._motion_since(t_fix_us)
+        age_s = max((self.t_us - t_fix_us) * 1e-6, 0.0)
+        var = r_pos + min(self.ekf.P[V, V], 100.0) * age_s * age_s
+        self.ekf.x[PX], self.ekf.x[PY] = east_m + dpx, north_m + dpy
         for i in (PX, PY):
             self.ekf.P[i, :] = self.ekf.P[:, i] = 0.0
-            self.ekf.P[i, i] = r_pos
-        self.counters.reacquisitions += 1
-        self._rejecting_since_us = None
+            self.ekf.P[i, i] = var
         self._last_position_us = self.t_us
 
     # -- output -------------------------------------------------------------------------

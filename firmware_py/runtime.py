@@ -219,15 +219,17 @@ class Runtime:
             self.recorder.poll(t_us)
 
     def _wheel_usable(self, t_us: int) -> bool:
-        """A reading with a time base (the estimator's ``timed``: one edge alone has none). A
-        "stopped" reading is evidence only once the encoder has been read for the stop timeout
-        while the filter ran: a robot that boots moving (a restart on the road) reads no edges
-        in its first ticks, and those must not start the speed at 0."""
-        if self._wheel_readings < 2 or not self.speed.timed or self.last_imu_us is None:
+        """A reading the filter may use: not the first (no time base), not before the IMU has
+        started the filter, and not a "stopped" reading from an encoder that has shown no
+        edge yet within the stop timeout of the filter's start: a robot that boots moving (a
+        restart on the road) reads no edges in its first ticks, which must not start the
+        speed at 0."""
+        if self._wheel_readings < 2 or self.last_imu_us is None or not self.speed.timed:
             return False
         if self._first_imu_us is None:
             self._first_imu_us = t_us
-        return self.speed.method == "M/T" or (t_us - self._first_imu_us) * 1e-6 >= self.speed.stop_timeout_s
+        return self.encoder.last_edge_t_us is not None or \
+            (t_us - self._first_imu_us) * 1e-6 >= self.speed.stop_timeout_s
 
     # -- health -------------------------------------------------------------------------------
 

@@ -155,7 +155,7 @@ class SpeedEstimator:
             rate_cps, centre_us = self._m_rate(t_us, count)
             since_us = unseen_us = t_us - self._change_t_us
         # a source that stamps its edges, with one edge seen so far, has no time base yet: the
-        # M-method fallback would spread the first counts over the time before they came
+        # wheel began to turn somewhere in the last poll interval
         self.timed = last_edge_t_us is None or len(self._edges) >= 2 or since_us >= self._stop_us
         if since_us >= self._stop_us:
             rate_cps = 0.0
@@ -202,12 +202,19 @@ class SpeedEstimator:
         """Counts per second over the shortest past interval that is long enough and holds
         enough counts (or the longest kept one), and the centre of that interval."""
         polls = self._polls
-        t_j, c_j = polls[0]
         for i in range(len(polls) - 2, -1, -1):
             t_i, c_i = polls[i]
             if t_us - t_i >= self._window_us and abs(count - c_i) >= self.min_counts:
                 t_j, c_j = t_i, c_i
                 break
+        else:
+            # the longest kept interval; but counts unchanged since its start mean the wheel
+            # stood still until the last of those polls: starting from rest, the motion
+            # began after it (spreading the first counts over the standstill reads ~0)
+            j = 0
+            while j + 2 < len(polls) and polls[j + 1][1] == polls[0][1]:
+                j += 1
+            t_j, c_j = polls[j]
         if t_j >= t_us:
             return 0.0, float(t_us)
         return (count - c_j) * 1e6 / (t_us - t_j), 0.5 * (t_us + t_j)
