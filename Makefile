@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS := 1
 
-.PHONY: demo test bench table campaign tune-lyapunov clean
+.PHONY: demo demo-realtime test bench table campaign tune-lyapunov clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,8 +15,12 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m firmware_py sim hil/scenarios/thesis-sec5.toml --result out/thesis-sec5.json --plots out/thesis-sec5
-	@echo "result: out/thesis-sec5.json   plots: out/thesis-sec5/"
+	$(PY) -m firmware_py sim hil/scenarios/thesis-fullstack.toml --report out/thesis-fullstack
+
+# the same fleet in real time, one OS process per robot over pseudo-terminals (2 minutes)
+demo-realtime: $(STAMP)
+	$(PY) -m firmware_py sim hil/scenarios/thesis-fullstack.toml --realtime --report out/thesis-realtime \
+	  --run-dir out/thesis-realtime/run
 
 test: $(STAMP)
 	$(PY) -m pytest
@@ -24,6 +28,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m firmware_py bench sim --json out/bench-sim.json
 	$(PY) -m firmware_py bench riccati --json out/bench-riccati.json
+	$(PY) -m firmware_py bench runtime --json out/bench-runtime.json
 
 S := hil/scenarios
 table: $(STAMP)

@@ -1,6 +1,7 @@
 """Command line: ``python -m firmware_py <command> ...``.
 
   sim SCENARIO.toml --result R.json [--plots DIR] [--realtime] [--tlogs DIR] [--record DIR]   run a scenario (HIL)
+  sim SCENARIO.toml --report DIR                      the same, everything into one report folder
   run --config robot.toml [--duration S] [--summary J]   the robot's runtime (what systemd starts)
   gcs --url udpin:0.0.0.0:14550 [...]                 the base-station tool (python -m firmware_py gcs -h)
   compare SCENARIO.toml... [--controller NAME]...    a markdown table of controllers per scenario
@@ -39,26 +40,58 @@ def _cmd_gcs(args: list[str]) -> int:
 def _cmd_sim(args: argparse.Namespace) -> int:
     from hil import scenario, sim
     sc = scenario.load(args.scenario)
-    if args.record and sc.sensors.mode != "emulated":
+    result, plots, tlogs, record = args.result, args.plots, args.tlogs, args.record
+    if args.report:                     # the whole report folder
+        report = Path(args.report)
+        result, plots, tlogs = result or report / "result.json", plots or report / "plots", tlogs or report / "tlogs"
+        record = record or (report / "log" if sc.sensors.mode == "emulated" else None)
+    if not result:
+        raise scenario.ScenarioError("sim: give --result R.json or --report DIR")
+    if record and sc.sensors.mode != "emulated":
         raise scenario.ScenarioError(f"{args.scenario}: --record needs [sensors] mode = \"emulated\" (the recorder "
                                      f"is the runtime's, which only full-stack HIL runs)")
     out = sim.run(sc, progress=not args.no_progress and sys.stderr.isatty(), realtime=args.realtime,
-                  tlog_dir=args.tlogs, record_dir=args.record, run_dir=args.run_dir)
-    _write_json(args.result, out.result)
-    if args.plots:
+                  tlog_dir=tlogs, record_dir=record, run_dir=args.run_dir)
+    _write_json(result, out.result)
+    if plots:
         from hil.plots import write_plots
-        write_plots(out, args.plots)
-    for f in out.result["followers"]:
-        settle = f["settling_time_s"]
-        print(f"{f['name']}: {f['controller']} separation RMS {1000 * f['separation_error_rms_m']:.2f} mm, "
-              f"bearing RMS {f['bearing_error_rms_deg']:.4f} deg, "
-              f"settled {'never' if settle is None else f'at {settle:.1f} s'}, "
-              f"non-finite commands {f['nonfinite_commands']}")
+        write_plots(out, plots)
+    table = summary_table(out.result)
+    print(table)
+    if args.report:
+        from firmware_py.files import write_atomic
+        write_atomic(Path(args.report) / "summary.md", table + "\n")
+        print(f"report: {args.report}/ (result.json, summary.md, plots/, tlogs/{', log/' if record else ''})")
     if out.aborted:
         print(f"run stopped at {out.aborted['t_s']:.2f} s: {out.aborted['reason']}", file=sys.stderr)
         return 3
-    print(f"{sc.duration_s:.0f} s simulated in {out.wall_s:.2f} s ({out.result['realtime_factor']:.0f}x real time)")
     return 0
+
+
+def summary_table(result: dict[str, Any]) -> str:
+    """The terminal summary of a run: the formation per follower, then each runtime's loop."""
+    lines = [f"{result['scenario']}: {result['duration_s']:.0f} s simulated in {result['wall_s']:.2f} s "
+             f"({result['realtime_factor']:.1f}x real time)", "",
+             "| follower | controller | separation RMS (mm) | bearing RMS (deg) | settled (s) | non-finite |",
+             "|---|---|---|---|---|---|"]
+    for f in result["followers"]:
+        settle = f["settling_time_s"]
+        lines.append(f"| {f['name']} | {f['controller']} | {1000 * f['separation_error_rms_m']:.2f} | "
+                     f"{f['bearing_error_rms_deg']:.3f} | {'never' if settle is None else f'{settle:.1f}'} | "
+                     f"{f['nonfinite_commands']} |")
+    robots = {n: r for n, r in result.get("robots", {}).items() if "runtime" in r}
+    if robots:
+        est = result.get("estimation", {})
+        lines += ["", "| robot | mode (action) | control p50 / p99 (us) | overruns | position error RMS (m) | events |",
+                  "|---|---|---|---|---|---|"]
+        for name, r in robots.items():
+            rt = r["runtime"]
+            c = rt["loop"]["control"]
+            d = rt["decision"]
+            pos = est.get(name, {}).get("position_error_rms_m")
+            lines.append(f"| {name} | {d['mode']} ({d['action']}) | {c['run_us_p50'] or 0:.0f} / {c['run_us_p99'] or 0:.0f} "
+                         f"| {c['overruns']} | {'-' if pos is None else f'{pos:.3f}'} | {len(rt['events'])} |")
+    return "\n".join(lines)
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -199,7 +232,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("sim", help="run a scenario and write its result")
     p.add_argument("scenario")
-    p.add_argument("--result", required=True, help="result JSON to write")
+    p.add_argument("--result", help="result JSON to write")
+    p.add_argument("--report", metavar="DIR", help="a report folder: result.json, summary.md, plots/, tlogs/, log/")
     p.add_argument("--plots", help="directory for the thesis-figure plots")
     p.add_argument("--realtime", action="store_true",
                    help="pace the run to the wall clock (watch and tune it live from a base station)")

@@ -21,6 +21,7 @@ from __future__ import annotations
 import gc
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -41,6 +42,7 @@ from firmware_py.messages import DriveCommand, GpsFix, ImuSample, RcInput
 from firmware_py.modes import Health
 from firmware_py.robot import Robot
 
+EVENTS_KEPT = 200               # the last transitions and notes, for the summary
 ACTUATOR_TIMEOUT_S = 0.5        # writes failing for this long: the PWM link is lost
 PHASES = ("drivers", "estimator", "controller", "actuators", "telemetry", "recorder")
 
@@ -104,6 +106,7 @@ class Runtime:
         self.wall_us = wall_us or (lambda: time.time_ns() // 1000)
         self.notifier = notifier
         self.notes: list[str] = []
+        self.events: deque[tuple[int, int, str]] = deque(maxlen=EVENTS_KEPT)   # (t_us, severity, text)
         self.recorder = None
         if config.recorder.enabled:
             from firmware_py.recorder import Recorder
@@ -247,6 +250,7 @@ class Runtime:
         return self.actuators.transport.connected and not recent
 
     def _on_event(self, severity: int, text: str) -> None:
+        self.events.append((self.clock.now_us(), severity, text))
         if self.recorder is not None:
             self.recorder.event(self.clock.now_us(), "event", severity=severity, text=text)
 
@@ -282,7 +286,11 @@ class Runtime:
 
     def summary(self) -> dict[str, Any]:
         """Loop statistics, per-phase costs, counters: for the result file and the benchmark."""
+        d = self.robot.supervisor.decision
         return {"loop": self.loop.summary(), "phase_us_per_tick": self.costs.per_tick_us(),
+                "decision": {"mode": d.mode, "action": d.action, "cause": d.cause},
+                "events": [{"t_s": (t - self.started_us) * 1e-6, "severity": sev, "text": text}
+                           for t, sev, text in self.events],
                 "startup_to_first_control_s": None if self.first_control_us is None
                 else (self.first_control_us - self.started_us) * 1e-6,
                 "nonfinite_commands": self.robot.nonfinite, "out_of_range_commands": self.robot.out_of_range,

@@ -376,7 +376,7 @@ def link(seconds: float = 30.0) -> dict[str, Any]:
 
 
 FULLSTACK_SCENARIO = Path(__file__).parent / "scenarios" / "thesis-fullstack.toml"
-REALTIME_SCENARIO = Path(__file__).parent / "scenarios" / "thesis-realtime.toml"
+REALTIME_SCENARIO = FULLSTACK_SCENARIO
 
 
 def runtime(seconds: float = 30.0, startup_seconds: float = 5.0) -> dict[str, Any]:
@@ -389,7 +389,7 @@ def runtime(seconds: float = 30.0, startup_seconds: float = 5.0) -> dict[str, An
     the robot needs on this machine (the phases include the sensor task's share: they are
     everything done per control period). The ratio is each controller's whole control tick
     against ``offset_p``'s (the cheapest law) measured in the same process. Then the robot
-    as a process (``thesis-realtime`` in real time, a process per robot): start-up time from
+    as a process (``thesis-fullstack`` in real time, a process per robot): start-up time from
     exec to READY (the first control tick) and peak resident memory."""
     import dataclasses
     import shutil

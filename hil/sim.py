@@ -182,7 +182,8 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
         inject=None, record_dir: str | Path | None = None, run_dir: str | Path | None = None) -> SimRun:
     """Run the scenario. ``realtime`` paces the ticks to the wall clock (for a live base
     station); ``tlog_dir`` gets each robot's telemetry log; ``inject(t_us, network)`` is called
-    every tick before the robots read their radios (tests put spoofed frames on the air);
+    every tick before the robots read their radios (tests put spoofed frames on the air; in
+    a full-stack run it gets the stack, whose ``network`` and ``fleet.devices`` it may touch);
     ``record_dir`` gets each robot's recorder log (full-stack runs only). A full-stack run in
     ``realtime`` runs each robot as its own process (``hil.processes``; its configs, logs and
     summaries in ``run_dir``, default a fresh temporary directory)."""
@@ -266,6 +267,8 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
             believed: dict[str, VehicleState | None] = sampled          # what each robot knows of itself
             if stack is not None:
                 rates = {n: plant_model.derivative(states[n], *plant_model.clip_inputs(*last_cmd[n], p), p) for n in names}
+                if inject is not None:
+                    inject(t_us, stack)
                 commands = stack.tick(t_us, states, rates, d)
                 believed = {}
                 for n, runtime in stack.runtimes.items():

@@ -1,0 +1,268 @@
+"""The on-board runtime: its config, the robot process (`python -m firmware_py run`) with
+systemd's notify protocol and watchdog over a real socket and its devices on real ptys, and
+the full stack in HIL with failsafes (leader loss, manual override)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import pytest
+import tomli_w
+
+from drivers.pwm.actuator import ActuatorMap
+from drivers.transport import PtyTransport
+from firmware_py import config
+from firmware_py.config import ConfigError
+from hil import scenario, sim
+from hil.emulators.maestro import MaestroEmulator
+
+ROOT = Path(__file__).resolve().parents[1]
+ROBOT_TOML = ROOT / "deploy" / "robot.toml"
+FULLSTACK = ROOT / "hil" / "scenarios" / "thesis-fullstack.toml"
+
+
+def robot_raw(tmp: Path) -> dict:
+    """deploy/robot.toml with its key, log and params under ``tmp``."""
+    raw = tomllib.loads(ROBOT_TOML.read_text())
+    key = tmp / "fleet.key"
+    key.write_text("ab" * 32 + "\n")
+    raw["link"]["signing_key_file"] = str(key)
+    raw["recorder"]["directory"] = str(tmp / "log")
+    raw["params"]["file"] = str(tmp / "params.toml")
+    return raw
+
+
+# -- configuration ----------------------------------------------------------------------------
+
+def test_the_thesis_robot_config_is_valid(tmp_path):
+    cfg = config.from_dict(robot_raw(tmp_path), "robot.toml")
+    assert cfg.robot.system_id == 2 and cfg.controller.name == "sdre" and cfg.loop.control_rate_hz == 50.0
+    assert cfg.devices.encoder == "evdev:///dev/input/wheel_encoder"
+    assert len(cfg.signing_key()) == 32
+    spec = cfg.robot_spec()
+    assert spec.role == "follower" and spec.follows_system_id == 1
+
+
+@pytest.mark.parametrize("table, key, value, words", [
+    ("loop", "realtime_priority", 120, "[loop] realtime_priority"),
+    ("loop", "control_rate", 50.0, "'control_rate'"),                       # a typo: unknown key
+    ("loop", "control_rate_hz", "fast", "control_rate_hz"),                 # wrong type
+    ("devices", "mnav", "/dev/ttyS0", "[devices] mnav"),                     # not a URL
+    ("robot", "system_id", 0, "[robot] system_id"),
+    ("controller", "name", "pid", "name"),
+    ("failsafe", "leader_timeout_s", 0.5, "[failsafe] leader_timeout_s"),   # shorter than stale
+    ("vehicle", "mass_kg", -7.0, "[vehicle] mass_kg"),
+    ("link", "signing_key_file", "/nonexistent/fleet.key", "[link] signing_key_file"),
+])
+def test_config_errors_name_the_table_and_key(tmp_path, table, key, value, words):
+    raw = robot_raw(tmp_path)
+    raw[table][key] = value
+    with pytest.raises(ConfigError) as err:
+        config.from_dict(raw, "robot.toml")
+    assert "robot.toml" in str(err.value) and words in str(err.value)
+
+
+def test_the_run_command_refuses_a_bad_config_with_exit_2(tmp_path, capsys):
+    from firmware_py.cli import main
+    raw = robot_raw(tmp_path)
+    raw["estimator"]["wheelbase_m"] = 0.8
+    path = tmp_path / "robot.toml"
+    path.write_text(tomli_w.dumps(raw))
+    assert main(["run", "--config", str(path), "--duration", "1"]) == 2
+    assert "[estimator] wheelbase_m" in capsys.readouterr().err
+
+
+# -- the robot process under a fake systemd ---------------------------------------------------
+
+class FakeSystemd:
+    """The notify socket systemd gives a Type=notify service: what the process sent, when."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(str(path))
+        self.sock.setblocking(False)
+        self.messages: list[tuple[float, dict[str, str]]] = []
+
+    def poll(self) -> None:
+        while True:
+            try:
+                data = self.sock.recv(4096).decode()
+            except BlockingIOError:
+                return
+            self.messages.append((time.monotonic(), dict(line.split("=", 1) for line in data.splitlines())))
+
+    def wait_for(self, key: str, timeout_s: float) -> bool:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            self.poll()
+            if any(key in m for _, m in self.messages):
+                return True
+            time.sleep(0.01)
+        return False
+
+    def watch(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.poll()
+            time.sleep(0.01)
+
+    def pings(self, since: float, until: float) -> int:
+        return sum(1 for t, m in self.messages if "WATCHDOG" in m and since <= t < until)
+
+
+def _process_config(tmp: Path) -> tuple[Path, dict[str, PtyTransport]]:
+    ptys = {k: PtyTransport(f"pty://{k}") for k in ("mnav", "encoder", "pwm", "radio")}
+    raw = robot_raw(tmp)
+    raw["devices"].update({k: f"serial://{p.slave_path}?baud=115200" for k, p in ptys.items()})
+    raw["loop"]["realtime_priority"] = 0
+    raw["loop"]["lock_memory"] = False
+    path = tmp / "robot.toml"
+    path.write_text(tomli_w.dumps(raw))
+    return path, ptys
+
+
+def test_the_robot_process_notifies_systemd_and_its_watchdog_stops_when_the_loop_stalls(tmp_path):
+    cfg, ptys = _process_config(tmp_path)
+    systemd = FakeSystemd(tmp_path / "notify")
+    env = {**os.environ, "NOTIFY_SOCKET": str(systemd.path), "WATCHDOG_USEC": "2000000"}
+    proc = subprocess.Popen([sys.executable, "-m", "firmware_py", "run", "--config", str(cfg),
+                             "--summary", str(tmp_path / "summary.json")], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    pwm_bytes = bytearray()
+    try:
+        assert systemd.wait_for("READY", 60.0), "no READY=1 (the first control tick)"
+        t0 = time.monotonic()
+        while time.monotonic() < t0 + 1.5:                 # running: pings at 4 Hz
+            systemd.poll()
+            pwm_bytes += ptys["pwm"].read()
+            time.sleep(0.02)
+        assert systemd.pings(t0, t0 + 1.5) >= 4
+        proc.send_signal(signal.SIGSTOP)                    # the loop stalls (as if stuck in a tick)
+        stall = time.monotonic()
+        systemd.watch(1.5)
+        assert systemd.pings(stall + 0.1, stall + 1.5) == 0, "the watchdog kept being pinged by a stalled loop"
+        proc.send_signal(signal.SIGCONT)
+        resumed = time.monotonic()
+        systemd.watch(1.0)
+        assert systemd.pings(resumed, resumed + 1.0) >= 2
+        ptys["pwm"].read()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(20.0) == 0
+        pwm_bytes = bytearray(ptys["pwm"].read())
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for p in ptys.values():
+            p.close()
+    systemd.poll()
+    assert any("STOPPING" in m for _, m in systemd.messages)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["stopped_by"] == "SIGTERM" and summary["loop"]["control"]["runs"] > 50
+    assert summary["decision"]["action"] == "stop"          # no data, never armed: it never drove
+    # the last bytes on the PWM port leave both channels at neutral
+    cal = config.CalibrationTable()
+    maestro = MaestroEmulator(ActuatorMap.for_vehicle(config.from_dict(robot_raw(tmp_path)).model,
+                                                      cal.drive, cal.steering))
+    maestro.receive(bytes(pwm_bytes), 0)
+    assert dict(maestro.pulses().pulses_us) == {0: 1500.0, 1: 1500.0}
+
+
+# -- full-stack HIL: the whole fleet's runtimes, failsafes --------------------------------------
+
+def fullstack(duration_s: float, gps_profile: str = "rtk") -> scenario.Scenario:
+    sc = scenario.load(FULLSTACK)
+    sc = dataclasses.replace(sc, duration_s=duration_s)
+    return dataclasses.replace(sc, sensors=dataclasses.replace(sc.sensors, gps_profile=gps_profile))
+
+
+def test_the_fullstack_thesis_run_holds_formation_with_both_controllers():
+    run = sim.run(fullstack(40.0))
+    assert run.aborted is None
+    for f in run.result["followers"]:
+        assert f["nonfinite_commands"] == 0
+        assert f["separation_error_rms_m"] < 0.05, f
+    for name, robot in run.result["robots"].items():
+        assert robot["runtime"]["decision"] == {"mode": "leader" if name == "leader" else "follower",
+                                                "action": "run", "cause": None}
+
+
+def _events(run, robot: str) -> list[tuple[float, str]]:
+    return [(e["t_s"], e["text"]) for e in run.result["robots"][robot]["runtime"]["events"]]
+
+
+def test_leader_loss_predicts_then_stops_then_resumes():
+    def blackout(t_us, stack):               # f1 hears nothing from 10 s to 16 s
+        if 10e6 <= t_us < 16e6:
+            stack.network.ports["f1"]._inbox.clear()
+    run = sim.run(fullstack(24.0), inject=blackout)
+    events = _events(run, "f1")
+    texts = [t for _, t in events]
+    after = [(t, text) for t, text in events if t > 10.0]          # (the start-up has its own)
+    predicting = next(t for t, text in after if text == "failsafe leader: predicting")
+    stopping = next(t for t, text in after if text == "failsafe leader: controlled stop")
+    resumed = next(t for t, text in after if text == "leader cleared: follower")
+    assert 10.9 < predicting < 11.3 and 12.9 < stopping < 13.3 and 16.0 <= resumed < 16.5, texts
+    assert run.result["robots"]["f1"]["runtime"]["decision"]["action"] == "run"
+    assert run.aborted is None and run.result["followers"][0]["nonfinite_commands"] == 0
+    assert run.result["robots"]["f2"]["runtime"]["decision"]["action"] == "run"      # f2 never lost it
+
+
+def test_manual_override_wins_at_once_and_hands_back():
+    def rc(t_us, stack):                     # the R/C override switch on from 10 s to 12 s
+        stack.fleet.devices["f1"].mnav.emulator.manual_override = 10e6 <= t_us < 12e6
+    run = sim.run(fullstack(16.0), inject=rc)
+    events = _events(run, "f1")
+    on = next(t for t, text in events if text == "manual override (R/C)")
+    off = next(t for t, text in events if text == "manual override cleared: follower")
+    assert 10.0 <= on <= 10.05 and 12.0 <= off <= 12.05, events
+    assert run.result["robots"]["f1"]["runtime"]["decision"]["action"] == "run"
+
+
+def _short_fullstack_file(tmp: Path, duration_s: float) -> Path:
+    raw = tomllib.loads(FULLSTACK.read_text())
+    raw["duration_s"] = duration_s
+    path = tmp / "short.toml"
+    path.write_text(tomli_w.dumps(raw))
+    return path
+
+
+def test_the_main_job_writes_a_report_folder(tmp_path, capsys):
+    from firmware_py import recorder
+    from firmware_py.cli import main
+    report = tmp_path / "report"
+    assert main(["sim", str(_short_fullstack_file(tmp_path, 6.0)), "--report", str(report), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "| f1 | sdre |" in out and "| f2 | backstepping_nn |" in out and "| leader | leader (run) |" in out
+    result = json.loads((report / "result.json").read_text())
+    assert [f["name"] for f in result["followers"]] == ["f1", "f2"]
+    assert (report / "summary.md").read_text().strip() == out.split("\nreport:")[0].strip()
+    assert list((report / "plots").glob("*.png"))
+    assert sorted(p.name for p in (report / "tlogs").glob("*.tlog")) == ["f1.tlog", "f2.tlog", "leader.tlog"]
+    for robot in ("leader", "f1", "f2"):
+        records = list(recorder.read_log(next((report / "log").glob(f"{robot}.*"))))
+        commands = [r for r in records if r.name == "DriveCommand"]
+        assert len(commands) == 300                              # every control tick of 6 s at 50 Hz
+        assert {r.name for r in records} >= {"mnav", "encoder", "pwm", "radio", "ImuSample", "GpsFix"}
+
+
+def test_realtime_runs_a_process_per_robot_over_ptys(tmp_path):
+    run = sim.run(scenario.load(_short_fullstack_file(tmp_path, 5.0)), realtime=True, run_dir=tmp_path / "run")
+    assert run.aborted is None
+    assert set(run.result["robots"]) == {"leader", "f1", "f2"}
+    for name, robot in run.result["robots"].items():
+        rt = robot["runtime"]
+        assert rt["stopped_by"] == "SIGTERM" and rt["loop"]["control"]["runs"] > 200
+        assert rt["mnav"]["frames"] > 200 and rt["encoder"]["frames"] > 200 and rt["nonfinite_commands"] == 0
+        assert robot["watchdog_pings"] >= 15 and 0.0 < rt["ready_after_s"] < 30.0
+        assert (tmp_path / "run" / f"{name}.toml").is_file()
+    assert run.result["machine_baseline"]["runs"] > 200
