@@ -397,8 +397,9 @@ def runtime(seconds: float = 30.0, startup_seconds: float = 5.0) -> dict[str, An
     base = scenario_mod.load(FULLSTACK_SCENARIO)
     base = dataclasses.replace(base, duration_s=seconds)
     rows: dict[str, Any] = {}
+    log_dir = Path(tempfile.mkdtemp(prefix="firmware-py-bench-log-"))
     for name in ("offset_p", "backstepping_nn", "sdre", "sdre_nn", "lyapunov_nn"):
-        run_ = sim.run(base.with_controller(name))
+        run_ = sim.run(base.with_controller(name), record_dir=log_dir / name)      # the recorder included
         follower_rows = []
         for f in run_.result["followers"]:
             rt = run_.robots[f["name"]]["runtime"]
@@ -418,6 +419,7 @@ def runtime(seconds: float = 30.0, startup_seconds: float = 5.0) -> dict[str, An
     ref = rows["offset_p"]["control_us_mean"]
     for row in rows.values():
         row["ratio_to_offset_p"] = row["control_us_mean"] / ref
+    shutil.rmtree(log_dir, ignore_errors=True)
     run_dir = Path(tempfile.mkdtemp(prefix="firmware-py-bench-"))
     try:
         rt_sc = dataclasses.replace(scenario_mod.load(REALTIME_SCENARIO), duration_s=startup_seconds)
@@ -428,4 +430,7 @@ def runtime(seconds: float = 30.0, startup_seconds: float = 5.0) -> dict[str, An
     finally:
         shutil.rmtree(run_dir, ignore_errors=True)
     return {"simulated_s_per_controller": seconds, "controllers": rows, "robot_processes": processes,
-            "in_process_peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+            "in_process_peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            "note": "phases: mean us per control period (the sensor task's reads included), followers of "
+                    "thesis-fullstack in one process on the simulated clock, recorder on; robot_processes: "
+                    "the same fleet in real time, a process per robot"}
