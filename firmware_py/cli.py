@@ -3,6 +3,7 @@
   sim SCENARIO.toml --result R.json [--plots DIR] [--realtime] [--tlogs DIR] [--record DIR]   run a scenario (HIL)
   sim SCENARIO.toml --report DIR                      the same, everything into one report folder
   run --config robot.toml [--duration S] [--summary J]   the robot's runtime (what systemd starts)
+  replay LOG --result R.json [--robot NAME] [--param NAME=V]...   a recorded log through the runtime
   gcs --url udpin:0.0.0.0:14550 [...]                 the base-station tool (python -m firmware_py gcs -h)
   compare SCENARIO.toml... [--controller NAME]...    a markdown table of controllers per scenario
   tune SCENARIO.toml... --controller NAME            search gains (CMA-ES), write a gains TOML
@@ -92,6 +93,35 @@ def summary_table(result: dict[str, Any]) -> str:
             lines.append(f"| {name} | {d['mode']} ({d['action']}) | {c['run_us_p50'] or 0:.0f} / {c['run_us_p99'] or 0:.0f} "
                          f"| {c['overruns']} | {'-' if pos is None else f'{pos:.3f}'} | {len(rt['events'])} |")
     return "\n".join(lines)
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from hil import replay
+    log = replay.load(args.log, args.robot)
+    bar = None
+    if not args.no_progress and sys.stderr.isatty():
+        from tqdm import tqdm
+        bar = tqdm(total=len(log.times), unit="rec", desc=f"replay {log.robot}", mininterval=0.5, leave=False)
+
+    def progress(i: int, n: int) -> None:
+        bar.total = n
+        bar.n = i
+        bar.refresh()
+    out = replay.run(log, replay.parse_overrides(args.param or []), args.key_file, progress if bar else None)
+    if bar is not None:
+        bar.close()
+    result = replay.report(out)
+    _write_json(args.result, result)
+    first = result.get("first_divergence")
+    where = "none" if first is None else f"at {first['t_s']:.3f} s (tick {first['tick']})"
+    print(f"{log.robot}: {result['commands_identical']} of {result['commands_total']} commands bit-identical; "
+          f"first divergence {where}; {log.duration_s:.1f} s replayed in {out.wall_s:.2f} s "
+          f"({result['realtime_factor'] or 0:.0f}x real time)")
+    if "estimation" in result and result["estimation"]:
+        e = result["estimation"]
+        print(f"estimate against the recording's truth: position RMS {e['position_error_rms_m']:.3f} m, "
+              f"heading RMS {e['heading_error_rms_deg']:.2f} deg")
+    return 0
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -249,6 +279,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: until SIGTERM/SIGINT)")
     p.add_argument("--summary", help="write the loop statistics and counters here as JSON on exit")
     p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("replay", help="replay a recorder log through the runtime and compare its commands")
+    p.add_argument("log", help="a log directory (sim --record DIR) or one of its segment files")
+    p.add_argument("--robot", help="whose log, when the directory holds several")
+    p.add_argument("--result", required=True)
+    p.add_argument("--param", action="append", metavar="NAME=VALUE", help="override a parameter (repeatable)")
+    p.add_argument("--key-file", help="the fleet signing key of the recorded run, if not where the log says")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_cmd_replay)
 
     p = sub.add_parser("compare", help="compare controllers on scenarios (markdown table)")
     p.add_argument("scenarios", nargs="+")

@@ -165,6 +165,7 @@ class RobotConfig:
     recorder: RecorderTable
     params: ParamsTable
     source: str = "<memory>"
+    raw: Any = None                          # the tables as read (the recorder keeps them, for replay)
 
     @property
     def model(self) -> VehicleModel:
@@ -235,7 +236,7 @@ def _positive(value: float, where: str) -> None:
 
 def from_dict(raw: dict[str, Any], source: str = "<memory>") -> RobotConfig:
     try:
-        return _from_dict(dict(raw), source)
+        return dataclasses.replace(_from_dict(dict(raw), source), raw=raw)
     except ConfigError:
         raise
     except (TableError, CalibrationError) as exc:

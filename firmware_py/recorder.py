@@ -234,6 +234,17 @@ def _topic_name(cls: type) -> str:
     return f"{cls.__module__}.{cls.__qualname__}"
 
 
+def log_names(directory: str | os.PathLike[str]) -> list[str]:
+    """The names whose segments are in DIRECTORY."""
+    return sorted({m["name"] for e in os.scandir(directory) if (m := _SEGMENT_RE.fullmatch(e.name)) and e.is_file()})
+
+
+def segment_name(path: str | os.PathLike[str]) -> str | None:
+    """NAME of a segment file's path, or None if it is not one."""
+    m = _SEGMENT_RE.fullmatch(Path(path).name)
+    return None if m is None else m["name"]
+
+
 def segment_files(directory: str | os.PathLike[str], name: str) -> list[tuple[int, Path]]:
     """The segments of NAME in DIRECTORY as (index, path), in index order."""
     found = []

@@ -59,10 +59,11 @@ def _servo_codec(protocol: str):
 
 
 class RecordedTransport:
-    """A transport whose bytes, both ways, also go to the recorder (stamped on the loop's clock)."""
+    """A transport whose bytes, both ways, also go to the recorder, stamped with the time the
+    running task was given (``now``): what a replay hands the same task back at."""
 
-    def __init__(self, name: str, transport: Transport, recorder, clock: Clock) -> None:
-        self.name, self._t, self._recorder, self._clock = name, transport, recorder, clock
+    def __init__(self, name: str, transport: Transport, recorder, now: Callable[[], int]) -> None:
+        self.name, self._t, self._recorder, self._now = name, transport, recorder, now
 
     def __getattr__(self, item: str) -> Any:            # url, counters, connected, reconfigure, ...
         return getattr(self._t, item)
@@ -74,13 +75,13 @@ class RecordedTransport:
     def read(self) -> bytes:
         data = self._t.read()
         if data and self._recorder is not None:
-            self._recorder.raw_in(self._clock.now_us(), self.name, data)
+            self._recorder.raw_in(self._now(), self.name, data)
         return data
 
     def write(self, data: bytes) -> bool:
         ok = self._t.write(data)
         if self._recorder is not None:
-            self._recorder.raw_out(self._clock.now_us(), self.name, data)
+            self._recorder.raw_out(self._now(), self.name, data)
         return ok
 
     def close(self) -> None:
@@ -100,9 +101,13 @@ class PhaseCosts:
 
 class Runtime:
     def __init__(self, config: RobotConfig, clock: Clock, wall_us: Callable[[], int] | None = None,
-                 notifier=None, recorder_metadata: dict | None = None) -> None:
+                 notifier=None, recorder_metadata: dict | None = None,
+                 on_command: Callable[[DriveCommand], None] | None = None) -> None:
         self.cfg = config
         self.clock = clock
+        self.started_us = clock.now_us()          # the loop's t0: its deadlines are t0 + k / rate
+        self._task_us: int | None = None          # the running task's time
+        self.on_command = on_command
         self.wall_us = wall_us or (lambda: time.time_ns() // 1000)
         self.notifier = notifier
         self.notes: list[str] = []
@@ -113,12 +118,13 @@ class Runtime:
             r = config.recorder
             self.recorder = Recorder(r.directory, config.robot.name, flush_interval_s=r.flush_interval_s,
                                      fsync_interval_s=r.fsync_interval_s, rotate_bytes=int(r.rotate_mb * 2 ** 20),
-                                     unix_us=self.wall_us(), metadata={"config": config.source,
+                                     unix_us=self.wall_us(), metadata={"source": config.source, "config": config.raw,
+                                                                      "loop_t0_us": self.started_us,
                                                                       **(recorder_metadata or {})})
         d = config.devices
 
         def port(name: str, url: str) -> RecordedTransport:
-            return RecordedTransport(name, open_transport(url, clock), self.recorder, clock)
+            return RecordedTransport(name, open_transport(url, clock), self.recorder, self._now_us)
 
         mnav_port = port("mnav", d.mnav)
         self.mnav = MnavDriver(mnav_port, initial_baud=getattr(mnav_port._t, "baud", 38400) or 38400,
@@ -135,6 +141,9 @@ class Runtime:
         tlog = TlogWriter(Path(config.link.tlog_dir) / f"{config.robot.name}.tlog") if config.link.tlog_dir else None
         self.robot = Robot(config.robot_spec(), ports, tlog)
         self.robot.on_event = self._on_event
+        if self.recorder is not None:             # what the parameters were at start (the file's overrides)
+            self.recorder.event(self.started_us, "runtime_start", loop_t0_us=self.started_us,
+                                params=self.robot.params.changed())
         self.nav = NavFilter(config.estimator)
         self.costs = PhaseCosts()
         self.last_imu_us: int | None = None
@@ -143,7 +152,6 @@ class Runtime:
         self._failures_seen = 0
         self._wheel_readings = 0
         self._first_imu_us: int | None = None
-        self.started_us = clock.now_us()
         self.first_control_us: int | None = None
         lp = config.loop
         self.loop = Loop([Task("sensors", lp.sensor_rate_hz, 1000.0, self.sensors),
@@ -152,7 +160,11 @@ class Runtime:
 
     # -- tasks --------------------------------------------------------------------------------
 
+    def _now_us(self) -> int:
+        return self.clock.now_us() if self._task_us is None else self._task_us
+
     def sensors(self, t_us: int) -> None:
+        self._task_us = t_us
         t0 = time.perf_counter_ns()
         messages = self.mnav.poll(t_us)
         t1 = time.perf_counter_ns()
@@ -173,6 +185,7 @@ class Runtime:
         self.costs.ns["estimator"] += t2 - t1
 
     def control(self, t_us: int) -> None:
+        self._task_us = t_us
         unix_us = self.wall_us()
         c = self.costs
         t0 = time.perf_counter_ns()
@@ -195,7 +208,10 @@ class Runtime:
                         leader_age_s=robot.leader_age_s(t_us))
         tau, u = robot.control(t_us, health)
         t3 = time.perf_counter_ns()
-        self.actuators.send(DriveCommand(t_us, tau, u))
+        command = DriveCommand(t_us, tau, u)
+        self.actuators.send(command)
+        if self.on_command is not None:
+            self.on_command(command)
         self.nav.steering_command(u)
         t4 = time.perf_counter_ns()
         robot.report(t_us, unix_us)
@@ -203,7 +219,7 @@ class Runtime:
         if self.recorder is not None:
             if own is not None:
                 self.recorder.topic(t_us, own)
-            self.recorder.topic(t_us, DriveCommand(t_us, tau, u))
+            self.recorder.topic(t_us, command)
             self.recorder.poll(t_us)
         t6 = time.perf_counter_ns()
         for phase, dt in zip(PHASES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5)):
@@ -215,6 +231,7 @@ class Runtime:
                 self.notifier.ready(self.status_text())
 
     def housekeeping(self, t_us: int) -> None:
+        self._task_us = t_us
         if self.notifier is not None:
             self.notifier.watchdog()
             self.notifier.status(self.status_text())
@@ -275,6 +292,7 @@ class Runtime:
             self.close()
 
     def close(self) -> None:
+        self._task_us = None                       # what close writes is stamped with the clock
         self.actuators.close()
         self.robot.close()
         for p in self.robot.ports.values():
