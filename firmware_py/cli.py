@@ -4,6 +4,7 @@
   sim SCENARIO.toml --report DIR                      the same, everything into one report folder
   run --config robot.toml [--duration S] [--summary J]   the robot's runtime (what systemd starts)
   replay LOG --result R.json [--robot NAME] [--param NAME=V]...   a recorded log through the runtime
+  import comma2k19|f1tenth OUT_DIR [--dataset DS1]   a real recording as a log (MNAV, encoder bytes)
   gcs --url udpin:0.0.0.0:14550 [...]                 the base-station tool (python -m firmware_py gcs -h)
   compare SCENARIO.toml... [--controller NAME]...    a markdown table of controllers per scenario
   tune SCENARIO.toml... --controller NAME            search gains (CMA-ES), write a gains TOML
@@ -121,6 +122,13 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         e = result["estimation"]
         print(f"estimate against the recording's truth: position RMS {e['position_error_rms_m']:.3f} m, "
               f"heading RMS {e['heading_error_rms_deg']:.2f} deg")
+    return 0
+
+
+def _cmd_import(args: argparse.Namespace) -> int:
+    from hil import importers
+    path = importers.import_dataset(args.kind, args.out, args.dataset, args.path)
+    print(f"{path}: {path.stat().st_size} bytes")
     return 0
 
 
@@ -288,6 +296,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--key-file", help="the fleet signing key of the recorded run, if not where the log says")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_cmd_replay)
+
+    p = sub.add_parser("import", help="a real recording as a recorder log, in the devices' byte formats")
+    p.add_argument("kind", choices=["comma2k19", "f1tenth"])
+    p.add_argument("out", help="directory for the log")
+    p.add_argument("--dataset", help="f1tenth: DS1..DS5 (default DS1)")
+    p.add_argument("--path", help="the recording's directory (default: ../shared/data/...)")
+    p.set_defaults(func=_cmd_import)
 
     p = sub.add_parser("compare", help="compare controllers on scenarios (markdown table)")
     p.add_argument("scenarios", nargs="+")

@@ -52,6 +52,7 @@ class RobotTable:
     origin: tuple[float, float, float] = ORIGIN       # the fleet's local frame: lat deg, lon deg, alt m
     start_mode: Literal["stop", "manual", "leader", "follower"] = "stop"
     start_armed: bool = False
+    start_pose: tuple[float, ...] = ()                # x m, y m, heading rad: a known start (no GPS, indoors)
 
 
 @dataclass(frozen=True)
@@ -253,6 +254,8 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
     if table:
         raise ConfigError(f"{source}: unknown table or key {sorted(table)[0]!r}")
     robot = parse(RobotTable, robot_t, f"{source} [robot]")
+    if robot.start_pose and len(robot.start_pose) != 3:
+        raise ConfigError(f"{source} [robot] start_pose: [x_m, y_m, heading_rad], got {list(robot.start_pose)}")
     if not 1 <= robot.system_id <= 254:
         raise ConfigError(f"{source} [robot] system_id: must be 1..254, got {robot.system_id}")
     devices = parse(DevicesTable, devices_t, f"{source} [devices]")

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -187,6 +188,7 @@ class Robot:
         self._last_control_us: int | None = None
         self._next_broadcast_us = 0
         self._reverts: list[tuple[str, float]] = []
+        self.unencodable: dict[str, int] = {}          # messages dropped: a field out of its type's range
         self.params.subscribe(self._on_param)
 
     # -- parameters ---------------------------------------------------------------------------
@@ -516,7 +518,13 @@ class Robot:
                 return
         encoder = self._encoders[port]
         encoder.set_time(unix_us)
-        frame = encoder.encode(msg)
+        try:
+            frame = encoder.encode(msg)
+        except (struct.error, ValueError, OverflowError, TypeError):
+            # a value the message cannot carry (a position beyond int32 degE7, a NaN in an
+            # integer field): that message is dropped and counted, the loop goes on
+            self.unencodable[msg.get_type()] = self.unencodable.get(msg.get_type(), 0) + 1
+            return
         self.ports[port].write(frame)
         if self.tlog is not None:
             self.tlog.write(unix_us, frame)

@@ -152,6 +152,7 @@ class Runtime:
         self._failures_seen = 0
         self._wheel_readings = 0
         self._first_imu_us: int | None = None
+        self._start_pose = tuple(config.robot.start_pose) if config.robot.start_pose else None
         self.first_control_us: int | None = None
         lp = config.loop
         self.loop = Loop([Task("sensors", lp.sensor_rate_hz, 1000.0, self.sensors),
@@ -172,8 +173,16 @@ class Runtime:
         for msg in messages:
             if isinstance(msg, ImuSample):
                 self.nav.imu(msg)
+                if self._start_pose is not None and self.nav.t_us is not None:
+                    self.nav.set_pose(*self._start_pose)          # a known start: no GPS here
+                    self._start_pose = None
                 self.nav.carlike()
                 self.last_imu_us = t_us
+            elif isinstance(msg, RcInput) and msg.manual_override:
+                # a human drives through the R/C: its steering is what the wheels are told
+                fraction = self.mnav.rc_steer_fraction()
+                if fraction is not None:
+                    self.nav.steering_command(fraction * self.cfg.vehicle.steer_limit_rad)
             elif isinstance(msg, GpsFix) and msg.fresh:
                 e, n, _ = pymap3d.geodetic2enu(msg.lat_deg, msg.lon_deg, msg.alt_m, *origin)
                 self.nav.gps(t_us, float(e), float(n), msg.vel_e_mps, msg.vel_n_mps)
@@ -212,7 +221,8 @@ class Runtime:
         self.actuators.send(command)
         if self.on_command is not None:
             self.on_command(command)
-        self.nav.steering_command(u)
+        if not health.manual_override:          # under R/C the sensors task gives the steering
+            self.nav.steering_command(u)
         t4 = time.perf_counter_ns()
         robot.report(t_us, unix_us)
         t5 = time.perf_counter_ns()

@@ -19,7 +19,6 @@ from __future__ import annotations
 import copy
 import itertools
 import json
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -104,8 +103,8 @@ def load(path: str | Path, robot: str | None = None) -> Log:
             if rec.name == "DriveCommand":
                 commands.append(DriveCommand(int(fields["t_us"]), float(fields["tau_drive_n_m"]),
                                              float(fields["steer_cmd_rad"])))
-            else:
-                topics.setdefault(rec.name, []).append((rec.t_us, fields))
+            else:                          # by class name ("hil.importers.Truth" -> "Truth")
+                topics.setdefault(rec.name.rsplit(".", 1)[-1], []).append((rec.t_us, fields))
         if rec.kind != recorder.EVENT and (not times or times[-1] != rec.t_us):
             times.append(rec.t_us)
     if header is None:
@@ -156,8 +155,8 @@ def parse_overrides(items: list[str]) -> dict[str, float]:
 class Divergence:
     index: int
     t_s: float
-    recorded: tuple[float, float]
-    replayed: tuple[float, float]
+    recorded: tuple[float | None, float | None]
+    replayed: tuple[float | None, float | None]
 
 
 @dataclass
@@ -251,6 +250,9 @@ def _deadlines(runtime, log: Log) -> list[int]:
 def compare(recorded: list[DriveCommand], replayed: list[DriveCommand], t0_us: int) -> dict[str, Any]:
     """Commands tick by tick: how many are bit-identical, the first that is not, the largest
     differences."""
+    if not recorded:                       # an imported recording: nothing to compare with
+        return {"commands_total": 0, "commands_replayed": len(replayed), "commands_identical": 0,
+                "first_divergence_t_s": None}
     n = min(len(recorded), len(replayed))
     identical = 0
     first: Divergence | None = None
@@ -273,7 +275,7 @@ def compare(recorded: list[DriveCommand], replayed: list[DriveCommand], t0_us: i
     if len(recorded) != len(replayed) and first is None and n < max(len(recorded), len(replayed)):
         t = (recorded if len(recorded) > n else replayed)[n].t_us
         report["first_divergence_t_s"] = (t - t0_us) * 1e-6
-        first = Divergence(n, (t - t0_us) * 1e-6, (math.nan, math.nan), (math.nan, math.nan))
+        first = Divergence(n, (t - t0_us) * 1e-6, (None, None), (None, None))   # one list is longer
     if first is not None:
         report["first_divergence"] = {"tick": first.index, "t_s": first.t_s,
                                       "recorded": {"tau_drive_n_m": first.recorded[0], "steer_cmd_rad": first.recorded[1]},

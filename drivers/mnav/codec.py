@@ -21,7 +21,8 @@ Decisions on the unresolved points (configurable where it matters):
 * After a checksum failure the decoder skips one byte and searches again (a 0x55 0x55 inside
   a payload is not taken for a frame that does not check out).
 * GPS fields are ``fresh`` only when they differ from the previous GPS fields (the receiver
-  refreshes at about 4 Hz inside 50 Hz packets).
+  refreshes at about 4 Hz inside 50 Hz packets) and hold a position: all-zero latitude and
+  longitude is the receiver's "no fix yet", never fresh.
 * Manual override: R/C channel index 4 above 12000 means the hardwired pass-through is on.
 
 Host -> device: the three documented commands (scaled mode, change baud, sample rate), built
@@ -191,7 +192,8 @@ class MnavDecoder:
         vn, ve, vd, lon, lat, alt = _GPS.unpack_from(f, 34)
         itow = int.from_bytes(f[58:58 + self.itow_bytes], "little")
         fields = GpsFields(vn, ve, vd, lon, lat, alt, itow)
-        fresh = fields != self._last_gps
+        # a receiver without a fix yet sends zeros: not a fix at 0 N 0 E
+        fresh = fields != self._last_gps and (lat != 0 or lon != 0)
         self._last_gps = fields
         return GpsFix(t_us, lat * GPS_DEG, lon * GPS_DEG, alt * GPS_ALT_M, vn * GPS_VEL_MPS, ve * GPS_VEL_MPS,
                       vd * GPS_VEL_MPS, itow, fresh)

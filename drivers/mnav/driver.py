@@ -16,6 +16,10 @@ from firmware_py.messages import AttitudeSample, GpsFix, ImuSample, RcInput
 DEFAULT_SEQUENCE = (codec.CMD_SCALED_MODE, codec.CMD_SAMPLE_RATE, codec.CMD_CHANGE_BAUD)
 
 
+RC_STEER_CHANNEL = 0
+RC_CENTRE = 32768
+
+
 class MnavDriver:
     def __init__(self, transport: Transport, initial_baud: int = 38400, run_baud: int = 57600,
                  startup: tuple[bytes, ...] = DEFAULT_SEQUENCE, itow_bytes: int = 2) -> None:
@@ -33,6 +37,14 @@ class MnavDriver:
     @property
     def configured(self) -> bool:
         return not self._pending
+
+    def rc_steer_fraction(self) -> float | None:
+        """The R/C steering stick (channel ``RC_STEER_CHANNEL``) as a fraction of full deflection,
+        -1..1, or None before any R/C data. protocols.md gives no scale for the channels: 32768
+        is taken as the centre and +-32767 counts as full deflection (calibrate on the robot)."""
+        if self.last_rc is None:
+            return None
+        return max(-1.0, min(1.0, (self.last_rc.channels[RC_STEER_CHANNEL] - RC_CENTRE) / 32767.0))
 
     def poll(self, t_us: int) -> list[ImuSample | GpsFix | AttitudeSample | RcInput]:
         """Send a due start-up command, read what arrived, decode it."""
