@@ -4,6 +4,8 @@
   sim SCENARIO.toml --report DIR                      the same, everything into one report folder
   run --config robot.toml [--duration S] [--summary J]   the robot's runtime (what systemd starts)
   replay LOG --result R.json [--robot NAME] [--param NAME=V]...   a recorded log through the runtime
+  replay LOG --through-plant [--controller C] --result R.json      ... closed loop through a simulated plant
+  log info|export|plot LOG [--robot NAME] [--to csv|tlog] [--out P]  inspect, export, plot a log
   import comma2k19|f1tenth OUT_DIR [--dataset DS1]   a real recording as a log (MNAV, encoder bytes)
   gcs --url udpin:0.0.0.0:14550 [...]                 the base-station tool (python -m firmware_py gcs -h)
   compare SCENARIO.toml... [--controller NAME]...    a markdown table of controllers per scenario
@@ -108,7 +110,27 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         bar.total = n
         bar.n = i
         bar.refresh()
-    out = replay.run(log, replay.parse_overrides(args.param or []), args.key_file, progress if bar else None)
+    overrides = replay.parse_overrides(args.param or [])
+    if args.through_plant:
+        from hil import replay_plant
+        result = replay_plant.run(log, args.controller, overrides, args.key_file)
+        trace = result.pop("trace")
+        _write_json(args.result, result)
+        if args.plots:
+            replay_plant.plot(trace, result, args.plots)
+        sep, settle = result["separation_error_rms_m"], result["settling_time_s"]
+        sep_text = "-" if sep is None else f"{1000 * sep:.2f} mm"
+        settle_text = "never" if settle is None else f"at {settle:.1f} s"
+        print(f"{log.robot} through a simulated plant with {result['controller']}: separation RMS {sep_text}, "
+              f"bearing RMS {result['bearing_error_rms_deg'] or 0:.3f} deg, settled {settle_text}, "
+              f"non-finite {result['nonfinite_commands']}; {result['realtime_factor'] or 0:.0f}x real time")
+        if result["aborted"]:
+            print(f"stopped at {result['aborted']['t_s']:.2f} s: {result['aborted']['reason']}", file=sys.stderr)
+            return 3
+        return 0
+    if args.controller:
+        raise replay.ReplayError("--controller needs --through-plant (open loop replays the recorded controller)")
+    out = replay.run(log, overrides, args.key_file, progress if bar else None)
     if bar is not None:
         bar.close()
     result = replay.report(out)
@@ -122,6 +144,30 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         e = result["estimation"]
         print(f"estimate against the recording's truth: position RMS {e['position_error_rms_m']:.3f} m, "
               f"heading RMS {e['heading_error_rms_deg']:.2f} deg")
+    return 0
+
+
+def _cmd_log(args: argparse.Namespace) -> int:
+    from hil import logtool
+    if args.action == "info":
+        info = logtool.info(args.log, args.robot)
+        if args.json:
+            _write_json(args.json, info)
+        print(logtool.format_info(info))
+    elif args.action == "export":
+        directory, robot = logtool.resolve(args.log, args.robot)
+        if args.to == "tlog":
+            out = Path(args.out or f"{robot}.tlog")
+            counts = logtool.export_tlog(args.log, robot, out)
+            print(f"{out}: {counts['frames_in']} frames in, {counts['frames_out']} out, "
+                  f"{counts['unframed_bytes']} bytes outside frames")
+        else:
+            paths = logtool.export_csv(args.log, robot, args.out or f"{robot}-csv")
+            print("\n".join(str(p) for p in paths))
+    else:
+        directory, robot = logtool.resolve(args.log, args.robot)
+        paths = logtool.plot(args.log, robot, args.out or f"{robot}-plots")
+        print("\n".join(str(p) for p in paths))
     return 0
 
 
@@ -294,8 +340,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--result", required=True)
     p.add_argument("--param", action="append", metavar="NAME=VALUE", help="override a parameter (repeatable)")
     p.add_argument("--key-file", help="the fleet signing key of the recorded run, if not where the log says")
+    p.add_argument("--through-plant", action="store_true",
+                   help="closed loop: a simulated plant with the recorded sensor errors and leader stream")
+    p.add_argument("--controller", help="with --through-plant: the formation controller to try instead")
+    p.add_argument("--plots", help="with --through-plant: plots of the replayed formation")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_cmd_replay)
+
+    p = sub.add_parser("log", help="a recorder log: info, export (csv, tlog), plot")
+    p.add_argument("action", choices=["info", "export", "plot"])
+    p.add_argument("log", help="a log directory or one of its segment files")
+    p.add_argument("--robot", help="whose log, when the directory holds several")
+    p.add_argument("--to", choices=["csv", "tlog"], default="csv", help="export: CSV per topic, or the MAVLink tlog")
+    p.add_argument("--out", help="export/plot: output directory (csv, plot) or file (tlog)")
+    p.add_argument("--json", help="info: also write it as JSON")
+    p.set_defaults(func=_cmd_log)
 
     p = sub.add_parser("import", help="a real recording as a recorder log, in the devices' byte formats")
     p.add_argument("kind", choices=["comma2k19", "f1tenth"])

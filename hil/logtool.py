@@ -18,7 +18,8 @@ robots) or by one segment file (``NAME.NNNNN.fwrec``: every segment of NAME besi
   decoded with the robot's own codec (``drivers.radio.mavlink.MavCodec``: CRC-checked, garbage
   skipped; signatures are not verified, no key being needed) and written as a telemetry log
   (``drivers.radio.tlog.TlogWriter``) that MAVProxy, ``mavlogdump.py`` and pymavlink read.
-* ``plot``: PNGs of the estimated track, the commands and the speeds (matplotlib, Agg).
+* ``plot``: PNGs of the estimated track, the commands and the speeds (matplotlib's Agg
+  canvas on bare figures: no pyplot, no screen, the caller's backend untouched).
 
 Bad input never escapes as an unexpected exception: a path that is not a log raises
 ``LogToolError`` (a ``ValueError``) with a message naming the problem; damage inside a log (a
@@ -439,7 +440,7 @@ def export_tlog(path: str | os.PathLike[str], robot: str | None, out_file: str |
     with the latest header (``t_us`` as is before any header). Returns ``frames_in``,
     ``frames_out``, ``bytes_in``, ``bytes_out``, ``unframed_bytes`` (bytes not in a decoded
     frame: garbage, a frame the dialect does not know or that fails its CRC, a frame torn at
-    the end), ``messages_in`` / ``messages_out`` (count per message type) and ``file``."""
+    the end), ``messages_in`` / ``messages_out`` (count per message type), ``read`` (the log's ``ReadStats``) and ``file``."""
     from drivers.radio.mavlink import MavCodec
     from drivers.radio.tlog import TlogWriter
 
@@ -452,10 +453,11 @@ def export_tlog(path: str | os.PathLike[str], robot: str | None, out_file: str |
     clock = _WallClock()
     codecs: dict[tuple[str, str], MavCodec] = {}
     seen_run = False
+    stats = ReadStats()
     with _outputs(out.parent) as outs:
         writer = TlogWriter(outs.temp_path(out.name))
         try:
-            for rec in _records(directory, robot, ReadStats()):
+            for rec in _records(directory, robot, stats):
                 if rec.kind == HEADER:
                     if clock.header(_json(rec)):
                         if seen_run:
@@ -482,6 +484,7 @@ def export_tlog(path: str | os.PathLike[str], robot: str | None, out_file: str |
     counts["unframed_bytes"] = counts["bytes_in"] + counts["bytes_out"] - framed
     counts["messages_in"] = dict(sorted(messages["in"].items()))
     counts["messages_out"] = dict(sorted(messages["out"].items()))
+    counts["read"] = stats.as_dict()
     counts["file"] = str(out)
     return counts
 
@@ -544,8 +547,7 @@ def plot(path: str | os.PathLike[str], robot: str | None, out_dir: str | os.Path
     against time, events as vertical lines) and ``<robot>_speed.png`` (the estimated speed,
     the wheel speed and the GPS ground speed from the fresh GpsFix velocities, when recorded)
     into ``out_dir``; a plot without data is skipped. Returns the paths written."""
-    import matplotlib
-    matplotlib.use("Agg")
+    # the Agg canvas on a bare Figure: no pyplot, so the caller's backend and figures are untouched
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -586,14 +588,15 @@ def plot(path: str | os.PathLike[str], robot: str | None, out_dir: str | os.Path
         figures.append(("commands", fig))
 
     wheel, gps = data.get("WheelSpeed"), data.get("GpsFix")
-    if state and _finite(state["speed_mps"]) or wheel and _finite(wheel["speed_mps"]):
+    has_gps = bool(gps) and _finite(gps["vel_n_mps"], gps["vel_e_mps"])
+    if (state and _finite(state["speed_mps"])) or (wheel and _finite(wheel["speed_mps"])) or has_gps:
         fig = Figure(figsize=(8, 4))
         ax = fig.subplots()
         if state:
             ax.plot(state["t_s"], state["speed_mps"], label="estimate")
         if wheel:
             ax.plot(wheel["t_s"], wheel["speed_mps"], label="wheel encoder")
-        if gps and _finite(gps["vel_n_mps"], gps["vel_e_mps"]):
+        if gps and has_gps:
             ground = [math.hypot(n, e) for n, e in zip(gps["vel_n_mps"], gps["vel_e_mps"])]
             ax.plot(gps["t_s"], ground, ".", markersize=4, label="GPS ground speed")
         ax.set(xlabel="t, s", ylabel="speed, m/s", title=f"{title}: speed")

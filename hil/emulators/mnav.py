@@ -43,6 +43,14 @@ class MnavNoise:
     gps_vel_sigma_mps: float = 0.1
 
 
+def ideal_imu(truth: "Truth") -> tuple[np.ndarray, np.ndarray]:
+    """What perfect accelerometers and gyros (sensor axes x forward, y right, z down) read on
+    the planar robot: specific force (v' - lever w^2, -(v w + lever w'), -g) and rate (0, 0, -w)."""
+    w, lever = truth.yaw_rate_radps, truth.lever_m
+    a = np.array((truth.accel_mps2 - lever * w * w, -(truth.speed_mps * w + lever * truth.yaw_accel_radps2), -G))
+    return a, np.array((0.0, 0.0, -w))
+
+
 @dataclass(frozen=True)
 class Truth:
     """What the emulator needs of the simulated robot at one instant."""
@@ -91,10 +99,9 @@ class MnavEmulator:
 
     def imu(self, truth: Truth) -> ImuSample:
         n = self.noise
-        w, lever = truth.yaw_rate_radps, truth.lever_m
-        a = np.array((truth.accel_mps2 - lever * w * w, -(truth.speed_mps * w + lever * truth.yaw_accel_radps2), -G))
+        a, w = ideal_imu(truth)
         a = a + self.accel_bias + self.rng.normal(0.0, n.accel_sigma_mps2, 3)
-        w = np.array((0.0, 0.0, -truth.yaw_rate_radps)) + self.gyro_bias + self.rng.normal(0.0, n.gyro_sigma_radps, 3)
+        w = w + self.gyro_bias + self.rng.normal(0.0, n.gyro_sigma_radps, 3)
         psi = math.pi / 2.0 - truth.heading_rad           # heading from north, clockwise
         fn, fe, fd = self.field_ned_t
         m = np.array((fn * math.cos(psi) + fe * math.sin(psi), -fn * math.sin(psi) + fe * math.cos(psi), fd))

@@ -1,0 +1,239 @@
+"""The log tools (hil/logtool.py) on a real recorder log of a short full-stack HIL run."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import shutil
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+from firmware_py import recorder
+from firmware_py.messages import DriveCommand
+from hil import logtool, scenario, sim
+
+DURATION_S = 3.0
+ROBOTS = ("f1", "f2", "leader")
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory) -> tuple[Path, float]:
+    """(log directory, control rate) of a 3 s run of the full-stack scenario."""
+    log = tmp_path_factory.mktemp("run") / "log"
+    sc = scenario.load(Path(__file__).parent.parent / "hil/scenarios/thesis-fullstack.toml")
+    sim.run(dataclasses.replace(sc, duration_s=DURATION_S), record_dir=log)
+    return log, sc.control_rate_hz
+
+
+@pytest.fixture()
+def leader_copy(run, tmp_path) -> Path:
+    """The leader's segment alone in a fresh directory (to damage it)."""
+    log, _ = run
+    d = tmp_path / "one"
+    d.mkdir()
+    shutil.copy(log / "leader.00000.fwrec", d)
+    return d / "leader.00000.fwrec"
+
+
+def direct_counts(path, name=None) -> tuple[Counter, recorder.ReadStats]:
+    stats = recorder.ReadStats()
+    c = Counter((logtool._kind_name(r.kind), r.name) for r in recorder.read_log(path, name, stats))
+    return c, stats
+
+
+def test_info_agrees_with_the_run(run):
+    log, rate_hz = run
+    assert sorted(recorder.log_names(log)) == list(ROBOTS)
+    d = logtool.info(log, "leader")
+    assert d["robot"] == "leader"
+    assert d["segments"]["count"] == 1 and d["segments"]["files"][0]["name"] == "leader.00000.fwrec"
+    assert d["segments"]["bytes"] == (log / "leader.00000.fwrec").stat().st_size
+    by_name = d["records"]["by_name"]
+    assert by_name["topic"]["DriveCommand"] == round(rate_hz * DURATION_S) == 150
+    assert by_name["header"] == {"header": 1}
+    want, stats = direct_counts(log, "leader")
+    assert {(k, n): c for k, names in by_name.items() for n, c in names.items()} == dict(want)
+    assert d["records"]["by_kind"]["topic"] == sum(c for (k, _), c in want.items() if k == "topic")
+    assert d["read"] == stats.as_dict()
+    assert d["read"]["torn_tail"] is False and d["read"]["corrupt_records"] == 0
+    assert d["first_t_us"] == 0 and d["duration_s"] == pytest.approx(DURATION_S, abs=0.05)
+    header = json.loads(next(recorder.read_log(log, "leader")).payload)
+    assert d["unix_us"] == header["unix_us"] > 0
+    assert d["wall_clock_start"].startswith(logtool._iso_utc(header["unix_us"])[:19])
+    assert d["scenario"] == "thesis-fullstack"
+    assert {"config", "scenario", "loop_t0_us"} <= set(d["metadata_keys"])
+    radio_out = sum(len(r.payload) for r in recorder.read_log(log, "leader")
+                    if r.kind == recorder.RAW_OUT and r.name == "radio")
+    assert d["raw_bytes"]["radio"]["out"] == radio_out > 0
+    assert d["events_total"] == len(d["events"]) == sum(c for (k, _), c in want.items() if k == "event")
+    assert d["events"][0]["kind"] == "runtime_start" and "loop_t0_us" in d["events"][0]["fields"]
+    assert all(e["t_s"] >= 0 for e in d["events"])
+    json.dumps(d, allow_nan=False)                              # JSON-ready
+    text = logtool.format_info(d)
+    assert "leader" in text and "DriveCommand" in text and "thesis-fullstack" in text and "clean" in text
+
+
+def test_resolve_a_segment_file_reads_its_robots_segments(run):
+    log, _ = run
+    assert logtool.resolve(log / "f1.00000.fwrec") == (log, "f1")
+    assert logtool.info(log / "f2.00000.fwrec")["robot"] == "f2"
+
+
+def test_torn_tail_is_reported_and_the_rest_counted(leader_copy):
+    whole, whole_stats = direct_counts(leader_copy)
+    size = leader_copy.stat().st_size
+    with open(leader_copy, "r+b") as f:
+        f.truncate(size - 5)                                     # the last record torn
+    d = logtool.info(leader_copy)
+    assert d["read"]["torn_tail"] is True
+    assert d["read"]["records"] == whole_stats.records - 1
+    assert d["read"]["skipped_bytes"] > 0 and d["read"]["corrupt_records"] == 0
+    assert sum(d["records"]["by_kind"].values()) == whole_stats.records - 1
+    assert "DAMAGED" in logtool.format_info(d)
+    out = leader_copy.parent.parent / "out"                      # every tool still works
+    assert logtool.export_csv(leader_copy, None, out / "csv")
+    assert logtool.export_tlog(leader_copy, None, out / "x.tlog")["frames_out"] > 0
+    assert logtool.plot(leader_copy, None, out / "plots")
+
+
+def test_corrupt_record_is_counted_and_skipped(leader_copy):
+    _, whole_stats = direct_counts(leader_copy)
+    data = bytearray(leader_copy.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    leader_copy.write_bytes(bytes(data))
+    d = logtool.info(leader_copy)
+    assert d["read"]["corrupt_records"] == 1 and d["read"]["torn_tail"] is False
+    assert d["read"]["records"] == whole_stats.records - 1
+
+
+def test_csv_round_trip(run, tmp_path):
+    log, _ = run
+    paths = logtool.export_csv(log, "f1", tmp_path / "csv")
+    names = [p.name for p in paths]
+    assert names[-2:] == ["events.csv", "raw.csv"]
+    assert {"DriveCommand.csv", "VehicleState.csv", "GpsFix.csv", "ImuSample.csv"} <= set(names)
+    assert not list((tmp_path / "csv").glob(".*"))               # no temporary file left
+    recs = list(recorder.read_log(log, "f1"))
+    commands = [(r.t_us, r.message()) for r in recs if r.kind == recorder.TOPIC and r.name == "DriveCommand"]
+    with open(tmp_path / "csv/DriveCommand.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0]) == ["t_us", "msg.t_us", "tau_drive_n_m", "steer_cmd_rad"]
+    got = [(int(r["t_us"]), DriveCommand(int(r["msg.t_us"]), float(r["tau_drive_n_m"]), float(r["steer_cmd_rad"])))
+           for r in rows]
+    assert got == commands and len(got) == 150
+    assert any(c.tau_drive_n_m != 0.0 for _, c in got)
+    with open(tmp_path / "csv/events.csv", newline="") as f:
+        events = list(csv.DictReader(f))
+    want = [(r.t_us, r.name, r.json()) for r in recs if r.kind == recorder.EVENT]
+    assert [(int(e["t_us"]), e["kind"], json.loads(e["fields"])) for e in events] == want
+    with open(tmp_path / "csv/raw.csv", newline="") as f:
+        raw = list(csv.DictReader(f))
+    want_raw = [r for r in recs if r.kind in (recorder.RAW_IN, recorder.RAW_OUT)]
+    assert len(raw) == len(want_raw)
+    assert all(int(a["length"]) == len(b.payload) and bytes.fromhex(a["head_hex"]) == b.payload[:32]
+               and a["direction"] == ("in" if b.kind == recorder.RAW_IN else "out") and a["port"] == b.name
+               for a, b in zip(raw, want_raw))
+
+
+def test_csv_flattens_arrays_and_nested_objects(tmp_path):
+    @dataclasses.dataclass
+    class Odd:
+        t_us: int
+        channels: tuple
+        inner: dict
+        empty: tuple
+
+    with recorder.Recorder(tmp_path / "log", "odd") as rec:
+        rec.topic(10, Odd(10, (1, 2), {"a": 1.5, "b": [True, None]}, ()))
+        rec.topic(20, Odd(20, (3, 4, 5), {"a": float("nan"), "b": [False, "x"]}, ()))
+    paths = logtool.export_csv(tmp_path / "log", None, tmp_path / "csv")
+    topic = next(p for p in paths if p.name.endswith("Odd.csv"))
+    with open(topic, newline="") as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == ["t_us", "msg.t_us", "channels_0", "channels_1", "channels_2", "inner.a",
+                       "inner.b_0", "inner.b_1", "empty"]
+    assert rows[1] == ["10", "10", "1", "2", "", "1.5", "True", "", "[]"]
+    assert rows[2] == ["20", "20", "3", "4", "5", "nan", "False", "x", "[]"]
+
+
+def test_tlog_is_readable_by_pymavlink(run, tmp_path):
+    from pymavlink import mavutil
+    log, _ = run
+    out = tmp_path / "leader.tlog"
+    counts = logtool.export_tlog(log, "leader", out)
+    assert counts["frames_out"] > 0 and counts["frames_in"] > 0 and counts["unframed_bytes"] == 0
+    assert counts["messages_out"]["FOLLOW_TARGET"] >= 2 * DURATION_S     # the leader's broadcast
+    header = json.loads(next(recorder.read_log(log, "leader")).payload)
+    conn = mavutil.mavlink_connection(str(out))
+    got: Counter = Counter()
+    stamps = []
+    try:
+        while (msg := conn.recv_match()) is not None:
+            got[(msg.get_type(), msg.get_srcSystem())] += 1
+            stamps.append(msg._timestamp)
+    finally:
+        conn.close()
+    assert sum(got.values()) == counts["frames_in"] + counts["frames_out"]
+    assert got[("FOLLOW_TARGET", 1)] == counts["messages_out"]["FOLLOW_TARGET"]
+    start = header["unix_us"] * 1e-6
+    assert start <= min(stamps) and max(stamps) <= start + DURATION_S
+    assert stamps == sorted(stamps)
+
+
+def test_plots_are_written(run, tmp_path):
+    log, _ = run
+    paths = logtool.plot(log, "f1", tmp_path / "plots")
+    assert [p.name for p in paths] == ["f1_track.png", "f1_commands.png", "f1_speed.png"]
+    for p in paths:
+        data = p.read_bytes()
+        assert data.startswith(b"\x89PNG\r\n\x1a\n") and len(data) > 5000
+
+
+def test_a_log_without_data_skips_plots_and_exports_empty(tmp_path):
+    with recorder.Recorder(tmp_path / "log", "bare") as rec:
+        rec.event(5, "event", severity=6, text="hello")
+    assert logtool.plot(tmp_path / "log", None, tmp_path / "plots") == []
+    paths = logtool.export_csv(tmp_path / "log", None, tmp_path / "csv")
+    assert [p.name for p in paths] == ["events.csv", "raw.csv"]
+    counts = logtool.export_tlog(tmp_path / "log", None, tmp_path / "bare.tlog")
+    assert counts["frames_in"] == counts["frames_out"] == 0 and (tmp_path / "bare.tlog").stat().st_size == 0
+    assert logtool.info(tmp_path / "log")["events"][0]["fields"] == {"severity": 6, "text": "hello"}
+    assert logtool.info(tmp_path / "log")["wall_clock_start"] is None        # no unix_us given
+
+
+def test_errors(run, tmp_path):
+    log, _ = run
+    with pytest.raises(logtool.LogToolError, match="no such file"):
+        logtool.info(tmp_path / "missing")
+    with pytest.raises(logtool.LogToolError, match="f1, f2, leader"):
+        logtool.info(log)
+    with pytest.raises(logtool.LogToolError, match="no log of robot 'f9'"):
+        logtool.export_csv(log, "f9", tmp_path / "csv")
+    with pytest.raises(logtool.LogToolError, match="not 'f2'"):
+        logtool.resolve(log / "f1.00000.fwrec", "f2")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(logtool.LogToolError, match="no recorder log"):
+        logtool.plot(tmp_path / "empty", None, tmp_path / "plots")
+    other = tmp_path / "notes.txt"
+    other.write_text("not a log")
+    with pytest.raises(logtool.LogToolError, match="not a recorder segment"):
+        logtool.export_tlog(other, None, tmp_path / "x.tlog")
+    assert issubclass(logtool.LogToolError, ValueError)
+
+
+def test_garbage_and_empty_segments_are_counted_not_raised(tmp_path):
+    d = tmp_path / "log"
+    d.mkdir()
+    (d / "junk.00000.fwrec").write_bytes(b"\x00garbage" * 50)
+    (d / "junk.00001.fwrec").write_bytes(b"")                   # a crash before the first write
+    i = logtool.info(d)
+    assert i["read"]["records"] == 0 and i["read"]["corrupt_records"] == 1
+    assert i["read"]["skipped_bytes"] == 400 and i["segments"]["count"] == 2
+    assert i["first_t_us"] is None and i["duration_s"] is None
+    assert "no records" in logtool.format_info(i)
+    assert logtool.plot(d, None, tmp_path / "plots") == []
+    assert len(logtool.export_csv(d, None, tmp_path / "csv")) == 2
+    assert logtool.export_tlog(d, None, tmp_path / "j.tlog")["frames_in"] == 0
