@@ -94,7 +94,7 @@ class NavConfig:
     carlike_sigma_radps: float = 0.02
     carlike_min_speed_mps: float = 0.5
     stationary_speed_mps: float = 0.02        # wheels this slow ...
-    stationary_hold_s: float = 0.3            # ... for this long: the robot stands still
+    stationary_hold_s: float = 0.0            # ... for this long (0: at once): the robot stands still
     stationary_rate_sigma_radps: float = 0.002
     heading_sigma_rad: float = 0.05
     gate: bool = True

@@ -5,6 +5,7 @@
   run --config robot.toml [--duration S] [--summary J]   the robot's runtime (what systemd starts)
   replay LOG --result R.json [--robot NAME] [--param NAME=V]...   a recorded log through the runtime
   replay LOG --through-plant [--controller C] --result R.json      ... closed loop through a simulated plant
+  replay LOG --lead [--controller C,C] --result R.json             ... a recorded vehicle leads two followers
   log info|export|plot LOG [--robot NAME] [--to csv|tlog] [--out P]  inspect, export, plot a log
   import comma2k19|f1tenth OUT_DIR [--dataset DS1]   a real recording as a log (MNAV, encoder bytes)
   gcs --url udpin:0.0.0.0:14550 [...]                 the base-station tool (python -m firmware_py gcs -h)
@@ -19,6 +20,7 @@
   bench nav [--json OUT]                             navigation filter cost per IMU sample (EKF vs UKF)
   bench link [--json OUT]                            MAVLink link cost per tick and decode speed vs pymavlink
   bench runtime [--json OUT]                         on-board cost per tick by phase and controller, start-up, memory
+  bench replay [--json OUT]                          open-loop replay speed per robot against reading the log
 """
 
 from __future__ import annotations
@@ -111,6 +113,20 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         bar.n = i
         bar.refresh()
     overrides = replay.parse_overrides(args.param or [])
+    if args.lead:
+        from hil import replay_formation
+        rows = []
+        for controller in args.controller.split(",") if args.controller else ["sdre"]:
+            result = replay_formation.run(log, controller.strip())
+            rows.append(result)
+            for f in result["followers"]:
+                est = f["separation_error_vs_leader_estimate_rms_m"]
+                print(f"{log.robot} leads {f['name']} ({f['controller']}, {f['bearing_deg']:+.1f} deg): separation RMS "
+                      f"{1000 * f['separation_error_rms_m']:.1f} mm against the recording's reference, "
+                      f"{'-' if est is None else f'{1000 * est:.1f} mm'} against the leader's broadcast estimate, "
+                      f"bearing RMS {f['bearing_error_rms_deg']:.2f} deg, non-finite {f['nonfinite_commands']}")
+        _write_json(args.result, rows if len(rows) > 1 else rows[0])
+        return 0
     if args.through_plant:
         from hil import replay_plant
         result = replay_plant.run(log, args.controller, overrides, args.key_file)
@@ -301,6 +317,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         out = bench.link()
     elif args.what == "runtime":
         out = bench.runtime()
+    elif args.what == "replay":
+        out = bench.replay_speed()
     else:
         out = bench.riccati(args.scenario or bench.RICCATI_SCENARIO)
     if args.json:
@@ -342,7 +360,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--key-file", help="the fleet signing key of the recorded run, if not where the log says")
     p.add_argument("--through-plant", action="store_true",
                    help="closed loop: a simulated plant with the recorded sensor errors and leader stream")
-    p.add_argument("--controller", help="with --through-plant: the formation controller to try instead")
+    p.add_argument("--controller", help="with --through-plant: the formation controller to try instead; "
+                                        "with --lead: the followers' controllers, comma-separated")
+    p.add_argument("--lead", action="store_true",
+                   help="the log's vehicle (an imported recording) leads two simulated full-stack followers")
     p.add_argument("--plots", help="with --through-plant: plots of the replayed formation")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_cmd_replay)
@@ -408,7 +429,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_dump)
 
     p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["sim", "riccati", "codecs", "nav", "link", "runtime"])
+    p.add_argument("what", choices=["sim", "riccati", "codecs", "nav", "link", "runtime", "replay"])
     p.add_argument("--scenario", help="scenario file (default: the thesis section 5 scenario)")
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--json", help="write the figures as JSON")

@@ -434,3 +434,36 @@ def runtime(seconds: float = 30.0, startup_seconds: float = 5.0) -> dict[str, An
             "note": "phases: mean us per control period (the sensor task's reads included), followers of "
                     "thesis-fullstack in one process on the simulated clock, recorder on; robot_processes: "
                     "the same fleet in real time, a process per robot"}
+
+
+def replay_speed(seconds: float = 60.0) -> dict[str, Any]:
+    """Open-loop replay of each robot of a recorded full-stack run (``bench replay``): its
+    real-time factor, and its wall time against the same process merely reading and decoding
+    that robot's log (the baseline: what any replay must pay)."""
+    import dataclasses
+    import shutil
+    import tempfile
+    from firmware_py import recorder
+    from hil import replay as replay_mod
+    work = Path(tempfile.mkdtemp(prefix="firmware-py-bench-replay-"))
+    try:
+        sc = dataclasses.replace(scenario_mod.load(FULLSTACK_SCENARIO), duration_s=seconds)
+        sim.run(sc, record_dir=work)
+        rows = {}
+        for robot in ("leader", "f1", "f2"):
+            t0 = time.perf_counter()
+            for rec in recorder.read_log(work, robot):
+                if rec.kind == recorder.TOPIC:
+                    _ = rec.payload.decode()
+            read_s = time.perf_counter() - t0
+            log = replay_mod.load(work, robot)
+            load_s = time.perf_counter() - t0 - read_s
+            out = replay_mod.run(log)
+            res = replay_mod.report(out)
+            rows[robot] = {"controller": log.config_raw.get("controller", {}).get("name") if robot != "leader" else "leader",
+                           "log_s": log.duration_s, "replay_wall_s": out.wall_s, "realtime_factor": res["realtime_factor"],
+                           "commands_identical": f"{res['commands_identical']}/{res['commands_total']}",
+                           "read_log_s": read_s, "load_s": load_s, "ratio_to_reading": out.wall_s / read_s}
+        return {"recorded_s": seconds, "robots": rows}
+    finally:
+        shutil.rmtree(work, ignore_errors=True)

@@ -92,7 +92,8 @@ class Fleet:
 
     def __init__(self, scenario: Scenario, system_ids: dict[str, int], connect, *, tag: str,
                  signing_key: bytes | None = None, record_dir: str | Path | None = None,
-                 tlog_dir: str | Path | None = None, key_dir: str | Path | None = None) -> None:
+                 tlog_dir: str | Path | None = None, key_dir: str | Path | None = None,
+                 origin: tuple[float, float, float] = robot_config_mod.ORIGIN) -> None:
         self.scenario = scenario
         radio = scenario.radio or RadioSpec()
         self.network = RadioNetwork(radio, np.random.default_rng((scenario.seed, 3)))
@@ -112,7 +113,7 @@ class Fleet:
         self.devices: dict[str, RobotDevices] = {}
         self.configs: dict[str, dict[str, Any]] = {}
         for idx, (name, sysid) in enumerate(system_ids.items()):
-            dev = self.devices[name] = RobotDevices((scenario.seed, 5, idx), prof, shared, robot_config_mod.ORIGIN,
+            dev = self.devices[name] = RobotDevices((scenario.seed, 5, idx), prof, shared, origin,
                                                     m.wheel_radius_m, ActuatorMap.for_vehicle(m, cal.drive, cal.steering))
             urls = {kind: connect(name, kind, device)
                     for kind, device in (("mnav", dev.mnav), ("encoder", dev.encoder), ("pwm", dev.maestro),
@@ -123,6 +124,7 @@ class Fleet:
                                               follows_system_id=system_ids.get(follows.get(name, "leader"), 1),
                                               broadcast_rate_hz=radio.rate_hz if name in followed else 0.0,
                                               signing_key_file=key_file, record_dir=record_dir, tlog_dir=tlog_dir)
+            self.configs[name]["robot"]["origin"] = list(origin)
 
     def sense(self, t_us: int, states: dict[str, tuple], rates: dict[str, tuple], lever_m: float) -> None:
         self.network.advance(t_us)
