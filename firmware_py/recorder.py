@@ -23,8 +23,10 @@ flush that took it to ``rotate_bytes`` or more. So:
   segments); the next one is opened at the first flush after the rotation, so a segment
   never holds its header alone (a crash between creating a segment and its first write can
   leave an empty file: a segment without records).
-* fsync blocks (tens of ms on an SD card): keep ``fsync_interval_s`` long, or ``None`` to
-  sync only at rotation and close.
+* fsync blocks (tens of ms on an SD card): the periodic one runs on a background thread
+  (``background_sync``, on by default: fdatasync releases the GIL, the loop goes on writing
+  to the same file); the ones at rotation and close wait. ``fsync_interval_s = None`` syncs
+  only at rotation and close.
 * Invalid arguments (a name that is not 1-255 ASCII characters, a ``t_us`` that is not an
   int64, a topic that is not a dataclass instance, a use after ``close``) are programming
   errors and raise ``ValueError``/``TypeError``. A field value JSON cannot hold is written
@@ -117,6 +119,7 @@ import json
 import os
 import re
 import struct
+import threading
 import zlib
 from collections import deque
 from collections.abc import Iterator, Mapping
@@ -264,7 +267,8 @@ class Recorder:
     def __init__(self, directory: str | os.PathLike[str], name: str, *,
                  flush_interval_s: float = 0.5, fsync_interval_s: float | None = 5.0,
                  rotate_bytes: int = 64 * 2**20, max_buffer_bytes: int = 4 * 2**20,
-                 unix_us: int = 0, metadata: dict | None = None, t_us: int = 0) -> None:
+                 unix_us: int = 0, metadata: dict | None = None, t_us: int = 0,
+                 background_sync: bool = True) -> None:
         if not isinstance(name, str) or not _NAME_RE.fullmatch(name):
             raise ValueError(f"a recorder name matches {_NAME_RE.pattern}, got {name!r}")
         if flush_interval_s < 0:
@@ -290,6 +294,8 @@ class Recorder:
         self._pending_bytes = 0
         self._failing = False                   # the last write failed
         self._unsynced = False                  # bytes written since the last fsync
+        self.background_sync = background_sync
+        self._syncing: threading.Thread | None = None
         self._closed = False
         self._fd: int | None = None
         self._head = b""                        # the current segment's unwritten header
@@ -361,7 +367,7 @@ class Recorder:
             since = t_us - self._last_fsync_us
             if since >= self._fsync_us or since < 0:
                 self._last_fsync_us = t_us
-                self._sync()
+                self._sync(wait=False)
 
     def flush(self) -> None:
         """Write every buffered record now (never raises on an I/O error)."""
@@ -543,8 +549,25 @@ class Recorder:
         self._segment_bytes -= torn
         self.counters.bytes_written -= torn
 
-    def _sync(self) -> None:
+    def _sync(self, wait: bool = True) -> None:
+        """fdatasync the segment: here (``wait``: at rotation and close) or, from ``poll``, on
+        a background thread with a duplicate of the descriptor, so the loop never blocks on
+        the disk (an SD card takes tens of ms); a sync still running is not queued twice."""
+        if wait:
+            self._join_sync()                           # a background one first: its count, its errors
         if self._fd is None or not self._unsynced:
+            return
+        if not wait and self.background_sync:
+            if self._syncing is not None and self._syncing.is_alive():
+                return                                  # the previous one covers most of it
+            try:
+                fd = os.dup(self._fd)
+            except OSError:
+                self.counters.write_errors += 1
+                return
+            self._unsynced = False
+            self._syncing = threading.Thread(target=self._sync_fd, args=(fd,), name="recorder-fsync", daemon=True)
+            self._syncing.start()
             return
         try:
             _fdatasync(self._fd)
@@ -553,6 +576,20 @@ class Recorder:
             return
         self._unsynced = False
         self.counters.fsyncs += 1
+
+    def _sync_fd(self, fd: int) -> None:
+        try:
+            _fdatasync(fd)
+            self.counters.fsyncs += 1
+        except OSError:
+            self.counters.write_errors += 1
+        finally:
+            os.close(fd)
+
+    def _join_sync(self) -> None:
+        if self._syncing is not None:
+            self._syncing.join()
+            self._syncing = None
 
     def _close_segment(self) -> None:
         if self._fd is None:

@@ -499,3 +499,23 @@ def test_a_segment_that_cannot_be_opened_is_retried(tmp_path):
     assert stats.corrupt_records == 0 and stats.segments == 2
     assert [e["n"] for e in events(got)] == list(range(10))
     assert [r.kind for r in got].count(HEADER) == 2
+
+
+def test_the_periodic_fsync_does_not_block_the_loop(tmp_path, monkeypatch):
+    import time as _time
+    from firmware_py import recorder as rmod
+
+    def slow_sync(fd):                  # an SD card having a bad moment
+        _time.sleep(0.3)
+    monkeypatch.setattr(rmod, "_fdatasync", slow_sync)
+    rec = Recorder(tmp_path, "car", flush_interval_s=0.0, fsync_interval_s=0.01)
+    before = rec.counters.fsyncs
+    rec.raw_in(1_000, "mnav", b"x" * 100)
+    t0 = _time.perf_counter()
+    rec.poll(20_000)                    # flush and a due fsync
+    assert _time.perf_counter() - t0 < 0.1
+    rec.raw_in(30_000, "mnav", b"y" * 100)
+    rec.poll(40_000)                    # due again while the first still runs: not queued twice
+    rec.close()                         # waits for it, then syncs the rest itself
+    assert rec.counters.fsyncs == before + 2 and rec.counters.write_errors == 0
+    assert [r.payload for r in read_log(tmp_path, "car") if r.kind == rmod.RAW_IN] == [b"x" * 100, b"y" * 100]
