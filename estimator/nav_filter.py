@@ -522,12 +522,20 @@ class NavFilter:
         if self.cfg.gate and not y * y / s <= CHI2_999[1]:
             self.counters.rejected[name] = self.counters.rejected.get(name, 0) + 1
             return False
-        x0, p0 = ekf.x.copy(), ekf.P.copy()
         k = ph / s
-        ekf.x = ekf.x + k * y
-        ekf.P = ekf.P - np.outer(k, ph)
+        x = ekf.x + k * y
+        p = ekf.P - np.outer(k, ph)
+        p += p.T
+        p *= 0.5
+        # the new state and covariance are built aside: taken only when finite and with a
+        # positive diagonal (the old ones stay otherwise, nothing to undo)
+        if not (math.isfinite(y) and math.isfinite(x.sum()) and math.isfinite(p.sum())) or p.diagonal().min() <= 0.0:
+            self.counters.numerical_resets += 1
+            return False
+        x[TH] = wrap_angle(x[TH])
+        ekf.x, ekf.P = x, p
         self.counters.accepted[name] = self.counters.accepted.get(name, 0) + 1
-        return self._finish(x0, p0)
+        return True
 
     def _finish(self, x0: np.ndarray, p0: np.ndarray) -> bool:
         ekf = self.ekf
