@@ -281,14 +281,19 @@ class SimTransport:
 
     @property
     def connected(self) -> bool:
-        return True
+        return getattr(self._device, "connected", True)     # a device may be unplugged (fault injection)
 
     def read(self) -> bytes:
+        if not self.connected:
+            return b""
         data = self._device.device_output()
         self.counters.bytes_in += len(data)
         return data
 
     def write(self, data: bytes) -> bool:
+        if not self.connected:
+            self.counters.write_timeouts += 1
+            return False
         self._device.device_input(bytes(data))
         self.counters.bytes_out += len(data)
         return True

@@ -109,7 +109,7 @@ class NavConfig:
     saturated_gyro_sigma_radps: float = 0.3   # the car-like model's yaw rate replaces a saturated gyro
     position_sigma_ok_m: float = 3.0
     heading_sigma_ok_rad: float = math.radians(10.0)
-    dead_reckoning_limit_s: float = 10.0
+    dead_reckoning_limit_s: float = 15.0     # a 10 s outage (a tunnel) is ridden through
     initial_position_sigma_m: float = 3.0
     initial_heading_sigma_rad: float = math.pi
     initial_speed_sigma_mps: float = 1.0
@@ -127,6 +127,7 @@ class NavCounters:
     numerical_resets: int = 0
     reacquisitions: int = 0          # position reset to a GPS fix after reacquire_s of rejections
     speed_reacquisitions: int = 0    # speed reset to the wheels after speed_reacquire_s of rejections
+    wheels_refused: int = 0          # ... not done: the GPS's speed disagreed with the wheels
     imu_saturated: int = 0           # IMU samples at the accelerometer's or gyro's full scale
     accepted: dict[str, int] = field(default_factory=dict)
     rejected: dict[str, int] = field(default_factory=dict)
@@ -180,6 +181,7 @@ class NavFilter:
         self._motion: deque[tuple[int, float, float, float, float, float]] = deque()
         self._wheel_mps: float | None = None  # the last wheel speed
         self._still_since_us: int | None = None   # the wheels have read (almost) 0 since
+        self._gps_speed: tuple[int, float] | None = None   # (time, |velocity|) of the last GPS fix
         self._speed_initialised = False
         self._last_position_us: int | None = None
         self._rejecting_since_us: int | None = None
@@ -346,6 +348,7 @@ class NavFilter:
                     self._rejecting_since_us = None
         if vel_e_mps is not None and vel_n_mps is not None and math.isfinite(vel_e_mps) and math.isfinite(vel_n_mps):
             speed = math.hypot(vel_e_mps, vel_n_mps)
+            self._gps_speed = (self.t_us, speed)
             if not self.initialised_heading and speed > 1.0:
                 self.ekf.x[TH] = math.atan2(vel_n_mps, vel_e_mps)
                 self.ekf.P[TH, :] = self.ekf.P[:, TH] = 0.0
@@ -393,7 +396,14 @@ class NavFilter:
             if self._wheel_rejecting_since_us is None:
                 self._wheel_rejecting_since_us = self.t_us
             elif (self.t_us - self._wheel_rejecting_since_us) * 1e-6 > self.cfg.speed_reacquire_s:
-                # a glitch is one reading; this long a disagreement means the filter is wrong
+                # a glitch is one reading; this long a disagreement means the filter is wrong --
+                # unless the GPS's speed, fresh, sides with the filter: then the wheels are (a
+                # stuck or slipping encoder), and taking them would stop a moving robot on paper
+                gps = self._gps_speed
+                if gps is not None and (self.t_us - gps[0]) * 1e-6 < 2.0 and \
+                        abs(gps[1] - abs(speed_mps)) > max(1.0, 0.2 * gps[1]):
+                    self.counters.wheels_refused += 1
+                    return
                 self._set_speed(speed_mps, dv, r)
                 self.counters.speed_reacquisitions += 1
                 self._wheel_rejecting_since_us = None

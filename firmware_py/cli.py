@@ -8,6 +8,7 @@
   replay LOG --lead [--controller C,C] --result R.json             ... a recorded vehicle leads two followers
   log info|export|plot LOG [--robot NAME] [--to csv|tlog] [--out P]  inspect, export, plot a log
   import comma2k19|f1tenth OUT_DIR [--dataset DS1]   a real recording as a log (MNAV, encoder bytes)
+  faults [--controller C]... [--quick] [--json F]    the fault matrix (exit 1 on any failed case)
   gcs --url udpin:0.0.0.0:14550 [...]                 the base-station tool (python -m firmware_py gcs -h)
   compare SCENARIO.toml... [--controller NAME]...    a markdown table of controllers per scenario
   tune SCENARIO.toml... --controller NAME            search gains (CMA-ES), write a gains TOML
@@ -185,6 +186,19 @@ def _cmd_log(args: argparse.Namespace) -> int:
         paths = logtool.plot(args.log, robot, args.out or f"{robot}-plots")
         print("\n".join(str(p) for p in paths))
     return 0
+
+
+def _cmd_faults(args: argparse.Namespace) -> int:
+    from hil import fault_matrix
+    controllers = tuple(args.controller) if args.controller else fault_matrix.CONTROLLERS
+    rows = fault_matrix.run(controllers, quick=args.quick, workers=args.workers, progress=not args.no_progress)
+    text = fault_matrix.table(rows)
+    print(text)
+    if args.json:
+        _write_json(args.json, rows)
+    failed = [r for r in rows if not r["passed"]]
+    print(f"{len(rows) - len(failed)} of {len(rows)} cases pass")
+    return 1 if failed else 0
 
 
 def _cmd_import(args: argparse.Namespace) -> int:
@@ -376,6 +390,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="export/plot: output directory (csv, plot) or file (tlog)")
     p.add_argument("--json", help="info: also write it as JSON")
     p.set_defaults(func=_cmd_log)
+
+    p = sub.add_parser("faults", help="the fault matrix: every shipped fault for every controller")
+    p.add_argument("--controller", action="append", help="only these controllers (repeatable)")
+    p.add_argument("--quick", action="store_true", help="the rows CI runs")
+    p.add_argument("--workers", type=int, help="processes (default: every core)")
+    p.add_argument("--json", help="write the rows as JSON")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_cmd_faults)
 
     p = sub.add_parser("import", help="a real recording as a recorder log, in the devices' byte formats")
     p.add_argument("kind", choices=["comma2k19", "f1tenth"])

@@ -11,6 +11,7 @@ leader or follower. What *runs* is decided every control tick from the robot's h
 | ``estimator`` | no estimate, or its position or heading unhealthy | stop | ``resume_estimator`` (off) |
 | ``gps`` | no fix for ``gps_timeout_s``: dead reckoning; once the filter's position is no longer healthy (its dead-reckoning bound) | run on, then stop | ``resume_gps`` (off) |
 | ``leader`` (followers) | the followed robot's state older than ``leader_stale_s``: predict; older than ``leader_timeout_s``: | predict, then controlled stop (decelerate at ``stop_decel_mps2``, wheels straight) | ``resume_leader`` (on) |
+| ``leader_far`` (followers) | the followed robot heard, but farther than ``rejoin_distance_m`` (after a long outage) | controlled stop | when it is within the distance again |
 
 A cause that clears without resume leaves the robot stopped with the request set to stop:
 the operator decides. Before a requested mode has run at all (start-up: no estimate yet, no
@@ -39,6 +40,9 @@ class FailsafeConfig:
     resume_actuator: bool = False
     resume_estimator: bool = False
     command_sanity_factor: float = 10.0     # a command beyond this times its limit is a fault, not saturation
+    max_speed_mps: float = 15.0             # no drive torque beyond it (3x the thesis's 5 m/s)
+    rejoin_distance_m: float = 25.0         # a followed robot farther than this: wait, do not chase it
+    max_accel_mps2: float = math.inf        # drive torque capped at m r a_max: no faster than the IMU can see
 
 
 @dataclass(frozen=True)
@@ -51,6 +55,7 @@ class Health:
     actuator_ok: bool = True
     manual_override: bool = False
     leader_age_s: float | None = 0.0        # followers; None: nothing heard yet
+    leader_distance_m: float | None = None  # followers: to the (predicted) followed robot
 
 
 @dataclass(frozen=True)
@@ -126,6 +131,10 @@ class Supervisor:
                 return Decision("follower", "controlled_stop", "leader")
             if age > self.cfg.leader_stale_s:
                 return Decision("follower", "predict", "leader")
+            if h.leader_distance_m is not None and h.leader_distance_m > self.cfg.rejoin_distance_m:
+                # heard again but far away (after a long outage): the laws would floor it to catch
+                # up, faster than the IMU can follow; wait for the operator or for it to come back
+                return Decision("follower", "controlled_stop", "leader_far")
         return Decision(self.requested, RUN)
 
     def _announce(self, old: Decision, new: Decision) -> None:

@@ -189,6 +189,7 @@ class Robot:
         self._next_broadcast_us = 0
         self._reverts: list[tuple[str, float]] = []
         self.unencodable: dict[str, int] = {}          # messages dropped: a field out of its type's range
+        self.overspeed = 0                              # ticks whose drive torque the speed limit cut
         self.params.subscribe(self._on_param)
 
     # -- parameters ---------------------------------------------------------------------------
@@ -382,7 +383,18 @@ class Robot:
     def health(self, t_us: int) -> Health:
         """The health of what this robot knows by itself (truth-mode HIL: all well); the
         runtime passes the sensors' and actuators' own health instead."""
-        return Health(own_ok=self.own is not None, leader_age_s=self.leader_age_s(t_us))
+        return Health(own_ok=self.own is not None, leader_age_s=self.leader_age_s(t_us),
+                      leader_distance_m=self.leader_distance_m(t_us))
+
+    def leader_distance_m(self, t_us: int) -> float | None:
+        """How far the followed robot is (its predicted position), None when unknown."""
+        if self.own is None or self.spec.role != "follower":
+            return None
+        followed = self._direct
+        if followed is None:
+            prediction = leader_predictor.predict(self.predictor, t_us)
+            followed = None if prediction is None else prediction.state
+        return None if followed is None else math.hypot(followed.x_m - self.own.x_m, followed.y_m - self.own.y_m)
 
     def leader_age_s(self, t_us: int) -> float | None:
         if self._direct is not None:
@@ -453,6 +465,18 @@ class Robot:
             tau, u = SAFE_STOP
         tau, u, finite = guard_command(tau, u, m.drive_torque_limit_n_m, m.steer_limit_rad, self._applied_steer, dt,
                                        self.spec.steer_rate_limit_radps)
+        a_max = self.spec.failsafe.max_accel_mps2
+        if math.isfinite(a_max):
+            cap = m.mass_kg * m.wheel_radius_m * a_max
+            tau = min(max(tau, -cap), cap)
+        vmax = self.spec.failsafe.max_speed_mps
+        if self.own is not None and abs(self.own.speed_mps) > vmax and tau * self.own.speed_mps > 0.0:
+            # beyond the speed limit no law may push further (a follower chasing a leader far
+            # ahead after a long outage); braking stays allowed
+            self.overspeed += 1
+            if self.overspeed == 1 or self.overspeed % 500 == 0:
+                self.event(f"speed {self.own.speed_mps:.1f} m/s above {vmax:g}: drive torque cut", MAV.MAV_SEVERITY_WARNING)
+            tau = 0.0
         self.nonfinite += not finite
         self._applied_steer = u
         self._last_control_us = t_us

@@ -214,7 +214,7 @@ class Runtime:
         health = Health(own_ok=own is not None and est.position_ok and est.heading_ok,
                         imu_age_s=self._age(self.last_imu_us, t_us), gps_age_s=self._age(self.last_fix_us, t_us),
                         actuator_ok=self._actuator_ok(t_us), manual_override=self.mnav.manual_override,
-                        leader_age_s=robot.leader_age_s(t_us))
+                        leader_age_s=robot.leader_age_s(t_us), leader_distance_m=robot.leader_distance_m(t_us))
         tau, u = robot.control(t_us, health)
         t3 = time.perf_counter_ns()
         command = DriveCommand(t_us, tau, u)
@@ -322,6 +322,7 @@ class Runtime:
                 "startup_to_first_control_s": None if self.first_control_us is None
                 else (self.first_control_us - self.started_us) * 1e-6,
                 "nonfinite_commands": self.robot.nonfinite, "out_of_range_commands": self.robot.out_of_range,
+                "overspeed_ticks": self.robot.overspeed, "unencodable_messages": dict(self.robot.unencodable),
                 "nav": {"rejected": dict(self.nav.counters.rejected), "reacquisitions": self.nav.counters.reacquisitions,
                         "imu_saturated": self.nav.counters.imu_saturated},
                 "mnav": self.mnav.decoder.counters.as_dict(), "encoder": self.encoder.counters.as_dict(),

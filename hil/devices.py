@@ -52,9 +52,16 @@ class MnavDevice:
         self.gps_error = GpsErrorModel(profile, shared, rng)
         self.emulator = MnavEmulator(seed=int(rng.integers(1 << 31)), packet="N", origin=origin, gps_error=self.gps_error)
         self._out = bytearray()
+        self.silent = False
 
     def update(self, truth: Truth) -> None:
-        self._out += self.emulator.frame(truth)
+        frame = self.emulator.frame(truth)
+        if not self.silent:                 # a dead IMU/GPS unit sends nothing
+            self._out += frame
+
+    def inject(self, data: bytes) -> None:
+        """Bytes that are not the device's (line noise, a garbage burst)."""
+        self._out += data
 
     def device_output(self) -> bytes:
         out = bytes(self._out)
@@ -72,6 +79,7 @@ class EncoderDevice:
         self.counts_per_m = COUNTS_PER_REV / (2.0 * math.pi * wheel_radius_m)
         self.distance_m = 0.0
         self.epoch_us = 0          # added to the records' stamps: the reader's CLOCK_MONOTONIC at t = 0
+        self.stuck = False
         self._count = 0
         self._last: tuple[int, float] | None = None
         self._out = bytearray()
@@ -81,6 +89,10 @@ class EncoderDevice:
             t0, v0 = self._last
             self.distance_m += 0.5 * (v0 + speed_mps) * (t_us - t0) * 1e-6
             new = math.floor(self.distance_m * self.counts_per_m)
+            if self.stuck:                   # a broken line: no edges, the counts it missed are lost
+                self._count = new
+                self._last = (t_us, speed_mps)
+                return
             delta = new - self._count
             events: list[InputEvent] = []
             sign = 1 if delta > 0 else -1
@@ -102,6 +114,9 @@ class EncoderDevice:
 
     def device_input(self, data: bytes) -> None:
         return None
+
+    def inject(self, data: bytes) -> None:
+        self._out += data
 
 
 class RobotDevices:

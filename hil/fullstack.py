@@ -36,6 +36,7 @@ from hil.gps_error import SharedGpsError, profile as gps_profile
 from hil.radio import RadioNetwork, RadioSpec
 from hil.scenario import Scenario
 
+MAX_ACCEL_MPS2 = 15.0                          # 3/4 of the MNAV100CA's 2 g
 SIM_EPOCH_UNIX_US = 1_767_225_600_000_000     # 2026-01-01: the wall clock of a simulated run
 _RUNS = itertools.count()
 
@@ -74,6 +75,8 @@ def robot_config(scenario: Scenario, name: str, system_id: int, urls: dict[str, 
                  "latency_floor_s": scenario.radio.latency_s if scenario.radio else 0.0,
                  "tlog_dir": str(tlog_dir) if tlog_dir else ""},
         "loop": {"control_rate_hz": scenario.control_rate_hz, "sensor_rate_hz": scenario.control_rate_hz},
+        # as deploy/robot.toml: no faster than the MNAV's accelerometers (+-2 g) can follow
+        "failsafe": {"max_accel_mps2": MAX_ACCEL_MPS2},
         "recorder": {"enabled": record_dir is not None, "directory": str(record_dir or ""), "flush_interval_s": 1.0},
         "params": {"file": ""},
     }

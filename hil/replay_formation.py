@@ -80,7 +80,9 @@ def run(log: Log, controller: str = "sdre", separation_m: float = 4.0774, bearin
                                          "robot": {**lead_cfg.raw["robot"], "system_id": 1}}, lead_cfg.source)
         leader = Runtime(lead_cfg, clock, wall)
         runtimes["leader"] = leader
+        vmax = max(15.0, 1.5 * float(truth["speed_mps"].max()))
         for name, cfg_raw in fleet.configs.items():
+            cfg_raw.setdefault("failsafe", {})["max_speed_mps"] = vmax     # keep up with a car on a highway
             runtimes[name] = Runtime(config_mod.from_dict(cfg_raw, f"<follower {name}>"), clock, wall)
         p = sc.plant
         d = 0.5 * p.length_m

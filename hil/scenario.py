@@ -136,6 +136,7 @@ class Scenario:
     nominal: NominalSpec = NominalSpec()
     source: str = "<memory>"
     gcs: GcsSpec | None = None
+    faults: tuple[FaultSpec, ...] = ()
 
     def controller_model(self) -> VehicleModel:
         """What every robot's controller knows of its body: [nominal] over [plant], the plant's limits."""
@@ -152,6 +153,24 @@ class Scenario:
             dataclasses.replace(f, controller=controller, gains=gains) for f in self.followers))
 
 
+FAULT_KINDS = ("radio_blackout", "latency_spike", "radio_loss", "leader_spoof", "gps_loss", "imu_loss",
+               "encoder_stuck", "encoder_glitch", "actuator_link_loss", "mnav_garbage", "manual_override")
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    """A scheduled fault (``[[faults]]``), full-stack HIL only; see ``hil.faults``."""
+
+    kind: Literal["radio_blackout", "latency_spike", "radio_loss", "leader_spoof", "gps_loss", "imu_loss",
+                  "encoder_stuck", "encoder_glitch", "actuator_link_loss", "mnav_garbage", "manual_override"]
+    start_s: float
+    duration_s: float = 1.0
+    target: str = ""                   # a robot's name; "": every follower
+    loss_fraction: float = 0.3         # radio_loss
+    latency_s: float = 0.5             # latency_spike: the extra delay
+    rate_hz: float = 20.0              # leader_spoof, encoder_glitch, mnav_garbage: events per second
+
+
 @dataclass(frozen=True)
 class _Top:
     name: str = "scenario"
@@ -161,9 +180,7 @@ class _Top:
     plant_step_s: float = 0.001
 
 
-_LATER = {
-    "faults": "fault injection arrives with the reliability issue",
-}
+_LATER: dict[str, str] = {}
 
 
 def _gains_file(name: str, source: str, where: str) -> dict[str, Any]:
@@ -205,6 +222,7 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
     leader_t = pop_table(table, "leader", source)
     sensors_t = pop_table(table, "sensors", source)
     followers_raw = table.pop("followers", [])
+    faults_raw = table.pop("faults", [])
     top = parse(_Top, table, source)
     _positive(top.duration_s, f"{source} duration_s")
     _positive(top.control_rate_hz, f"{source} control_rate_hz")
@@ -303,8 +321,26 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
                                       spec.bearing_deg, spec.initial_error, spec.formation, gains))
     if not followers:
         raise ScenarioError(f"{source}: a scenario needs at least one [[followers]] table")
+    if not isinstance(faults_raw, list):
+        raise ScenarioError(f"{source} faults: expected [[faults]] tables")
+    faults = []
+    for i, ft in enumerate(faults_raw):
+        where = f"{source} [[faults]] #{i + 1}"
+        if not isinstance(ft, dict):
+            raise ScenarioError(f"{where}: expected a table")
+        fault = parse(FaultSpec, dict(ft), where)
+        if fault.start_s < 0.0 or not fault.duration_s > 0.0:
+            raise ScenarioError(f"{where}: start_s must be >= 0 and duration_s > 0")
+        if fault.target and fault.target not in names:
+            raise ScenarioError(f"{where} target: no robot {fault.target!r}")
+        if not 0.0 < fault.loss_fraction <= 1.0 or fault.latency_s < 0.0 or not fault.rate_hz > 0.0:
+            raise ScenarioError(f"{where}: loss_fraction in (0, 1], latency_s >= 0, rate_hz > 0")
+        faults.append(fault)
+    if faults and sensors.mode != "emulated":
+        raise ScenarioError(f"{source} [[faults]]: fault injection needs [sensors] mode = \"emulated\" "
+                            f"(the faults act on the devices and the radio of the full stack)")
     return Scenario(top.name, top.duration_s, top.seed, top.control_rate_hz, top.plant_step_s, plant,
-                    leader, tuple(followers), sensors, radio, nominal, source, gcs)
+                    leader, tuple(followers), sensors, radio, nominal, source, gcs, tuple(faults))
 
 
 def load(path: str | Path) -> Scenario:

@@ -199,8 +199,12 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
 
     emulated = scenario.sensors.mode == "emulated"
     stack: FullStack | None = None
+    injector = None
     network = bridge = None
     if emulated and realtime:                          # a process per robot, over ptys
+        if scenario.faults:
+            raise ValueError(f"{scenario.source}: [[faults]] are injected in one-process full-stack HIL, "
+                             f"not with --realtime")
         from hil.processes import ProcessStack
         stack = ProcessStack(scenario, system_ids(scenario), run_dir or tempfile.mkdtemp(prefix="firmware-py-rt-"),
                              signing_key=fleet_key(scenario), record_dir=record_dir, tlog_dir=tlog_dir)
@@ -217,6 +221,9 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
                           realtime_wall_us=(lambda: time.time_ns() // 1000) if realtime else None)
         network = stack.network
         robots = {n: rt.robot for n, rt in stack.runtimes.items()}
+        if scenario.faults:
+            from hil.faults import FaultInjector
+            injector = FaultInjector(scenario, stack)
     else:                                              # the robot cores on the true states
         network = RadioNetwork(scenario.radio, np.random.default_rng((scenario.seed, 3))) if scenario.radio else None
         bridge = GcsBridge(scenario.gcs.url) if scenario.gcs else None
@@ -269,7 +276,11 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
                 rates = {n: plant_model.derivative(states[n], *plant_model.clip_inputs(*last_cmd[n], p), p) for n in names}
                 if inject is not None:
                     inject(t_us, stack)
+                if injector is not None:
+                    injector.before_tick(t_us)
                 commands = stack.tick(t_us, states, rates, d)
+                if injector is not None:
+                    injector.after_tick(t_us)
                 believed = {}
                 for n, runtime in stack.runtimes.items():
                     est = runtime.nav.estimate() if runtime.nav.ready else None
@@ -370,6 +381,8 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
     sim = SimRun(scenario, t_axis, pos, traces, nonfinite, tick_ns / 1000.0, wall, {}, aborted, radio,
                  {n: {k: np.asarray(v) for k, v in e.items()} for n, e in estimation.items()}, finals)
     sim.result = summarise(sim)
+    if injector is not None:
+        sim.result["faults"] = injector.report()
     if getattr(stack, "baseline", None) is not None:
         sim.result["machine_baseline"] = stack.baseline      # a bare loop's timing beside the robot processes
     return sim

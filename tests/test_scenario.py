@@ -3,6 +3,8 @@
 import json
 from pathlib import Path
 
+import re
+
 import pytest
 
 from firmware_py.cli import main
@@ -77,12 +79,15 @@ def test_mistakes_are_errors_that_name_the_key_and_file(raw, words):
         assert word in message
 
 
-@pytest.mark.parametrize("raw", [
-    minimal(faults=[{"kind": "gps_loss", "start_s": 1.0, "duration_s": 1.0}]),
+@pytest.mark.parametrize("faults, words", [
+    ([{"kind": "gps_loss", "start_s": 1.0, "duration_s": 1.0}], "needs [sensors] mode"),
+    ([{"kind": "gps_los", "start_s": 1.0}], "kind"),
+    ([{"kind": "gps_loss", "start_s": 1.0, "target": "f9"}], "target"),
+    ([{"kind": "gps_loss"}], "start_s"),
 ])
-def test_contract_keys_of_later_issues_are_refused_as_not_supported_yet(raw):
-    with pytest.raises(scenario.NotSupportedYet, match="not supported yet"):
-        scenario.from_dict(raw, "my.toml")
+def test_faults_are_checked(faults, words):
+    with pytest.raises(scenario.ScenarioError, match=re.escape(words)):
+        scenario.from_dict(minimal(faults=faults), "my.toml")
 
 
 def test_invalid_toml_and_missing_file(tmp_path):

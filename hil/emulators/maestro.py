@@ -134,6 +134,7 @@ class MaestroEmulator:
         self.protocol_errors = 0
         self.commands = 0                 # commands addressed to this board and carried out
         self._channels = [_Channel(settings.get(ch, MaestroChannelSettings())) for ch in range(channel_count)]
+        self.connected = True              # False: the USB link is unplugged (fault injection)
         self._now_us = start_us
         self._next_tick_us = start_us + UPDATE_PERIOD_US
         self._output = bytearray()

@@ -89,6 +89,7 @@ class MnavEmulator:
         self._history: list[Truth] = []           # for the GPS latency
         self._gps: codec.GpsFields | None = None
         self._next_gps_us = 0
+        self.gps_available = True
         # host side
         self.baud = 38400
         self.commands_seen: list[bytes] = []
@@ -124,7 +125,9 @@ class MnavEmulator:
     def frame(self, truth: Truth) -> bytes:
         """The packet the device sends at ``truth.t_us``."""
         self._history.append(truth)
-        if self.packet.upper() in ("N", "I") and truth.t_us >= self._next_gps_us:
+        if not self.gps_available:          # no fix (an outage, a tunnel): the receiver sends zeros
+            self._gps = codec.GpsFields(0, 0, 0, 0, 0, 0, 0)
+        elif self.packet.upper() in ("N", "I") and truth.t_us >= self._next_gps_us:
             # the fix describes where the robot was gps_latency_s ago
             t_fix = truth.t_us - self.gps_latency_us
             while len(self._history) > 1 and self._history[1].t_us <= t_fix:
