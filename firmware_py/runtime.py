@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
 import pymap3d
 
 from drivers.encoder.sources import EvdevSource
@@ -43,8 +44,21 @@ from firmware_py.modes import Health
 from firmware_py.robot import Robot
 
 EVENTS_KEPT = 200               # the last transitions and notes, for the summary
+WINDOW_S = 60.0                 # the loop's statistics are also kept per window of this length
 ACTUATOR_TIMEOUT_S = 0.5        # writes failing for this long: the PWM link is lost
 PHASES = ("drivers", "estimator", "controller", "actuators", "telemetry", "recorder")
+
+
+def _rss_kib() -> int | None:
+    """The process's resident memory now (VmRSS), KiB; None where /proc is not there."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return None
 
 
 def _servo_codec(protocol: str):
@@ -152,6 +166,8 @@ class Runtime:
         self._failures_seen = 0
         self._wheel_readings = 0
         self._first_imu_us: int | None = None
+        self.windows: deque[dict[str, Any]] = deque(maxlen=24 * 60)   # a day of one-minute windows
+        self._window_us, self._window_runs, self._window_overruns, self._window_skipped = self.started_us, 0, 0, 0
         self._start_pose = tuple(config.robot.start_pose) if config.robot.start_pose else None
         self.first_control_us: int | None = None
         lp = config.loop
@@ -247,6 +263,26 @@ class Runtime:
             self.notifier.status(self.status_text())
         if self.recorder is not None:
             self.recorder.poll(t_us)
+        if t_us - self._window_us >= WINDOW_S * 1e6:
+            self._close_window(t_us)
+
+    def _close_window(self, t_us: int) -> None:
+        """The control task over the last ``WINDOW_S``: run-time percentiles, overruns, skipped
+        periods and resident memory (the summary's ``windows``, a recorder event): what a soak
+        reads its trends from."""
+        st = self.loop.stats["control"]
+        n = st.runs - self._window_runs
+        recent = list(st.run_us)[-n:] if n > 0 else []
+        window = {"t_s": (t_us - self.started_us) * 1e-6, "runs": n,
+                  "overruns": st.overruns - self._window_overruns, "skipped": st.skipped - self._window_skipped,
+                  "run_us_p50": float(np.percentile(recent, 50)) if recent else None,
+                  "run_us_p99": float(np.percentile(recent, 99)) if recent else None,
+                  "rss_kib": _rss_kib()}
+        self.windows.append(window)
+        if self.recorder is not None:
+            self.recorder.event(t_us, "loop_window", **window)
+        self._window_us, self._window_runs = t_us, st.runs
+        self._window_overruns, self._window_skipped = st.overruns, st.skipped
 
     def _wheel_usable(self, t_us: int) -> bool:
         """A reading the filter may use: not the first (no time base), not before the IMU has
@@ -317,6 +353,7 @@ class Runtime:
         d = self.robot.supervisor.decision
         return {"loop": self.loop.summary(), "phase_us_per_tick": self.costs.per_tick_us(),
                 "decision": {"mode": d.mode, "action": d.action, "cause": d.cause},
+                "windows": list(self.windows),
                 "events": [{"t_s": (t - self.started_us) * 1e-6, "severity": sev, "text": text}
                            for t, sev, text in self.events],
                 "startup_to_first_control_s": None if self.first_control_us is None
