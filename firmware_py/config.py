@@ -265,7 +265,10 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
     vehicle = parse(VehicleTable, vehicle_t, f"{source} [vehicle]")
     for field in dataclasses.fields(VehicleTable):
         _positive(getattr(vehicle, field.name), f"{source} [vehicle] {field.name}")
-    calibration = parse(CalibrationTable, cal_t, f"{source} [calibration]")
+    try:
+        calibration = parse(CalibrationTable, cal_t, f"{source} [calibration]")
+    except CalibrationError as exc:
+        raise ConfigError(f"{source} [calibration]: {exc}") from None
     if calibration.drive.channel == calibration.steering.channel:
         raise ConfigError(f"{source} [calibration] steering.channel: the same channel as drive ({calibration.drive.channel})")
     for key in ("wheelbase_m", "lever_m", "steer_tau_s", "steer_limit_rad"):

@@ -1,6 +1,14 @@
-"""Mutation fuzzing of every byte decoder (a script, not part of CI):
+"""Mutation fuzzing of every parser that takes outside input (a script, not part of CI):
 
     python tests/fuzz_codecs.py [--inputs 1000000] [--codec mnav ...] [--seed 1]
+
+Byte decoders: ``mnav``, ``maestro`` (PWM replies and commands), ``encoder`` (evdev),
+``mnav-ss``, ``radio`` (the MAVLink 2 stream decoder), ``robot`` (the robot core's whole
+MAVLink handling: frames in on its radio port, its dispatch -- leader states, parameters,
+commands -- and a guarded command out, which must stay finite), ``recorder`` (a log segment's
+reader). Structured inputs: ``config`` (a robot's TOML tables) and ``scenario`` (a scenario's),
+mutated by changing values' types and magnitudes, deleting and adding keys; the parser must
+accept the input or refuse it with its own error naming the key, never raise anything else.
 
 Each input is a stream of valid frames mutated by random bit flips, byte replacements,
 insertions, deletions, truncations, duplications and splices of random bytes, fed to a fresh
@@ -86,11 +94,142 @@ def mutate_records(rng: random.Random, frames: list[bytes], size: int = 24) -> b
     return b"".join(records)
 
 
+class _RadioDecoder:
+    def __init__(self) -> None:
+        from drivers.radio.mavlink import MavCodec
+        self.codec = MavCodec(2)
+
+    def feed(self, data: bytes, t_us: int) -> list:
+        return self.codec.feed(data, t_us)
+
+
+def radio_frames() -> list[bytes]:
+    from drivers.radio import leader as leader_msgs
+    from drivers.radio import telemetry as tm
+    from drivers.radio.mavlink import MAV, MavCodec
+    from firmware_py.messages import LeaderState
+    enc = MavCodec(1)
+    state = LeaderState(1_000_000, 10.0, -5.0, 0.3, 5.0, 0.05, 0.1)
+    msgs = [leader_msgs.follow_target(state, (37.9514, -91.7713, 300.0), 0.395),
+            MAV.MAVLink_param_set_message(2, 1, b"FORM_SEP_M", 4.5, 9),
+            MAV.MAVLink_param_request_list_message(2, 1),
+            MAV.MAVLink_command_long_message(2, 1, 176, 0, 1, 0, 0, 0, 0, 0, 0),
+            MAV.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3), tm.statustext("fuzz", 6)]
+    return [enc.encode(m) for m in msgs]
+
+
+def radio_corpus() -> tuple[list[bytes], Callable[[list], int]]:
+    return radio_frames(), len
+
+
+class _RobotPort:
+    def __init__(self) -> None:
+        self.inbox = b""
+        self.connected = True
+        self.url = "fuzz://radio"
+
+    def read(self) -> bytes:
+        data, self.inbox = self.inbox, b""
+        return data
+
+    def write(self, data: bytes) -> bool:
+        return True
+
+    def close(self) -> None:
+        return None
+
+
+class _RobotHarness:
+    """The robot core (a follower) fed the bytes on its radio port: it must not raise, and
+    its guarded command must stay finite; "frames" are the leader states it took."""
+
+    def __init__(self) -> None:
+        import tomllib as _toml
+        from firmware_py import config as config_mod
+        raw = _toml.loads((Path(__file__).resolve().parents[1] / "deploy" / "robot.toml").read_text())
+        raw["link"]["signing_key_file"] = ""
+        raw["params"]["file"] = ""
+        raw["robot"]["start_armed"] = True
+        raw["controller"] = {"name": "offset_p", "follows_system_id": 1}   # the handling, not the law's cost
+        from firmware_py.robot import Robot
+        self.port = _RobotPort()
+        self.robot = Robot(config_mod.from_dict(raw).robot_spec(), {"radio": self.port}, None)
+        from firmware_py.messages import VehicleState
+        self.robot.observe(VehicleState(0, 0.0, -4.0, 0.0, 5.0, 0.0, 0.0))
+        self.t = 0
+
+    def feed(self, data: bytes, t_us: int) -> list:
+        import math as _m
+        before = self.robot.link.received
+        self.port.inbox += data
+        self.t += 20_000
+        self.robot.receive(self.t, 1_767_225_600_000_000 + self.t)
+        tau, u = self.robot.control(self.t)
+        if not (_m.isfinite(tau) and _m.isfinite(u)):
+            raise AssertionError(f"non-finite command {tau}, {u}")
+        if self.t % 200_000 == 0:
+            self.robot.report(self.t, 1_767_225_600_000_000 + self.t)
+        return [None] * (self.robot.link.received - before)
+
+
+def robot_corpus() -> tuple[list[bytes], Callable[[list], int]]:
+    frames = radio_frames()
+    return [frames[0], frames[1], frames[3], frames[0]], len
+
+
+class _RecorderReader:
+    """A segment's bytes through the recorder's reader: whole records after damage."""
+
+    def __init__(self) -> None:
+        self.buf = bytearray()
+
+    def feed(self, data: bytes, t_us: int) -> list:
+        from firmware_py import recorder
+        self.buf += data
+        stats = recorder.ReadStats()
+        return list(recorder._records(bytes(self.buf), "<fuzz>", stats))
+
+
+def recorder_frames() -> list[bytes]:
+    from firmware_py import recorder
+    return [recorder.encode_record(recorder.RAW_IN, b"mnav", 1000, bytes(range(40))),
+            recorder.encode_record(recorder.TOPIC, b"DriveCommand", 2000,
+                                   b'{"t_us":2000,"tau_drive_n_m":1.5,"steer_cmd_rad":0.1}'),
+            recorder.encode_record(recorder.EVENT, b"event", 3000, b'{"severity":4,"text":"x"}')]
+
+
+def recorder_corpus() -> tuple[list[bytes], Callable[[list], int]]:
+    return recorder_frames(), len
+
+
+ADAPTERS = {"radio": _RadioDecoder, "robot": _RobotHarness, "recorder": _RecorderReader}
+
+
+_SHARED: dict[str, _RobotHarness] = {}
+
+
+def make_decoder(name: str):
+    if name == "robot":
+        # one robot for the run (building one is 5 ms), with a fresh stream decoder per input:
+        # its state (parameters, leader predictor, supervisor) carries over, as on the road
+        from drivers.radio.mavlink import MavCodec
+        if "robot" not in _SHARED:
+            _SHARED["robot"] = _RobotHarness()
+        harness = _SHARED["robot"]
+        spec = harness.robot.spec
+        harness.robot._decoders = {"radio": MavCodec(spec.system_id, key=spec.signing_key)}
+        return harness
+    return ADAPTERS[name]() if name in ADAPTERS else decoder(name)
+
+
 CORPORA: dict[str, Callable[[], tuple[list[bytes], Callable[[list], int]]]] = {
     "mnav": mnav_corpus,
     "maestro": maestro_corpus,
     "encoder": evdev_corpus,
     "mnav-ss": mnav_ss_corpus,
+    "radio": radio_corpus,
+    "robot": robot_corpus,
+    "recorder": recorder_corpus,
 }
 RECORD_STREAMS = {"encoder"}     # mutated in whole records (see mutate_records)
 
@@ -128,10 +267,10 @@ def fuzz(name: str, frames: list[bytes], count_frames: Callable[[list], int], in
     worst = 0.0
     t_start = time.perf_counter()
     tail = frames[0] + frames[-1]
-    expected_tail = count_frames(decoder(name).feed(tail, 0))
+    expected_tail = count_frames(make_decoder(name).feed(tail, 0))
     for n in range(inputs):
         data = mutate_records(rng, frames) if name in RECORD_STREAMS else mutate(rng, frames)
-        dec = decoder(name)
+        dec = make_decoder(name)
         t0 = time.perf_counter()
         try:
             pos = 0
@@ -151,7 +290,7 @@ def fuzz(name: str, frames: list[bytes], count_frames: Callable[[list], int], in
             # a slow input is a hang only if it stays slow: re-time it (the machine may be busy)
             again = []
             for _ in range(3):
-                dec2 = decoder(name)
+                dec2 = make_decoder(name)
                 t1 = time.perf_counter()
                 dec2.feed(data, 0)
                 dec2.feed(tail, len(data))
@@ -170,6 +309,87 @@ def fuzz(name: str, frames: list[bytes], count_frames: Callable[[list], int], in
             "worst_ms": worst, "inputs_per_s": inputs / wall}
 
 
+def _mutate_value(rng: random.Random, v):
+    choices = [lambda: rng.choice([0, -1, 1, 2 ** 31, -2 ** 63, 10 ** 30]),
+               lambda: rng.choice([0.0, -0.0, 1e-300, -1e9, 1e308, float("inf"), float("nan")]),
+               lambda: rng.choice(["", "x", "serial://", "pty://?baud=x", "sim://", "\x00", "é" * 3]),
+               lambda: rng.choice([True, False]), lambda: [], lambda: [1, "a", 2.5], lambda: {"k": 1},
+               lambda: v * rng.choice([-1, 0, 2, 1e6]) if isinstance(v, (int, float)) and not isinstance(v, bool) else v]
+    return rng.choice(choices)()
+
+
+def mutate_table(rng: random.Random, raw: dict) -> dict:
+    import copy
+    out = copy.deepcopy(raw)
+    paths = []
+
+    def walk(d, prefix):
+        for k, v in list(d.items()):
+            paths.append((d, k))
+            if isinstance(v, dict):
+                walk(v, prefix + (k,))
+            elif isinstance(v, list):
+                for item in v:
+                    if isinstance(item, dict):
+                        walk(item, prefix + (k,))
+    walk(out, ())
+    for _ in range(rng.randint(1, 4)):
+        d, k = rng.choice(paths)
+        op = rng.randrange(4)
+        if op == 0:
+            d[k] = _mutate_value(rng, d.get(k))
+        elif op == 1:
+            d.pop(k, None)
+        elif op == 2:
+            d[rng.choice(["extra", k + "_", "Name", "gains", "faults"])] = _mutate_value(rng, 1)
+        else:
+            d[k] = rng.choice([{}, [], {"x": {"y": 1}}, [{}], None]) if rng.random() < 0.5 else d.get(k)
+        if d.get(k, 0) is None:
+            d.pop(k, None)
+    return out
+
+
+def fuzz_structured(name: str, inputs: int, seed: int) -> dict:
+    import tomllib as _toml
+    root = Path(__file__).resolve().parents[1]
+    if name == "config":
+        from firmware_py import config as mod
+        base = _toml.loads((root / "deploy" / "robot.toml").read_text())
+        base["link"]["signing_key_file"] = ""
+        ok_errors: tuple = (mod.ConfigError,)
+        parse = mod.from_dict
+    else:
+        from hil import scenario as mod
+        base = _toml.loads((root / "hil" / "scenarios" / "thesis-fullstack.toml").read_text())
+        base["faults"] = [{"kind": "gps_loss", "start_s": 5.0, "duration_s": 2.0}]
+        ok_errors = (mod.ScenarioError,)
+        parse = mod.from_dict
+    rng = random.Random(seed)
+    crashes = accepted = 0
+    t_start = time.perf_counter()
+    for n in range(inputs):
+        raw = mutate_table(rng, base)
+        try:
+            parse(raw, "fuzz.toml")
+            accepted += 1
+        except ok_errors as exc:
+            if "fuzz.toml" not in str(exc):
+                crashes += 1                     # an error that does not say where
+                if crashes <= 3:
+                    print(f"{name}: error without the file name: {exc}")
+        except Exception:  # noqa: BLE001
+            crashes += 1
+            if crashes <= 3:
+                traceback.print_exc()
+                Path(f"fuzz-crash-{name}-{n}.txt").write_text(repr(raw))
+    wall = time.perf_counter() - t_start
+    return {"codec": name, "inputs": inputs, "crashes": crashes, "hangs": 0, "sync_failures": 0,
+            "accepted": accepted, "inputs_per_s": inputs / wall}
+
+
+STRUCTURED = ("config", "scenario")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--inputs", type=int, default=1_000_000)
@@ -178,9 +398,12 @@ def main() -> int:
     ap.add_argument("--max-ms", type=float, default=50.0)
     args = ap.parse_args()
     failed = False
-    for name in args.codec or list(CORPORA):
-        frames, counter = CORPORA[name]()
-        res = fuzz(name, frames, counter, args.inputs, args.seed, args.max_ms)
+    for name in args.codec or list(CORPORA) + list(STRUCTURED):
+        if name in STRUCTURED:
+            res = fuzz_structured(name, args.inputs, args.seed)
+        else:
+            frames, counter = CORPORA[name]()
+            res = fuzz(name, frames, counter, args.inputs, args.seed, args.max_ms)
         print(" ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in res.items()), flush=True)
         failed |= bool(res["crashes"] or res["hangs"] or res["sync_failures"])
     return 1 if failed else 0
