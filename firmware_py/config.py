@@ -213,6 +213,8 @@ def read_key(path: str | Path, where: str) -> bytes:
         text = Path(path).read_text().strip()
     except OSError as exc:
         raise ConfigError(f"{where}: cannot read {path}: {exc.strerror}") from None
+    except ValueError as exc:              # a path with a NUL byte (found by the fuzzer)
+        raise ConfigError(f"{where}: not a usable path {str(path)!r}: {exc}") from None
     try:
         key = bytes.fromhex(text)
     except ValueError:

@@ -266,3 +266,12 @@ def test_realtime_runs_a_process_per_robot_over_ptys(tmp_path):
         assert robot["watchdog_pings"] >= 15 and 0.0 < rt["ready_after_s"] < 30.0
         assert (tmp_path / "run" / f"{name}.toml").is_file()
     assert run.result["machine_baseline"]["runs"] > 200
+
+
+@pytest.mark.parametrize("key_file", ["\x00", "fleet\x00.key"])
+def test_a_key_file_path_with_a_nul_byte_is_a_config_error(tmp_path, key_file):
+    """Found by tests/fuzz_codecs.py --codec config: it raised a bare ValueError."""
+    raw = robot_raw(tmp_path)
+    raw["link"]["signing_key_file"] = key_file
+    with pytest.raises(ConfigError, match=r"\[link\] signing_key_file"):
+        config.from_dict(raw, "robot.toml")
