@@ -50,7 +50,7 @@ class ProcessStack:
                  signing_key: bytes | None = None, record_dir: str | Path | None = None,
                  tlog_dir: str | Path | None = None) -> None:
         self.scenario = scenario
-        self.run_dir = Path(run_dir)
+        self.run_dir = Path(run_dir).resolve()     # $NOTIFY_SOCKET must be an absolute path
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.runtimes: dict[str, Any] = {}          # none in this process
         self.summaries: dict[str, dict[str, Any]] = {}
