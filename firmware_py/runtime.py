@@ -328,6 +328,13 @@ class Runtime:
         self.notes = apply_realtime(self.cfg.realtime)
         for note in self.notes:
             self.robot.event(note)
+        # what the devices sent while no process read them (a restart: a second of MNAV packets
+        # and encoder edges queued in the ports) is stale: the edges' times would make a moving
+        # wheel read as standing still. Drop it before the first tick.
+        stale = {name: len(t.read()) for name, t in (("mnav", self.mnav.transport), ("encoder", self.encoder.transport),
+                                                      *self.robot.ports.items())}
+        if any(stale.values()):
+            self.robot.event("discarded stale input at start: " + ", ".join(f"{n} {b} B" for n, b in stale.items() if b))
         # everything built so far lives as long as the process: out of the collector's sight,
         # so a collection in the loop only walks what the loop itself allocated
         gc.collect()

@@ -87,6 +87,8 @@ class FaultInjector:
         self.rng = np.random.default_rng((self.scenario.seed, 11))
         followers = [f.name for f in self.scenario.followers]
         for fault in self.scenario.faults:
+            if fault.kind == "process_kill":
+                raise ValueError(f"{self.scenario.source}: process_kill kills a robot's process: run with --realtime")
             for target in ([fault.target] if fault.target else followers):
                 self.watches.append(Watch(fault, target))
         self._delayed: set[int] = set()

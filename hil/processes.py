@@ -65,6 +65,8 @@ class ProcessStack:
         self.watchdog_pings: dict[str, int] = {}
         self.fleet: Fleet | None = None
         self._epoch_us: int | None = None
+        self.kills: list[dict[str, Any]] = []
+        self._pending_kills = [f for f in scenario.faults if f.kind == "process_kill"]
         self._motion: dict[str, tuple[int, float, float]] = {}
         self.notes = apply_realtime(RealtimeSettings(priority=DEVICE_PRIORITY))
         try:
@@ -90,7 +92,17 @@ class ProcessStack:
         self._pairs.append((pty, device))
         return f"serial://{link}?baud={PTY_BAUD[kind]}&reconnect_s=0.2"
 
-    def _start(self, name: str, config: Path) -> None:
+    def kill_and_restart(self, name: str, t_s: float) -> None:
+        """kill -9 the robot's process and start it again at once (as systemd's Restart= would,
+        without its delay): it boots while its plant is moving."""
+        proc = self._procs[name]
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        self._notify.pop(name).close()
+        self.kills.append({"robot": name, "t_s": t_s, "_t_kill": time.perf_counter(), "ready_after_s": None})
+        self._start(name, self.run_dir / f"{name}.toml", append_log=True)
+
+    def _start(self, name: str, config: Path, append_log: bool = False) -> None:
         sock_path = self.run_dir / f"{name}.notify"
         sock_path.unlink(missing_ok=True)
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -100,7 +112,7 @@ class ProcessStack:
         self.ready[name] = False
         self.watchdog_pings[name] = 0
         env = self._env(sock_path)
-        log = open(self.run_dir / f"{name}.log", "wb")
+        log = open(self.run_dir / f"{name}.log", "ab" if append_log else "wb")
         self._started[name] = time.perf_counter()
         self._procs[name] = subprocess.Popen(
             [sys.executable, "-m", "firmware_py", "run", "--config", str(config),
@@ -138,7 +150,10 @@ class ProcessStack:
                 fields = dict(line.split("=", 1) for line in msg.splitlines() if "=" in line)
                 if fields.get("READY") == "1" and not self.ready[name]:
                     self.ready[name] = True
-                    self.ready_after_s[name] = time.perf_counter() - self._started[name]
+                    self.ready_after_s.setdefault(name, time.perf_counter() - self._started[name])
+                    for kill in self.kills:
+                        if kill["robot"] == name and kill["ready_after_s"] is None:
+                            kill["ready_after_s"] = time.perf_counter() - kill.pop("_t_kill")
                 if fields.get("WATCHDOG") == "1":
                     self.watchdog_pings[name] += 1
 
@@ -178,6 +193,10 @@ class ProcessStack:
                 self.fleet.devices[name].encoder.update(t_us, v + a * (t_us - t0_us) * 1e-6)
 
     def tick(self, t_us: int, states: dict[str, tuple], rates: dict[str, tuple], lever_m: float) -> dict[str, tuple[float, float]]:
+        for fault in self._pending_kills[:]:
+            if t_us >= fault.start_s * 1e6:
+                self._pending_kills.remove(fault)
+                self.kill_and_restart(fault.target, fault.start_s)
         if self._epoch_us is None:              # the input device stamps events on the robots' monotonic clock
             self._epoch_us = time.monotonic_ns() // 1000 - t_us
             for dev in self.fleet.devices.values():

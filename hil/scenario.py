@@ -154,7 +154,8 @@ class Scenario:
 
 
 FAULT_KINDS = ("radio_blackout", "latency_spike", "radio_loss", "leader_spoof", "gps_loss", "imu_loss",
-               "encoder_stuck", "encoder_glitch", "actuator_link_loss", "mnav_garbage", "manual_override")
+               "encoder_stuck", "encoder_glitch", "actuator_link_loss", "mnav_garbage", "manual_override",
+               "process_kill")
 
 
 @dataclass(frozen=True)
@@ -162,7 +163,8 @@ class FaultSpec:
     """A scheduled fault (``[[faults]]``), full-stack HIL only; see ``hil.faults``."""
 
     kind: Literal["radio_blackout", "latency_spike", "radio_loss", "leader_spoof", "gps_loss", "imu_loss",
-                  "encoder_stuck", "encoder_glitch", "actuator_link_loss", "mnav_garbage", "manual_override"]
+                  "encoder_stuck", "encoder_glitch", "actuator_link_loss", "mnav_garbage", "manual_override",
+                  "process_kill"]              # process_kill: kill -9 and restart the target's process (--realtime)
     start_s: float
     duration_s: float = 1.0
     target: str = ""                   # a robot's name; "": every follower
@@ -333,6 +335,8 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
             raise ScenarioError(f"{where}: start_s must be >= 0 and duration_s > 0")
         if fault.target and fault.target not in names:
             raise ScenarioError(f"{where} target: no robot {fault.target!r}")
+        if fault.kind == "process_kill" and not fault.target:
+            raise ScenarioError(f"{where} target: process_kill needs the robot whose process to kill")
         if not 0.0 < fault.loss_fraction <= 1.0 or fault.latency_s < 0.0 or not fault.rate_hz > 0.0:
             raise ScenarioError(f"{where}: loss_fraction in (0, 1], latency_s >= 0, rate_hz > 0")
         faults.append(fault)

@@ -52,6 +52,28 @@ SETTLING_BEARING_DEG = 1.0
 RUNAWAY_SPEED_MPS = 50.0   # a 7 kg robot this fast means the simulated plant has run away
 
 
+def _kill_report(kill: dict[str, Any], traces: list[FollowerTrace], dt_c: float) -> dict[str, Any]:
+    """A killed and restarted robot process: how long it was gone, and when (a follower) it
+    was back in formation (|separation error| < 0.1 m and |bearing error| < 2 deg for 2 s)."""
+    out = {"kind": "process_kill", "target": kill["robot"], "start_s": kill["t_s"],
+           "restart_ready_after_s": kill.get("ready_after_s"), "action": "restart", "expected": ["restart"]}
+    trace = next((t for t in traces if t.name == kill["robot"]), None)
+    recovered = None
+    if trace is not None and kill.get("ready_after_s") is not None:
+        sep, bearing = follower_errors(trace)
+        good = (abs(sep) < 0.1) & (abs(bearing) < 2.0)
+        k0 = int((kill["t_s"] + kill["ready_after_s"]) / dt_c)
+        need = int(2.0 / dt_c)
+        run = 0
+        for k in range(k0, good.size):
+            run = run + 1 if good[k] else 0
+            if run >= need:
+                recovered = (k - need + 1) * dt_c - kill["t_s"]
+                break
+    out.update(recovered_after_s=recovered, as_expected=kill.get("ready_after_s") is not None)
+    return out
+
+
 PLANT_CHUNKS = 4               # realtime robot processes: the plant reads the pulses every 5 ms at 50 Hz
 
 @dataclass
@@ -202,9 +224,9 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
     injector = None
     network = bridge = None
     if emulated and realtime:                          # a process per robot, over ptys
-        if scenario.faults:
-            raise ValueError(f"{scenario.source}: [[faults]] are injected in one-process full-stack HIL, "
-                             f"not with --realtime")
+        if any(f.kind != "process_kill" for f in scenario.faults):
+            raise ValueError(f"{scenario.source}: [[faults]] other than process_kill are injected in "
+                             f"one-process full-stack HIL, not with --realtime")
         from hil.processes import ProcessStack
         stack = ProcessStack(scenario, system_ids(scenario), run_dir or tempfile.mkdtemp(prefix="firmware-py-rt-"),
                              signing_key=fleet_key(scenario), record_dir=record_dir, tlog_dir=tlog_dir)
@@ -385,6 +407,8 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
         sim.result["faults"] = injector.report()
     if getattr(stack, "baseline", None) is not None:
         sim.result["machine_baseline"] = stack.baseline      # a bare loop's timing beside the robot processes
+    if getattr(stack, "kills", None):
+        sim.result["faults"] = [_kill_report(k, traces, dt_c) for k in stack.kills]
     return sim
 
 

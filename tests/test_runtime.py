@@ -275,3 +275,23 @@ def test_a_key_file_path_with_a_nul_byte_is_a_config_error(tmp_path, key_file):
     raw["link"]["signing_key_file"] = key_file
     with pytest.raises(ConfigError, match=r"\[link\] signing_key_file"):
         config.from_dict(raw, "robot.toml")
+
+
+def test_a_runtime_restarted_while_its_robot_moves_regains_formation():
+    """kill -9 and restart in one process, without the downtime: the new runtime boots on a
+    moving robot (no edges yet, a GPS fix 0.1 s old, the leader mid-stream) and takes over."""
+    from firmware_py.runtime import Runtime
+    sc = dataclasses.replace(scenario.load(FULLSTACK), duration_s=40.0)
+    restarted = {}
+
+    def restart(t_us, stack):
+        if t_us >= 15_000_000 and not restarted:
+            old = stack.runtimes["f1"]
+            old.robot.close()
+            cfg = config.from_dict(stack.fleet.configs["f1"], "<restart>")
+            restarted["f1"] = stack.runtimes["f1"] = Runtime(cfg, stack.clock, old.wall_us)
+    run = sim.run(sc, inject=restart)
+    f1 = run.result["followers"][0]
+    assert run.aborted is None and f1["nonfinite_commands"] == 0
+    assert f1["separation_error_rms_m"] < 0.02
+    assert restarted["f1"].summary()["decision"]["action"] == "run"
