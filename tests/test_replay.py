@@ -113,6 +113,13 @@ def test_closed_loop_replay_needs_a_follower(fleet_log):
 
 # -- real recordings ------------------------------------------------------------------------------
 
+from hil.datasets import DATA  # noqa: E402
+
+needs_data = pytest.mark.skipif(not (DATA / "comma2k19-example").is_dir(),
+                                reason=f"the real recordings are not at {DATA} (../shared/data beside the checkout)")
+
+
+@needs_data
 def test_the_comma2k19_segment_replays_through_drivers_and_filter(tmp_path):
     from hil import datasets, estimate
     path = importers.import_dataset("comma2k19", tmp_path)
@@ -129,6 +136,7 @@ def test_the_comma2k19_segment_replays_through_drivers_and_filter(tmp_path):
     assert result["runtime"]["nav"]["reacquisitions"] == 0
 
 
+@needs_data
 def test_the_f1tenth_recording_replays_from_its_start_pose(tmp_path):
     importers.import_dataset("f1tenth", tmp_path, "DS1")
     result = replay.report(replay.run(replay.load(tmp_path)))
@@ -141,6 +149,7 @@ def test_import_refuses_an_unknown_kind(tmp_path):
     assert not os.listdir(tmp_path)
 
 
+@needs_data
 def test_followers_keep_formation_around_the_comma2k19_car(tmp_path):
     from hil import replay_formation
     importers.import_dataset("comma2k19", tmp_path)
