@@ -62,6 +62,8 @@ def test_the_thesis_robot_config_is_valid(tmp_path):
     ("failsafe", "leader_timeout_s", 0.5, "[failsafe] leader_timeout_s"),   # shorter than stale
     ("vehicle", "mass_kg", -7.0, "[vehicle] mass_kg"),
     ("link", "signing_key_file", "/nonexistent/fleet.key", "[link] signing_key_file"),
+    ("calibration", "drive", {"channel": 0, "centre_us": 0.0, "min_us": 1000.0, "max_us": 2000.0},
+     "[calibration]"),                                               # found by the fuzzer: no file, no table
 ])
 def test_config_errors_name_the_table_and_key(tmp_path, table, key, value, words):
     raw = robot_raw(tmp_path)
