@@ -328,13 +328,7 @@ class Runtime:
         self.notes = apply_realtime(self.cfg.realtime)
         for note in self.notes:
             self.robot.event(note)
-        # what the devices sent while no process read them (a restart: a second of MNAV packets
-        # and encoder edges queued in the ports) is stale: the edges' times would make a moving
-        # wheel read as standing still. Drop it before the first tick.
-        stale = {name: len(t.read()) for name, t in (("mnav", self.mnav.transport), ("encoder", self.encoder.transport),
-                                                      *self.robot.ports.items())}
-        if any(stale.values()):
-            self.robot.event("discarded stale input at start: " + ", ".join(f"{n} {b} B" for n, b in stale.items() if b))
+        self.discard_stale_input()
         # everything built so far lives as long as the process: out of the collector's sight,
         # so a collection in the loop only walks what the loop itself allocated
         gc.collect()
@@ -343,6 +337,16 @@ class Runtime:
             self.loop.run(self.clock, stop, sleep)
         finally:
             self.close()
+
+    def discard_stale_input(self) -> dict[str, int]:
+        """Drop what the devices sent while no process read them: after a restart, a second
+        of MNAV packets (fixes that would start the position 1 s in the past) and of encoder
+        edges queued in the ports. Before the first tick; the bytes dropped per port."""
+        stale = {name: len(t.read()) for name, t in (("mnav", self.mnav.transport), ("encoder", self.encoder.transport),
+                                                      *self.robot.ports.items())}
+        if any(stale.values()):
+            self.robot.event("discarded stale input at start: " + ", ".join(f"{n} {b} B" for n, b in stale.items() if b))
+        return stale
 
     def close(self) -> None:
         self._task_us = None                       # what close writes is stamped with the clock

@@ -279,21 +279,30 @@ def test_a_key_file_path_with_a_nul_byte_is_a_config_error(tmp_path, key_file):
         config.from_dict(raw, "robot.toml")
 
 
-def test_a_runtime_restarted_while_its_robot_moves_regains_formation():
-    """kill -9 and restart in one process, without the downtime: the new runtime boots on a
-    moving robot (no edges yet, a GPS fix 0.1 s old, the leader mid-stream) and takes over."""
+@pytest.mark.parametrize("discard", [True, False])
+def test_a_runtime_restarted_while_its_robot_moves(discard):
+    """kill -9 and restart, in one process: f1's runtime dead for 1 s (the devices go on, the
+    Maestro holds its last pulses), then a new one boots on the moving robot. With the stale
+    input discarded, as ``run()`` does, it takes over; reading the second-old backlog instead
+    (fixes that start its position 1 s in the past) it does not."""
     from firmware_py.runtime import Runtime
-    sc = dataclasses.replace(scenario.load(FULLSTACK), duration_s=40.0)
-    restarted = {}
+    sc = dataclasses.replace(scenario.load(FULLSTACK), duration_s=45.0)
+    st = {}
 
     def restart(t_us, stack):
-        if t_us >= 15_000_000 and not restarted:
-            old = stack.runtimes["f1"]
+        if t_us >= 15_000_000 and "old" not in st:
+            st["old"] = old = stack.runtimes["f1"]
             old.robot.close()
+            old.loop.run_due = lambda t: 0                      # nobody reads the devices now
+        if t_us >= 16_000_000 and "new" not in st:
             cfg = config.from_dict(stack.fleet.configs["f1"], "<restart>")
-            restarted["f1"] = stack.runtimes["f1"] = Runtime(cfg, stack.clock, old.wall_us)
+            st["new"] = stack.runtimes["f1"] = Runtime(cfg, stack.clock, st["old"].wall_us)
+            if discard:
+                assert st["new"].discard_stale_input()["mnav"] > 0
     run = sim.run(sc, inject=restart)
     f1 = run.result["followers"][0]
     assert run.aborted is None and f1["nonfinite_commands"] == 0
-    assert f1["separation_error_rms_m"] < 0.02
-    assert restarted["f1"].summary()["decision"]["action"] == "run"
+    if discard:
+        assert f1["separation_error_rms_m"] < 0.03 and st["new"].summary()["decision"]["action"] == "run"
+    else:
+        assert f1["separation_error_rms_m"] > 0.5
