@@ -308,7 +308,8 @@ class Recorder:
             existing = segment_files(self.directory, name)
             self._next_index = existing[-1][0] + 1 if existing else 0
             self._open_next()
-            assert self._fd is not None
+            if self._fd is None:
+                raise RecorderError(f"{self.directory}: no segment opened for {name!r}")
             self._write_all(self._fd, self._head)
         except OSError as e:
             self._abandon()
@@ -490,13 +491,14 @@ class Recorder:
         try:
             if self._fd is None:
                 self._open_next()
+            if self._fd is None:
+                raise RecorderError(f"{self.directory}: no segment open to write to")
         except OSError:
             self.counters.write_errors += 1
             self._failing = True
             self._drop_oldest()
             return
         fd = self._fd
-        assert fd is not None
         head = self._head
         data = b"".join((head, *pending)) if head else b"".join(pending)
         view = memoryview(data)
