@@ -260,6 +260,17 @@ class SimDevice(Protocol):
     def device_input(self, data: bytes) -> None: ...
 
 
+class TransportAsDevice:
+    """Mixin: a transport-like object (``read``/``write``) that can also be registered as a
+    ``sim://`` device -- what a robot writes is what it writes, what it reads is its output."""
+
+    def device_output(self) -> bytes:
+        return self.read()
+
+    def device_input(self, data: bytes) -> None:
+        self.write(data)
+
+
 _SIM_DEVICES: dict[str, SimDevice] = {}
 
 

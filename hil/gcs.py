@@ -10,10 +10,10 @@ from __future__ import annotations
 from collections import deque
 
 from drivers.counters import LinkCounters
-from drivers.transport import open_transport
+from drivers.transport import TransportAsDevice, open_transport
 
 
-class GcsPort:
+class GcsPort(TransportAsDevice):
     def __init__(self, bridge: "GcsBridge", name: str) -> None:
         self.url = f"{bridge.url}#{name}"
         self.counters = LinkCounters()
@@ -37,12 +37,6 @@ class GcsPort:
 
     def close(self) -> None:
         return None
-
-    def device_output(self) -> bytes:
-        return self.read()
-
-    def device_input(self, data: bytes) -> None:
-        self.write(data)
 
 
 class GcsBridge:

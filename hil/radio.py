@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.counters import LinkCounters
+from drivers.transport import TransportAsDevice
 
 
 @dataclass(frozen=True)
@@ -28,7 +29,7 @@ class RadioSpec:
     signing: bool = False
 
 
-class RadioPort:
+class RadioPort(TransportAsDevice):         # also a sim:// device for the full-stack runtime
     """One robot's modem, as a transport (read what has arrived by now, write a frame)."""
 
     def __init__(self, network: "RadioNetwork", name: str) -> None:
@@ -58,13 +59,6 @@ class RadioPort:
 
     def close(self) -> None:
         return None
-
-    # as a sim:// device (drivers.transport.register_sim), for the full-stack runtime
-    def device_output(self) -> bytes:
-        return self.read()
-
-    def device_input(self, data: bytes) -> None:
-        self.write(data)
 
 
 class RadioNetwork:
