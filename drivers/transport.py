@@ -27,6 +27,7 @@ import errno
 import fcntl
 import os
 import pty
+import select
 import socket
 import struct
 import termios
@@ -151,15 +152,27 @@ class SerialTransport(_Reconnecting):
         return data
 
     def write(self, data: bytes) -> bool:
-        import serial
+        """Write it all; False (``write_timeouts``) once the port has taken nothing for
+        ``write_timeout_s``. Written on the port's descriptor, not with pyserial's
+        ``write``: that raises its timeout after a complete write whenever the process was
+        descheduled for ``write_timeout`` during the call (pyserial issue #281), which on a
+        busy machine turned delivered commands into actuator-link failures."""
         if not self._ensure_open():
             return False
         try:
-            self._port.write(data)
-        except serial.SerialTimeoutException:
-            self.counters.write_timeouts += 1
-            return False
-        except (serial.SerialException, OSError) as exc:
+            fd = self._port.fileno()
+            view = memoryview(data)
+            while view:
+                try:
+                    view = view[os.write(fd, view):]
+                    continue
+                except BlockingIOError:
+                    pass
+                if not select.select([], [fd], [], self.write_timeout_s)[1]:
+                    self.counters.write_timeouts += 1
+                    self.counters.bytes_out += len(data) - len(view)
+                    return False
+        except OSError as exc:
             self._lost(exc)
             return False
         self.counters.bytes_out += len(data)
@@ -187,7 +200,16 @@ def _drain(fd: int, size: int) -> tuple[bytes, OSError | None]:
 class PtyTransport:
     """The master end of a fresh pseudo-terminal pair; the other side opens ``slave_path``
     (or ``link``) as a serial port. ``reopen()`` makes a new pair and moves the link: the
-    device went away and came back."""
+    device went away and came back.
+
+    A write is never torn. What does not fit in the pty's buffer (a few KiB: the peer has
+    not read for a while) is kept and sent first by the next ``write`` or ``flush``; once
+    ``max_pending`` bytes wait, a further write is refused whole (False) and counted in
+    ``write_timeouts``. A device writes whole records (MNAV packets, input events, Maestro
+    replies), so a slow reader sees them late or not at all, never cut: an input-event
+    stream cut mid-record would stay misaligned, which no character device does."""
+
+    max_pending = 64 * 1024
 
     def __init__(self, url: str, link: str | None = None, baud: int | None = None) -> None:
         self.url = url
@@ -197,6 +219,7 @@ class PtyTransport:
         self._master = -1
         self._slave = -1
         self.slave_path = ""
+        self._pending = bytearray()
         self.reopen()
 
     def reopen(self) -> None:
@@ -235,22 +258,35 @@ class PtyTransport:
     def write(self, data: bytes) -> bool:
         if self._master < 0:
             return False
-        view = memoryview(data)
-        while view:
-            try:
-                n = os.write(self._master, view)
-            except BlockingIOError:
+        if self._pending and len(self._pending) + len(data) > self.max_pending:
+            self.flush()
+            if len(self._pending) + len(data) > self.max_pending:
                 self.counters.write_timeouts += 1
                 return False
-            view = view[n:]
+        self._pending += data
         self.counters.bytes_out += len(data)
+        self.flush()
         return True
+
+    def flush(self) -> None:
+        """Send what waits, as much as the pty takes now."""
+        while self._pending and self._master >= 0:
+            try:
+                n = os.write(self._master, self._pending)
+            except BlockingIOError:
+                return
+            del self._pending[:n]
+
+    @property
+    def pending_bytes(self) -> int:
+        return len(self._pending)
 
     def close(self) -> None:
         for fd in (self._master, self._slave):
             if fd >= 0:
                 os.close(fd)
         self._master = self._slave = -1
+        self._pending.clear()
 
 
 class SimDevice(Protocol):

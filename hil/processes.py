@@ -141,6 +141,8 @@ class ProcessStack:
             out = device.device_output()
             if out:
                 pty.write(out)
+            elif pty.pending_bytes:
+                pty.flush()
         for name, sock in self._notify.items():
             while True:
                 try:

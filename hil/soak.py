@@ -1,6 +1,6 @@
 """Soak: real-time full-stack HIL for an hour with three followers (a script, not CI):
 
-    python -m hil.soak [--duration 3600] [--out out/soak]
+    python -m hil.soak [--duration 3600] [--out out/soak] [--no-record]
 
 The thesis fleet of ``thesis-fullstack.toml`` plus a third follower (``sdre_nn``, 8.15 m at the
 inside bearing, beyond f1), each robot its own process (``hil.processes``). Every robot's
@@ -13,6 +13,8 @@ periods, resident memory: ``Runtime.windows``); from them, after a warm-up of 2 
   10 minutes' median p99 against the first 10;
 * overrun trend: the slope of overruns per window.
 
+The robots record as on the robot (``OUT/log``, about 80 kB/s each; ``--no-record`` to
+leave it out), so whatever happens in the hour can be replayed (``firmware_py replay``).
 Writes ``OUT/soak.json`` and ``OUT/soak.md`` and prints the table.
 """
 
@@ -64,16 +66,18 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=3600.0)
     ap.add_argument("--out", default="out/soak")
+    ap.add_argument("--no-record", action="store_true", help="the robots do not record")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    run = sim.run(scenario(args.duration), realtime=True, run_dir=out / "run")
+    run = sim.run(scenario(args.duration), realtime=True, run_dir=out / "run",
+                  record_dir=None if args.no_record else out / "log")
     robots = {}
     for name, r in run.result["robots"].items():
         rt = r["runtime"]
         robots[name] = {"trends": trends(rt.get("windows", [])), "control": rt["loop"]["control"],
-                        "windows": rt.get("windows", []), "max_rss_kib": rt.get("max_rss_kib")}
-    report = {"duration_s": args.duration, "aborted": run.aborted, "followers": run.result["followers"],
+                        "max_rss_kib": rt.get("max_rss_kib"), "runtime": rt}
+    report = {"duration_s": args.duration, "aborted": run.aborted, "recorded": not args.no_record, "followers": run.result["followers"],
               "machine_baseline": run.result.get("machine_baseline"), "robots": robots}
     (out / "soak.json").write_text(json.dumps(report, indent=1, default=str) + "\n")
     lines = ["| robot | windows | RSS first / last (MiB) | drift | tick p99 first / last (us) | p99 slope (us/h) | "
@@ -90,6 +94,10 @@ def main(argv: list[str] | None = None) -> int:
     for f in run.result["followers"]:
         lines.append(f"\n{f['name']} ({f['controller']}): separation RMS {1000 * f['separation_error_rms_m']:.1f} mm, "
                      f"non-finite {f['nonfinite_commands']}")
+    for name, r in robots.items():
+        events = r["runtime"].get("events", [])
+        lines.append(f"\n{name}: {len(events)} events" + "".join(
+            f"\n  {e['t_s']:8.1f} s  {e['text']}" for e in events[-12:]))
     if run.aborted:
         lines.append(f"\nstopped early: {run.aborted}")
     text = "\n".join(lines)

@@ -27,6 +27,32 @@ def test_serial_over_a_pty_both_ways(tmp_path):
     dev.close(), host.close()
 
 
+def test_a_complete_write_is_never_reported_as_a_timeout(tmp_path):
+    """pyserial's own write raises its timeout after a complete write when the call took
+    longer than write_timeout (a descheduled process; pyserial issue #281): with a 1 us
+    timeout it fails nearly every time. The transport's write must not."""
+    dev = open_transport(f"pty://?link={tmp_path / 'dev'}")
+    host = open_transport(f"serial://{tmp_path / 'dev'}?write_timeout_s=0.000001")
+    for i in range(200):
+        assert host.write(b"\x84\x00\x70\x2e")
+        dev.read()
+    assert host.counters.write_timeouts == 0 and host.counters.bytes_out == 800
+    dev.close(), host.close()
+
+
+def test_a_serial_write_the_device_does_not_drain_times_out(tmp_path):
+    dev = open_transport(f"pty://?link={tmp_path / 'dev'}")
+    host = open_transport(f"serial://{tmp_path / 'dev'}?write_timeout_s=0.01")
+    ok, t0 = True, time.perf_counter()
+    for _ in range(1000):
+        ok = host.write(b"x" * 4096)              # nobody reads the device end
+        if not ok:
+            break
+    assert not ok and host.counters.write_timeouts == 1 and host.connected
+    assert time.perf_counter() - t0 < 5.0
+    dev.close(), host.close()
+
+
 def test_reconnect_after_the_device_vanishes_honours_the_backoff(tmp_path):
     clock = SimClock(0)
     dev = open_transport(f"pty://?link={tmp_path / 'dev'}")
@@ -44,7 +70,7 @@ def test_reconnect_after_the_device_vanishes_honours_the_backoff(tmp_path):
     assert wait_read(host) == b"back" and host.counters.reconnects == 1
 
 
-def test_a_full_pty_write_is_refused_and_counted():
+def test_a_full_pty_write_is_refused_whole_and_counted():
     dev = open_transport("pty://")
     ok = True
     for _ in range(10_000):
@@ -52,6 +78,27 @@ def test_a_full_pty_write_is_refused_and_counted():
         if not ok:
             break
     assert not ok and dev.counters.write_timeouts == 1
+    assert dev.pending_bytes <= dev.max_pending
+
+
+def test_a_slow_reader_gets_whole_records_late_never_cut(tmp_path):
+    """The emulators write whole records (24-byte input events); a reader that stalls while
+    they fill the pty must see the same records, in order, none cut (a cut stays misaligned)."""
+    dev = open_transport(f"pty://?link={tmp_path / 'dev'}")
+    host = open_transport(f"serial://{tmp_path / 'dev'}")
+    records = [i.to_bytes(4, "little") * 6 for i in range(2000)]     # 48 KB: far over the pty buffer
+    for r in records:
+        assert dev.write(r)
+    assert dev.pending_bytes > 0                  # the pty took only part of it
+    got = bytearray()
+    for _ in range(500):
+        got += host.read()
+        dev.flush()
+        if len(got) >= 24 * len(records):
+            break
+        time.sleep(0.002)
+    assert bytes(got) == b"".join(records)
+    dev.close(), host.close()
 
 
 def test_replay_delivers_a_capture_in_chunks(tmp_path):
