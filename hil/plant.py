@@ -50,6 +50,9 @@ class PlantParams:
     drive_torque_limit_n_m: float = 100.0
     friction_speed_eps_mps: float = 0.05  # below this speed Coulomb friction fades linearly
     steer_rate_limit_radps: float = 8.0   # slew limit of the steering command (servo, 0.13 s/60 deg)
+    # from a command to the wheels acting on it (servo frame, ESC, a late loop): whole control
+    # periods, one-process runs only (robot processes have their own)
+    actuation_delay_s: float = 0.0
 
     def nominal_model(self) -> VehicleModel:
         """What the controllers are designed with: this body and its limits, not its friction."""

@@ -6,7 +6,7 @@ errors naming the key and the file. Keys of the contract that later work impleme
 
 Additions to the contract (allowed by it): top-level ``control_rate_hz`` (50) and
 ``plant_step_s`` (0.001); ``[leader]`` ``stop_decel_mps2`` (waypoints) and ``[leader.gains]``;
-``[plant]`` ``friction_speed_eps_mps``, ``steer_rate_limit_radps``; ``[nominal]`` (the body the
+``[plant]`` ``friction_speed_eps_mps``, ``steer_rate_limit_radps``, ``actuation_delay_s``; ``[nominal]`` (the body the
 controllers are designed with); per follower ``[followers.gains]`` by the controller's own
 gain names and ``gains_file``; ``[radio] signing``. Without a ``[radio]`` table the link is
 ideal (the followed robot's state every tick); with one, each robot's runtime broadcasts its
@@ -237,7 +237,12 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
 
     plant = parse(PlantParams, plant_t, f"{source} [plant]")
     for f in dataclasses.fields(PlantParams):
-        if f.name.startswith("friction_") and f.name != "friction_speed_eps_mps":
+        if f.name == "actuation_delay_s":
+            periods = plant.actuation_delay_s * top.control_rate_hz
+            if not (plant.actuation_delay_s >= 0.0 and abs(periods - round(periods)) < 1e-6):
+                raise ScenarioError(f"{source} [plant] actuation_delay_s: must be a whole number of control "
+                                    f"periods ({1.0 / top.control_rate_hz:g} s), got {plant.actuation_delay_s!r}")
+        elif f.name.startswith("friction_") and f.name != "friction_speed_eps_mps":
             if getattr(plant, f.name) < 0.0:
                 raise ScenarioError(f"{source} [plant] {f.name}: must not be negative")
         else:

@@ -25,6 +25,7 @@ last 25 % of the run from the true poses.
 
 from __future__ import annotations
 
+import collections
 import math
 import tempfile
 import time
@@ -271,6 +272,10 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
     # the plant's inputs are re-read this many times per control period: once in one process
     # (the runtimes ran at the tick), PLANT_CHUNKS with robot processes writing at their own time
     chunks = PLANT_CHUNKS if hasattr(stack, "wait_until") and substeps % PLANT_CHUNKS == 0 else 1
+    delay_ticks = int(round(p.actuation_delay_s * scenario.control_rate_hz))
+    if delay_ticks and realtime:
+        raise ValueError("[plant] actuation_delay_s is for one-process runs: in real time the delay is the machine's")
+    in_flight = {n: collections.deque([last_cmd[n]] * delay_ticks) for n in names}   # commands on their way
     bar = None
     if progress:
         from tqdm import tqdm
@@ -358,6 +363,9 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
                     commands[n] = now[n]
             for n in names:
                 tau, u = commands[n]
+                if delay_ticks:
+                    in_flight[n].append((tau, u))
+                    tau, u = in_flight[n].popleft()
                 last_cmd[n] = (tau, u)
                 try:
                     nxt = plant_model.integrate(states[n], tau, u, p, scenario.plant_step_s, substeps // chunks)

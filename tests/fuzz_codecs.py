@@ -263,7 +263,7 @@ def mutate(rng: random.Random, frames: list[bytes]) -> bytes:
 def fuzz(name: str, frames: list[bytes], count_frames: Callable[[list], int], inputs: int, seed: int,
          max_ms: float) -> dict:
     rng = random.Random(seed)
-    crashes = hangs = desync = 0
+    crashes = hangs = desync = collisions = 0
     worst = 0.0
     t_start = time.perf_counter()
     tail = frames[0] + frames[-1]
@@ -301,12 +301,32 @@ def fuzz(name: str, frames: list[bytes], count_frames: Callable[[list], int], in
                 Path(f"fuzz-hang-{name}-{n}.bin").write_bytes(data)
         worst = max(worst, elapsed)
         if got < expected_tail:
+            if name in MAVLINK_STREAMS and forged_frame(data + tail, frames):
+                collisions += 1                  # a CRC-16 false accept, not a lost sync
+                continue
             desync += 1
             if desync <= 3:
                 Path(f"fuzz-desync-{name}-{n}.bin").write_bytes(data)
     wall = time.perf_counter() - t_start
-    return {"codec": name, "inputs": inputs, "crashes": crashes, "hangs": hangs, "sync_failures": desync,
-            "worst_ms": worst, "inputs_per_s": inputs / wall}
+    out = {"codec": name, "inputs": inputs, "crashes": crashes, "hangs": hangs, "sync_failures": desync}
+    if name in MAVLINK_STREAMS:
+        out["crc_collisions"] = collisions
+    return {**out, "worst_ms": worst, "inputs_per_s": inputs / wall}
+
+
+MAVLINK_STREAMS = ("radio", "robot")
+
+
+def forged_frame(stream: bytes, frames: list[bytes]) -> bool:
+    """Whether the MAVLink decoder takes from ``stream`` a frame with a valid CRC that is none
+    of the corpus frames: damaged bytes spliced with the appended check frames whose 16-bit
+    CRC matched by chance (about one candidate in 65536). Such a frame swallows the check
+    frame it overlaps, so the tail comes out one short although the decoder is in sync; the
+    robot's plausibility checks refuse its content (counted in ``link.rejected``), and a
+    signing fleet refuses it for its missing signature."""
+    from drivers.radio.mavlink import MavCodec
+    known = set(frames)
+    return any(bytes(m.get_msgbuf()) not in known for m in MavCodec(250).feed(stream, 0))
 
 
 def _mutate_value(rng: random.Random, v):

@@ -147,3 +147,26 @@ def test_leader_state_goes_out_at_the_broadcast_rate_and_telemetry_at_its_rates(
     hb = gcs.of("HEARTBEAT")[-1]
     assert hb.custom_mode == cmd.MODE_NUMBERS["leader"] and hb.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED
     assert hb.type == MAV.MAV_TYPE_GROUND_ROVER and hb.system_status == MAV.MAV_STATE_ACTIVE
+
+
+# found by tests/fuzz_codecs.py --codec robot (input 749,773): damaged bytes ending in the start
+# of a FOLLOW_TARGET frame, followed by a genuine one; the decoder took the damaged start plus
+# the genuine frame's first bytes as one frame whose CRC-16 matched by chance
+FORGING_PREFIX = bytes.fromhex(
+    "fd5d0000000101900000e8030000000000000000000000000100ceea9e160ad44cc9000096438ff6c13ff57a98400000"
+    "0000000000000000005644351fc2e5bf48328681f8c1000000fd5d0000000101900000e8030000000000000000000000"
+    "000000ceea9e160ad44c0000b2094e3f00000000000000007cef173f0000000000f9a558e854990304bde904c72eba9a"
+    "00000000")
+
+
+def test_a_frame_forged_by_a_crc_collision_is_refused_by_its_content():
+    robot, gcs, net = follower()
+    genuine = leader_msgs.follow_target(LeaderState(1_000_000, 10.0, -5.0, 0.3, 5.0, 0.05, 0.1),
+                                        (37.9514, -91.7713, 300.0), 0.395)
+    frame = MavCodec(1).encode(genuine)
+    forged = MavCodec(250).feed(FORGING_PREFIX + frame)
+    assert len(forged) == 1 and forged[0].get_type() == "FOLLOW_TARGET" and bytes(forged[0].get_msgbuf()) != frame
+    net.ports["gcs"].write(FORGING_PREFIX + frame + frame)
+    tau, u = tick(robot, net, 0)
+    assert robot.link.rejected == 1 and robot.link.received == 1      # the forged one refused, the next taken
+    assert math.isfinite(tau) and math.isfinite(u)

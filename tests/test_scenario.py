@@ -5,6 +5,7 @@ from pathlib import Path
 
 import re
 
+import numpy as np
 import pytest
 
 from firmware_py.cli import main
@@ -40,6 +41,8 @@ def test_defaults_are_the_thesis_values():
     (minimal(plant={"mass": 7.0}), ["[plant]", "'mass'"]),
     (minimal(plant={"mass_kg": "seven"}), ["[plant] mass_kg", "number"]),
     (minimal(plant={"mass_kg": -1.0}), ["mass_kg", "positive"]),
+    (minimal(plant={"actuation_delay_s": 0.03}), ["actuation_delay_s", "whole number of control periods"]),
+    (minimal(plant={"actuation_delay_s": -0.02}), ["actuation_delay_s"]),
     (minimal(leader={"trajectory": "spiral"}), ["[leader] trajectory", "'spiral'"]),
     (minimal(leader={"start": {"x": 1.0}}), ["start", "'x'"]),
     (minimal(leader={"radius_m": 0.5}), ["radius_m", "tighter"]),
@@ -134,3 +137,26 @@ def test_cli_sim_writes_the_result_contract_and_plots(tmp_path):
     assert "f1_nn.png" in pngs and "f2_separation_bearing.png" in pngs
     assert "f2_nn.png" not in pngs                 # offset_p has no network
     assert "f1_control_parts.png" not in pngs      # nor backstepping_nn an extra control
+
+
+def test_actuation_delay_holds_each_command_back_whole_control_periods():
+    """[plant] actuation_delay_s = 0.1 (5 periods at 50 Hz): the follower, 2 m behind, asks for
+    drive torque from its first tick, but its wheels act on it only from the sixth."""
+    from hil import sim
+    raw = minimal(duration_s=0.4, followers=[{"name": "f1", "initial_error": {"along_m": -2.0}}])
+    now = sim.run(scenario.from_dict(raw, "now.toml")).followers[0]
+    late = sim.run(scenario.from_dict({**raw, "plant": {"actuation_delay_s": 0.1}}, "late.toml")).followers[0]
+    assert (now.array("tau_n_m")[:5] > 0).all()
+    assert late.array("tau_n_m")[0] == pytest.approx(now.array("tau_n_m")[0])
+    v_now, v_late = now.array("speed_mps"), late.array("speed_mps")
+    coast = np.diff(v_late[:6])                  # no torque yet: friction alone, the same every period
+    assert coast == pytest.approx(np.full(5, coast[0]), rel=1e-3) and coast[0] < 0
+    assert (np.diff(v_now[:6]) > coast[0]).all()  # its first commands pushed it at once
+    assert np.diff(v_late[5:7])[0] > coast[0]     # and landed 0.1 s late
+
+
+def test_actuation_delay_is_for_one_process_runs():
+    from hil import sim
+    raw = minimal(duration_s=0.1, plant={"actuation_delay_s": 0.02})
+    with pytest.raises(ValueError, match="one-process"):
+        sim.run(scenario.from_dict(raw, "late.toml"), realtime=True)
