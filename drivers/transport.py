@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import errno
 import fcntl
+import itertools
 import os
 import pty
 import select
@@ -316,6 +317,29 @@ def register_sim(name: str, device: SimDevice) -> None:
 
 def unregister_sim(name: str) -> None:
     _SIM_DEVICES.pop(name, None)
+
+
+class SimDevices:
+    """The ``sim://`` devices of one run, registered under a tag unique in the process
+    (``PREFIX`` + a count) and unregistered together by ``close()``."""
+
+    _runs = itertools.count()
+
+    def __init__(self, prefix: str) -> None:
+        self.tag = f"{prefix}{next(SimDevices._runs)}"
+        self._keys: list[str] = []
+
+    def add(self, name: str, device: SimDevice) -> str:
+        """Register ``device`` as ``TAG-NAME``; its URL."""
+        key = f"{self.tag}-{name}"
+        register_sim(key, device)
+        self._keys.append(key)
+        return f"sim://{key}"
+
+    def close(self) -> None:
+        for key in self._keys:
+            unregister_sim(key)
+        self._keys.clear()
 
 
 class SimTransport:

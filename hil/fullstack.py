@@ -18,7 +18,6 @@ written into the plant's inputs for the next control period.
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -26,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from drivers.pwm.actuator import ActuatorMap
-from drivers.transport import register_sim, unregister_sim
+from drivers.transport import SimDevices
 from firmware_py import config as robot_config_mod
 from firmware_py.clock import SimClock
 from firmware_py.runtime import Runtime
@@ -38,7 +37,6 @@ from hil.scenario import Scenario
 
 MAX_ACCEL_MPS2 = 15.0                          # 3/4 of the MNAV100CA's 2 g
 SIM_EPOCH_UNIX_US = 1_767_225_600_000_000     # 2026-01-01: the wall clock of a simulated run
-_RUNS = itertools.count()
 
 
 def _plain(value: Any) -> Any:
@@ -155,8 +153,8 @@ class FullStack:
                  tlog_dir: str | Path | None = None, key_dir: str | Path | None = None, realtime_wall_us=None) -> None:
         self.scenario = scenario
         self.clock = SimClock(0)
-        self.tag = f"hil{next(_RUNS)}"
-        self._registered: list[str] = []
+        self._sims = SimDevices("hil")
+        self.tag = self._sims.tag
         self.runtimes: dict[str, Runtime] = {}
         self.fleet: Fleet | None = None
         wall = realtime_wall_us or (lambda: SIM_EPOCH_UNIX_US + self.clock.now_us())
@@ -174,10 +172,7 @@ class FullStack:
             raise
 
     def _register(self, name: str, kind: str, device) -> str:
-        key = f"{self.tag}-{name}-{kind}"
-        register_sim(key, device)
-        self._registered.append(key)
-        return f"sim://{key}"
+        return self._sims.add(f"{name}-{kind}", device)
 
     def tick(self, t_us: int, states: dict[str, tuple], rates: dict[str, tuple], lever_m: float) -> dict[str, tuple[float, float]]:
         """One control period's start: sense, run every runtime's due tasks; the plant's inputs."""
@@ -190,8 +185,6 @@ class FullStack:
     def close(self) -> None:
         for runtime in self.runtimes.values():
             runtime.close()
-        for key in self._registered:
-            unregister_sim(key)
-        self._registered.clear()
+        self._sims.close()
         if self.fleet is not None:
             self.fleet.close()

@@ -17,20 +17,18 @@ deadlines instead, and scored against their ``Truth`` topic.
 from __future__ import annotations
 
 import copy
-import itertools
 import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from drivers.transport import register_sim, unregister_sim
+from drivers.transport import SimDevices
 from firmware_py import config as config_mod
 from firmware_py import recorder
 from firmware_py.clock import SimClock
 from firmware_py.messages import DriveCommand
 
-_RUNS = itertools.count()
 PORTS = ("mnav", "encoder", "pwm", "radio", "gcs")
 
 
@@ -191,8 +189,7 @@ def run(log: Log, overrides: dict[str, float] | None = None, key_file: str | Non
     """The runtime over the log's streams on a simulated clock; its commands."""
     from firmware_py.runtime import Runtime
     clock = SimClock(log.loop_t0_us)
-    tag = f"replay{next(_RUNS)}"
-    registered = []
+    sims = SimDevices("replay")
     cfg = _runtime_config(log, key_file)
     devices = {}
     try:
@@ -201,9 +198,7 @@ def run(log: Log, overrides: dict[str, float] | None = None, key_file: str | Non
             if port == "gcs" and not cfg.devices.gcs:
                 continue
             devices[port] = RecordedPort(log.raw_in.get(port, []), clock)
-            register_sim(f"{tag}-{port}", devices[port])
-            registered.append(f"{tag}-{port}")
-            raw_devices[port] = f"sim://{tag}-{port}"
+            raw_devices[port] = sims.add(port, devices[port])
         cfg = config_mod.from_dict({**cfg.raw, "devices": {**cfg.raw["devices"], **raw_devices}}, cfg.source)
         unix0 = int(log.header.get("unix_us", 0)) - int(log.header.get("open_t_us", log.loop_t0_us))
         out = ReplayRun(log)
@@ -232,8 +227,7 @@ def run(log: Log, overrides: dict[str, float] | None = None, key_file: str | Non
         runtime.close()
         return out
     finally:
-        for key in registered:
-            unregister_sim(key)
+        sims.close()
 
 
 def _deadlines(runtime, log: Log) -> list[int]:

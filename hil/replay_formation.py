@@ -12,7 +12,6 @@ with it; they wait (controlled stop) until its first broadcast reaches them.
 
 from __future__ import annotations
 
-import itertools
 import math
 import time
 import tomllib
@@ -22,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from controllers.geometry import desired_pose, formation_errors
-from drivers.transport import register_sim, unregister_sim
+from drivers.transport import SimDevices
 from firmware_py import config as config_mod
 from firmware_py.clock import SimClock
 from hil import plant as plant_model
@@ -31,7 +30,6 @@ from hil.replay import Log, RecordedPort, ReplayError, _runtime_config
 from hil.scenario import from_dict as scenario_from_dict
 from hil.sim import settling_time
 
-_RUNS = itertools.count()
 SCENARIO = Path(__file__).parent / "scenarios" / "thesis-fullstack.toml"
 
 
@@ -61,18 +59,14 @@ def run(log: Log, controller: str = "sdre", separation_m: float = 4.0774, bearin
         raise ReplayError(f"{log.robot}: its configuration broadcasts nothing ([link] broadcast_rate_hz = 0)")
     tt, truth = _truth(log)
     clock = SimClock(log.loop_t0_us)
-    tag = f"lead{next(_RUNS)}"
-    registered: list[str] = []
+    sims = SimDevices("lead")
 
     def connect(name: str, kind: str, device) -> str:
-        key = f"{tag}-{name}-{kind}"
-        register_sim(key, device)
-        registered.append(key)
-        return f"sim://{key}"
+        return sims.add(f"{name}-{kind}", device)
     wall = lambda: SIM_EPOCH_UNIX_US + clock.now_us()            # noqa: E731
     runtimes = {}
     try:
-        fleet = Fleet(sc, {"f1": 2, "f2": 3}, connect, tag=tag, origin=lead_cfg.robot.origin)
+        fleet = Fleet(sc, {"f1": 2, "f2": 3}, connect, tag=sims.tag, origin=lead_cfg.robot.origin)
         lead_ports = {p: RecordedPort(log.raw_in.get(p, []), clock) for p in ("mnav", "encoder", "pwm")}
         urls = {p: connect("leader", p, dev) for p, dev in lead_ports.items()}
         urls["radio"] = connect("leader", "radio", fleet.network.port("leader"))
@@ -165,6 +159,5 @@ def run(log: Log, controller: str = "sdre", separation_m: float = 4.0774, bearin
     finally:
         for rt in runtimes.values():
             rt.close()
-        for key in registered:
-            unregister_sim(key)
+        sims.close()
 

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import bisect
 import copy
-import itertools
 import math
 import time
 from dataclasses import dataclass, field
@@ -42,7 +41,7 @@ from drivers.mnav import codec
 from drivers.pwm.actuator import ActuatorMap
 from drivers.radio import leader as leader_msgs
 from drivers.radio.mavlink import MavCodec
-from drivers.transport import register_sim, unregister_sim
+from drivers.transport import SimDevices
 from estimator import leader_predictor
 from firmware_py import config as config_mod
 from firmware_py.clock import SimClock
@@ -53,7 +52,6 @@ from hil.emulators.mnav import Truth, ideal_imu
 from hil.replay import Log, RecordedPort, ReplayError, _runtime_config
 from hil.sim import settling_time
 
-_RUNS = itertools.count()
 PLANT_STEP_S = 0.001
 MAX_STEP = 64
 
@@ -268,20 +266,15 @@ def run(log: Log, controller: str | None = None, overrides: dict[str, float] | N
     cal = cfg.calibration
     counts_per_m = cal.encoder_counts_per_rev / (2.0 * math.pi * v.wheel_radius_m)
     maestro = MaestroEmulator(ActuatorMap.for_vehicle(cfg.model, cal.drive, cal.steering))
-    tag = f"plantreplay{next(_RUNS)}"
+    sims = SimDevices("plantreplay")
     devices = {"mnav": MnavReplay(samples, est, lever, cfg.robot.origin, cfg.estimator.gps_latency_s, clock, plant,
                                   last_cmd),
                "encoder": EncoderReplay(reads, est, counts_per_m, clock, plant),
                "radio": RecordedPort([c for c in log.raw_in.get("radio", []) if c[0] >= t_start], clock),
                "pwm": maestro}
-    registered = []
     commands: list[DriveCommand] = []
     try:
-        urls = {}
-        for name, dev in devices.items():
-            register_sim(f"{tag}-{name}", dev)
-            registered.append(f"{tag}-{name}")
-            urls[name] = f"sim://{tag}-{name}"
+        urls = {name: sims.add(name, dev) for name, dev in devices.items()}
         cfg = config_mod.from_dict({**cfg.raw, "devices": {**cfg.raw["devices"], **urls, "gcs": ""}}, cfg.source)
         clock.set_us(t_start)
         unix0 = int(log.header.get("unix_us", 0)) - int(log.header.get("open_t_us", log.loop_t0_us))
@@ -344,8 +337,7 @@ def run(log: Log, controller: str | None = None, overrides: dict[str, float] | N
                     trace["y"].append(own[1])
         return _result(log, runtime, trace, commands, time.perf_counter() - wall0, None, cfg.controller.name, devices)
     finally:
-        for key in registered:
-            unregister_sim(key)
+        sims.close()
 
 
 def _result(log, runtime, trace, commands, wall_s, aborted, controller, devices) -> dict[str, Any]:
