@@ -128,6 +128,22 @@ def test_every_split_point_and_interleaved_garbage():
     assert sum(isinstance(m, AttitudeSample) for m in out) == 1
 
 
+def test_a_frame_ending_in_0x55_at_a_read_boundary_is_not_resynced():
+    """A frame whose checksum's last byte is 0x55, read to its end, was kept as a possible
+    sync start: the next frame then cost a spurious resync and a 'garbage' byte (1 frame in
+    ~230 at the real-time demo's read sizes). No data was lost, only the counters lied."""
+    for itow in range(4096):
+        frame = hand_frame("N", itow=itow)
+        if frame[-1] == 0x55:
+            break
+    else:
+        pytest.fail("no itow gives a checksum ending in 0x55")
+    dec = codec.MnavDecoder()
+    got = dec.feed(frame, 0) + dec.feed(hand_frame("N"), 1) + dec.feed(frame + hand_frame("S"), 2)
+    assert sum(isinstance(m, ImuSample) for m in got) == 4
+    assert dec.counters.frames == 4 and dec.counters.resyncs == 0 and dec.counters.garbage_bytes == 0
+
+
 def test_corrupt_frame_is_counted_and_the_next_one_decoded():
     bad = bytearray(hand_frame("N"))
     bad[40] ^= 0xFF

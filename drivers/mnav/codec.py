@@ -112,8 +112,8 @@ class MnavDecoder:
         while True:
             start = buf.find(SYNC, pos)
             if start < 0:
-                # keep a trailing 0x55 that may begin the next sync
-                keep = n - 1 if n and buf[-1] == 0x55 else n
+                # keep a trailing 0x55 that may begin the next sync (not one that ended a frame)
+                keep = max(pos, n - 1) if n and buf[-1] == 0x55 else n
                 self._drop(pos, keep)
                 pos = keep
                 break
