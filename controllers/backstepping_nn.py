@@ -26,7 +26,7 @@ with f_hat = W^T phi(x_new) from the functional-link network, x_new = [e1, e2, e
 phi_FD, v_FD, L_LF, gamma_F], trained online by (98) (see ``nn``). f (81) holds the friction
 and the derivatives of Z_FD that the controller cannot compute; the network learns it.
 
-Choices the thesis leaves open: K_wF = 1, k1 = 10, k4 = 20 (k4 > 1/tau_s), the network's
+Choices the thesis leaves open: K_wF = 0.25, k1 = 10, k4 = 20 (k4 > 1/tau_s), the network's
 input scaling and random functional link (thesis-notes). phi_FD is clipped to the steering
 limit and v_FD kept at least ``min_speed_mps`` from zero inside (74), so a standing leader
 does not ask for infinite steering.
@@ -58,7 +58,7 @@ class Gains:
     k3: float = 0.01             # K3 of (61)
     k_v: float = 0.0001          # k_v of (68), m/s
     k: float = 180.0             # K = K1 = K2 of (64)
-    k_wf: float = 1.0            # K_wF of (68), m/s; never given in the thesis
+    k_wf: float = 0.25           # K_wF of (68), m/s; never given in the thesis (why 0.25: README)
     k1: float = 10.0             # speed error gain in K1 (88), 1/s
     k4: float = 20.0             # steering error gain in K1 (88), 1/s; must exceed 1/tau_s
     k_fp: float = 0.5            # front_point formation: position gain, 1/s

@@ -120,8 +120,16 @@ def test_thesis_scenario_converges_at_50hz_with_limits():
 
 
 def test_printed_law_reproduces_the_e_f2_offset():
-    f = run("thesis-sec5-printed.toml")["followers"][0]
-    assert f["body_error_mean"][1] == pytest.approx(-0.0076, abs=0.0005)
+    """Erratum 4 with the notes' K_wF = 1: e_F2 settles at -7.6 mm; the bracket's offset grows
+    as K_wF falls: our K_wF = 0.25 leaves about twice it."""
+    raw = tomllib.loads((SCENARIOS / "thesis-sec5-printed.toml").read_text())
+    f = raw["followers"][0]
+    results = {}
+    for k_wf in (1.0, 0.25):
+        f["gains"] = {**f.get("gains", {}), "k_wf": k_wf}
+        results[k_wf] = sim.run(scenario.from_dict(raw, "printed")).result["followers"][0]["body_error_mean"][1]
+    assert results[1.0] == pytest.approx(-0.0076, abs=0.0005)
+    assert results[0.25] == pytest.approx(-0.0153, abs=0.001)
 
 
 def test_normalised_weight_law_works_at_20hz_where_euler_fails():
