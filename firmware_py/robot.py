@@ -182,6 +182,7 @@ class Robot:
         self.followed: LeaderState | None = None       # what the controller used last tick
         # per tick
         self.own: VehicleState | None = None
+        self.ground_speed_mps: float | None = None
         self.command = SAFE_STOP
         self.internals: dict[str, float] = {}
         self._applied_steer: float | None = None
@@ -282,8 +283,12 @@ class Robot:
 
     # -- the tick -----------------------------------------------------------------------------
 
-    def observe(self, own: VehicleState | None) -> None:
+    def observe(self, own: VehicleState | None, ground_speed_mps: float | None = None) -> None:
+        """This robot's estimate, and a fresh GPS ground speed if there is one: the speed
+        limit's second opinion, independent of the filter (which a long run of bad wheel or
+        IMU data can fool)."""
         self.own = own
+        self.ground_speed_mps = ground_speed_mps
 
     def hear_direct(self, followed: LeaderState | None) -> None:
         """The followed robot's state without a radio (HIL's ideal link)."""
@@ -470,12 +475,16 @@ class Robot:
             cap = m.mass_kg * m.wheel_radius_m * a_max
             tau = min(max(tau, -cap), cap)
         vmax = self.spec.failsafe.max_speed_mps
-        if self.own is not None and abs(self.own.speed_mps) > vmax and tau * self.own.speed_mps > 0.0:
+        v = None if self.own is None else self.own.speed_mps
+        ground = self.ground_speed_mps
+        if (v is not None and abs(v) > vmax and tau * v > 0.0) or \
+                (ground is not None and ground > vmax and tau > 0.0 and (v is None or v >= 0.0)):
             # beyond the speed limit no law may push further (a follower chasing a leader far
-            # ahead after a long outage); braking stays allowed
+            # ahead after a long outage; an estimate that lags the truth); braking stays allowed
             self.overspeed += 1
             if self.overspeed == 1 or self.overspeed % 500 == 0:
-                self.event(f"speed {self.own.speed_mps:.1f} m/s above {vmax:g}: drive torque cut", MAV.MAV_SEVERITY_WARNING)
+                seen = max(abs(v or 0.0), ground or 0.0)
+                self.event(f"speed {seen:.1f} m/s above {vmax:g}: drive torque cut", MAV.MAV_SEVERITY_WARNING)
             tau = 0.0
         self.nonfinite += not finite
         self._applied_steer = u

@@ -162,6 +162,7 @@ class Runtime:
         self.costs = PhaseCosts()
         self.last_imu_us: int | None = None
         self.last_fix_us: int | None = None
+        self._ground_speed_mps: float | None = None     # the last fix's, for the speed limit
         self.last_actuator_failure_us: int | None = None
         self._failures_seen = 0
         self._wheel_readings = 0
@@ -203,6 +204,7 @@ class Runtime:
                 e, n, _ = pymap3d.geodetic2enu(msg.lat_deg, msg.lon_deg, msg.alt_m, *origin)
                 self.nav.gps(t_us, float(e), float(n), msg.vel_e_mps, msg.vel_n_mps)
                 self.last_fix_us = t_us
+                self._ground_speed_mps = math.hypot(msg.vel_e_mps, msg.vel_n_mps)
             if self.recorder is not None and not isinstance(msg, RcInput):
                 self.recorder.topic(t_us, msg)
         t2 = time.perf_counter_ns()
@@ -224,7 +226,8 @@ class Runtime:
         own = extrapolate(est.state, t_us) if est is not None and self.nav.ready else None
         t2 = time.perf_counter_ns()
         robot = self.robot
-        robot.observe(own)
+        fresh = self._age(self.last_fix_us, t_us) <= self.cfg.failsafe.gps_timeout_s
+        robot.observe(own, self._ground_speed_mps if fresh else None)
         robot.broadcast(t_us, unix_us)
         robot.receive(t_us, unix_us)
         health = Health(own_ok=own is not None and est.position_ok and est.heading_ok,

@@ -170,3 +170,17 @@ def test_a_frame_forged_by_a_crc_collision_is_refused_by_its_content():
     tau, u = tick(robot, net, 0)
     assert robot.link.rejected == 1 and robot.link.received == 1      # the forged one refused, the next taken
     assert math.isfinite(tau) and math.isfinite(u)
+
+
+def test_the_speed_limit_also_trusts_the_gps_ground_speed():
+    """The estimate says 5 m/s, a fresh GPS fix says 18 (a filter fooled by bad wheel data,
+    as in the first soak's leader): no law may push; braking still passes."""
+    from firmware_py.messages import DriveCommand
+    robot, _, _ = follower()
+    robot.observe(own(), ground_speed_mps=18.0)
+    assert robot._guard(0, DriveCommand(0, 5.0, 0.0))[0] == 0.0 and robot.overspeed == 1
+    assert robot._guard(20_000, DriveCommand(20_000, -5.0, 0.0))[0] == -5.0
+    robot.observe(own(), ground_speed_mps=10.0)
+    assert robot._guard(40_000, DriveCommand(40_000, 5.0, 0.0))[0] == 5.0
+    robot.observe(own(), None)                    # no fresh fix: the estimate alone
+    assert robot._guard(60_000, DriveCommand(60_000, 5.0, 0.0))[0] == 5.0 and robot.overspeed == 1
