@@ -220,6 +220,8 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
     names = list(states)
     follows = {f.name: f.follows for f in scenario.followers}
 
+    if realtime and p.actuation_delay_s > 0.0:          # refused before any robot process starts
+        raise ValueError("[plant] actuation_delay_s is for one-process runs: in real time the delay is the machine's")
     emulated = scenario.sensors.mode == "emulated"
     stack: FullStack | None = None
     injector = None
@@ -273,8 +275,6 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
     # (the runtimes ran at the tick), PLANT_CHUNKS with robot processes writing at their own time
     chunks = PLANT_CHUNKS if hasattr(stack, "wait_until") and substeps % PLANT_CHUNKS == 0 else 1
     delay_ticks = int(round(p.actuation_delay_s * scenario.control_rate_hz))
-    if delay_ticks and realtime:
-        raise ValueError("[plant] actuation_delay_s is for one-process runs: in real time the delay is the machine's")
     in_flight = {n: collections.deque([last_cmd[n]] * delay_ticks) for n in names}   # commands on their way
     bar = None
     if progress:

@@ -155,8 +155,11 @@ def test_actuation_delay_holds_each_command_back_whole_control_periods():
     assert np.diff(v_late[5:7])[0] > coast[0]     # and landed 0.1 s late
 
 
-def test_actuation_delay_is_for_one_process_runs():
+@pytest.mark.parametrize("mode", ["truth", "emulated"])
+def test_actuation_delay_is_for_one_process_runs(mode, tmp_path):
+    """Refused before anything starts (with emulated sensors: before the robot processes)."""
     from hil import sim
-    raw = minimal(duration_s=0.1, plant={"actuation_delay_s": 0.02})
+    raw = minimal(duration_s=0.1, plant={"actuation_delay_s": 0.02}, sensors={"mode": mode})
     with pytest.raises(ValueError, match="one-process"):
-        sim.run(scenario.from_dict(raw, "late.toml"), realtime=True)
+        sim.run(scenario.from_dict(raw, "late.toml"), realtime=True, run_dir=tmp_path / "run")
+    assert not (tmp_path / "run").exists()
