@@ -395,11 +395,15 @@ class Robot:
         """How far the followed robot is (its predicted position), None when unknown."""
         if self.own is None or self.spec.role != "follower":
             return None
-        followed = self._direct
-        if followed is None:
-            prediction = leader_predictor.predict(self.predictor, t_us)
-            followed = None if prediction is None else prediction.state
+        followed = self._followed_state(t_us)
         return None if followed is None else math.hypot(followed.x_m - self.own.x_m, followed.y_m - self.own.y_m)
+
+    def _followed_state(self, t_us: int) -> LeaderState | None:
+        """The followed robot at ``t_us``: the ideal link's state, else the predictor's."""
+        if self._direct is not None:
+            return self._direct
+        prediction = leader_predictor.predict(self.predictor, t_us)
+        return None if prediction is None else prediction.state
 
     def leader_age_s(self, t_us: int) -> float | None:
         if self._direct is not None:
@@ -433,10 +437,7 @@ class Robot:
             self._leader_memory = out.memory
             command = out.command
         elif running and decision.mode == "follower":
-            followed = self._direct
-            if followed is None:
-                prediction = leader_predictor.predict(self.predictor, t_us)
-                followed = None if prediction is None else prediction.state
+            followed = self._followed_state(t_us)
             self.followed = followed
             if followed is not None:
                 module = FORMATION_CONTROLLERS[self.controller]
