@@ -49,12 +49,13 @@ ACTUATOR_TIMEOUT_S = 0.5        # writes failing for this long: the PWM link is 
 PHASES = ("drivers", "estimator", "controller", "actuators", "telemetry", "recorder")
 
 
-def _rss_kib() -> int | None:
-    """The process's resident memory now (VmRSS), KiB; None where /proc is not there."""
+def proc_status_kib(field: str) -> int | None:
+    """A memory figure of this process from /proc/self/status (``VmRSS`` now, ``VmHWM`` its
+    peak), KiB; None where /proc is not there."""
     try:
         with open("/proc/self/status") as fh:
             for line in fh:
-                if line.startswith("VmRSS:"):
+                if line.startswith(field + ":"):
                     return int(line.split()[1])
     except OSError:
         pass
@@ -280,7 +281,7 @@ class Runtime:
                   "overruns": st.overruns - self._window_overruns, "skipped": st.skipped - self._window_skipped,
                   "run_us_p50": float(np.percentile(recent, 50)) if recent else None,
                   "run_us_p99": float(np.percentile(recent, 99)) if recent else None,
-                  "rss_kib": _rss_kib()}
+                  "rss_kib": proc_status_kib("VmRSS")}
         self.windows.append(window)
         if self.recorder is not None:
             self.recorder.event(t_us, "loop_window", **window)

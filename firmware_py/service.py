@@ -75,11 +75,9 @@ def run(config_path: str | Path, duration_s: float | None = None, summary_path: 
 def _max_rss_kib() -> int:
     """The process's peak resident memory. VmHWM, not getrusage's ru_maxrss: a process
     started by fork + exec inherits its parent's ru_maxrss (Linux keeps it across exec)."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1])
-    except OSError:
-        pass
+    from firmware_py.runtime import proc_status_kib
+    peak = proc_status_kib("VmHWM")
+    if peak is not None:
+        return peak
     import resource
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
