@@ -2,14 +2,14 @@
 
 ``FORMATION_CONTROLLERS`` maps a scenario's ``controller`` name to its module; every module
 has ``NAME``, ``N_NOISE_INPUTS``, ``Gains``, ``check``, ``init`` and ``step`` (see
-``controllers.api``).
+``firmware_py.controllers.api``).
 """
 
 from __future__ import annotations
 
 from types import ModuleType
 
-from controllers import backstepping_nn, lyapunov_nn, offset_p, sdre, sdre_nn
+from firmware_py.controllers import backstepping_nn, lyapunov_nn, offset_p, sdre, sdre_nn
 
 FORMATION_CONTROLLERS: dict[str, ModuleType] = {
     backstepping_nn.NAME: backstepping_nn,

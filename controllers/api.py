@@ -17,9 +17,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Generic, Mapping, TypeVar
 
-from controllers.geometry import Formation
-from controllers.vehicle import VehicleModel
-from firmware_py.messages import DriveCommand
+from firmware_py.controllers.geometry import Formation
+from firmware_py.controllers.vehicle import VehicleModel
+from firmware_py.kernel.messages import DriveCommand
 
 G = TypeVar("G")
 

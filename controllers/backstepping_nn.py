@@ -40,11 +40,11 @@ from typing import Literal
 
 import numpy as np
 
-from controllers import nn
-from controllers.api import FollowerParams, StepResult, check_signs, tick_dt
-from controllers.geometry import FormationErrors, formation_errors, front_point_velocity
-from controllers.vehicle import steering_for_yaw_rate
-from firmware_py.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
+from firmware_py.controllers import nn
+from firmware_py.controllers.api import FollowerParams, StepResult, check_signs, tick_dt
+from firmware_py.controllers.geometry import FormationErrors, formation_errors, front_point_velocity
+from firmware_py.controllers.vehicle import steering_for_yaw_rate
+from firmware_py.kernel.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
 
 NAME = "backstepping_nn"
 N_INPUTS = 7

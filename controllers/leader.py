@@ -19,12 +19,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from controllers import speed_steer
-from controllers.api import StepResult, tick_dt
-from controllers.geometry import rear_point, wrap_angle
-from controllers.trajectories import ReferenceState
-from controllers.vehicle import VehicleModel, steering_for_yaw_rate
-from firmware_py.messages import DriveCommand, VehicleState
+from firmware_py.controllers import speed_steer
+from firmware_py.controllers.api import StepResult, tick_dt
+from firmware_py.controllers.geometry import rear_point, wrap_angle
+from firmware_py.controllers.trajectories import ReferenceState
+from firmware_py.controllers.vehicle import VehicleModel, steering_for_yaw_rate
+from firmware_py.kernel.messages import DriveCommand, VehicleState
 
 
 @dataclass(frozen=True)

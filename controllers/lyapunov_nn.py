@@ -42,11 +42,11 @@ from typing import Literal
 
 import numpy as np
 
-from controllers import nn
-from controllers import sdre as sdre_core
-from controllers.api import FollowerParams, StepResult, check_signs, tick_dt
-from controllers.geometry import formation_errors
-from firmware_py.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
+from firmware_py.controllers import nn
+from firmware_py.controllers import sdre as sdre_core
+from firmware_py.controllers.api import FollowerParams, StepResult, check_signs, tick_dt
+from firmware_py.controllers.geometry import formation_errors
+from firmware_py.kernel.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
 
 NAME = "lyapunov_nn"
 N_INPUTS = 7

@@ -23,11 +23,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controllers import speed_steer
-from controllers.api import FollowerParams, StepResult, check_signs, tick_dt
-from controllers.geometry import desired_front_point, desired_pose, front_point, wrap_angle
-from controllers.vehicle import clip, steering_for_yaw_rate
-from firmware_py.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
+from firmware_py.controllers import speed_steer
+from firmware_py.controllers.api import FollowerParams, StepResult, check_signs, tick_dt
+from firmware_py.controllers.geometry import desired_front_point, desired_pose, front_point, wrap_angle
+from firmware_py.controllers.vehicle import clip, steering_for_yaw_rate
+from firmware_py.kernel.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
 
 NAME = "offset_p"
 N_NOISE_INPUTS = 0      # no neural network: the thesis input-noise test does not apply

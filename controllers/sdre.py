@@ -29,11 +29,11 @@ from typing import Literal
 
 import numpy as np
 
-from controllers import riccati, sdc
-from controllers.api import FollowerParams, StepResult, check_signs, tick_dt
-from controllers.geometry import FormationErrors, formation_errors
-from controllers.vehicle import VehicleModel, steering_for_yaw_rate
-from firmware_py.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
+from firmware_py.controllers import riccati, sdc
+from firmware_py.controllers.api import FollowerParams, StepResult, check_signs, tick_dt
+from firmware_py.controllers.geometry import FormationErrors, formation_errors
+from firmware_py.controllers.vehicle import VehicleModel, steering_for_yaw_rate
+from firmware_py.kernel.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
 
 NAME = "sdre"
 N_NOISE_INPUTS = 0      # no neural network: the thesis input-noise test does not apply

@@ -34,10 +34,10 @@ from typing import Literal
 
 import numpy as np
 
-from controllers import nn, sdc
-from controllers import sdre as sdre_core
-from controllers.api import FollowerParams, StepResult, check_signs
-from firmware_py.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
+from firmware_py.controllers import nn, sdc
+from firmware_py.controllers import sdre as sdre_core
+from firmware_py.controllers.api import FollowerParams, StepResult, check_signs
+from firmware_py.kernel.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
 
 NAME = "sdre_nn"
 N_INPUTS = 7

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from controllers.vehicle import VehicleModel, clip
+from firmware_py.controllers.vehicle import VehicleModel, clip
 
 
 @dataclass(frozen=True, slots=True)

@@ -7,22 +7,22 @@ from typing import Any, Callable
 
 
 def _mnav() -> Any:
-    from drivers.mnav.codec import MnavDecoder
+    from firmware_py.drivers.mnav.codec import MnavDecoder
     return MnavDecoder()
 
 
 def _maestro() -> Any:
-    from drivers.pwm.maestro import MaestroCommandDecoder
+    from firmware_py.drivers.pwm.maestro import MaestroCommandDecoder
     return MaestroCommandDecoder()
 
 
 def _encoder() -> Any:
-    from drivers.encoder.evdev import EvdevDecoder
+    from firmware_py.drivers.encoder.evdev import EvdevDecoder
     return EvdevDecoder()
 
 
 def _mnav_ss() -> Any:
-    from drivers.pwm.mnav_ss import SsDecoder
+    from firmware_py.drivers.pwm.mnav_ss import SsDecoder
     return SsDecoder()
 
 

@@ -38,8 +38,8 @@ from pathlib import Path
 from typing import Callable, Protocol
 from urllib.parse import parse_qs, urlparse
 
-from drivers.counters import LinkCounters
-from firmware_py.clock import Clock, MonotonicClock
+from firmware_py.drivers.counters import LinkCounters
+from firmware_py.kernel.clock import Clock, MonotonicClock
 
 
 class TransportError(OSError):
@@ -481,7 +481,7 @@ def _udp_address(url: str, parsed) -> tuple[str, int]:
         raise TransportError(f"{url}: expected HOST:PORT (udpout:127.0.0.1:14550)") from None
 
 
-_EVDEV_EVENT_SIZE = 24          # a 64-bit struct input_event (drivers.encoder.evdev)
+_EVDEV_EVENT_SIZE = 24          # a 64-bit struct input_event (firmware_py.drivers.encoder.evdev)
 
 # EVIOCSCLOCKID = _IOW('E', 0xa0, int): stamp this reader's events on the given clock
 EVIOCSCLOCKID = (1 << 30) | (struct.calcsize("i") << 16) | (ord("E") << 8) | 0xA0

@@ -49,7 +49,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
-from firmware_py.messages import LeaderState
+from firmware_py.kernel.messages import LeaderState
 
 
 class PredictorConfigError(ValueError):

@@ -67,8 +67,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from controllers.geometry import wrap_angle
-from firmware_py.messages import ImuSample, VehicleState
+from firmware_py.controllers.geometry import wrap_angle
+from firmware_py.kernel.messages import ImuSample, VehicleState
 
 PX, PY, TH, V, PHI, BG, BA, KW = range(8)
 N = 8

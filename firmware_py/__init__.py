@@ -1,14 +1,16 @@
 """firmware_py: the on-board formation-control runtime for car-like robots.
 
-This package holds the typed messages (topics), the clock, typed configuration tables and
-the command-line interface. The controllers live in ``controllers``, the plant and the
-scenario runner in ``hil``.
+One installed namespace, in layers (each imports only the ones below it; CI checks it with
+import-linter, see ``.importlinter``):
+
+* ``firmware_py.kernel`` -- the shared vocabulary: typed messages, clocks, angles, strict
+  TOML tables, atomic files, the thesis robot's constants;
+* ``firmware_py.drivers``, ``firmware_py.estimator``, ``firmware_py.controllers`` -- device
+  codecs and transports, the navigation filter, the formation laws;
+* ``firmware_py.onboard`` -- the robot's runtime: loop, modes, robot core, its MAVLink link,
+  configuration, recorder, the systemd service;
+* ``firmware_py.hil`` -- the simulated world, the runners, replay, data, studies;
+* ``firmware_py.tools`` -- the command line, the base station, the log tool.
 """
-
-from threadpoolctl import threadpool_limits as _threadpool_limits
-
-# Multi-threaded BLAS turns sub-millisecond solves into 10-100 ms stalls when the other
-# core is busy: the runtime and every tool built on it use one BLAS thread.
-_threadpool_limits(limits=1)
 
 __version__ = "0.1.0"

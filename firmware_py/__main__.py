@@ -1,5 +1,9 @@
-import sys
+from firmware_py.kernel.process import limit_blas_threads
 
-from firmware_py.cli import main
+limit_blas_threads()
+
+import sys  # noqa: E402
+
+from firmware_py.tools.cli import main  # noqa: E402
 
 sys.exit(main())

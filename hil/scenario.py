@@ -10,8 +10,8 @@ Additions to the contract (allowed by it): top-level ``control_rate_hz`` (50) an
 controllers are designed with); per follower ``[followers.gains]`` by the controller's own
 gain names and ``gains_file``; ``[radio] signing``. Without a ``[radio]`` table the link is
 ideal (the followed robot's state every tick); with one, each robot's runtime broadcasts its
-state as MAVLink frames over ``hil.radio``'s channel and each follower's runtime decodes them
-into its ``estimator.leader_predictor``.
+state as MAVLink frames over ``firmware_py.hil.world.radio``'s channel and each follower's runtime decodes them
+into its ``firmware_py.estimator.leader_predictor``.
 """
 
 from __future__ import annotations
@@ -23,13 +23,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from controllers import FORMATION_CONTROLLERS, PLANNED_CONTROLLERS
-from controllers.api import FollowerParams
-from controllers.leader import LeaderGains
-from controllers.vehicle import VehicleModel
-from firmware_py.tables import TableError, parse, pop_table
-from hil.plant import PlantParams
-from hil.radio import RadioSpec
+from firmware_py.controllers import FORMATION_CONTROLLERS, PLANNED_CONTROLLERS
+from firmware_py.controllers.api import FollowerParams
+from firmware_py.controllers.leader import LeaderGains
+from firmware_py.controllers.vehicle import VehicleModel
+from firmware_py.kernel.tables import TableError, parse, pop_table
+from firmware_py.hil.world.plant import PlantParams
+from firmware_py.hil.world.radio import RadioSpec
 
 
 class ScenarioError(TableError):
@@ -160,7 +160,7 @@ FAULT_KINDS = ("radio_blackout", "latency_spike", "radio_loss", "leader_spoof", 
 
 @dataclass(frozen=True)
 class FaultSpec:
-    """A scheduled fault (``[[faults]]``), full-stack HIL only; see ``hil.faults``."""
+    """A scheduled fault (``[[faults]]``), full-stack HIL only; see ``firmware_py.hil.world.faults``."""
 
     kind: Literal["radio_blackout", "latency_spike", "radio_loss", "leader_spoof", "gps_loss", "imu_loss",
                   "encoder_stuck", "encoder_glitch", "actuator_link_loss", "mnav_garbage", "manual_override",

@@ -30,8 +30,8 @@ sys.path.insert(0, str(ROOT))
 
 import tomli_w  # noqa: E402
 
-from drivers.transport import PtyTransport  # noqa: E402
-from firmware_py import recorder  # noqa: E402
+from firmware_py.drivers.transport import PtyTransport
+from firmware_py.onboard import recorder
 
 FLUSH_S = 0.1
 SLACK_S = 0.35          # the loop's own wake-up lateness on this machine, and the kill's
@@ -114,4 +114,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    from firmware_py.kernel.process import limit_blas_threads
+    limit_blas_threads()
     sys.exit(main())

@@ -33,15 +33,13 @@ import traceback
 from pathlib import Path
 from typing import Callable
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from drivers.registry import decoder  # noqa: E402
+from firmware_py.drivers.registry import decoder
 
 
 def mnav_corpus() -> tuple[list[bytes], Callable[[list], int]]:
     """Valid frames, and how many frames a decoded message list holds."""
-    from drivers.mnav import codec
-    from firmware_py.messages import RcInput
+    from firmware_py.drivers.mnav import codec
+    from firmware_py.kernel.messages import RcInput
     imu = tuple(range(-7, 7))
     gps = codec.GpsFields(1, 2, 3, -917713000, 379514000, 300000, 77)
     ch = (32768,) * 8
@@ -51,7 +49,7 @@ def mnav_corpus() -> tuple[list[bytes], Callable[[list], int]]:
 
 
 def maestro_corpus() -> tuple[list[bytes], Callable[[list], int]]:
-    from drivers.pwm import maestro as m
+    from firmware_py.drivers.pwm import maestro as m
     frames = [m.encode_set_target(0, 6000), m.encode_set_target(5, 4000, device=12),
               m.encode_set_multiple_targets(0, (6000, 6100, 6200)), m.encode_set_speed(1, 140),
               m.encode_set_acceleration(1, 4, device=12), m.encode_get_position(3), m.encode_get_errors(),
@@ -60,13 +58,13 @@ def maestro_corpus() -> tuple[list[bytes], Callable[[list], int]]:
 
 
 def evdev_corpus() -> tuple[list[bytes], Callable[[list], int]]:
-    from drivers.encoder.evdev import encode_events, step_events
+    from firmware_py.drivers.encoder.evdev import encode_events, step_events
     frames = [encode_events(step_events(1_700_000_000_000_000 + 1000 * k, (-1) ** k)) for k in range(4)]
     return frames, len
 
 
 def mnav_ss_corpus() -> tuple[list[bytes], Callable[[list], int]]:
-    from drivers.pwm.mnav_ss import encode_counts
+    from firmware_py.drivers.pwm.mnav_ss import encode_counts
     frames = [encode_counts([32768] * 9), encode_counts([1, 65535, 32768, 1000, 2000, 3000, 4000, 5000, 6000])]
     return frames, len
 
@@ -96,7 +94,7 @@ def mutate_records(rng: random.Random, frames: list[bytes], size: int = 24) -> b
 
 class _RadioDecoder:
     def __init__(self) -> None:
-        from drivers.radio.mavlink import MavCodec
+        from firmware_py.drivers.radio.mavlink import MavCodec
         self.codec = MavCodec(2)
 
     def feed(self, data: bytes, t_us: int) -> list:
@@ -104,10 +102,10 @@ class _RadioDecoder:
 
 
 def radio_frames() -> list[bytes]:
-    from drivers.radio import leader as leader_msgs
-    from drivers.radio import telemetry as tm
-    from drivers.radio.mavlink import MAV, MavCodec
-    from firmware_py.messages import LeaderState
+    from firmware_py.onboard.link import leader as leader_msgs
+    from firmware_py.onboard.link import telemetry as tm
+    from firmware_py.drivers.radio.mavlink import MAV, MavCodec
+    from firmware_py.kernel.messages import LeaderState
     enc = MavCodec(1)
     state = LeaderState(1_000_000, 10.0, -5.0, 0.3, 5.0, 0.05, 0.1)
     msgs = [leader_msgs.follow_target(state, (37.9514, -91.7713, 300.0), 0.395),
@@ -145,16 +143,16 @@ class _RobotHarness:
 
     def __init__(self) -> None:
         import tomllib as _toml
-        from firmware_py import config as config_mod
+        from firmware_py.onboard import config as config_mod
         raw = _toml.loads((Path(__file__).resolve().parents[1] / "deploy" / "robot.toml").read_text())
         raw["link"]["signing_key_file"] = ""
         raw["params"]["file"] = ""
         raw["robot"]["start_armed"] = True
         raw["controller"] = {"name": "offset_p", "follows_system_id": 1}   # the handling, not the law's cost
-        from firmware_py.robot import Robot
+        from firmware_py.onboard.robot import Robot
         self.port = _RobotPort()
         self.robot = Robot(config_mod.from_dict(raw).robot_spec(), {"radio": self.port}, None)
-        from firmware_py.messages import VehicleState
+        from firmware_py.kernel.messages import VehicleState
         self.robot.observe(VehicleState(0, 0.0, -4.0, 0.0, 5.0, 0.0, 0.0))
         self.t = 0
 
@@ -184,14 +182,14 @@ class _RecorderReader:
         self.buf = bytearray()
 
     def feed(self, data: bytes, t_us: int) -> list:
-        from firmware_py import recorder
+        from firmware_py.onboard import recorder
         self.buf += data
         stats = recorder.ReadStats()
         return list(recorder._records(bytes(self.buf), "<fuzz>", stats))
 
 
 def recorder_frames() -> list[bytes]:
-    from firmware_py import recorder
+    from firmware_py.onboard import recorder
     return [recorder.encode_record(recorder.RAW_IN, b"mnav", 1000, bytes(range(40))),
             recorder.encode_record(recorder.TOPIC, b"DriveCommand", 2000,
                                    b'{"t_us":2000,"tau_drive_n_m":1.5,"steer_cmd_rad":0.1}'),
@@ -212,7 +210,7 @@ def make_decoder(name: str):
     if name == "robot":
         # one robot for the run (building one is 5 ms), with a fresh stream decoder per input:
         # its state (parameters, leader predictor, supervisor) carries over, as on the road
-        from drivers.radio.mavlink import MavCodec
+        from firmware_py.drivers.radio.mavlink import MavCodec
         if "robot" not in _SHARED:
             _SHARED["robot"] = _RobotHarness()
         harness = _SHARED["robot"]
@@ -324,7 +322,7 @@ def forged_frame(stream: bytes, frames: list[bytes]) -> bool:
     frame it overlaps, so the tail comes out one short although the decoder is in sync; the
     robot's plausibility checks refuse its content (counted in ``link.rejected``), and a
     signing fleet refuses it for its missing signature."""
-    from drivers.radio.mavlink import MavCodec
+    from firmware_py.drivers.radio.mavlink import MavCodec
     known = set(frames)
     return any(bytes(m.get_msgbuf()) not in known for m in MavCodec(250).feed(stream, 0))
 
@@ -373,13 +371,13 @@ def fuzz_structured(name: str, inputs: int, seed: int) -> dict:
     import tomllib as _toml
     root = Path(__file__).resolve().parents[1]
     if name == "config":
-        from firmware_py import config as mod
+        from firmware_py.onboard import config as mod
         base = _toml.loads((root / "deploy" / "robot.toml").read_text())
         base["link"]["signing_key_file"] = ""
         ok_errors: tuple = (mod.ConfigError,)
         parse = mod.from_dict
     else:
-        from hil import scenario as mod
+        from firmware_py.hil import scenario as mod
         base = _toml.loads((root / "hil" / "scenarios" / "thesis-fullstack.toml").read_text())
         base["faults"] = [{"kind": "gps_loss", "start_s": 5.0, "duration_s": 2.0}]
         ok_errors = (mod.ScenarioError,)
@@ -430,4 +428,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    from firmware_py.kernel.process import limit_blas_threads
+    limit_blas_threads()
     sys.exit(main())

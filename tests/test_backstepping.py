@@ -8,12 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controllers import backstepping_nn as bnn
-from controllers.api import FollowerParams
-from controllers.geometry import desired_pose
-from controllers.vehicle import VehicleModel
-from firmware_py.messages import FormationSetpoint, LeaderState, VehicleState
-from hil import scenario, sim
+from firmware_py.controllers import backstepping_nn as bnn
+from firmware_py.controllers.api import FollowerParams
+from firmware_py.controllers.geometry import desired_pose
+from firmware_py.controllers.vehicle import VehicleModel
+from firmware_py.kernel.messages import FormationSetpoint, LeaderState, VehicleState
+from firmware_py.hil import scenario
+from firmware_py.hil.run import sim
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "hil" / "scenarios"
 MODEL = VehicleModel()

@@ -15,7 +15,7 @@ from hypothesis import given, strategies as st
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from firmware_py import basestation as bs
+from firmware_py.tools import basestation as bs
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))

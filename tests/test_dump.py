@@ -4,13 +4,13 @@ import json
 
 import pytest
 
-from firmware_py.cli import main
+from firmware_py.tools.cli import main
 
 
 def captures(tmp_path):
-    from drivers.encoder.evdev import encode_events, step_events
-    from drivers.mnav import codec
-    from drivers.pwm import maestro, mnav_ss
+    from firmware_py.drivers.encoder.evdev import encode_events, step_events
+    from firmware_py.drivers.mnav import codec
+    from firmware_py.drivers.pwm import maestro, mnav_ss
     gps = codec.GpsFields(1, 2, 3, -917713000, 379514000, 300000, 77)
     return {
         "mnav": (codec.encode_frame("N", tuple(range(14)), (32768,) * 8, 0, gps) * 3 + b"junk", "GpsFix", 3),

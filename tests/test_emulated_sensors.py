@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil import scenario, sim
+from firmware_py.hil import scenario
+from firmware_py.hil.run import sim
 
 THESIS = Path(__file__).resolve().parents[1] / "hil" / "scenarios" / "thesis-sec7.toml"
 

@@ -8,18 +8,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.counters import CodecCounters
-from drivers.encoder import evdev
-from drivers.encoder.evdev import EvdevDecoder, InputEvent, encode_events, event_size, step_events
-from drivers.encoder.quadrature import EncoderError, QuadratureDecoder
-from drivers.encoder.sources import EvdevSource, SampledLinesSource, SysfsCounterSource
-from drivers.transport import EvdevDeviceTransport
-from drivers.encoder.speed import SpeedError, SpeedEstimator
-from drivers.encoder.unwrap import Unwrapper, UnwrapError
-from drivers.transport import open_transport, register_sim, unregister_sim
-from firmware_py.clock import SimClock
-from firmware_py.messages import WheelTicks
-from hil.emulators.encoder import EvdevSimDevice, WheelEncoderEmulator
+from firmware_py.drivers.counters import CodecCounters
+from firmware_py.drivers.encoder import evdev
+from firmware_py.drivers.encoder.evdev import EvdevDecoder, InputEvent, encode_events, event_size, step_events
+from firmware_py.drivers.encoder.quadrature import EncoderError, QuadratureDecoder
+from firmware_py.drivers.encoder.sources import EvdevSource, SampledLinesSource, SysfsCounterSource
+from firmware_py.drivers.transport import EvdevDeviceTransport
+from firmware_py.drivers.encoder.speed import SpeedError, SpeedEstimator
+from firmware_py.drivers.encoder.unwrap import Unwrapper, UnwrapError
+from firmware_py.drivers.transport import open_transport, register_sim, unregister_sim
+from firmware_py.kernel.clock import SimClock
+from firmware_py.kernel.messages import WheelTicks
+from firmware_py.hil.world.emulators.encoder import EvdevSimDevice, WheelEncoderEmulator
 
 DPC_M = 2 * math.pi * 0.142875 / 2000          # distance per x4 count
 GRAY = [(0, 0), (0, 1), (1, 1), (1, 0)]         # +1 per step, left to right

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from hil import fault_matrix, faults
-from hil.scenario import FaultSpec
+from firmware_py.hil.studies import fault_matrix
+from firmware_py.hil.world import faults
+from firmware_py.hil.scenario import FaultSpec
 
 
 @pytest.mark.parametrize("kind, duration, want", [
@@ -40,7 +41,7 @@ def test_a_long_blackout_does_not_send_the_followers_chasing():
 
 
 def test_faults_are_refused_in_realtime(tmp_path):
-    from hil import sim
+    from firmware_py.hil.run import sim
     sc = fault_matrix.case_scenario(fault_matrix.SUITE[0], "sdre")
     with pytest.raises(ValueError, match="realtime"):
         sim.run(sc, realtime=True, run_dir=tmp_path)
@@ -48,8 +49,8 @@ def test_faults_are_refused_in_realtime(tmp_path):
 
 @pytest.mark.parametrize("controller, delay_s", [("backstepping_nn", 0.04), ("sdre", 0.06)])
 def test_the_delay_margins_the_readme_reports(controller, delay_s):
-    """hil.delay_margin's table: a command 40 ms late (backstepping_nn, since K_wF = 0.25; with
+    """firmware_py.hil.studies.delay_margin's table: a command 40 ms late (backstepping_nn, since K_wF = 0.25; with
     1.0 it lost the formation at 20 ms) and 60 ms late (sdre) still holds the formation."""
-    from hil import delay_margin
+    from firmware_py.hil.studies import delay_margin
     row = delay_margin.case((controller, delay_s, 40.0))
     assert row["holds"] and row["separation_error_rms_m"] < 0.05, row

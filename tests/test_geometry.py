@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from controllers import geometry as g
+from firmware_py.controllers import geometry as g
 
 L = 0.790575
 D = L / 2

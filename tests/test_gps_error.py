@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from hil import gps_error as ge
+from firmware_py.hil.world import gps_error as ge
 
 STD = ge.PROFILES["standard"]
 RTK = ge.PROFILES["rtk"]

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from estimator import leader_predictor as lp
-from firmware_py.messages import LeaderState
+from firmware_py.estimator import leader_predictor as lp
+from firmware_py.kernel.messages import LeaderState
 
 L = 0.790575
 V_MPS, RADIUS_M = 5.0, 60.0

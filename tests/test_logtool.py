@@ -11,9 +11,11 @@ from pathlib import Path
 
 import pytest
 
-from firmware_py import recorder
-from firmware_py.messages import DriveCommand
-from hil import logtool, scenario, sim
+from firmware_py.onboard import recorder
+from firmware_py.kernel.messages import DriveCommand
+from firmware_py.tools import logtool
+from firmware_py.hil import scenario
+from firmware_py.hil.run import sim
 
 DURATION_S = 3.0
 ROBOTS = ("f1", "f2", "leader")

@@ -14,8 +14,8 @@ import threading
 import time
 from pathlib import Path
 
-from firmware_py.robot import RobotSpec, build_params
-from controllers.vehicle import VehicleModel
+from firmware_py.onboard.robot import RobotSpec, build_params
+from firmware_py.controllers.vehicle import VehicleModel
 
 BIN = Path(sys.executable).parent
 DURATION_S = 30.0
@@ -114,8 +114,9 @@ controller = "sdre"
 
 
 def test_our_base_station_tunes_a_signed_fleet_and_an_unsigned_one_is_refused(tmp_path):
-    from firmware_py import basestation
-    from hil import scenario, sim
+    from firmware_py.tools import basestation
+    from firmware_py.hil import scenario
+    from firmware_py.hil.run import sim
 
     port = free_udp_port()
     scenario_file = tmp_path / "signed.toml"

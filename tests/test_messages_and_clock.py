@@ -5,8 +5,8 @@ import math
 
 import pytest
 
-from firmware_py.clock import MonotonicClock, SimClock
-from firmware_py.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
+from firmware_py.kernel.clock import MonotonicClock, SimClock
+from firmware_py.kernel.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
 
 
 def test_messages_are_frozen():

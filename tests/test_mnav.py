@@ -8,11 +8,11 @@ import time
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from drivers.mnav import codec
-from drivers.mnav.driver import MnavDriver
-from drivers.transport import open_transport
-from firmware_py.messages import AttitudeSample, GpsFix, ImuSample, RcInput
-from hil.emulators.mnav import MnavEmulator, Truth
+from firmware_py.drivers.mnav import codec
+from firmware_py.drivers.mnav.driver import MnavDriver
+from firmware_py.drivers.transport import open_transport
+from firmware_py.kernel.messages import AttitudeSample, GpsFix, ImuSample, RcInput
+from firmware_py.hil.world.emulators.mnav import MnavEmulator, Truth
 
 IMU_COUNTS = (1000, -2000, -16384, 100, -200, 300, 3000, -1000, 7000, 4096, 4100, 4200, 984, 0)
 CHANNELS = (32768, 30000, 20000, 10000, 8000, 32768, 1, 65535)

@@ -4,10 +4,10 @@ import math
 
 import pytest
 
-from controllers.vehicle import VehicleModel
-from firmware_py.messages import DriveCommand, LeaderState, VehicleState
-from firmware_py.modes import Decision, FailsafeConfig, Health, Supervisor
-from firmware_py.robot import Robot, RobotSpec
+from firmware_py.controllers.vehicle import VehicleModel
+from firmware_py.kernel.messages import DriveCommand, LeaderState, VehicleState
+from firmware_py.onboard.modes import Decision, FailsafeConfig, Health, Supervisor
+from firmware_py.onboard.robot import Robot, RobotSpec
 
 OK = Health()
 
@@ -85,7 +85,7 @@ def test_an_out_of_range_command_is_replaced_by_the_safe_stop_and_counted(monkey
     r = robot()
     r.hear_direct(LeaderState(0, 0.0, 0.0, 0.0, 5.0, 0.0, 0.0))
     r.observe(VehicleState(0, -1.0, 4.0, 0.0, 5.0, 0.0, 0.0))
-    from controllers import sdre
+    from firmware_py.controllers import sdre
     monkeypatch.setattr(sdre, "step", lambda *a, **k: type("S", (), {
         "command": DriveCommand(0, 1e6, 0.0), "memory": None, "internals": {}})())
     assert r.control(0) == (0.0, 0.0) and r.out_of_range == 1

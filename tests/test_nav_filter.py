@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from estimator.nav_filter import NavConfig, NavFilter
-from firmware_py.messages import ImuSample
+from firmware_py.estimator.nav_filter import NavConfig, NavFilter
+from firmware_py.kernel.messages import ImuSample
 
 L, LEVER = 0.790575, 0.395
 CFG = NavConfig(gps_latency_s=0.1, gps_pos_sigma_m=1.0, gps_vel_sigma_mps=0.1, wheel_speed_sigma_mps=0.05,

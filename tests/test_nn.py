@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from controllers import nn
+from firmware_py.controllers import nn
 
 SCALE = (1.0, 1.0, 0.1, 0.05, 5.0, 4.0, 1.5)
 

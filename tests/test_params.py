@@ -10,9 +10,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from drivers.radio.params import ParamProtocol, from_wire
-from firmware_py.params import (CONTROLLER_PREFIX, ParamError, ParamRegistry, ParamSpec, gains_from_params,
-                                gains_params)
+from firmware_py.onboard.link.params import ParamProtocol, from_wire
+from firmware_py.onboard.params import CONTROLLER_PREFIX, ParamError, ParamRegistry, ParamSpec, gains_from_params, gains_params
 
 GAINS_CLASS = {"leader": "LeaderGains"}   # every other controller module calls it Gains
 
@@ -243,7 +242,7 @@ def test_every_controller_maps_to_parameters(module):
 
 
 def test_the_mapping_of_each_kind_of_field():
-    from controllers import backstepping_nn, offset_p, sdre, sdre_nn
+    from firmware_py.controllers import backstepping_nn, offset_p, sdre, sdre_nn
     g = sdre.Gains()
     specs = {s.name: s for s in gains_params("SDRE_", g)}
     assert specs["SDRE_ALPHA"] == ParamSpec("SDRE_ALPHA", 1.0, 0.01, 100.0, description="alpha")

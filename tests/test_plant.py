@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from hil import plant as pl
+from firmware_py.hil.world import plant as pl
 
 P = pl.PlantParams()
 L, D = P.length_m, P.length_m / 2

@@ -13,15 +13,14 @@ from pathlib import Path
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from controllers.vehicle import VehicleModel
-from drivers.pwm import PwmRangeError, ServoCodec
-from drivers.pwm import maestro as m
-from drivers.pwm import mnav_ss, ssc32
-from drivers.pwm.actuator import (ActuatorMap, ActuatorOutput, CalibrationError, ChannelCalibration,
-                                  OutputClosedError)
-from drivers.transport import open_transport, register_sim, unregister_sim
-from firmware_py.messages import DriveCommand, PulseTargets
-from hil.emulators.maestro import MaestroChannelSettings, MaestroEmulator
+from firmware_py.controllers.vehicle import VehicleModel
+from firmware_py.drivers.pwm import PwmRangeError, ServoCodec
+from firmware_py.drivers.pwm import maestro as m
+from firmware_py.drivers.pwm import mnav_ss, ssc32
+from firmware_py.drivers.pwm.actuator import ActuatorMap, ActuatorOutput, CalibrationError, ChannelCalibration, OutputClosedError
+from firmware_py.drivers.transport import open_transport, register_sim, unregister_sim
+from firmware_py.kernel.messages import DriveCommand, PulseTargets
+from firmware_py.hil.world.emulators.maestro import MaestroChannelSettings, MaestroEmulator
 
 ROOT = Path(__file__).resolve().parents[1]
 VEHICLE = VehicleModel()
@@ -491,10 +490,10 @@ def test_output_sends_neutral_at_interpreter_exit():
     pty = open_transport("pty://")
     script = (
         "import sys\n"
-        "from drivers.pwm.actuator import ActuatorMap, ActuatorOutput, ChannelCalibration\n"
-        "from drivers.pwm.maestro import MaestroCodec\n"
-        "from drivers.transport import open_transport\n"
-        "from firmware_py.messages import DriveCommand\n"
+        "from firmware_py.drivers.pwm.actuator import ActuatorMap, ActuatorOutput, ChannelCalibration\n"
+        "from firmware_py.drivers.pwm.maestro import MaestroCodec\n"
+        "from firmware_py.drivers.transport import open_transport\n"
+        "from firmware_py.kernel.messages import DriveCommand\n"
         "amap = ActuatorMap(ChannelCalibration(0, 1500.0, 1000.0, 2000.0), "
         "ChannelCalibration(1, 1500.0, 1000.0, 2000.0), 100.0, 0.6)\n"
         "out = ActuatorOutput(open_transport(f'serial://{sys.argv[1]}?baud=115200'), MaestroCodec(), amap)\n"

@@ -8,13 +8,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.radio import commands as cmd
-from drivers.radio import leader as leader_msgs
-from drivers.radio.mavlink import EPOCH_2015_UNIX_US, MAV, MavCodec, MavlinkError
-from drivers.transport import open_transport
-from firmware_py import robot
-from firmware_py.messages import LeaderState
-from hil import scenario, sim
+from firmware_py.onboard.link import commands as cmd
+from firmware_py.onboard.link import leader as leader_msgs
+from firmware_py.drivers.radio.mavlink import EPOCH_2015_UNIX_US, MAV, MavCodec, MavlinkError
+from firmware_py.drivers.transport import open_transport
+from firmware_py.onboard import robot
+from firmware_py.kernel.messages import LeaderState
+from firmware_py.hil import scenario
+from firmware_py.hil.run import sim
 
 KEY = bytes(range(32))
 ORIGIN = (37.9514, -91.7713, 300.0)

@@ -5,9 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from estimator import leader_predictor as lp
-from firmware_py.messages import LeaderState
-from hil import radio, scenario, sim
+from firmware_py.estimator import leader_predictor as lp
+from firmware_py.kernel.messages import LeaderState
+from firmware_py.hil.world import radio
+from firmware_py.hil import scenario
+from firmware_py.hil.run import sim
 
 L = 0.790575
 

@@ -19,11 +19,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import firmware_py.recorder as recorder
-from firmware_py.messages import (DriveCommand, GpsFix, ImuSample, LeaderState, PulseTargets,
-                                  RcInput, VehicleState, WheelSpeed)
-from firmware_py.recorder import (EVENT, HEADER, RAW_IN, RAW_OUT, TOPIC, ReadStats, Recorder,
-                                  RecorderError, read_log, read_segment)
+import firmware_py.onboard.recorder as recorder
+from firmware_py.kernel.messages import DriveCommand, GpsFix, ImuSample, LeaderState, PulseTargets, RcInput, VehicleState, WheelSpeed
+from firmware_py.onboard.recorder import EVENT, HEADER, RAW_IN, RAW_OUT, TOPIC, ReadStats, Recorder, RecorderError, read_log, read_segment
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -112,7 +110,7 @@ def test_every_kind_round_trips(tmp_path):
     assert [r.name for r in topics[:2]] == ["VehicleState", "LeaderState"]
     custom = topics[-1]
     assert custom.name == f"{Custom.__module__}.Custom"
-    assert custom.message() is None                             # not in firmware_py.messages
+    assert custom.message() is None                             # not in firmware_py.kernel.messages
     assert custom.json() == {"t_us": 30, "label": "x", "values": [1.0, 2.5]}
     assert custom.message({custom.name: Custom}) == Custom(30, "x", (1.0, 2.5))
     ev = [r for r in rest if r.kind == EVENT]
@@ -364,7 +362,7 @@ def test_poll_flushes_once_the_interval_has_passed(tmp_path):
 
 CHILD = r"""
 import sys
-from firmware_py.recorder import Recorder
+from firmware_py.onboard.recorder import Recorder
 run = int(sys.argv[2])
 rec = Recorder(sys.argv[1], "kill", flush_interval_s=0.001, fsync_interval_s=None,
                rotate_bytes=48 * 1024, metadata={"run": run})
@@ -503,7 +501,7 @@ def test_a_segment_that_cannot_be_opened_is_retried(tmp_path):
 
 def test_the_periodic_fsync_does_not_block_the_loop(tmp_path, monkeypatch):
     import time as _time
-    from firmware_py import recorder as rmod
+    from firmware_py.onboard import recorder as rmod
 
     def slow_sync(fd):                  # an SD card having a bad moment
         _time.sleep(0.3)

@@ -10,8 +10,11 @@ from pathlib import Path
 
 import pytest
 
-from firmware_py import recorder
-from hil import importers, replay, replay_plant, scenario, sim
+from firmware_py.onboard import recorder
+from firmware_py.hil.data import importers
+from firmware_py.hil.replay import open_loop as replay, through_plant as replay_plant
+from firmware_py.hil import scenario
+from firmware_py.hil.run import sim
 
 ROOT = Path(__file__).resolve().parents[1]
 FULLSTACK = ROOT / "hil" / "scenarios" / "thesis-fullstack.toml"
@@ -86,7 +89,7 @@ def test_a_log_without_configuration_is_refused(tmp_path):
 
 
 def test_the_replay_command_writes_the_result_keys(fleet_log, tmp_path, capsys):
-    from firmware_py.cli import main
+    from firmware_py.tools.cli import main
     out = tmp_path / "r.json"
     assert main(["replay", str(fleet_log), "--robot", "leader", "--result", str(out), "--no-progress"]) == 0
     result = json.loads(out.read_text())
@@ -113,7 +116,7 @@ def test_closed_loop_replay_needs_a_follower(fleet_log):
 
 # -- real recordings ------------------------------------------------------------------------------
 
-from hil.datasets import DATA  # noqa: E402
+from firmware_py.hil.data.datasets import DATA
 
 needs_data = pytest.mark.skipif(not (DATA / "comma2k19-example").is_dir(),
                                 reason=f"the real recordings are not at {DATA} (../shared/data beside the checkout)")
@@ -121,11 +124,11 @@ needs_data = pytest.mark.skipif(not (DATA / "comma2k19-example").is_dir(),
 
 @needs_data
 def test_the_comma2k19_segment_replays_through_drivers_and_filter(tmp_path):
-    from hil import datasets, estimate
+    from firmware_py.hil.data import datasets, estimate
     path = importers.import_dataset("comma2k19", tmp_path)
     records = list(recorder.read_log(path))
     names = {r.name for r in records}
-    assert {"mnav", "encoder", "hil.importers.Truth"} <= names
+    assert {"mnav", "encoder", "firmware_py.hil.data.importers.Truth"} <= names
     result = replay.report(replay.run(replay.load(tmp_path)))
     rec = datasets.load_comma2k19()
     direct = estimate.score(rec, *estimate.run(rec))
@@ -151,7 +154,7 @@ def test_import_refuses_an_unknown_kind(tmp_path):
 
 @needs_data
 def test_followers_keep_formation_around_the_comma2k19_car(tmp_path):
-    from hil import replay_formation
+    from firmware_py.hil.replay import lead as replay_formation
     importers.import_dataset("comma2k19", tmp_path)
     result = replay_formation.run(replay.load(tmp_path), "sdre")
     assert result["aborted"] is None and result["leader_speed_mps"]["mean"] > 10.0

@@ -6,15 +6,15 @@ import math
 import numpy as np
 import pytest
 
-from controllers.trajectories import build
-from controllers.vehicle import VehicleModel
-from drivers.radio import commands as cmd
-from drivers.radio import leader as leader_msgs
-from drivers.radio.mavlink import MAV, MavCodec
-from drivers.radio.telemetry import TelemetryRates
-from firmware_py.messages import LeaderState, VehicleState
-from firmware_py.robot import ORIGIN, Robot, RobotSpec
-from hil.radio import RadioNetwork, RadioSpec
+from firmware_py.controllers.trajectories import build
+from firmware_py.controllers.vehicle import VehicleModel
+from firmware_py.onboard.link import commands as cmd
+from firmware_py.onboard.link import leader as leader_msgs
+from firmware_py.drivers.radio.mavlink import MAV, MavCodec
+from firmware_py.onboard.link.telemetry import TelemetryRates
+from firmware_py.kernel.messages import LeaderState, VehicleState
+from firmware_py.onboard.robot import ORIGIN, Robot, RobotSpec
+from firmware_py.hil.world.radio import RadioNetwork, RadioSpec
 
 MODEL = VehicleModel()
 
@@ -175,7 +175,7 @@ def test_a_frame_forged_by_a_crc_collision_is_refused_by_its_content():
 def test_the_speed_limit_also_trusts_the_gps_ground_speed():
     """The estimate says 5 m/s, a fresh GPS fix says 18 (a filter fooled by bad wheel data,
     as in the first soak's leader): no law may push; braking still passes."""
-    from firmware_py.messages import DriveCommand
+    from firmware_py.kernel.messages import DriveCommand
     robot, _, _ = follower()
     robot.observe(own(), ground_speed_mps=18.0)
     assert robot._guard(0, DriveCommand(0, 5.0, 0.0))[0] == 0.0 and robot.overspeed == 1

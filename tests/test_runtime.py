@@ -18,12 +18,13 @@ from pathlib import Path
 import pytest
 import tomli_w
 
-from drivers.pwm.actuator import ActuatorMap
-from drivers.transport import PtyTransport
-from firmware_py import config
-from firmware_py.config import ConfigError
-from hil import scenario, sim
-from hil.emulators.maestro import MaestroEmulator
+from firmware_py.drivers.pwm.actuator import ActuatorMap
+from firmware_py.drivers.transport import PtyTransport
+from firmware_py.onboard import config
+from firmware_py.onboard.config import ConfigError
+from firmware_py.hil import scenario
+from firmware_py.hil.run import sim
+from firmware_py.hil.world.emulators.maestro import MaestroEmulator
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT_TOML = ROOT / "deploy" / "robot.toml"
@@ -74,7 +75,7 @@ def test_config_errors_name_the_table_and_key(tmp_path, table, key, value, words
 
 
 def test_the_run_command_refuses_a_bad_config_with_exit_2(tmp_path, capsys):
-    from firmware_py.cli import main
+    from firmware_py.tools.cli import main
     raw = robot_raw(tmp_path)
     raw["estimator"]["wheelbase_m"] = 0.8
     path = tmp_path / "robot.toml"
@@ -239,8 +240,8 @@ def _short_fullstack_file(tmp: Path, duration_s: float) -> Path:
 
 
 def test_the_main_job_writes_a_report_folder(tmp_path, capsys):
-    from firmware_py import recorder
-    from firmware_py.cli import main
+    from firmware_py.onboard import recorder
+    from firmware_py.tools.cli import main
     report = tmp_path / "report"
     assert main(["sim", str(_short_fullstack_file(tmp_path, 6.0)), "--report", str(report), "--no-progress"]) == 0
     out = capsys.readouterr().out
@@ -285,7 +286,7 @@ def test_a_runtime_restarted_while_its_robot_moves(discard):
     Maestro holds its last pulses), then a new one boots on the moving robot. With the stale
     input discarded, as ``run()`` does, it takes over; reading the second-old backlog instead
     (fixes that start its position 1 s in the past) it does not."""
-    from firmware_py.runtime import Runtime
+    from firmware_py.onboard.runtime import Runtime
     sc = dataclasses.replace(scenario.load(FULLSTACK), duration_s=45.0)
     st = {}
 

@@ -8,8 +8,8 @@ import re
 import numpy as np
 import pytest
 
-from firmware_py.cli import main
-from hil import scenario
+from firmware_py.tools.cli import main
+from firmware_py.hil import scenario
 
 SCENARIOS = sorted((Path(__file__).resolve().parents[1] / "hil" / "scenarios").glob("*.toml"))
 
@@ -142,7 +142,7 @@ def test_cli_sim_writes_the_result_contract_and_plots(tmp_path):
 def test_actuation_delay_holds_each_command_back_whole_control_periods():
     """[plant] actuation_delay_s = 0.1 (5 periods at 50 Hz): the follower, 2 m behind, asks for
     drive torque from its first tick, but its wheels act on it only from the sixth."""
-    from hil import sim
+    from firmware_py.hil.run import sim
     raw = minimal(duration_s=0.4, followers=[{"name": "f1", "initial_error": {"along_m": -2.0}}])
     now = sim.run(scenario.from_dict(raw, "now.toml")).followers[0]
     late = sim.run(scenario.from_dict({**raw, "plant": {"actuation_delay_s": 0.1}}, "late.toml")).followers[0]
@@ -158,7 +158,7 @@ def test_actuation_delay_holds_each_command_back_whole_control_periods():
 @pytest.mark.parametrize("mode", ["truth", "emulated"])
 def test_actuation_delay_is_for_one_process_runs(mode, tmp_path):
     """Refused before anything starts (with emulated sensors: before the robot processes)."""
-    from hil import sim
+    from firmware_py.hil.run import sim
     raw = minimal(duration_s=0.1, plant={"actuation_delay_s": 0.02}, sensors={"mode": mode})
     with pytest.raises(ValueError, match="one-process"):
         sim.run(scenario.from_dict(raw, "late.toml"), realtime=True, run_dir=tmp_path / "run")

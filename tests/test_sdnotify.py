@@ -1,4 +1,4 @@
-"""firmware_py.sdnotify against real AF_UNIX datagram sockets (a path and the abstract namespace)."""
+"""firmware_py.onboard.sdnotify against real AF_UNIX datagram sockets (a path and the abstract namespace)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import uuid
 
 import pytest
 
-from firmware_py.sdnotify import Notifier
+from firmware_py.onboard.sdnotify import Notifier
 
 
 @pytest.fixture

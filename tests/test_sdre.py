@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 from scipy.linalg import solve_continuous_are
 
-from controllers import riccati, sdc, sdre, sdre_nn
-from controllers.api import FollowerParams
-from controllers.vehicle import VehicleModel
-from hil import scenario, sim
+from firmware_py.controllers import riccati, sdc, sdre, sdre_nn
+from firmware_py.controllers.api import FollowerParams
+from firmware_py.controllers.vehicle import VehicleModel
+from firmware_py.hil import scenario
+from firmware_py.hil.run import sim
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "hil" / "scenarios"
 Q6 = np.diag([1400.0, 900.0, 900.0, 900.0, 1.0, 1.0])
@@ -130,7 +131,7 @@ def test_fallback_keeps_the_last_good_gain_then_stops():
 
 
 def test_sdre_step_survives_a_non_finite_leader_state():
-    from firmware_py.messages import FormationSetpoint, LeaderState, VehicleState
+    from firmware_py.kernel.messages import FormationSetpoint, LeaderState, VehicleState
     params = FollowerParams(VehicleModel(), sdre.Gains())
     mem = sdre.init(params, 0)
     leader = LeaderState(0, 0.0, 0.0, 0.0, 5.0, 0.0132, 0.083)
@@ -211,7 +212,7 @@ def test_sdre_nn_gains_are_validated():
 
 
 def test_riccati_benchmark_reports_the_contract_keys_and_matches_scipy(tmp_path):
-    from hil import bench
+    from firmware_py.hil.studies import bench
     text = (SCENARIOS / "thesis-sec7.toml").read_text().replace("duration_s = 120.0", "duration_s = 4.0")
     short = tmp_path / "short.toml"
     short.write_text(text)
@@ -243,7 +244,7 @@ def test_lyapunov_nn_converges_on_the_manoeuvres(name):
 
 
 def test_lyapunov_nn_gains_are_validated():
-    from controllers import lyapunov_nn
+    from firmware_py.controllers import lyapunov_nn
     with pytest.raises(ValueError, match="variant"):
         lyapunov_nn.Gains(variant="other").validate()
     with pytest.raises(ValueError, match="k4"):

@@ -6,11 +6,12 @@ import math
 import numpy as np
 import pytest
 
-from controllers import FORMATION_CONTROLLERS, trajectories as tj
-from controllers.api import StepResult
-from firmware_py.messages import DriveCommand
-from firmware_py.safety import guard_command
-from hil import scenario, sim
+from firmware_py.controllers import FORMATION_CONTROLLERS, trajectories as tj
+from firmware_py.controllers.api import StepResult
+from firmware_py.kernel.messages import DriveCommand
+from firmware_py.onboard.safety import guard_command
+from firmware_py.hil import scenario
+from firmware_py.hil.run import sim
 
 
 def sample(traj, t_end, dt=0.05):

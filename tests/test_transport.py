@@ -4,9 +4,9 @@ import time
 
 import pytest
 
-from drivers.mnav.codec import MnavDecoder
-from drivers.transport import TransportError, open_transport, register_sim, unregister_sim
-from firmware_py.clock import SimClock
+from firmware_py.drivers.mnav.codec import MnavDecoder
+from firmware_py.drivers.transport import TransportError, open_transport, register_sim, unregister_sim
+from firmware_py.kernel.clock import SimClock
 
 
 def wait_read(t, tries=50):
@@ -150,7 +150,7 @@ def test_a_missing_serial_device_is_retried_not_raised(tmp_path):
 
 
 def test_replay_of_a_capture_through_the_mnav_decoder(tmp_path):
-    from hil.emulators.mnav import MnavEmulator, Truth
+    from firmware_py.hil.world.emulators.mnav import MnavEmulator, Truth
     emu = MnavEmulator(seed=3, packet="I")
     frames = b"".join(emu.frame(Truth(k * 20_000, 0, 0, 0, 0, 0, 0, 0, 0)) for k in range(50))
     cap = tmp_path / "mnav.bin"

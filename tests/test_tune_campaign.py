@@ -7,7 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from hil import campaign, scenario, sim, tune
+from firmware_py.hil.studies import campaign, tune
+from firmware_py.hil import scenario
+from firmware_py.hil.run import sim
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -84,7 +86,7 @@ def test_tune_command_writes_an_includable_gains_file(tmp_path):
 def test_the_shipped_lyapunov_defaults_are_the_tuner_output():
     """The corrected variant's defaults are what the tuner found (hil/tuning/lyapunov_nn.toml)."""
     import tomllib
-    from controllers.lyapunov_nn import Gains
+    from firmware_py.controllers.lyapunov_nn import Gains
     tuned = tomllib.loads((ROOT / "hil" / "tuning" / "lyapunov_nn.toml").read_text())
     defaults = Gains()
     for name, value in tuned.items():
@@ -167,7 +169,7 @@ def test_grid_campaign_and_errors(tmp_path):
 
 
 def test_campaign_command_writes_json_and_plots(tmp_path):
-    from firmware_py.cli import main
+    from firmware_py.tools.cli import main
     path = small_campaign(tmp_path)
     out = tmp_path / "c.json"
     assert main(["campaign", str(path), "--workers", "2", "--json", str(out), "--plots", str(tmp_path / "p"),

@@ -7,14 +7,14 @@
 ``speed``       M/T-method wheel speed (M-method fallback for polled counters)
 
 The HIL emulator that renders a simulated wheel as these sources' inputs is
-``hil.emulators.encoder``.
+``firmware_py.hil.world.emulators.encoder``.
 """
 
-from drivers.encoder.evdev import EvdevDecoder, EvdevError, InputEvent, encode_events, event_size
-from drivers.encoder.quadrature import COUNTS_PER_REV, CYCLES_PER_REV, EncoderError, QuadratureDecoder
-from drivers.encoder.sources import EvdevSource, SampledLinesSource, SysfsCounterSource
-from drivers.encoder.speed import WHEEL_RADIUS_M, SpeedError, SpeedEstimator
-from drivers.encoder.unwrap import Unwrapper, UnwrapError
+from firmware_py.drivers.encoder.evdev import EvdevDecoder, EvdevError, InputEvent, encode_events, event_size
+from firmware_py.drivers.encoder.quadrature import COUNTS_PER_REV, CYCLES_PER_REV, EncoderError, QuadratureDecoder
+from firmware_py.drivers.encoder.sources import EvdevSource, SampledLinesSource, SysfsCounterSource
+from firmware_py.drivers.encoder.speed import WHEEL_RADIUS_M, SpeedError, SpeedEstimator
+from firmware_py.drivers.encoder.unwrap import Unwrapper, UnwrapError
 
 __all__ = [
     "COUNTS_PER_REV", "CYCLES_PER_REV", "WHEEL_RADIUS_M",

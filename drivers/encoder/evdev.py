@@ -36,10 +36,10 @@ import struct
 from dataclasses import dataclass
 from typing import Iterable
 
-from drivers.counters import CodecCounters
-from drivers.encoder.quadrature import EncoderError
-from drivers.encoder.unwrap import Unwrapper
-from firmware_py.messages import WheelTicks
+from firmware_py.drivers.counters import CodecCounters
+from firmware_py.drivers.encoder.quadrature import EncoderError
+from firmware_py.drivers.encoder.unwrap import Unwrapper
+from firmware_py.kernel.messages import WheelTicks
 
 EVENT_FORMAT = "<qqHHi"
 event_size = struct.calcsize(EVENT_FORMAT)    # 24
@@ -116,7 +116,7 @@ class EvdevDecoder:
     edge to within the interrupt latency -- what makes an edge-timed (T or M/T method) speed
     possible when the stream is only read at 50 Hz. The stamp is on the clock the reader
     chose for the device: CLOCK_MONOTONIC if it issued ``EVIOCSCLOCKID`` (as
-    ``drivers.transport.EvdevDeviceTransport`` does), the same base as ``firmware_py.clock.MonotonicClock``;
+    ``firmware_py.drivers.transport.EvdevDeviceTransport`` does), the same base as ``firmware_py.kernel.clock.MonotonicClock``;
     else the kernel's default, CLOCK_REALTIME. With ``align_clock=True`` the stamps are
     moved onto the caller's clock, the one ``t_us`` of ``feed`` is read on: the offset is the
     smallest ``arrival - stamp`` seen (the packet that was read soonest after it happened),

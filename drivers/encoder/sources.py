@@ -4,7 +4,7 @@
   read from ``/sys/bus/counter/devices/counterX/countY/count`` (function "quadrature x4";
   the ACCES 104-QUAD-8 counts in 24 bits). Polled: no edge times.
 * ``EvdevSource``: the GPIO ``rotary-encoder`` driver's input events, from any byte
-  transport (``drivers.transport.EvdevDeviceTransport`` (``evdev://``) for the real ``/dev/input/eventN``, ``sim://`` or
+  transport (``firmware_py.drivers.transport.EvdevDeviceTransport`` (``evdev://``) for the real ``/dev/input/eventN``, ``sim://`` or
   ``replay://`` in HIL and tests). Edge-timed: the kernel stamps every step.
 * ``SampledLinesSource``: the A/B lines sampled on a DIO port and decoded in software.
   Edge-timed to the sampling period.
@@ -22,12 +22,12 @@ import os
 from pathlib import Path
 from typing import Callable, Iterable, Protocol
 
-from drivers.counters import CodecCounters
-from drivers.encoder.evdev import EvdevDecoder
-from drivers.encoder.quadrature import QuadratureDecoder
-from drivers.encoder.unwrap import Unwrapper, UnwrapError
-from drivers.transport import Transport
-from firmware_py.messages import WheelTicks
+from firmware_py.drivers.counters import CodecCounters
+from firmware_py.drivers.encoder.evdev import EvdevDecoder
+from firmware_py.drivers.encoder.quadrature import QuadratureDecoder
+from firmware_py.drivers.encoder.unwrap import Unwrapper, UnwrapError
+from firmware_py.drivers.transport import Transport
+from firmware_py.kernel.messages import WheelTicks
 
 
 class TickSource(Protocol):

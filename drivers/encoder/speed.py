@@ -55,8 +55,8 @@ from __future__ import annotations
 import math
 from collections import deque
 
-from drivers.encoder.quadrature import COUNTS_PER_REV, EncoderError
-from firmware_py.messages import WheelSpeed
+from firmware_py.drivers.encoder.quadrature import COUNTS_PER_REV, EncoderError
+from firmware_py.kernel.messages import WheelSpeed
 
 WHEEL_RADIUS_M = 0.142875             # drive wheel
 

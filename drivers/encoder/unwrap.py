@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import operator
 
-from drivers.encoder.quadrature import EncoderError
+from firmware_py.drivers.encoder.quadrature import EncoderError
 
 
 class UnwrapError(EncoderError):

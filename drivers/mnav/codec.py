@@ -26,7 +26,7 @@ Decisions on the unresolved points (configurable where it matters):
 * Manual override: R/C channel index 4 above 12000 means the hardwired pass-through is on.
 
 Host -> device: the three documented commands (scaled mode, change baud, sample rate), built
-by ``command`` with their checksums, and the 'SS' servo packet (``drivers.pwm.mnav_ss``).
+by ``command`` with their checksums, and the 'SS' servo packet (``firmware_py.drivers.pwm.mnav_ss``).
 The device drops commands that arrive back to back: ``COMMAND_SPACING_S`` apart at least.
 """
 
@@ -35,8 +35,8 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
-from drivers.counters import CodecCounters
-from firmware_py.messages import AttitudeSample, GpsFix, ImuSample, RcInput
+from firmware_py.drivers.counters import CodecCounters
+from firmware_py.kernel.messages import AttitudeSample, GpsFix, ImuSample, RcInput
 
 SYNC = b"\x55\x55"
 LENGTHS = {ord("S"): 51, ord("s"): 51, ord("N"): 86, ord("n"): 86, ord("I"): 93}

@@ -9,9 +9,9 @@ injected (``poll(t_us)``); nothing here sleeps.
 
 from __future__ import annotations
 
-from drivers.mnav import codec
-from drivers.transport import Transport
-from firmware_py.messages import AttitudeSample, GpsFix, ImuSample, RcInput
+from firmware_py.drivers.mnav import codec
+from firmware_py.drivers.transport import Transport
+from firmware_py.kernel.messages import AttitudeSample, GpsFix, ImuSample, RcInput
 
 DEFAULT_SEQUENCE = (codec.CMD_SCALED_MODE, codec.CMD_SAMPLE_RATE, codec.CMD_CHANGE_BAUD)
 

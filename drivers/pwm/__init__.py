@@ -1,15 +1,15 @@
 """PWM motor controller: the drive ESC and the steering servo behind one codec interface.
 
 The controllers command a ``DriveCommand`` (drive torque, steering angle); the actuator map
-(``drivers.pwm.actuator``) turns it into pulse widths (``PulseTargets``); a ``ServoCodec``
+(``firmware_py.drivers.pwm.actuator``) turns it into pulse widths (``PulseTargets``); a ``ServoCodec``
 turns those into the bytes of one particular controller board:
 
-* ``drivers.pwm.maestro``  -- Pololu Maestro, compact and Pololu protocols (the reference board)
-* ``drivers.pwm.ssc32``    -- Lynxmotion SSC-32, ASCII group moves
-* ``drivers.pwm.mnav_ss``  -- the MNAV100CA's own servo outputs, the 'SS' packet
+* ``firmware_py.drivers.pwm.maestro``  -- Pololu Maestro, compact and Pololu protocols (the reference board)
+* ``firmware_py.drivers.pwm.ssc32``    -- Lynxmotion SSC-32, ASCII group moves
+* ``firmware_py.drivers.pwm.mnav_ss``  -- the MNAV100CA's own servo outputs, the 'SS' packet
 
 Every codec is pure (no I/O, no threads, no clock reads); ``ActuatorOutput`` in
-``drivers.pwm.actuator`` is the thin shell that writes the bytes to a transport. This module
+``firmware_py.drivers.pwm.actuator`` is the thin shell that writes the bytes to a transport. This module
 holds only what they share, so that it can be imported without importing any board.
 """
 
@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from typing import Protocol, runtime_checkable
 
-from firmware_py.messages import PulseTargets
+from firmware_py.kernel.messages import PulseTargets
 
 
 class PwmRangeError(ValueError):

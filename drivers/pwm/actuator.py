@@ -26,7 +26,7 @@ drive is not to be slewed) and is counted.
 
 The layering rule keeps ``drivers`` free of ``controllers``: the limits are numbers here, and
 ``ActuatorMap.for_vehicle`` takes anything with ``drive_torque_limit_n_m`` and
-``steer_limit_rad`` (``controllers.vehicle.VehicleModel``).
+``steer_limit_rad`` (``firmware_py.controllers.vehicle.VehicleModel``).
 """
 
 from __future__ import annotations
@@ -37,9 +37,9 @@ from dataclasses import asdict, dataclass
 from types import TracebackType
 from typing import Protocol
 
-from drivers.pwm import PwmRangeError, ServoCodec
-from drivers.transport import Transport
-from firmware_py.messages import DriveCommand, PulseTargets
+from firmware_py.drivers.pwm import PwmRangeError, ServoCodec
+from firmware_py.drivers.transport import Transport
+from firmware_py.kernel.messages import DriveCommand, PulseTargets
 
 
 class CalibrationError(ValueError):

@@ -49,9 +49,9 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Iterable, Literal, Union
 
-from drivers.counters import CodecCounters
-from drivers.pwm import PwmRangeError
-from firmware_py.messages import PulseTargets
+from firmware_py.drivers.counters import CodecCounters
+from firmware_py.drivers.pwm import PwmRangeError
+from firmware_py.kernel.messages import PulseTargets
 
 SET_TARGET = 0x84
 SET_MULTIPLE_TARGETS = 0x9F

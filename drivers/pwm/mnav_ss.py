@@ -33,9 +33,9 @@ import struct
 from dataclasses import dataclass
 from typing import Sequence
 
-from drivers.counters import CodecCounters
-from drivers.pwm import PwmRangeError
-from firmware_py.messages import PulseTargets
+from firmware_py.drivers.counters import CodecCounters
+from firmware_py.drivers.pwm import PwmRangeError
+from firmware_py.kernel.messages import PulseTargets
 
 HEADER = b"\x55\x55\x53\x53"
 PACKET_LENGTH = 24

@@ -25,9 +25,9 @@ import re
 from dataclasses import dataclass
 from typing import Sequence, Union
 
-from drivers.counters import CodecCounters
-from drivers.pwm import PwmRangeError
-from firmware_py.messages import PulseTargets
+from firmware_py.drivers.counters import CodecCounters
+from firmware_py.drivers.pwm import PwmRangeError
+from firmware_py.kernel.messages import PulseTargets
 
 CHANNEL_COUNT = 32
 MIN_PULSE_US = 500

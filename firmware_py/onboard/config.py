@@ -1,0 +1,331 @@
+"""The robot's configuration: one TOML file per robot (``deploy/robot.toml`` is the thesis
+robot's), read strictly (``firmware_py.kernel.tables``: an unknown key, a wrong type or a value out
+of its range is an error naming the file, the table and the key) into frozen tables.
+
+Tables: ``[robot]`` identity and start state; ``[devices]`` the transports by URL;
+``[vehicle]`` the body and its actuator limits; ``[calibration]`` the PWM channels and the
+encoder; ``[estimator]`` navigation-filter settings; ``[controller]`` (+ ``[controller.gains]``
+by the controller's own gain names) the formation controller and setpoint; ``[leader]``
+(+ ``[leader.gains]``) the leader's trajectory; ``[link]`` broadcast rate, signing key file,
+telemetry rates; ``[failsafe]`` timeouts and resume rules; ``[loop]`` rates and real-time
+settings; ``[recorder]``; ``[params]`` the parameter overrides file.
+
+The parameter registry is built from it (``RobotSpec``): what the base station changes is
+persisted in ``[params] file`` and loaded over the config at the next start.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+from urllib.parse import urlparse
+
+from firmware_py.controllers import FORMATION_CONTROLLERS, trajectories
+from firmware_py.controllers.api import FollowerParams
+from firmware_py.controllers.leader import LeaderGains
+from firmware_py.controllers.vehicle import VehicleModel
+from firmware_py.drivers.pwm.actuator import CalibrationError, ChannelCalibration
+from firmware_py.onboard.link.telemetry import TelemetryRates
+from firmware_py.estimator.nav_filter import NavConfig
+from firmware_py.onboard.loop import RealtimeSettings
+from firmware_py.kernel.messages import FormationSetpoint
+from firmware_py.onboard.modes import FailsafeConfig
+from firmware_py.onboard.robot import ORIGIN, RobotSpec
+from firmware_py.kernel.tables import TableError, parse, pop_table
+
+SCHEMES = ("serial", "pty", "sim", "replay", "evdev", "udpout", "udpin")
+
+
+class ConfigError(TableError):
+    """A robot configuration that cannot be run; the message names the file and the key."""
+
+
+@dataclass(frozen=True)
+class RobotTable:
+    name: str = "robot"
+    system_id: int = 1
+    role: Literal["leader", "follower"] = "follower"
+    origin: tuple[float, float, float] = ORIGIN       # the fleet's local frame: lat deg, lon deg, alt m
+    start_mode: Literal["stop", "manual", "leader", "follower"] = "stop"
+    start_armed: bool = False
+    start_pose: tuple[float, ...] = ()                # x m, y m, heading rad: a known start (no GPS, indoors)
+
+
+@dataclass(frozen=True)
+class DevicesTable:
+    mnav: str = "serial:///dev/mnav?baud=38400"
+    mnav_run_baud: int = 57600
+    mnav_startup: bool = True                 # send scaled mode, sample rate and the baud switch
+    encoder: str = "evdev:///dev/input/wheel_encoder"
+    pwm: str = "serial:///dev/maestro?baud=115200"
+    pwm_protocol: Literal["maestro", "ssc32", "mnav-ss"] = "maestro"
+    radio: str = "serial:///dev/modem?baud=115200"
+    gcs: str = ""                             # a separate base-station link; "": the radio carries it
+
+
+@dataclass(frozen=True)
+class VehicleTable:
+    mass_kg: float = 7.0
+    length_m: float = 0.790575
+    wheel_radius_m: float = 0.142875
+    steer_tau_s: float = 0.25
+    steer_limit_rad: float = 0.6
+    drive_torque_limit_n_m: float = 100.0
+    steer_rate_limit_radps: float = 8.0
+
+
+@dataclass(frozen=True)
+class CalibrationTable:
+    # the steering's slew is the command guard's ([vehicle] steer_rate_limit_radps), not the map's
+    drive: ChannelCalibration = ChannelCalibration(0, 1500.0, 1000.0, 2000.0, 1, 25.0)
+    steering: ChannelCalibration = ChannelCalibration(1, 1500.0, 1100.0, 1900.0, 1, 0.0)
+    encoder_counts_per_rev: int = 2000
+    speed_window_s: float = 0.02
+    encoder_edge_latency_s: float = 0.001     # an edge reaches the reader at most this late
+
+
+@dataclass(frozen=True)
+class ControllerTable:
+    name: Literal["backstepping_nn", "sdre", "sdre_nn", "lyapunov_nn", "offset_p"] = "sdre"
+    formation: Literal["thesis", "front_point"] = "thesis"
+    follows_system_id: int = 1
+    separation_m: float = 4.0774
+    bearing_deg: float = 78.8199
+
+
+@dataclass(frozen=True)
+class StartTable:
+    x_m: float = 0.0
+    y_m: float = 0.0
+    heading_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class LeaderTable:
+    trajectory: Literal["circle", "line", "figure8", "lane_change", "waypoints"] = "circle"
+    speed_mps: float = 5.0
+    radius_m: float = 60.0
+    turn: Literal["left", "right"] = "left"
+    start: StartTable = StartTable()
+    waypoints: tuple[tuple[float, float], ...] = ()
+    amplitude_m: float = 2.0
+    period_s: float = 20.0
+    stop_decel_mps2: float = 0.5
+
+
+@dataclass(frozen=True)
+class LinkTable:
+    broadcast_rate_hz: float = 20.0           # own-state FOLLOW_TARGET; 0 when nobody follows this robot
+    signing_key_file: str = ""                # 64 hex characters; "": unsigned
+    latency_floor_s: float = 0.01             # the modem's smallest latency (the leader predictor)
+    tlog_dir: str = ""                        # telemetry logs; "": none
+    telemetry: TelemetryRates = TelemetryRates()
+
+
+@dataclass(frozen=True)
+class LoopTable:
+    control_rate_hz: float = 50.0
+    sensor_rate_hz: float = 200.0             # sensors are polled this often (read as they arrive)
+    realtime_priority: int = 0                # SCHED_FIFO 1..99; 0: normal
+    cpus: tuple[int, ...] = ()
+    lock_memory: bool = False
+
+
+@dataclass(frozen=True)
+class RecorderTable:
+    enabled: bool = True
+    directory: str = "/var/lib/firmware_py/log"
+    flush_interval_s: float = 0.5
+    fsync_interval_s: float = 5.0
+    rotate_mb: float = 64.0
+
+
+@dataclass(frozen=True)
+class ParamsTable:
+    file: str = "/var/lib/firmware_py/params.toml"     # "": changes are not persisted
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    robot: RobotTable
+    devices: DevicesTable
+    vehicle: VehicleTable
+    calibration: CalibrationTable
+    estimator: NavConfig
+    controller: ControllerTable
+    gains: Any
+    leader: LeaderTable
+    leader_gains: LeaderGains
+    link: LinkTable
+    failsafe: FailsafeConfig
+    loop: LoopTable
+    recorder: RecorderTable
+    params: ParamsTable
+    source: str = "<memory>"
+    raw: Any = None                          # the tables as read (the recorder keeps them, for replay)
+
+    @property
+    def model(self) -> VehicleModel:
+        v = self.vehicle
+        return VehicleModel(v.mass_kg, v.length_m, v.wheel_radius_m, v.steer_tau_s, v.steer_limit_rad,
+                            v.drive_torque_limit_n_m)
+
+    @property
+    def realtime(self) -> RealtimeSettings:
+        return RealtimeSettings(self.loop.realtime_priority, self.loop.cpus, self.loop.lock_memory)
+
+    def trajectory(self) -> trajectories.Trajectory:
+        spec, d = self.leader, 0.5 * self.vehicle.length_m
+        heading = spec.start.heading_rad
+        if spec.trajectory == "waypoints":
+            heading = math.atan2(spec.waypoints[0][1] - spec.start.y_m, spec.waypoints[0][0] - spec.start.x_m)
+        rx, ry = spec.start.x_m - d * math.cos(heading), spec.start.y_m - d * math.sin(heading)
+        return trajectories.build(spec.trajectory, rx, ry, heading, spec.speed_mps, spec.radius_m, spec.turn,
+                                  spec.amplitude_m, spec.period_s, spec.waypoints, spec.stop_decel_mps2)
+
+    def signing_key(self) -> bytes | None:
+        return read_key(self.link.signing_key_file, f"{self.source} [link] signing_key_file") \
+            if self.link.signing_key_file else None
+
+    def robot_spec(self, **overrides) -> RobotSpec:
+        from firmware_py.estimator.leader_predictor import PredictorConfig
+        r, c = self.robot, self.controller
+        spec = RobotSpec(
+            r.name, r.system_id, r.role, self.model, self.vehicle.steer_rate_limit_radps, self.loop.control_rate_hz,
+            r.origin, controller=c.name, gains=self.gains, formation=c.formation,
+            setpoint=FormationSetpoint.from_degrees(c.separation_m, c.bearing_deg),
+            follows_system_id=c.follows_system_id,
+            predictor=PredictorConfig(self.vehicle.length_m, latency_floor_s=self.link.latency_floor_s),
+            trajectory=self.trajectory() if r.role == "leader" else None, leader_gains=self.leader_gains,
+            leader_rate_hz=self.link.broadcast_rate_hz, telemetry=self.link.telemetry, signing_key=self.signing_key(),
+            params_file=Path(self.params.file) if self.params.file else None, start_mode=r.start_mode,
+            start_armed=r.start_armed, failsafe=self.failsafe)
+        return dataclasses.replace(spec, **overrides)
+
+
+def read_key(path: str | Path, where: str) -> bytes:
+    """A fleet signing key: 64 hexadecimal characters (32 bytes) on one line."""
+    try:
+        text = Path(path).read_text().strip()
+    except OSError as exc:
+        raise ConfigError(f"{where}: cannot read {path}: {exc.strerror}") from None
+    except ValueError as exc:              # a path with a NUL byte (found by the fuzzer)
+        raise ConfigError(f"{where}: not a usable path {str(path)!r}: {exc}") from None
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        key = b""
+    if len(key) != 32:
+        raise ConfigError(f"{where}: {path} must hold 64 hexadecimal characters (a 32-byte key)")
+    return key
+
+
+def _url(url: str, where: str, required: bool = True) -> None:
+    if not url and not required:
+        return
+    scheme = urlparse(url).scheme
+    if scheme not in SCHEMES:
+        raise ConfigError(f"{where}: {url!r} is not a transport URL ({', '.join(s + ':' for s in SCHEMES)})")
+
+
+def _positive(value: float, where: str) -> None:
+    if not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"{where}: must be a positive number, got {value!r}")
+
+
+def from_dict(raw: dict[str, Any], source: str = "<memory>") -> RobotConfig:
+    try:
+        return dataclasses.replace(_from_dict(dict(raw), source), raw=raw)
+    except ConfigError:
+        raise
+    except (TableError, CalibrationError) as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
+    robot_t, devices_t = pop_table(table, "robot", source), pop_table(table, "devices", source)
+    vehicle_t, cal_t = pop_table(table, "vehicle", source), pop_table(table, "calibration", source)
+    est_t, ctrl_t = pop_table(table, "estimator", source), pop_table(table, "controller", source)
+    leader_t, link_t = pop_table(table, "leader", source), pop_table(table, "link", source)
+    fs_t, loop_t = pop_table(table, "failsafe", source), pop_table(table, "loop", source)
+    rec_t, params_t = pop_table(table, "recorder", source), pop_table(table, "params", source)
+    if table:
+        raise ConfigError(f"{source}: unknown table or key {sorted(table)[0]!r}")
+    robot = parse(RobotTable, robot_t, f"{source} [robot]")
+    if robot.start_pose and len(robot.start_pose) != 3:
+        raise ConfigError(f"{source} [robot] start_pose: [x_m, y_m, heading_rad], got {list(robot.start_pose)}")
+    if not 1 <= robot.system_id <= 254:
+        raise ConfigError(f"{source} [robot] system_id: must be 1..254, got {robot.system_id}")
+    devices = parse(DevicesTable, devices_t, f"{source} [devices]")
+    for key in ("mnav", "encoder", "pwm", "radio"):
+        _url(getattr(devices, key), f"{source} [devices] {key}")
+    _url(devices.gcs, f"{source} [devices] gcs", required=False)
+    vehicle = parse(VehicleTable, vehicle_t, f"{source} [vehicle]")
+    for field in dataclasses.fields(VehicleTable):
+        _positive(getattr(vehicle, field.name), f"{source} [vehicle] {field.name}")
+    try:
+        calibration = parse(CalibrationTable, cal_t, f"{source} [calibration]")
+    except CalibrationError as exc:
+        raise ConfigError(f"{source} [calibration]: {exc}") from None
+    if calibration.drive.channel == calibration.steering.channel:
+        raise ConfigError(f"{source} [calibration] steering.channel: the same channel as drive ({calibration.drive.channel})")
+    for key in ("wheelbase_m", "lever_m", "steer_tau_s", "steer_limit_rad"):
+        if key in est_t:
+            raise ConfigError(f"{source} [estimator] {key}: set by [vehicle] (the filter uses the body's own figures)")
+    v = vehicle
+    estimator = parse(NavConfig, {"wheelbase_m": v.length_m, "lever_m": 0.5 * v.length_m, "steer_tau_s": v.steer_tau_s,
+                                  "steer_limit_rad": v.steer_limit_rad, **est_t}, f"{source} [estimator]")
+    gains_t = pop_table(ctrl_t, "gains", f"{source} [controller]")
+    controller = parse(ControllerTable, ctrl_t, f"{source} [controller]")
+    _positive(controller.separation_m, f"{source} [controller] separation_m")
+    module = FORMATION_CONTROLLERS[controller.name]
+    gains = parse(module.Gains, gains_t, f"{source} [controller.gains]")
+    model = VehicleModel(v.mass_kg, v.length_m, v.wheel_radius_m, v.steer_tau_s, v.steer_limit_rad,
+                         v.drive_torque_limit_n_m)
+    try:
+        module.check(FollowerParams(model, gains, controller.formation))
+    except ValueError as exc:
+        raise ConfigError(f"{source} [controller]: {exc}") from None
+    if robot.role == "follower" and controller.follows_system_id == robot.system_id:
+        raise ConfigError(f"{source} [controller] follows_system_id: a robot cannot follow itself")
+    lgains_t = pop_table(leader_t, "gains", f"{source} [leader]")
+    leader = parse(LeaderTable, leader_t, f"{source} [leader]")
+    if leader.trajectory == "waypoints" and not leader.waypoints:
+        raise ConfigError(f"{source} [leader] waypoints: needed by trajectory = 'waypoints'")
+    leader_gains = parse(LeaderGains, lgains_t, f"{source} [leader.gains]")
+    link = parse(LinkTable, link_t, f"{source} [link]")
+    if not 0.0 <= link.broadcast_rate_hz <= 50.0:
+        raise ConfigError(f"{source} [link] broadcast_rate_hz: must be in [0, 50], got {link.broadcast_rate_hz}")
+    failsafe = parse(FailsafeConfig, fs_t, f"{source} [failsafe]")
+    for name in ("imu_timeout_s", "gps_timeout_s", "leader_stale_s", "leader_timeout_s", "stop_decel_mps2"):
+        _positive(getattr(failsafe, name), f"{source} [failsafe] {name}")
+    if failsafe.leader_timeout_s < failsafe.leader_stale_s:
+        raise ConfigError(f"{source} [failsafe] leader_timeout_s: shorter than leader_stale_s")
+    loop = parse(LoopTable, loop_t, f"{source} [loop]")
+    _positive(loop.control_rate_hz, f"{source} [loop] control_rate_hz")
+    _positive(loop.sensor_rate_hz, f"{source} [loop] sensor_rate_hz")
+    if not 0 <= loop.realtime_priority <= 99:
+        raise ConfigError(f"{source} [loop] realtime_priority: must be 0..99, got {loop.realtime_priority}")
+    recorder = parse(RecorderTable, rec_t, f"{source} [recorder]")
+    params = parse(ParamsTable, params_t, f"{source} [params]")
+    cfg = RobotConfig(robot, devices, vehicle, calibration, estimator, controller, gains, leader, leader_gains, link,
+                      failsafe, loop, recorder, params, source)
+    if link.signing_key_file:
+        cfg.signing_key()                     # readable and well formed, now rather than at the first frame
+    return cfg
+
+
+def load(path: str | Path) -> RobotConfig:
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            raw = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    return from_dict(raw, str(path))

@@ -1,0 +1,140 @@
+"""Commands from the base station: MAVLink -> typed requests, and the answers. Pure.
+
+| request | MAVLink | parameters |
+|---|---|---|
+| arm / disarm | COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM (400) | param1 1 arm, 0 disarm |
+| mode | COMMAND_LONG MAV_CMD_DO_SET_MODE (176), or SET_MODE (#11) | param2 / custom_mode: Rover's numbers |
+| formation setpoint | COMMAND_LONG MAV_CMD_USER_1 (31010) | param1 separation m, param2 bearing deg |
+| controller switch | COMMAND_LONG MAV_CMD_USER_2 (31011) | param1 index in ``CONTROLLERS`` |
+| capabilities | MAV_CMD_REQUEST_MESSAGE (512) for AUTOPILOT_VERSION, or MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES (520) | |
+
+Modes are numbered as ArduPilot Rover numbers its own (``MODE_NUMBERS``), so MAVProxy and
+QGroundControl show and set them by name: HOLD is our stop, MANUAL the R/C pass-through,
+AUTO the leader's trajectory, FOLLOW the formation controller. Every COMMAND_LONG gets a
+COMMAND_ACK: the runtime decides ACCEPTED / DENIED / TEMPORARILY_REJECTED; commands not in
+the table get UNSUPPORTED.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from firmware_py.drivers.radio.mavlink import MAV
+
+MODE_NUMBERS = {"manual": 0, "stop": 4, "follower": 6, "leader": 10}   # ArduPilot Rover's MANUAL, HOLD, FOLLOW, AUTO
+MODE_NAMES = {number: name for name, number in MODE_NUMBERS.items()}
+CONTROLLERS = ("backstepping_nn", "sdre", "sdre_nn", "lyapunov_nn", "offset_p")
+CMD_SET_FORMATION = MAV.MAV_CMD_USER_1
+CMD_SELECT_CONTROLLER = MAV.MAV_CMD_USER_2
+
+
+@dataclass(frozen=True, slots=True)
+class Arm:
+    arm: bool
+
+
+@dataclass(frozen=True, slots=True)
+class SetMode:
+    mode: str             # stop | manual | leader | follower
+
+
+@dataclass(frozen=True, slots=True)
+class SetFormation:
+    separation_m: float
+    bearing_deg: float
+
+
+@dataclass(frozen=True, slots=True)
+class SelectController:
+    controller: str
+
+
+@dataclass(frozen=True, slots=True)
+class RequestVersion:
+    pass
+
+
+@dataclass(frozen=True, slots=True)
+class Invalid:
+    """A known command with impossible arguments (answered DENIED)."""
+
+    why: str
+
+
+Request = Arm | SetMode | SetFormation | SelectController | RequestVersion | Invalid
+
+
+def for_us(msg, system_id: int, component_id: int = 1) -> bool:
+    return msg.target_system == system_id and msg.target_component in (component_id, 0)
+
+
+def decode(msg, system_id: int, component_id: int = 1) -> Request | None:
+    """The request in a COMMAND_LONG or SET_MODE addressed to us; None if it is not for us
+    or not a command we know (a COMMAND_LONG then still needs an UNSUPPORTED ack)."""
+    kind = msg.get_type()
+    if kind == "SET_MODE":
+        if msg.target_system != system_id:
+            return None
+        return _mode(msg.custom_mode)
+    if kind != "COMMAND_LONG" or not for_us(msg, system_id, component_id):
+        return None
+    c, p1, p2 = msg.command, msg.param1, msg.param2
+    if c == MAV.MAV_CMD_COMPONENT_ARM_DISARM:
+        return Arm(p1 >= 0.5)
+    if c == MAV.MAV_CMD_DO_SET_MODE:
+        return _mode(p2)
+    if c == CMD_SET_FORMATION:
+        if not (math.isfinite(p1) and math.isfinite(p2) and p1 > 0.0 and -180.0 <= p2 <= 180.0):
+            return Invalid(f"formation {p1} m, {p2} deg")
+        return SetFormation(float(p1), float(p2))
+    if c == CMD_SELECT_CONTROLLER:
+        i = int(p1) if math.isfinite(p1) else -1
+        return SelectController(CONTROLLERS[i]) if 0 <= i < len(CONTROLLERS) and i == p1 else Invalid(f"controller {p1}")
+    if c == MAV.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES or (
+            c == MAV.MAV_CMD_REQUEST_MESSAGE and int(p1) == MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION):
+        return RequestVersion()
+    return None
+
+
+def _mode(number: float) -> SetMode | Invalid:
+    name = MODE_NAMES.get(int(number)) if math.isfinite(number) and number == int(number) else None
+    return SetMode(name) if name else Invalid(f"mode {number}")
+
+
+def ack(msg, result: int):
+    """COMMAND_ACK for a COMMAND_LONG (None for SET_MODE, which has no ack)."""
+    if msg.get_type() != "COMMAND_LONG":
+        return None
+    return MAV.MAVLink_command_ack_message(msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+
+
+def autopilot_version(software_version: int = 0x00010000):
+    """AUTOPILOT_VERSION: MAVLink 2 and parameters as floats (no mission, no FTP)."""
+    caps = MAV.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | MAV.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    return MAV.MAVLink_autopilot_version_message(caps, software_version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0)
+
+
+# --- MAVLink FTP: a proper refusal -------------------------------------------------------
+
+FTP_TERMINATE_SESSION, FTP_RESET_SESSIONS = 1, 2
+FTP_ACK, FTP_NAK = 128, 129
+FTP_ERR_UNKNOWN_COMMAND = 7
+
+
+def ftp_refusal(msg, system_id: int):
+    """The answer to a FILE_TRANSFER_PROTOCOL request for us: NAK "unknown command" (so
+    MAVProxy's parameter download falls back to the parameter protocol), except that
+    closing sessions is acknowledged. None when the request is not for us."""
+    if msg.get_type() != "FILE_TRANSFER_PROTOCOL" or msg.target_system != system_id:
+        return None
+    payload = bytes(msg.payload)
+    reply_seq = (payload[0] | payload[1] << 8) + 1 & 0xFFFF
+    session, opcode = payload[2], payload[3]
+    head = (reply_seq & 0xFF, reply_seq >> 8, session)
+    if opcode in (FTP_TERMINATE_SESSION, FTP_RESET_SESSIONS):
+        header = bytes(head + (FTP_ACK, 0, opcode, 0, 0, 0, 0, 0, 0))
+    else:
+        header = bytes(head + (FTP_NAK, 1, opcode, 0, 0, 0, 0, 0, 0, FTP_ERR_UNKNOWN_COMMAND))
+    return MAV.MAVLink_file_transfer_protocol_message(0, msg.get_srcSystem(), msg.get_srcComponent(),
+                                                      list(header.ljust(251, b"\0")))

@@ -1,0 +1,382 @@
+"""The on-board runtime: one robot's whole stack on its loop, the same on the robot and in HIL.
+
+    devices (by URL) -> drivers -> navigation filter -> robot core (modes and failsafes,
+    controller, leader link, telemetry) -> actuator map -> PWM bytes; every port's bytes,
+    the decoded topics and the events -> the recorder.
+
+Tasks (``firmware_py.onboard.loop``):
+
+| task | rate | does |
+|---|---|---|
+| sensors | ``[loop] sensor_rate_hz`` (200) | read the MNAV as it arrives: IMU -> predict, GPS -> update, R/C -> manual override |
+| control | ``[loop] control_rate_hz`` (50) | encoder -> wheel speed -> update; the estimate and its health -> the robot core (broadcast, receive, supervisor, controller) -> actuators; telemetry; recorder |
+| housekeeping | 4 Hz | systemd watchdog (only the loop pings it: a stalled loop stops the pings), status, recorder flush |
+
+Time: the loop's clock (monotonic on the robot, simulated in HIL) and an injected wall clock
+for signing timestamps and logs. Nothing else reads time.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import pymap3d
+
+from firmware_py.drivers.encoder.sources import EvdevSource
+from firmware_py.drivers.encoder.speed import SpeedEstimator
+from firmware_py.drivers.mnav.driver import DEFAULT_SEQUENCE, MnavDriver
+from firmware_py.drivers.pwm.actuator import ActuatorMap, ActuatorOutput
+from firmware_py.drivers.radio.tlog import TlogWriter
+from firmware_py.drivers.transport import Transport, open_transport
+from firmware_py.estimator.nav_filter import NavFilter, extrapolate
+from firmware_py.kernel.clock import Clock
+from firmware_py.onboard.config import RobotConfig
+from firmware_py.onboard.loop import Loop, Task, apply_realtime
+from firmware_py.kernel.messages import DriveCommand, GpsFix, ImuSample, RcInput
+from firmware_py.onboard.modes import Health
+from firmware_py.onboard.robot import Robot
+
+EVENTS_KEPT = 200               # the last transitions and notes, for the summary
+WINDOW_S = 60.0                 # the loop's statistics are also kept per window of this length
+ACTUATOR_TIMEOUT_S = 0.5        # writes failing for this long: the PWM link is lost
+PHASES = ("drivers", "estimator", "controller", "actuators", "telemetry", "recorder")
+
+
+def proc_status_kib(field: str) -> int | None:
+    """A memory figure of this process from /proc/self/status (``VmRSS`` now, ``VmHWM`` its
+    peak), KiB; None where /proc is not there."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return None
+
+
+def _servo_codec(protocol: str):
+    if protocol == "maestro":
+        from firmware_py.drivers.pwm.maestro import MaestroCodec
+        return MaestroCodec()
+    if protocol == "ssc32":
+        from firmware_py.drivers.pwm.ssc32 import Ssc32Codec
+        return Ssc32Codec()
+    from firmware_py.drivers.pwm.mnav_ss import SsCodec
+    return SsCodec()
+
+
+class RecordedTransport:
+    """A transport whose bytes, both ways, also go to the recorder, stamped with the time the
+    running task was given (``now``): what a replay hands the same task back at."""
+
+    def __init__(self, name: str, transport: Transport, recorder, now: Callable[[], int]) -> None:
+        self.name, self._t, self._recorder, self._now = name, transport, recorder, now
+
+    def __getattr__(self, item: str) -> Any:            # url, counters, connected, reconfigure, ...
+        return getattr(self._t, item)
+
+    @property
+    def connected(self) -> bool:
+        return self._t.connected
+
+    def read(self) -> bytes:
+        data = self._t.read()
+        if data and self._recorder is not None:
+            self._recorder.raw_in(self._now(), self.name, data)
+        return data
+
+    def write(self, data: bytes) -> bool:
+        ok = self._t.write(data)
+        if self._recorder is not None:
+            self._recorder.raw_out(self._now(), self.name, data)
+        return ok
+
+    def close(self) -> None:
+        self._t.close()
+
+
+@dataclass
+class PhaseCosts:
+    """Time spent per phase of the control path, ns (for the benchmark and the status)."""
+
+    ns: dict[str, int] = field(default_factory=lambda: dict.fromkeys(PHASES, 0))
+    ticks: int = 0
+
+    def per_tick_us(self) -> dict[str, float]:
+        return {k: v / max(self.ticks, 1) / 1000.0 for k, v in self.ns.items()}
+
+
+class Runtime:
+    def __init__(self, config: RobotConfig, clock: Clock, wall_us: Callable[[], int] | None = None,
+                 notifier=None, recorder_metadata: dict | None = None,
+                 on_command: Callable[[DriveCommand], None] | None = None) -> None:
+        self.cfg = config
+        self.clock = clock
+        self.started_us = clock.now_us()          # the loop's t0: its deadlines are t0 + k / rate
+        self._task_us: int | None = None          # the running task's time
+        self.on_command = on_command
+        self.wall_us = wall_us or (lambda: time.time_ns() // 1000)
+        self.notifier = notifier
+        self.notes: list[str] = []
+        self.events: deque[tuple[int, int, str]] = deque(maxlen=EVENTS_KEPT)   # (t_us, severity, text)
+        self.recorder = None
+        if config.recorder.enabled:
+            from firmware_py.onboard.recorder import Recorder
+            r = config.recorder
+            self.recorder = Recorder(r.directory, config.robot.name, flush_interval_s=r.flush_interval_s,
+                                     fsync_interval_s=r.fsync_interval_s, rotate_bytes=int(r.rotate_mb * 2 ** 20),
+                                     unix_us=self.wall_us(), metadata={"source": config.source, "config": config.raw,
+                                                                      "loop_t0_us": self.started_us,
+                                                                      **(recorder_metadata or {})})
+        d = config.devices
+
+        def port(name: str, url: str) -> RecordedTransport:
+            return RecordedTransport(name, open_transport(url, clock), self.recorder, self._now_us)
+
+        mnav_port = port("mnav", d.mnav)
+        self.mnav = MnavDriver(mnav_port, initial_baud=getattr(mnav_port._t, "baud", 38400) or 38400,
+                               run_baud=d.mnav_run_baud, startup=DEFAULT_SEQUENCE if d.mnav_startup else ())
+        self.encoder = EvdevSource(port("encoder", d.encoder))
+        cal, model = config.calibration, config.model
+        self.speed = SpeedEstimator(cal.encoder_counts_per_rev, model.wheel_radius_m, cal.speed_window_s,
+                                    edge_latency_s=cal.encoder_edge_latency_s)
+        self.actuators = ActuatorOutput(port("pwm", d.pwm), _servo_codec(d.pwm_protocol),
+                                        ActuatorMap.for_vehicle(model, cal.drive, cal.steering))
+        ports = {"radio": port("radio", d.radio)}
+        if d.gcs:
+            ports["gcs"] = port("gcs", d.gcs)
+        tlog = TlogWriter(Path(config.link.tlog_dir) / f"{config.robot.name}.tlog") if config.link.tlog_dir else None
+        self.robot = Robot(config.robot_spec(), ports, tlog)
+        self.robot.on_event = self._on_event
+        if self.recorder is not None:             # what the parameters were at start (the file's overrides)
+            self.recorder.event(self.started_us, "runtime_start", loop_t0_us=self.started_us,
+                                params=self.robot.params.changed())
+        self.nav = NavFilter(config.estimator)
+        self.costs = PhaseCosts()
+        self.last_imu_us: int | None = None
+        self.last_fix_us: int | None = None
+        self._ground_speed_mps: float | None = None     # the last fix's, for the speed limit
+        self.last_actuator_failure_us: int | None = None
+        self._failures_seen = 0
+        self._wheel_readings = 0
+        self._first_imu_us: int | None = None
+        self.windows: deque[dict[str, Any]] = deque(maxlen=24 * 60)   # a day of one-minute windows
+        self._window_us, self._window_runs, self._window_overruns, self._window_skipped = self.started_us, 0, 0, 0
+        self._start_pose = tuple(config.robot.start_pose) if config.robot.start_pose else None
+        self.first_control_us: int | None = None
+        lp = config.loop
+        self.loop = Loop([Task("sensors", lp.sensor_rate_hz, 1000.0, self.sensors),
+                          Task("control", lp.control_rate_hz, 3000.0, self.control),
+                          Task("housekeeping", 4.0, 2000.0, self.housekeeping)], t0_us=self.started_us)
+
+    # -- tasks --------------------------------------------------------------------------------
+
+    def _now_us(self) -> int:
+        return self.clock.now_us() if self._task_us is None else self._task_us
+
+    def sensors(self, t_us: int) -> None:
+        self._task_us = t_us
+        t0 = time.perf_counter_ns()
+        messages = self.mnav.poll(t_us)
+        t1 = time.perf_counter_ns()
+        origin = self.cfg.robot.origin
+        for msg in messages:
+            if isinstance(msg, ImuSample):
+                self.nav.imu(msg)
+                if self._start_pose is not None and self.nav.t_us is not None:
+                    self.nav.set_pose(*self._start_pose)          # a known start: no GPS here
+                    self._start_pose = None
+                self.nav.carlike()
+                self.last_imu_us = t_us
+            elif isinstance(msg, RcInput) and msg.manual_override:
+                # a human drives through the R/C: its steering is what the wheels are told
+                fraction = self.mnav.rc_steer_fraction()
+                if fraction is not None:
+                    self.nav.steering_command(fraction * self.cfg.vehicle.steer_limit_rad)
+            elif isinstance(msg, GpsFix) and msg.fresh:
+                e, n, _ = pymap3d.geodetic2enu(msg.lat_deg, msg.lon_deg, msg.alt_m, *origin)
+                self.nav.gps(t_us, float(e), float(n), msg.vel_e_mps, msg.vel_n_mps)
+                self.last_fix_us = t_us
+                self._ground_speed_mps = math.hypot(msg.vel_e_mps, msg.vel_n_mps)
+            if self.recorder is not None and not isinstance(msg, RcInput):
+                self.recorder.topic(t_us, msg)
+        t2 = time.perf_counter_ns()
+        self.costs.ns["drivers"] += t1 - t0
+        self.costs.ns["estimator"] += t2 - t1
+
+    def control(self, t_us: int) -> None:
+        self._task_us = t_us
+        unix_us = self.wall_us()
+        c = self.costs
+        t0 = time.perf_counter_ns()
+        ticks = self.encoder.poll(t_us)
+        wheel = self.speed.update(t_us, ticks.count, self.encoder.last_edge_t_us, self.encoder.quality)
+        t1 = time.perf_counter_ns()
+        self._wheel_readings += 1
+        if self._wheel_usable(t_us):
+            self.nav.wheel_speed(wheel.speed_mps, age_s=wheel.mean_age_s)
+        est = self.nav.estimate()
+        own = extrapolate(est.state, t_us) if est is not None and self.nav.ready else None
+        t2 = time.perf_counter_ns()
+        robot = self.robot
+        fresh = self._age(self.last_fix_us, t_us) <= self.cfg.failsafe.gps_timeout_s
+        robot.observe(own, self._ground_speed_mps if fresh else None)
+        robot.broadcast(t_us, unix_us)
+        robot.receive(t_us, unix_us)
+        health = Health(own_ok=own is not None and est.position_ok and est.heading_ok,
+                        imu_age_s=self._age(self.last_imu_us, t_us), gps_age_s=self._age(self.last_fix_us, t_us),
+                        actuator_ok=self._actuator_ok(t_us), manual_override=self.mnav.manual_override,
+                        leader_age_s=robot.leader_age_s(t_us), leader_distance_m=robot.leader_distance_m(t_us))
+        tau, u = robot.control(t_us, health)
+        t3 = time.perf_counter_ns()
+        command = DriveCommand(t_us, tau, u)
+        self.actuators.send(command)
+        if self.on_command is not None:
+            self.on_command(command)
+        if not health.manual_override:          # under R/C the sensors task gives the steering
+            self.nav.steering_command(u)
+        t4 = time.perf_counter_ns()
+        robot.report(t_us, unix_us)
+        t5 = time.perf_counter_ns()
+        if self.recorder is not None:
+            if own is not None:
+                self.recorder.topic(t_us, own)
+            self.recorder.topic(t_us, command)
+            self.recorder.poll(t_us)
+        t6 = time.perf_counter_ns()
+        for phase, dt in zip(PHASES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5)):
+            c.ns[phase] += dt
+        c.ticks += 1
+        if self.first_control_us is None:
+            self.first_control_us = t_us
+            if self.notifier is not None:
+                self.notifier.ready(self.status_text())
+
+    def housekeeping(self, t_us: int) -> None:
+        self._task_us = t_us
+        if self.notifier is not None:
+            self.notifier.watchdog()
+            self.notifier.status(self.status_text())
+        if self.recorder is not None:
+            self.recorder.poll(t_us)
+        if t_us - self._window_us >= WINDOW_S * 1e6:
+            self._close_window(t_us)
+
+    def _close_window(self, t_us: int) -> None:
+        """The control task over the last ``WINDOW_S``: run-time percentiles, overruns, skipped
+        periods and resident memory (the summary's ``windows``, a recorder event): what a soak
+        reads its trends from."""
+        st = self.loop.stats["control"]
+        n = st.runs - self._window_runs
+        recent = list(st.run_us)[-n:] if n > 0 else []
+        window = {"t_s": (t_us - self.started_us) * 1e-6, "runs": n,
+                  "overruns": st.overruns - self._window_overruns, "skipped": st.skipped - self._window_skipped,
+                  "run_us_p50": float(np.percentile(recent, 50)) if recent else None,
+                  "run_us_p99": float(np.percentile(recent, 99)) if recent else None,
+                  "rss_kib": proc_status_kib("VmRSS")}
+        self.windows.append(window)
+        if self.recorder is not None:
+            self.recorder.event(t_us, "loop_window", **window)
+        self._window_us, self._window_runs = t_us, st.runs
+        self._window_overruns, self._window_skipped = st.overruns, st.skipped
+
+    def _wheel_usable(self, t_us: int) -> bool:
+        """A reading the filter may use: not the first (no time base), not before the IMU has
+        started the filter, and not a "stopped" reading from an encoder that has shown no
+        edge yet within the stop timeout of the filter's start: a robot that boots moving (a
+        restart on the road) reads no edges in its first ticks, which must not start the
+        speed at 0."""
+        if self._wheel_readings < 2 or self.last_imu_us is None or not self.speed.timed:
+            return False
+        if self._first_imu_us is None:
+            self._first_imu_us = t_us
+        return self.encoder.last_edge_t_us is not None or \
+            (t_us - self._first_imu_us) * 1e-6 >= self.speed.stop_timeout_s
+
+    # -- health -------------------------------------------------------------------------------
+
+    @staticmethod
+    def _age(last_us: int | None, t_us: int) -> float:
+        return math.inf if last_us is None else (t_us - last_us) * 1e-6
+
+    def _actuator_ok(self, t_us: int) -> bool:
+        failures = self.actuators.counters.write_failures
+        if failures != self._failures_seen:
+            self._failures_seen = failures
+            self.last_actuator_failure_us = t_us
+        recent = self.last_actuator_failure_us is not None and \
+            (t_us - self.last_actuator_failure_us) * 1e-6 < ACTUATOR_TIMEOUT_S
+        return self.actuators.transport.connected and not recent
+
+    def _on_event(self, severity: int, text: str) -> None:
+        self.events.append((self.clock.now_us(), severity, text))
+        if self.recorder is not None:
+            self.recorder.event(self.clock.now_us(), "event", severity=severity, text=text)
+
+    def status_text(self) -> str:
+        d = self.robot.supervisor.decision
+        return f"{self.cfg.robot.name}: {d.mode} ({d.action}{', ' + d.cause if d.cause else ''})"
+
+    # -- running ------------------------------------------------------------------------------
+
+    def run(self, stop: Callable[[], bool], sleep: Callable[[float], None] = time.sleep) -> None:
+        """The robot's loop, until ``stop()``; the actuators are left at neutral however it ends."""
+        self.notes = apply_realtime(self.cfg.realtime)
+        for note in self.notes:
+            self.robot.event(note)
+        self.discard_stale_input()
+        # everything built so far lives as long as the process: out of the collector's sight,
+        # so a collection in the loop only walks what the loop itself allocated
+        gc.collect()
+        gc.freeze()
+        try:
+            self.loop.run(self.clock, stop, sleep)
+        finally:
+            self.close()
+
+    def discard_stale_input(self) -> dict[str, int]:
+        """Drop what the devices sent while no process read them: after a restart, a second
+        of MNAV packets (fixes that would start the position 1 s in the past) and of encoder
+        edges queued in the ports. Before the first tick; the bytes dropped per port."""
+        stale = {name: len(t.read()) for name, t in (("mnav", self.mnav.transport), ("encoder", self.encoder.transport),
+                                                      *self.robot.ports.items())}
+        if any(stale.values()):
+            self.robot.event("discarded stale input at start: " + ", ".join(f"{n} {b} B" for n, b in stale.items() if b))
+        return stale
+
+    def close(self) -> None:
+        self._task_us = None                       # what close writes is stamped with the clock
+        self.actuators.close()
+        self.robot.close()
+        for p in self.robot.ports.values():
+            p.close()
+        if self.recorder is not None:
+            self.recorder.close()
+        if self.notifier is not None:
+            self.notifier.stopping()
+
+    def summary(self) -> dict[str, Any]:
+        """Loop statistics, per-phase costs, counters: for the result file and the benchmark."""
+        d = self.robot.supervisor.decision
+        return {"loop": self.loop.summary(), "phase_us_per_tick": self.costs.per_tick_us(),
+                "decision": {"mode": d.mode, "action": d.action, "cause": d.cause},
+                "windows": list(self.windows),
+                "events": [{"t_s": (t - self.started_us) * 1e-6, "severity": sev, "text": text}
+                           for t, sev, text in self.events],
+                "startup_to_first_control_s": None if self.first_control_us is None
+                else (self.first_control_us - self.started_us) * 1e-6,
+                "nonfinite_commands": self.robot.nonfinite, "out_of_range_commands": self.robot.out_of_range,
+                "overspeed_ticks": self.robot.overspeed, "unencodable_messages": dict(self.robot.unencodable),
+                "nav": {"rejected": dict(self.nav.counters.rejected), "reacquisitions": self.nav.counters.reacquisitions,
+                        "imu_saturated": self.nav.counters.imu_saturated},
+                "mnav": self.mnav.decoder.counters.as_dict(), "encoder": self.encoder.counters.as_dict(),
+                "actuators": self.actuators.counters.as_dict(),
+                "recorder": None if self.recorder is None else self.recorder.counters.__dict__.copy()}

@@ -1,0 +1,83 @@
+"""``python -m firmware_py run --config robot.toml``: the robot's process, as systemd starts it
+(``deploy/firmware-py.service``) and as realtime HIL starts one per robot.
+
+Reads and validates the config (an error names the key and exits 2 before any device is
+opened), builds the runtime on the monotonic clock, tells systemd it is ready at the first
+control tick and pings the watchdog from the loop, and runs until SIGTERM/SIGINT (or
+``--duration``). However it ends (a signal, an exception), the actuators are left at neutral,
+the recorder is flushed and closed, and ``--summary`` gets the loop statistics.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+from firmware_py.kernel.clock import MonotonicClock
+from firmware_py.onboard.config import ConfigError, load
+from firmware_py.kernel.files import write_atomic
+from firmware_py.onboard.sdnotify import Notifier
+
+
+def _line(summary: dict) -> str:
+    c = summary["loop"]["control"]
+    return (f"control: {c['runs']} ticks, {c['overruns']} overruns, {c['skipped']} skipped, "
+            f"p50 {c['run_us_p50'] or 0:.0f} us, p99 {c['run_us_p99'] or 0:.0f} us, "
+            f"wake lateness p99 {c['late_us_p99'] or 0:.0f} us")
+
+
+def run(config_path: str | Path, duration_s: float | None = None, summary_path: str | Path | None = None) -> int:
+    from firmware_py.onboard.runtime import Runtime
+    t_start = time.perf_counter()
+    try:
+        cfg = load(config_path)
+    except ConfigError as exc:
+        print(f"firmware_py: {exc}", file=sys.stderr)
+        return 2
+    clock = MonotonicClock()
+    stopping = {"signal": None}
+
+    def on_signal(signum, _frame) -> None:
+        stopping["signal"] = signal.Signals(signum).name
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, on_signal)
+    runtime = Runtime(cfg, clock, notifier=Notifier())
+    end_us = None if duration_s is None else clock.now_us() + int(duration_s * 1e6)
+    print(f"firmware_py: {cfg.robot.name} (system id {cfg.robot.system_id}, {cfg.robot.role}) from {cfg.source}",
+          file=sys.stderr)
+    profile_path = os.environ.get("FIRMWARE_PY_PROFILE")      # a diagnostic: cProfile the whole loop
+    profiler = None
+    if profile_path:
+        import cProfile
+        profiler = cProfile.Profile()
+        profiler.enable()
+    try:
+        runtime.run(lambda: stopping["signal"] is not None or (end_us is not None and clock.now_us() >= end_us))
+    finally:
+        if profiler is not None:
+            profiler.disable()
+            profiler.dump_stats(profile_path)
+        summary = runtime.summary()
+        summary.update(robot=cfg.robot.name, stopped_by=stopping["signal"] or "duration",
+                       process_s=time.perf_counter() - t_start, final_mode=runtime.robot.supervisor.decision.mode,
+                       notes=runtime.notes, max_rss_kib=_max_rss_kib())
+        if summary_path:
+            write_atomic(summary_path, json.dumps(summary, indent=2, default=str) + "\n")
+        print(f"firmware_py: {cfg.robot.name} stopped ({summary['stopped_by']}); {_line(summary)}", file=sys.stderr)
+    return 0
+
+
+def _max_rss_kib() -> int:
+    """The process's peak resident memory. VmHWM, not getrusage's ru_maxrss: a process
+    started by fork + exec inherits its parent's ru_maxrss (Linux keeps it across exec)."""
+    from firmware_py.onboard.runtime import proc_status_kib
+    peak = proc_status_kib("VmHWM")
+    if peak is not None:
+        return peak
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss

@@ -1,0 +1,476 @@
+"""Command line: ``python -m firmware_py <command> ...``.
+
+  sim SCENARIO.toml --result R.json [--plots DIR] [--realtime] [--tlogs DIR] [--record DIR]   run a scenario (HIL)
+  sim SCENARIO.toml --report DIR                      the same, everything into one report folder
+  run --config robot.toml [--duration S] [--summary J]   the robot's runtime (what systemd starts)
+  replay LOG --result R.json [--robot NAME] [--param NAME=V]...   a recorded log through the runtime
+  replay LOG --through-plant [--controller C] --result R.json      ... closed loop through a simulated plant
+  replay LOG --lead [--controller C,C] --result R.json             ... a recorded vehicle leads two followers
+  log info|export|plot LOG [--robot NAME] [--to csv|tlog] [--out P]  inspect, export, plot a log
+  import comma2k19|f1tenth OUT_DIR [--dataset DS1]   a real recording as a log (MNAV, encoder bytes)
+  faults [--controller C]... [--quick] [--json F]    the fault matrix (exit 1 on any failed case)
+  gcs --url udpin:0.0.0.0:14550 [...]                 the base-station tool (python -m firmware_py gcs -h)
+  compare SCENARIO.toml... [--controller NAME]...    a markdown table of controllers per scenario
+  tune SCENARIO.toml... --controller NAME            search gains (CMA-ES), write a gains TOML
+  campaign CAMPAIGN.toml [--scheduler ADDR]          robustness campaign, locally or on Dask
+  estimate DATASET --format comma2k19|f1tenth --result R.json   the filter on a real recording
+  dump FILE --device mnav|maestro|encoder            decode a raw byte capture, one JSON per frame
+  bench sim [--scenario S] [--json OUT]              speed of the runner against the plant alone
+  bench riccati [--scenario S] [--json OUT]          our CARE solver against scipy's, tick by tick
+  bench codecs [--json OUT]                          decode throughput of every device codec
+  bench nav [--json OUT]                             navigation filter cost per IMU sample (EKF vs UKF)
+  bench link [--json OUT]                            MAVLink link cost per tick and decode speed vs pymavlink
+  bench runtime [--json OUT]                         on-board cost per tick by phase and controller, start-up, memory
+  bench replay [--json OUT]                          open-loop replay speed per robot against reading the log
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+
+def _write_json(path: str | Path, data: Any) -> None:
+    from firmware_py.kernel.files import write_atomic
+    write_atomic(path, json.dumps(data, indent=2, allow_nan=False) + "\n")
+
+
+def _cmd_gcs(args: list[str]) -> int:
+    from firmware_py.tools import basestation
+    return basestation.main(args)
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from firmware_py.hil import scenario
+    from firmware_py.hil.run import sim
+    sc = scenario.load(args.scenario)
+    result, plots, tlogs, record = args.result, args.plots, args.tlogs, args.record
+    if args.report:                     # the whole report folder
+        report = Path(args.report)
+        result, plots, tlogs = result or report / "result.json", plots or report / "plots", tlogs or report / "tlogs"
+        record = record or (report / "log" if sc.sensors.mode == "emulated" else None)
+    if not result:
+        raise scenario.ScenarioError("sim: give --result R.json or --report DIR")
+    if record and sc.sensors.mode != "emulated":
+        raise scenario.ScenarioError(f"{args.scenario}: --record needs [sensors] mode = \"emulated\" (the recorder "
+                                     f"is the runtime's, which only full-stack HIL runs)")
+    out = sim.run(sc, progress=not args.no_progress and sys.stderr.isatty(), realtime=args.realtime,
+                  tlog_dir=tlogs, record_dir=record, run_dir=args.run_dir)
+    _write_json(result, out.result)
+    if plots:
+        from firmware_py.hil.run.plots import write_plots
+        write_plots(out, plots)
+    table = summary_table(out.result)
+    print(table)
+    if args.report:
+        from firmware_py.kernel.files import write_atomic
+        write_atomic(Path(args.report) / "summary.md", table + "\n")
+        print(f"report: {args.report}/ (result.json, summary.md, plots/, tlogs/{', log/' if record else ''})")
+    if out.aborted:
+        print(f"run stopped at {out.aborted['t_s']:.2f} s: {out.aborted['reason']}", file=sys.stderr)
+        return 3
+    return 0
+
+
+def summary_table(result: dict[str, Any]) -> str:
+    """The terminal summary of a run: the formation per follower, then each runtime's loop."""
+    lines = [f"{result['scenario']}: {result['duration_s']:.0f} s simulated in {result['wall_s']:.2f} s "
+             f"({result['realtime_factor']:.1f}x real time)", "",
+             "| follower | controller | separation RMS (mm) | bearing RMS (deg) | settled (s) | non-finite |",
+             "|---|---|---|---|---|---|"]
+    for f in result["followers"]:
+        settle = f["settling_time_s"]
+        lines.append(f"| {f['name']} | {f['controller']} | {1000 * f['separation_error_rms_m']:.2f} | "
+                     f"{f['bearing_error_rms_deg']:.3f} | {'never' if settle is None else f'{settle:.1f}'} | "
+                     f"{f['nonfinite_commands']} |")
+    robots = {n: r for n, r in result.get("robots", {}).items() if "runtime" in r}
+    if robots:
+        est = result.get("estimation", {})
+        lines += ["", "| robot | mode (action) | control p50 / p99 (us) | overruns | position error RMS (m) | events |",
+                  "|---|---|---|---|---|---|"]
+        for name, r in robots.items():
+            rt = r["runtime"]
+            c = rt["loop"]["control"]
+            d = rt["decision"]
+            pos = est.get(name, {}).get("position_error_rms_m")
+            lines.append(f"| {name} | {d['mode']} ({d['action']}) | {c['run_us_p50'] or 0:.0f} / {c['run_us_p99'] or 0:.0f} "
+                         f"| {c['overruns']} | {'-' if pos is None else f'{pos:.3f}'} | {len(rt['events'])} |")
+    return "\n".join(lines)
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from firmware_py.hil.replay import open_loop as replay
+    log = replay.load(args.log, args.robot)
+    bar = None
+    if not args.no_progress and sys.stderr.isatty():
+        from tqdm import tqdm
+        bar = tqdm(total=len(log.times), unit="rec", desc=f"replay {log.robot}", mininterval=0.5, leave=False)
+
+    def progress(i: int, n: int) -> None:
+        bar.total = n
+        bar.n = i
+        bar.refresh()
+    overrides = replay.parse_overrides(args.param or [])
+    if args.lead:
+        from firmware_py.hil.replay import lead as replay_formation
+        rows = []
+        for controller in args.controller.split(",") if args.controller else ["sdre"]:
+            result = replay_formation.run(log, controller.strip())
+            rows.append(result)
+            for f in result["followers"]:
+                est = f["separation_error_vs_leader_estimate_rms_m"]
+                print(f"{log.robot} leads {f['name']} ({f['controller']}, {f['bearing_deg']:+.1f} deg): separation RMS "
+                      f"{1000 * f['separation_error_rms_m']:.1f} mm against the recording's reference, "
+                      f"{'-' if est is None else f'{1000 * est:.1f} mm'} against the leader's broadcast estimate, "
+                      f"bearing RMS {f['bearing_error_rms_deg']:.2f} deg, non-finite {f['nonfinite_commands']}")
+        _write_json(args.result, rows if len(rows) > 1 else rows[0])
+        return 0
+    if args.through_plant:
+        from firmware_py.hil.replay import through_plant as replay_plant
+        result = replay_plant.run(log, args.controller, overrides, args.key_file)
+        trace = result.pop("trace")
+        _write_json(args.result, result)
+        if args.plots:
+            replay_plant.plot(trace, result, args.plots)
+        sep, settle = result["separation_error_rms_m"], result["settling_time_s"]
+        sep_text = "-" if sep is None else f"{1000 * sep:.2f} mm"
+        settle_text = "never" if settle is None else f"at {settle:.1f} s"
+        print(f"{log.robot} through a simulated plant with {result['controller']}: separation RMS {sep_text}, "
+              f"bearing RMS {result['bearing_error_rms_deg'] or 0:.3f} deg, settled {settle_text}, "
+              f"non-finite {result['nonfinite_commands']}; {result['realtime_factor'] or 0:.0f}x real time")
+        if result["aborted"]:
+            print(f"stopped at {result['aborted']['t_s']:.2f} s: {result['aborted']['reason']}", file=sys.stderr)
+            return 3
+        return 0
+    if args.controller:
+        raise replay.ReplayError("--controller needs --through-plant (open loop replays the recorded controller)")
+    out = replay.run(log, overrides, args.key_file, progress if bar else None)
+    if bar is not None:
+        bar.close()
+    result = replay.report(out)
+    _write_json(args.result, result)
+    first = result.get("first_divergence")
+    where = "none" if first is None else f"at {first['t_s']:.3f} s (tick {first['tick']})"
+    print(f"{log.robot}: {result['commands_identical']} of {result['commands_total']} commands bit-identical; "
+          f"first divergence {where}; {log.duration_s:.1f} s replayed in {out.wall_s:.2f} s "
+          f"({result['realtime_factor'] or 0:.0f}x real time)")
+    if "estimation" in result and result["estimation"]:
+        e = result["estimation"]
+        print(f"estimate against the recording's truth: position RMS {e['position_error_rms_m']:.3f} m, "
+              f"heading RMS {e['heading_error_rms_deg']:.2f} deg")
+    return 0
+
+
+def _cmd_log(args: argparse.Namespace) -> int:
+    from firmware_py.tools import logtool
+    if args.action == "info":
+        info = logtool.info(args.log, args.robot)
+        if args.json:
+            _write_json(args.json, info)
+        print(logtool.format_info(info))
+    elif args.action == "export":
+        directory, robot = logtool.resolve(args.log, args.robot)
+        if args.to == "tlog":
+            out = Path(args.out or f"{robot}.tlog")
+            counts = logtool.export_tlog(args.log, robot, out)
+            print(f"{out}: {counts['frames_in']} frames in, {counts['frames_out']} out, "
+                  f"{counts['unframed_bytes']} bytes outside frames")
+        else:
+            paths = logtool.export_csv(args.log, robot, args.out or f"{robot}-csv")
+            print("\n".join(str(p) for p in paths))
+    else:
+        directory, robot = logtool.resolve(args.log, args.robot)
+        paths = logtool.plot(args.log, robot, args.out or f"{robot}-plots")
+        print("\n".join(str(p) for p in paths))
+    return 0
+
+
+def _cmd_faults(args: argparse.Namespace) -> int:
+    from firmware_py.hil.studies import fault_matrix
+    controllers = tuple(args.controller) if args.controller else fault_matrix.CONTROLLERS
+    rows = fault_matrix.run(controllers, quick=args.quick, workers=args.workers, progress=not args.no_progress)
+    text = fault_matrix.table(rows)
+    print(text)
+    if args.json:
+        _write_json(args.json, rows)
+    failed = [r for r in rows if not r["passed"]]
+    print(f"{len(rows) - len(failed)} of {len(rows)} cases pass")
+    return 1 if failed else 0
+
+
+def _cmd_import(args: argparse.Namespace) -> int:
+    from firmware_py.hil.data import importers
+    path = importers.import_dataset(args.kind, args.out, args.dataset, args.path)
+    print(f"{path}: {path.stat().st_size} bytes")
+    return 0
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from firmware_py.onboard import service
+    return service.run(args.config, args.duration, args.summary)
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from firmware_py.hil import scenario
+    from firmware_py.hil.run import sim
+    controllers = args.controller or ["backstepping_nn", "offset_p"]
+    rows: dict[tuple[str, str], dict[str, Any]] = {}
+    records = []
+    for path in args.scenarios:
+        base = scenario.load(path)
+        for ctrl in controllers:
+            sc = base if all(f.controller == ctrl for f in base.followers) else base.with_controller(ctrl)
+            try:
+                res = sim.run(sc).result
+            except ValueError as exc:          # the controller refuses a follower's formation
+                print(f"{base.name}, {ctrl}: n/a: {exc}", file=sys.stderr)
+                for f in base.followers:
+                    rows.setdefault((base.name, f.name), {"formation": f.formation})[ctrl] = "n/a"
+                continue
+            for f in res["followers"]:
+                cell = (f"{1000 * f['separation_error_rms_m']:.3f} / {f['bearing_error_rms_deg']:.4f} / "
+                        f"{f['drive_torque_max_abs_n_m']:.1f}" + ("" if f["converged"] else " (not settled)"))
+                rows.setdefault((base.name, f["name"]), {"formation": f["formation"]})[ctrl] = cell
+                records.append({"scenario": base.name, **f})
+    lines = ["| scenario | follower | formation | " + " | ".join(controllers) + " |",
+             "|---|---|---|" + "---:|" * len(controllers)]
+    for (name, follower), cells in rows.items():
+        lines.append(f"| {name} | {follower} | {cells['formation']} | "
+                     + " | ".join(cells.get(c, "") for c in controllers) + " |")
+    print("cells: separation RMS (mm) / bearing RMS (deg) / peak drive torque (N m), last 25 % of the run")
+    print("\n".join(lines))
+    if args.json:
+        _write_json(args.json, records)
+    return 0
+
+
+def _cmd_tune(args: argparse.Namespace) -> int:
+    from firmware_py.hil.studies import tune
+    out = args.out or f"out/tuned-{args.controller}.toml"
+    state = args.state or f"out/tune-{args.controller}.state"
+    result = tune.tune(args.scenarios, args.controller, out, seed=args.seed, generations=args.generations,
+                       popsize=args.popsize, params=args.params.split(",") if args.params else None,
+                       state_path=state, workers=args.workers, progress=not args.no_progress and sys.stderr.isatty())
+    print(f"best cost {result.best_cost:.4f} after {result.generations} generations "
+          f"({result.evaluations} evaluations, {result.wall_s:.0f} s); gains written to {out}")
+    for name, value in result.best.items():
+        print(f"  {name} = {value:.6g}")
+    return 0
+
+
+def _cmd_campaign(args: argparse.Namespace) -> int:
+    from firmware_py.hil.studies import campaign
+    camp, rows, summary, wall = campaign.execute(args.campaign, workers=args.workers, scheduler=args.scheduler,
+                                                 progress=not args.no_progress and sys.stderr.isatty(),
+                                                 max_samples=args.max_samples)
+    print(campaign.markdown(camp, summary, wall, len(rows)))
+    if args.json:
+        _write_json(args.json, {"campaign": camp.name, "seed": camp.seed, "mode": camp.mode, "wall_s": wall,
+                                "engine": args.scheduler or f"process pool ({args.workers or os.cpu_count()} workers)",
+                                "summary": summary, "rows": rows})
+    if args.plots:
+        campaign.plots(camp, rows, args.plots)
+    return 0
+
+
+def _cmd_estimate(args: argparse.Namespace) -> int:
+    from firmware_py.hil.data import datasets, estimate
+    path = Path(args.dataset)
+    if not path.is_dir():
+        raise ValueError(f"{path}: not a dataset directory")
+    rec = datasets.load_comma2k19(path) if args.format == "comma2k19" else datasets.load_f1tenth(path.name, path)
+    outage = None
+    if args.gps_outage:
+        try:
+            start, duration = (float(x) for x in args.gps_outage.split(","))
+        except ValueError:
+            raise ValueError(f"--gps-outage {args.gps_outage!r}: expected START,DURATION in seconds") from None
+        outage = (start, duration)
+    track, nav = estimate.run(rec, outage=outage)
+    result = estimate.score(rec, track, nav, outage)
+    _write_json(args.result, result)
+    if args.plots:
+        estimate.plots(rec, track, args.plots)
+    keys = ("position_error_rms_m", "position_error_max_m", "heading_error_rms_deg", "speed_error_rms_mps",
+            "final_position_error_m", "outage_end_error_m", "odometry_error_rms_m")
+    print(", ".join(f"{k} {result[k]:.3f}" for k in keys if k in result))
+    return 0
+
+
+def _cmd_dump(args: argparse.Namespace) -> int:
+    """One JSON object per decoded frame, then one line of counters (like mavlogdump.py)."""
+    import dataclasses
+    from firmware_py.drivers.registry import decoder
+    dec = decoder(args.device)
+    path = Path(args.file)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read: {exc.strerror}") from None
+    out = sys.stdout
+    for start in range(0, max(len(data), 1), args.chunk):
+        for msg in dec.feed(data[start:start + args.chunk], 0):
+            record = {"type": type(msg).__name__, **dataclasses.asdict(msg)}
+            out.write((json.dumps(record) if args.format == "jsonl" else repr(msg)) + "\n")
+    counters = {"type": "counters", **dec.counters.as_dict()}
+    out.write((json.dumps(counters) if args.format == "jsonl" else repr(counters)) + "\n")
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from firmware_py.hil.studies import bench
+    if args.what == "sim":
+        out = bench.run(args.scenario or bench.DEFAULT_SCENARIO, repeat=args.repeat)
+    elif args.what == "codecs":
+        out = bench.codecs()
+    elif args.what == "nav":
+        out = bench.nav()
+    elif args.what == "link":
+        out = bench.link()
+    elif args.what == "runtime":
+        out = bench.runtime()
+    elif args.what == "replay":
+        out = bench.replay_speed()
+    else:
+        out = bench.riccati(args.scenario or bench.RICCATI_SCENARIO)
+    if args.json:
+        _write_json(args.json, out)
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m firmware_py", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("sim", help="run a scenario and write its result")
+    p.add_argument("scenario")
+    p.add_argument("--result", help="result JSON to write")
+    p.add_argument("--report", metavar="DIR", help="a report folder: result.json, summary.md, plots/, tlogs/, log/")
+    p.add_argument("--plots", help="directory for the thesis-figure plots")
+    p.add_argument("--realtime", action="store_true",
+                   help="pace the run to the wall clock (watch and tune it live from a base station)")
+    p.add_argument("--tlogs", metavar="DIR", help="write each robot's MAVLink telemetry log (DIR/NAME.tlog)")
+    p.add_argument("--record", metavar="DIR", help="write each robot's recorder log (full-stack HIL)")
+    p.add_argument("--run-dir", metavar="DIR",
+                   help="realtime full-stack HIL: the robots' configs, ptys, logs and summaries (default: a temp dir)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_sim)
+
+    p = sub.add_parser("run", help="the robot's runtime (what the systemd unit starts)")
+    p.add_argument("--config", required=True, help="the robot's TOML (deploy/robot.toml is the thesis robot's)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds (default: until SIGTERM/SIGINT)")
+    p.add_argument("--summary", help="write the loop statistics and counters here as JSON on exit")
+    p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("replay", help="replay a recorder log through the runtime and compare its commands")
+    p.add_argument("log", help="a log directory (sim --record DIR) or one of its segment files")
+    p.add_argument("--robot", help="whose log, when the directory holds several")
+    p.add_argument("--result", required=True)
+    p.add_argument("--param", action="append", metavar="NAME=VALUE", help="override a parameter (repeatable)")
+    p.add_argument("--key-file", help="the fleet signing key of the recorded run, if not where the log says")
+    p.add_argument("--through-plant", action="store_true",
+                   help="closed loop: a simulated plant with the recorded sensor errors and leader stream")
+    p.add_argument("--controller", help="with --through-plant: the formation controller to try instead; "
+                                        "with --lead: the followers' controllers, comma-separated")
+    p.add_argument("--lead", action="store_true",
+                   help="the log's vehicle (an imported recording) leads two simulated full-stack followers")
+    p.add_argument("--plots", help="with --through-plant: plots of the replayed formation")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_cmd_replay)
+
+    p = sub.add_parser("log", help="a recorder log: info, export (csv, tlog), plot")
+    p.add_argument("action", choices=["info", "export", "plot"])
+    p.add_argument("log", help="a log directory or one of its segment files")
+    p.add_argument("--robot", help="whose log, when the directory holds several")
+    p.add_argument("--to", choices=["csv", "tlog"], default="csv", help="export: CSV per topic, or the MAVLink tlog")
+    p.add_argument("--out", help="export/plot: output directory (csv, plot) or file (tlog)")
+    p.add_argument("--json", help="info: also write it as JSON")
+    p.set_defaults(func=_cmd_log)
+
+    p = sub.add_parser("faults", help="the fault matrix: every shipped fault for every controller")
+    p.add_argument("--controller", action="append", help="only these controllers (repeatable)")
+    p.add_argument("--quick", action="store_true", help="the rows CI runs")
+    p.add_argument("--workers", type=int, help="processes (default: every core)")
+    p.add_argument("--json", help="write the rows as JSON")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_cmd_faults)
+
+    p = sub.add_parser("import", help="a real recording as a recorder log, in the devices' byte formats")
+    p.add_argument("kind", choices=["comma2k19", "f1tenth"])
+    p.add_argument("out", help="directory for the log")
+    p.add_argument("--dataset", help="f1tenth: DS1..DS5 (default DS1)")
+    p.add_argument("--path", help="the recording's directory (default: ../shared/data/...)")
+    p.set_defaults(func=_cmd_import)
+
+    p = sub.add_parser("compare", help="compare controllers on scenarios (markdown table)")
+    p.add_argument("scenarios", nargs="+")
+    p.add_argument("--controller", action="append", help="controller to run every follower with (repeatable)")
+    p.add_argument("--json", help="also write the rows as JSON")
+    p.set_defaults(func=_cmd_compare)
+
+    p = sub.add_parser("tune", help="search a controller's gains over scenarios (CMA-ES, resumable)")
+    p.add_argument("scenarios", nargs="+")
+    p.add_argument("--controller", required=True)
+    p.add_argument("--params", help="comma-separated gains to tune (default: the controller's search space)")
+    p.add_argument("--generations", type=int, default=10)
+    p.add_argument("--popsize", type=int, help="candidates per generation (default: CMA-ES's)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--state", help="checkpoint to resume from (default: out/tune-CONTROLLER.state)")
+    p.add_argument("--out", help="TOML of the tuned gains (default: out/tuned-CONTROLLER.toml)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_cmd_tune)
+
+    p = sub.add_parser("campaign", help="robustness campaign: a grid or Monte Carlo over scenario parameters")
+    p.add_argument("campaign")
+    p.add_argument("--workers", type=int, help="local process pool size (default: every core)")
+    p.add_argument("--scheduler", help="run on a Dask distributed cluster instead, e.g. tcp://10.0.0.5:8786")
+    p.add_argument("--json", help="write every row and the summary as JSON")
+    p.add_argument("--plots", help="directory for the campaign's plots")
+    p.add_argument("--max-samples", type=int, help="run only the first N samples (the same draws)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_cmd_campaign)
+
+    p = sub.add_parser("estimate", help="run the navigation filter over a real recording and score it")
+    p.add_argument("dataset", help="the recording's directory")
+    p.add_argument("--format", required=True, choices=["comma2k19", "f1tenth"])
+    p.add_argument("--result", required=True)
+    p.add_argument("--gps-outage", help="START,DURATION in seconds from the start: drop the fixes inside")
+    p.add_argument("--plots")
+    p.set_defaults(func=_cmd_estimate)
+
+    p = sub.add_parser("dump", help="decode a raw byte capture of a device, one JSON object per frame")
+    p.add_argument("file")
+    p.add_argument("--device", required=True, help="mnav | maestro | encoder | mnav-ss")
+    p.add_argument("--format", choices=["jsonl", "text"], default="jsonl")
+    p.add_argument("--chunk", type=int, default=4096, help="bytes fed to the decoder at a time")
+    p.set_defaults(func=_cmd_dump)
+
+    p = sub.add_parser("bench", help="benchmarks")
+    p.add_argument("what", choices=["sim", "riccati", "codecs", "nav", "link", "runtime", "replay"])
+    p.add_argument("--scenario", help="scenario file (default: the thesis section 5 scenario)")
+    p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--json", help="write the figures as JSON")
+    p.set_defaults(func=_cmd_bench)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from firmware_py.kernel.process import limit_blas_threads
+    limit_blas_threads()
+    from firmware_py.kernel.tables import TableError
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["gcs"]:                      # the base-station tool parses its own options
+        return _cmd_gcs(argv[1:])
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (TableError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2

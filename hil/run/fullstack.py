@@ -1,0 +1,190 @@
+"""Full-stack HIL in one process (``[sensors] mode = "emulated"``): every robot's real
+runtime (``firmware_py.onboard.runtime.Runtime``: drivers, navigation filter, modes and failsafes,
+controller, actuator map, MAVLink, recorder), built from a robot configuration like the one
+on the robot, against its devices' emulators (``firmware_py.hil.world.devices``) and the plant, on one
+simulated clock: deterministic for a seed and faster than real time.
+
+Each robot's configuration is generated from the scenario (``robot_config``) and read by the
+same parser as ``deploy/robot.toml``; its devices are ``sim://`` URLs. The robots talk over
+``firmware_py.hil.world.radio``'s channel (the scenario's ``[radio]``, or an ideal 20 Hz link without one) and,
+with ``[gcs]``, to a base station.
+
+Per control tick: the devices emit what they send at t (the MNAV packet, the encoder's
+records), every runtime runs its tasks due at t (leader first, so its broadcast is on the
+air for the followers at zero latency), and the Maestro emulators turn the PWM bytes
+written into the plant's inputs for the next control period.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from firmware_py.drivers.pwm.actuator import ActuatorMap
+from firmware_py.drivers.transport import SimDevices
+from firmware_py.onboard import config as robot_config_mod
+from firmware_py.kernel.clock import SimClock
+from firmware_py.onboard.runtime import Runtime
+from firmware_py.hil.world.devices import SPEED_WINDOW_S, RobotDevices, estimator_table
+from firmware_py.hil.world.gcs import GcsBridge
+from firmware_py.hil.world.gps_error import SharedGpsError, profile as gps_profile
+from firmware_py.hil.world.radio import RadioNetwork, RadioSpec
+from firmware_py.hil.scenario import Scenario
+
+MAX_ACCEL_MPS2 = 15.0                          # 3/4 of the MNAV100CA's 2 g
+SIM_EPOCH_UNIX_US = 1_767_225_600_000_000     # 2026-01-01: the wall clock of a simulated run
+
+
+def _plain(value: Any) -> Any:
+    """A dataclass's values as TOML-able data (tuples -> lists, nested dataclasses -> tables)."""
+    if dataclasses.is_dataclass(value):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, tuple):
+        return [_plain(v) for v in value]
+    return value
+
+
+def robot_config(scenario: Scenario, name: str, system_id: int, urls: dict[str, str], *, follows_system_id: int = 1,
+                 broadcast_rate_hz: float = 20.0, signing_key_file: str = "", record_dir: str | Path | None = None,
+                 tlog_dir: str | Path | None = None) -> dict[str, Any]:
+    """The robot's configuration (the ``deploy/robot.toml`` layout) for HIL."""
+    p, m = scenario.plant, scenario.controller_model()
+    leader = scenario.leader
+    follower = next((f for f in scenario.followers if f.name == name), None)
+    raw: dict[str, Any] = {
+        "robot": {"name": name, "system_id": system_id, "role": "follower" if follower else "leader",
+                  "start_mode": "follower" if follower else "leader", "start_armed": True},
+        "devices": {"mnav": urls["mnav"], "mnav_startup": True, "encoder": urls["encoder"], "pwm": urls["pwm"],
+                    "pwm_protocol": "maestro", "radio": urls["radio"], "gcs": urls.get("gcs", "")},
+        "vehicle": {"mass_kg": m.mass_kg, "length_m": m.length_m, "wheel_radius_m": m.wheel_radius_m,
+                    "steer_tau_s": m.steer_tau_s, "steer_limit_rad": m.steer_limit_rad,
+                    "drive_torque_limit_n_m": m.drive_torque_limit_n_m, "steer_rate_limit_radps": p.steer_rate_limit_radps},
+        "calibration": {"speed_window_s": SPEED_WINDOW_S},
+        "estimator": estimator_table(gps_profile(scenario.sensors.gps_profile)),
+        "leader": {"trajectory": leader.trajectory, "speed_mps": leader.speed_mps, "radius_m": leader.radius_m,
+                   "turn": leader.turn, "start": _plain(leader.start), "waypoints": _plain(leader.waypoints),
+                   "amplitude_m": leader.amplitude_m, "period_s": leader.period_s,
+                   "stop_decel_mps2": leader.stop_decel_mps2, "gains": _plain(leader.gains)},
+        "link": {"broadcast_rate_hz": broadcast_rate_hz, "signing_key_file": signing_key_file,
+                 "latency_floor_s": scenario.radio.latency_s if scenario.radio else 0.0,
+                 "tlog_dir": str(tlog_dir) if tlog_dir else ""},
+        "loop": {"control_rate_hz": scenario.control_rate_hz, "sensor_rate_hz": scenario.control_rate_hz},
+        # as deploy/robot.toml: no faster than the MNAV's accelerometers (+-2 g) can follow
+        "failsafe": {"max_accel_mps2": MAX_ACCEL_MPS2},
+        "recorder": {"enabled": record_dir is not None, "directory": str(record_dir or ""), "flush_interval_s": 1.0},
+        "params": {"file": ""},
+    }
+    if follower is not None:
+        raw["controller"] = {"name": follower.controller, "formation": follower.formation,
+                             "follows_system_id": follows_system_id, "separation_m": follower.separation_m,
+                             "bearing_deg": follower.bearing_deg, "gains": _plain(follower.gains)}
+    return raw
+
+
+class Fleet:
+    """The robots' devices, radio channel, base-station bridge and configurations, whoever
+    runs the runtimes: ``connect(name, kind, device)`` makes a device reachable and returns
+    the URL the robot's config names it by (``sim://`` in one process, a pty's slave for
+    robot processes)."""
+
+    def __init__(self, scenario: Scenario, system_ids: dict[str, int], connect, *, tag: str,
+                 signing_key: bytes | None = None, record_dir: str | Path | None = None,
+                 tlog_dir: str | Path | None = None, key_dir: str | Path | None = None,
+                 origin: tuple[float, float, float] = robot_config_mod.ORIGIN) -> None:
+        self.scenario = scenario
+        radio = scenario.radio or RadioSpec()
+        self.network = RadioNetwork(radio, np.random.default_rng((scenario.seed, 3)))
+        self.bridge = GcsBridge(scenario.gcs.url) if scenario.gcs else None
+        prof = gps_profile(scenario.sensors.gps_profile)
+        shared = SharedGpsError(prof, np.random.default_rng((scenario.seed, 4)))
+        followed = {f.follows for f in scenario.followers}
+        follows = {f.name: f.follows for f in scenario.followers}
+        key_file = ""
+        if signing_key is not None:
+            key_path = Path(key_dir or record_dir or tlog_dir or tempfile.gettempdir()) / f".{tag}-fleet.key"
+            key_path.parent.mkdir(parents=True, exist_ok=True)
+            key_path.write_text(signing_key.hex() + "\n")
+            key_file = str(key_path)
+        cal = robot_config_mod.CalibrationTable()
+        m = scenario.controller_model()
+        self.devices: dict[str, RobotDevices] = {}
+        self.configs: dict[str, dict[str, Any]] = {}
+        for idx, (name, sysid) in enumerate(system_ids.items()):
+            dev = self.devices[name] = RobotDevices((scenario.seed, 5, idx), prof, shared, origin,
+                                                    m.wheel_radius_m, ActuatorMap.for_vehicle(m, cal.drive, cal.steering))
+            urls = {kind: connect(name, kind, device)
+                    for kind, device in (("mnav", dev.mnav), ("encoder", dev.encoder), ("pwm", dev.maestro),
+                                         ("radio", self.network.port(name)))}
+            if self.bridge is not None:
+                urls["gcs"] = connect(name, "gcs", self.bridge.port(name))
+            self.configs[name] = robot_config(scenario, name, sysid, urls,
+                                              follows_system_id=system_ids.get(follows.get(name, "leader"), 1),
+                                              broadcast_rate_hz=radio.rate_hz if name in followed else 0.0,
+                                              signing_key_file=key_file, record_dir=record_dir, tlog_dir=tlog_dir)
+            self.configs[name]["robot"]["origin"] = list(origin)
+
+    def sense(self, t_us: int, states: dict[str, tuple], rates: dict[str, tuple], lever_m: float) -> None:
+        self.network.advance(t_us)
+        length = self.scenario.plant.length_m
+        for name, dev in self.devices.items():
+            dev.sense(t_us, states[name], rates[name], lever_m, length)
+
+    def plant_inputs(self, t_us: int) -> dict[str, tuple[float, float]]:
+        out = {}
+        for name, dev in self.devices.items():
+            cmd = dev.plant_inputs(t_us)
+            out[name] = (cmd.tau_drive_n_m, cmd.steer_cmd_rad)
+        return out
+
+    def close(self) -> None:
+        if self.bridge is not None:
+            self.bridge.close()
+
+
+class FullStack:
+    """Every runtime in this process on one simulated clock, its devices as ``sim://``."""
+
+    def __init__(self, scenario: Scenario, system_ids: dict[str, int], start_steer: dict[str, float], *,
+                 signing_key: bytes | None = None, record_dir: str | Path | None = None,
+                 tlog_dir: str | Path | None = None, key_dir: str | Path | None = None, realtime_wall_us=None) -> None:
+        self.scenario = scenario
+        self.clock = SimClock(0)
+        self._sims = SimDevices("hil")
+        self.tag = self._sims.tag
+        self.runtimes: dict[str, Runtime] = {}
+        self.fleet: Fleet | None = None
+        wall = realtime_wall_us or (lambda: SIM_EPOCH_UNIX_US + self.clock.now_us())
+        try:
+            self.fleet = Fleet(scenario, system_ids, self._register, tag=self.tag, signing_key=signing_key,
+                               record_dir=record_dir, tlog_dir=tlog_dir, key_dir=key_dir)
+            self.network = self.fleet.network
+            for name, raw in self.fleet.configs.items():
+                cfg = robot_config_mod.from_dict(raw, f"<hil {name}>")
+                runtime = Runtime(cfg, self.clock, wall, recorder_metadata={"scenario": scenario.name, "hil": True})
+                runtime.robot.start_steer(start_steer[name])
+                self.runtimes[name] = runtime
+        except BaseException:
+            self.close()
+            raise
+
+    def _register(self, name: str, kind: str, device) -> str:
+        return self._sims.add(f"{name}-{kind}", device)
+
+    def tick(self, t_us: int, states: dict[str, tuple], rates: dict[str, tuple], lever_m: float) -> dict[str, tuple[float, float]]:
+        """One control period's start: sense, run every runtime's due tasks; the plant's inputs."""
+        self.clock.set_us(t_us)
+        self.fleet.sense(t_us, states, rates, lever_m)
+        for runtime in self.runtimes.values():
+            runtime.loop.run_due(t_us)
+        return self.fleet.plant_inputs(t_us)
+
+    def close(self) -> None:
+        for runtime in self.runtimes.values():
+            runtime.close()
+        self._sims.close()
+        if self.fleet is not None:
+            self.fleet.close()

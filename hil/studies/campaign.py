@@ -1,0 +1,333 @@
+"""Robustness campaigns: ``python -m firmware_py campaign CAMPAIGN.toml``.
+
+A campaign file names a base scenario, the controllers to compare, and what to vary, either
+as a Monte Carlo (``runs`` samples, each drawn once from the campaign's seed and flown by
+every controller: a paired comparison) or as a grid (every combination of the listed
+values). Varied quantities change the *simulated* robot and world; the controllers keep the
+base scenario's nominal model (``[nominal]``) and their gains.
+
+    name = "robustness"
+    seed = 7
+    base = "../scenarios/thesis-sec5.toml"      # relative to this file
+    controllers = ["backstepping_nn", "sdre", "sdre_nn", "lyapunov_nn", "offset_p"]
+    runs = 40                                   # Monte Carlo samples
+    duration_s = 60.0                           # optional: override the base's duration
+    [success]                                   # what counts as a successful run
+    separation_rms_m = 0.05
+    bearing_rms_deg = 1.0
+    [vary]
+    friction_scale = { uniform = [0.5, 3.0] }   # or { grid = [0.5, 1.0, 3.0] }
+    ...
+
+Variables: ``friction_scale``, ``mass_scale``, ``steer_tau_s``, ``noise_fraction``,
+``radio_latency_s``, ``radio_loss_fraction``, ``initial_along_m``, ``initial_across_m``,
+``initial_heading_rad``.
+
+Execution: jobs (sample x controller) run in a local process pool (all cores, progress bar),
+or, given ``--scheduler tcp://host:port``, on a Dask distributed cluster, unchanged. Every
+draw comes from the seed and every run is deterministic, so the rows are identical whatever
+ran them and in whatever order they finished.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import time
+import tomllib
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from firmware_py.controllers import FORMATION_CONTROLLERS
+from firmware_py.kernel.tables import TableError, parse, pop_table
+from firmware_py.hil import scenario as scenario_mod
+from firmware_py.hil.run import sim
+from firmware_py.hil.world.radio import RadioSpec
+
+VARIABLES: tuple[str, ...] = ("friction_scale", "mass_scale", "steer_tau_s", "noise_fraction", "radio_latency_s",
+                              "radio_loss_fraction", "initial_along_m", "initial_across_m", "initial_heading_rad")
+
+
+class CampaignError(TableError):
+    """A campaign file that cannot be run; the message names the file and the key."""
+
+
+@dataclass(frozen=True)
+class Variation:
+    uniform: tuple[float, float] | None = None
+    grid: tuple[float, ...] | None = None
+
+
+@dataclass(frozen=True)
+class Success:
+    separation_rms_m: float = 0.05
+    bearing_rms_deg: float = 1.0
+
+
+@dataclass(frozen=True)
+class _Top:
+    name: str
+    base: str
+    controllers: tuple[str, ...]
+    seed: int = 1
+    runs: int = 20
+    duration_s: float | None = None
+
+
+@dataclass(frozen=True)
+class Campaign:
+    name: str
+    base: scenario_mod.Scenario
+    controllers: tuple[str, ...]
+    seed: int
+    mode: Literal["monte_carlo", "grid"]
+    samples: tuple[dict[str, float], ...]
+    success: Success
+    source: str
+
+    def jobs(self) -> list[tuple[int, int, str, dict[str, float]]]:
+        """(job index, sample index, controller, sample) in a fixed order."""
+        out = []
+        for i, sample in enumerate(self.samples):
+            for ctrl in self.controllers:
+                out.append((len(out), i, ctrl, sample))
+        return out
+
+
+def load(path: str | Path, max_samples: int | None = None) -> Campaign:
+    """The campaign of a file; ``max_samples`` keeps only its first samples (the same draws)."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise CampaignError(f"{path}: no such campaign file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise CampaignError(f"{path}: not valid TOML: {exc}") from None
+    try:
+        camp = from_dict(raw, path)
+    except CampaignError:
+        raise
+    except TableError as exc:
+        raise CampaignError(str(exc)) from None
+    return camp if max_samples is None else dataclasses.replace(camp, samples=camp.samples[:max_samples])
+
+
+def from_dict(raw: dict[str, Any], path: Path) -> Campaign:
+    table = dict(raw)
+    src = str(path)
+    vary_t = pop_table(table, "vary", src)
+    success = parse(Success, pop_table(table, "success", src), f"{src} [success]")
+    top = parse(_Top, table, src)
+    for ctrl in top.controllers:
+        if ctrl not in FORMATION_CONTROLLERS:
+            raise CampaignError(f"{src} controllers: unknown {ctrl!r}; expected {', '.join(sorted(FORMATION_CONTROLLERS))}")
+    if not top.controllers:
+        raise CampaignError(f"{src} controllers: name at least one")
+    base = scenario_mod.load((path.parent / top.base).resolve())
+    if top.duration_s is not None:
+        if not top.duration_s > 0.0:
+            raise CampaignError(f"{src} duration_s: must be positive")
+        base = dataclasses.replace(base, duration_s=top.duration_s)
+    variations: dict[str, Variation] = {}
+    for name, spec in vary_t.items():
+        if name not in VARIABLES:
+            raise CampaignError(f"{src} [vary] {name!r}: unknown; expected one of {', '.join(VARIABLES)}")
+        if not isinstance(spec, dict):
+            raise CampaignError(f"{src} [vary] {name}: expected {{ uniform = [lo, hi] }} or {{ grid = [...] }}")
+        v = parse(Variation, spec, f"{src} [vary] {name}")
+        if (v.uniform is None) == (v.grid is None):
+            raise CampaignError(f"{src} [vary] {name}: give exactly one of uniform or grid")
+        if v.uniform is not None and not v.uniform[0] <= v.uniform[1]:
+            raise CampaignError(f"{src} [vary] {name} uniform: lo must not exceed hi")
+        if v.grid is not None and not v.grid:
+            raise CampaignError(f"{src} [vary] {name} grid: list at least one value")
+        variations[name] = v
+    kinds = {v.grid is not None for v in variations.values()}
+    if kinds == {True, False}:
+        raise CampaignError(f"{src} [vary]: use either uniform (Monte Carlo) or grid for every variable, not both")
+    if kinds == {True}:
+        names = list(variations)
+        samples = tuple(dict(zip(names, values))
+                        for values in itertools.product(*(variations[n].grid for n in names)))
+        mode = "grid"
+    else:
+        if top.runs < 1:
+            raise CampaignError(f"{src} runs: must be at least 1")
+        rng = np.random.default_rng(top.seed)
+        samples = tuple({n: float(rng.uniform(*v.uniform)) for n, v in variations.items()} for _ in range(top.runs))
+        mode = "monte_carlo"
+    camp = Campaign(top.name, base, tuple(top.controllers), top.seed, mode, samples, success, src)
+    for _, _, ctrl, sample in camp.jobs()[:len(camp.controllers)]:
+        build_scenario(camp, ctrl, sample, 0)             # refuse a bad combination before running
+    return camp
+
+
+def build_scenario(camp: Campaign, controller: str, sample: dict[str, float], index: int) -> scenario_mod.Scenario:
+    """The base scenario with this sample applied to the simulated world and ``controller`` on
+    every follower; the controllers keep the base's nominal model."""
+    base = camp.base
+    sc = base if all(f.controller == controller for f in base.followers) else base.with_controller(controller)
+    p = sc.plant
+    nominal = scenario_mod.NominalSpec(*(v if v is not None else getattr(p, k)
+                                         for k, v in dataclasses.asdict(sc.nominal).items()))
+    fs = sample.get("friction_scale", 1.0)
+    plant = dataclasses.replace(p, friction_rear_n=p.friction_rear_n * fs, friction_front_n=p.friction_front_n * fs,
+                                friction_lateral_n=p.friction_lateral_n * fs,
+                                mass_kg=p.mass_kg * sample.get("mass_scale", 1.0),
+                                steer_tau_s=sample.get("steer_tau_s", p.steer_tau_s))
+    radio = sc.radio
+    if "radio_latency_s" in sample or "radio_loss_fraction" in sample:
+        radio = dataclasses.replace(radio or RadioSpec(), latency_s=sample.get("radio_latency_s", 0.0),
+                                    loss_fraction=sample.get("radio_loss_fraction", 0.0))
+    followers = []
+    for f in sc.followers:
+        e = f.initial_error
+        e = dataclasses.replace(e, along_m=sample.get("initial_along_m", e.along_m),
+                                across_m=sample.get("initial_across_m", e.across_m),
+                                heading_rad=sample.get("initial_heading_rad", e.heading_rad))
+        followers.append(dataclasses.replace(f, initial_error=e))
+    sensors = dataclasses.replace(sc.sensors, noise_fraction=sample.get("noise_fraction", sc.sensors.noise_fraction))
+    return dataclasses.replace(sc, name=f"{camp.name}#{index}", plant=plant, nominal=nominal, radio=radio,
+                               followers=tuple(followers), sensors=sensors, seed=camp.seed * 100003 + index)
+
+
+def run_job(camp: Campaign, job: tuple[int, int, str, dict[str, float]]) -> dict[str, Any]:
+    """One row of the campaign (also what a Dask worker runs)."""
+    index, sample_index, controller, sample = job
+    sc = build_scenario(camp, controller, sample, sample_index)
+    out = sim.run(sc)
+    worst = max(out.result["followers"], key=lambda f: f["separation_error_rms_m"])
+    sep, brg = worst["separation_error_rms_m"], worst["bearing_error_rms_deg"]
+    nonfinite = sum(f["nonfinite_commands"] for f in out.result["followers"])
+    success = (out.aborted is None and nonfinite == 0 and sep <= camp.success.separation_rms_m
+               and brg <= camp.success.bearing_rms_deg)
+    return {"job": index, "sample": sample_index, "controller": controller, **sample,
+            "separation_rms_m": sep if math.isfinite(sep) else None, "bearing_rms_deg": brg if math.isfinite(brg) else None,
+            "settling_time_s": worst["settling_time_s"], "success": bool(success), "aborted": out.aborted is not None,
+            "nonfinite_commands": nonfinite, "min_separation_m": out.result["min_separation_between_robots_m"]}
+
+
+class _Job:
+    def __init__(self, camp: Campaign) -> None:
+        self.camp = camp
+
+    def __call__(self, job):
+        return run_job(self.camp, job)
+
+
+def run(camp: Campaign, workers: int | None = None, scheduler: str | None = None,
+        progress: bool = False) -> list[dict[str, Any]]:
+    """Every row, in job order, from a local process pool or a Dask scheduler."""
+    jobs = camp.jobs()
+    fn = _Job(camp)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(jobs), unit="run", desc=camp.name)
+    rows: list[dict[str, Any] | None] = [None] * len(jobs)
+    if scheduler:
+        from distributed import Client, as_completed
+        with Client(scheduler, timeout=30) as client:
+            futures = client.map(fn, jobs, pure=False)
+            for future in as_completed(futures):
+                row = future.result()
+                rows[row["job"]] = row
+                if bar is not None:
+                    bar.update(1)
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            for row in pool.map(fn, jobs, chunksize=1):
+                rows[row["job"]] = row
+                if bar is not None:
+                    bar.update(1)
+    if bar is not None:
+        bar.close()
+    return rows  # type: ignore[return-value]
+
+
+def summarise(camp: Campaign, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per controller: success rate, separation RMS percentiles, worst case; ranked."""
+    table = []
+    for ctrl in camp.controllers:
+        mine = [r for r in rows if r["controller"] == ctrl]
+        seps = np.array([r["separation_rms_m"] if r["separation_rms_m"] is not None else math.inf for r in mine])
+        worst = mine[int(np.argmax(seps))]
+        table.append({
+            "controller": ctrl, "runs": len(mine),
+            "success_rate": sum(r["success"] for r in mine) / len(mine),
+            "separation_rms_m_p50": float(np.percentile(seps, 50)),
+            "separation_rms_m_p90": float(np.percentile(seps, 90)),
+            "separation_rms_m_max": float(seps.max()),
+            "aborted": sum(r["aborted"] for r in mine),
+            "worst": {k: worst[k] for k in VARIABLES if k in worst},
+        })
+    table.sort(key=lambda t: (-t["success_rate"], t["separation_rms_m_p50"]))
+    for rank, t in enumerate(table, 1):
+        t["rank"] = rank
+    return table
+
+
+def markdown(camp: Campaign, summary: list[dict[str, Any]], wall_s: float, n_rows: int) -> str:
+    def mm(x: float) -> str:
+        return "inf" if not math.isfinite(x) else f"{1000 * x:.2f}"
+    lines = [f"campaign {camp.name}: {n_rows} runs ({len(camp.samples)} {camp.mode.replace('_', ' ')} samples x "
+             f"{len(camp.controllers)} controllers), seed {camp.seed}, {wall_s:.0f} s; success = separation RMS <= "
+             f"{1000 * camp.success.separation_rms_m:.0f} mm and bearing RMS <= {camp.success.bearing_rms_deg} deg",
+             "", "| rank | controller | success | separation RMS p50 (mm) | p90 (mm) | worst (mm) | runaways | worst case |",
+             "|---:|---|---:|---:|---:|---:|---:|---|"]
+    for t in summary:
+        worst = ", ".join(f"{k} {v:.3g}" for k, v in t["worst"].items())
+        lines.append(f"| {t['rank']} | {t['controller']} | {100 * t['success_rate']:.0f} % | "
+                     f"{mm(t['separation_rms_m_p50'])} | {mm(t['separation_rms_m_p90'])} | "
+                     f"{mm(t['separation_rms_m_max'])} | {t['aborted']} | {worst} |")
+    return "\n".join(lines)
+
+
+def plots(camp: Campaign, rows: list[dict[str, Any]], out_dir: str | Path) -> list[Path]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    data = [[max(r["separation_rms_m"] or 1e3, 1e-7) for r in rows if r["controller"] == c] for c in camp.controllers]
+    ax.boxplot(data, tick_labels=camp.controllers, whis=(0, 100))
+    ax.set_yscale("log")
+    ax.axhline(camp.success.separation_rms_m, ls="--", c="k", lw=0.8)
+    ax.set_ylabel("separation RMS, last 25 % (m)")
+    ax.set_title(f"{camp.name}: separation RMS per controller (min-max whiskers)")
+    fig.tight_layout()
+    written.append(out / "separation_rms.png")
+    fig.savefig(written[-1], dpi=90)
+    plt.close(fig)
+    varied = [k for k in VARIABLES if k in rows[0]]
+    if varied:
+        fig, axes = plt.subplots(len(varied), 1, figsize=(8, 2.2 * len(varied)), squeeze=False)
+        for ax, var in zip(axes[:, 0], varied):
+            for c in camp.controllers:
+                mine = [r for r in rows if r["controller"] == c]
+                ax.scatter([r[var] for r in mine], [max(r["separation_rms_m"] or 1e3, 1e-7) for r in mine], s=8, label=c)
+            ax.set_yscale("log")
+            ax.set_xlabel(var)
+            ax.set_ylabel("sep RMS (m)")
+        axes[0, 0].legend(fontsize=7, ncol=3)
+        fig.tight_layout()
+        written.append(out / "separation_vs_parameters.png")
+        fig.savefig(written[-1], dpi=90)
+        plt.close(fig)
+    return written
+
+
+def execute(path: str | Path, workers: int | None = None, scheduler: str | None = None,
+            progress: bool = False, max_samples: int | None = None,
+            ) -> tuple[Campaign, list[dict[str, Any]], list[dict[str, Any]], float]:
+    camp = load(path, max_samples)
+    t0 = time.perf_counter()
+    rows = run(camp, workers, scheduler, progress)
+    return camp, rows, summarise(camp, rows), time.perf_counter() - t0

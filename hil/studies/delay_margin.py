@@ -1,0 +1,85 @@
+"""How much actuation delay each controller takes (a study, not CI):
+
+    python -m firmware_py.hil.studies.delay_margin [--delays-ms 0,20,40,60,100] [--duration 60] [--json F]
+
+Each case is ``hil/scenarios/thesis-fullstack.toml`` (one process, every robot's runtime at the
+bytes of its device emulators) with both followers on the controller and ``[plant]
+actuation_delay_s`` set: every command reaches the wheels that much later. The one-process
+HIL applies a command at once, the robot processes of ``--realtime`` late by their loop's
+wake lateness (p99 13-30 ms on this VM, up to 0.7 s) and a real servo after its 20 ms pulse
+frame; this asks which laws survive that. A case *holds* when both followers' separation
+RMS over the run is under 0.1 m and no plant ran away.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tomllib
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+from firmware_py.hil import SCENARIOS_DIR
+
+SCENARIO = SCENARIOS_DIR / "thesis-fullstack.toml"
+CONTROLLERS = ("sdre", "sdre_nn", "lyapunov_nn", "backstepping_nn", "offset_p")
+HOLD_M = 0.1
+
+
+def case(args: tuple[str, float, float]) -> dict[str, Any]:
+    from firmware_py.hil import scenario
+    from firmware_py.hil.run import sim
+    controller, delay_s, duration_s = args
+    raw = tomllib.loads(SCENARIO.read_text())
+    raw.update(name=f"delay-{controller}-{1000 * delay_s:g}ms", duration_s=duration_s)
+    raw.setdefault("plant", {})["actuation_delay_s"] = delay_s
+    for f in raw["followers"]:
+        f["controller"] = controller
+    run = sim.run(scenario.from_dict(raw, str(SCENARIO)))
+    worst = max(run.result["followers"], key=lambda f: f["separation_error_rms_m"])
+    return {"controller": controller, "delay_s": delay_s, "separation_error_rms_m": worst["separation_error_rms_m"],
+            "bearing_error_rms_deg": worst["bearing_error_rms_deg"], "worst_follower": worst["name"],
+            "aborted": run.aborted["reason"] if run.aborted else None,
+            "holds": run.aborted is None and worst["separation_error_rms_m"] < HOLD_M}
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    delays = sorted({r["delay_s"] for r in rows})
+    head = "| controller | " + " | ".join(f"{1000 * d:g} ms" for d in delays) + " |"
+    lines = [head, "|---|" + "---:|" * len(delays)]
+    for c in dict.fromkeys(r["controller"] for r in rows):
+        cells = []
+        for d in delays:
+            r = next(x for x in rows if x["controller"] == c and x["delay_s"] == d)
+            sep = r["separation_error_rms_m"]
+            text = "ran away" if r["aborted"] else (f"{1000 * sep:.0f} mm" if sep < 1 else f"{sep:.1f} m")
+            cells.append(text if r["holds"] else f"**{text}**")
+        lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--delays-ms", default="0,20,40,60,100")
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--controller", action="append", choices=CONTROLLERS)
+    ap.add_argument("--json")
+    args = ap.parse_args(argv)
+    delays = [float(x) / 1000.0 for x in args.delays_ms.split(",")]
+    cases = [(c, d, args.duration) for c in (args.controller or CONTROLLERS) for d in delays]
+    with ProcessPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+        rows = list(pool.map(case, cases))
+    print(table(rows))
+    print(f"\nworst follower's separation RMS over {args.duration:g} s; bold: lost (>= {100 * HOLD_M:g} cm or ran away)")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    from firmware_py.kernel.process import limit_blas_threads
+    limit_blas_threads()
+    sys.exit(main())

@@ -1,0 +1,114 @@
+"""Soak: real-time full-stack HIL for an hour with three followers (a script, not CI):
+
+    python -m firmware_py.hil.studies.soak [--duration 3600] [--out out/soak] [--no-record]
+
+The thesis fleet of ``thesis-fullstack.toml`` plus a third follower (``sdre_nn``, 8.15 m at the
+inside bearing, beyond f1), each robot its own process (``firmware_py.hil.run.processes``). Every robot's
+runtime keeps one-minute windows of its control task (run-time p50/p99, overruns, skipped
+periods, resident memory: ``Runtime.windows``); from them, after a warm-up of 2 minutes:
+
+* resident-memory drift: the median of the last 5 windows against the first 5, per robot
+  (target <= 5 %);
+* tick-time trend: the least-squares slope of the windows' p99 (us per hour) and the last
+  10 minutes' median p99 against the first 10;
+* overrun trend: the slope of overruns per window.
+
+The robots record as on the robot (``OUT/log``, about 80 kB/s each; ``--no-record`` to
+leave it out), so whatever happens in the hour can be replayed (``firmware_py replay``).
+Writes ``OUT/soak.json`` and ``OUT/soak.md`` and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from firmware_py.hil import SCENARIOS_DIR
+
+SCENARIO = SCENARIOS_DIR / "thesis-fullstack.toml"
+WARMUP_S = 120.0
+
+
+def scenario(duration_s: float):
+    from firmware_py.hil import scenario as scenario_mod
+    raw = tomllib.loads(SCENARIO.read_text())
+    raw.update(name="soak", duration_s=duration_s)
+    raw["followers"].append({"name": "f3", "controller": "sdre_nn", "separation_m": 8.1548, "bearing_deg": 78.8199,
+                             "formation": "thesis"})
+    return scenario_mod.from_dict(raw, "<soak>")
+
+
+def trends(windows: list[dict[str, Any]]) -> dict[str, Any]:
+    w = [x for x in windows if x["t_s"] >= WARMUP_S and x["run_us_p99"] is not None]
+    if len(w) < 10:
+        return {"windows": len(w)}
+    t_h = np.array([x["t_s"] for x in w]) / 3600.0
+    p99 = np.array([x["run_us_p99"] for x in w])
+    over = np.array([x["overruns"] for x in w], float)
+    rss = np.array([x["rss_kib"] or 0 for x in w], float)
+    first, last = np.median(rss[:5]), np.median(rss[-5:])
+    k = max(1, min(10, len(w) // 3))
+    return {"windows": len(w), "rss_first_mib": first / 1024, "rss_last_mib": last / 1024,
+            "rss_drift_pct": 100.0 * (last - first) / first if first else None,
+            "p99_us_first": float(np.median(p99[:k])), "p99_us_last": float(np.median(p99[-k:])),
+            "p99_slope_us_per_h": float(np.polyfit(t_h, p99, 1)[0]),
+            "overruns_per_min_first": float(np.mean(over[:k])), "overruns_per_min_last": float(np.mean(over[-k:])),
+            "overrun_slope_per_min_per_h": float(np.polyfit(t_h, over, 1)[0]),
+            "skipped_total": int(sum(x["skipped"] for x in w))}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from firmware_py.hil.run import sim
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration", type=float, default=3600.0)
+    ap.add_argument("--out", default="out/soak")
+    ap.add_argument("--no-record", action="store_true", help="the robots do not record")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    run = sim.run(scenario(args.duration), realtime=True, run_dir=out / "run",
+                  record_dir=None if args.no_record else out / "log")
+    robots = {}
+    for name, r in run.result["robots"].items():
+        rt = r["runtime"]
+        robots[name] = {"trends": trends(rt.get("windows", [])), "control": rt["loop"]["control"],
+                        "max_rss_kib": rt.get("max_rss_kib"), "runtime": rt}
+    report = {"duration_s": args.duration, "aborted": run.aborted, "recorded": not args.no_record, "followers": run.result["followers"],
+              "machine_baseline": run.result.get("machine_baseline"), "robots": robots}
+    (out / "soak.json").write_text(json.dumps(report, indent=1, default=str) + "\n")
+    lines = ["| robot | windows | RSS first / last (MiB) | drift | tick p99 first / last (us) | p99 slope (us/h) | "
+             "overruns/min first / last | skipped |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, r in robots.items():
+        t = r["trends"]
+        if "rss_drift_pct" not in t:
+            lines.append(f"| {name} | {t.get('windows', 0)} | too short | | | | | |")
+            continue
+        lines.append(f"| {name} | {t['windows']} | {t['rss_first_mib']:.1f} / {t['rss_last_mib']:.1f} | "
+                     f"{t['rss_drift_pct']:+.2f} % | {t['p99_us_first']:.0f} / {t['p99_us_last']:.0f} | "
+                     f"{t['p99_slope_us_per_h']:+.0f} | {t['overruns_per_min_first']:.1f} / {t['overruns_per_min_last']:.1f} | "
+                     f"{t['skipped_total']} |")
+    for f in run.result["followers"]:
+        lines.append(f"\n{f['name']} ({f['controller']}): separation RMS {1000 * f['separation_error_rms_m']:.1f} mm, "
+                     f"non-finite {f['nonfinite_commands']}")
+    for name, r in robots.items():
+        events = r["runtime"].get("events", [])
+        lines.append(f"\n{name}: {len(events)} events" + "".join(
+            f"\n  {e['t_s']:8.1f} s  {e['text']}" for e in events[-12:]))
+    if run.aborted:
+        lines.append(f"\nstopped early: {run.aborted}")
+    text = "\n".join(lines)
+    (out / "soak.md").write_text(text + "\n")
+    print(text)
+    return 0 if run.aborted is None else 3
+
+
+if __name__ == "__main__":
+    from firmware_py.kernel.process import limit_blas_threads
+    limit_blas_threads()
+    sys.exit(main())

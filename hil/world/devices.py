@@ -1,0 +1,145 @@
+"""One simulated robot's devices for full-stack HIL, at the bytes, as ``sim://`` devices:
+the plant's truth goes out as the MNAV100CA's packets and the wheel encoder's evdev
+records, and the runtime's PWM bytes come back through the Maestro emulator as the plant's
+inputs. The robot's runtime opens them by URL like the real ones
+(``sim://hil-<run>/<robot>/mnav``, ``.../encoder``, ``.../pwm``, ``.../radio``).
+
+* MNAV100CA ('N' packets at the control rate): IMU with bias, noise, quantisation and the
+  device's saturation, at the CG (lever term included); GPS at 4 Hz, 0.1 s late, with the
+  scenario's error profile (white plus the part shared by every robot, ``firmware_py.hil.world.gps_error``).
+* Wheel encoder: REL_X steps (at most 64 counts per record) stamped at their edge times,
+  from the rear wheel's travel (trapezoidal over each tick: exact for a constant acceleration).
+* Maestro: the emulator of ``firmware_py.hil.world.emulators.maestro``: commands in, servo pulses out, through
+  the inverse actuator map to drive torque and steering command.
+
+What the filter is told of these sensors (``estimator_table``): the MNAV's noise densities,
+the encoder's resolution, the profile's GPS figures. A runtime learns nothing else from HIL.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from firmware_py.drivers.encoder.evdev import EV_REL, EV_SYN, REL_X, SYN_REPORT, InputEvent, encode_events
+from firmware_py.drivers.encoder.quadrature import COUNTS_PER_REV
+from firmware_py.drivers.pwm.actuator import ActuatorMap
+from firmware_py.kernel.messages import DriveCommand
+from firmware_py.hil.world.emulators.maestro import MaestroEmulator
+from firmware_py.hil.world.emulators.mnav import MnavEmulator, Truth
+from firmware_py.hil.world.gps_error import GpsErrorModel, GpsProfile, SharedGpsError
+
+MAX_STEP = 64
+SPEED_WINDOW_S = 0.02          # the M/T span of one control tick or more: the lag is 10-20 ms
+
+
+def estimator_table(profile: GpsProfile, gps_latency_s: float = 0.1) -> dict[str, Any]:
+    """The ``[estimator]`` settings for these devices."""
+    return {"gps_pos_sigma_m": max(profile.white_sigma_m, 0.02),
+            "gps_vel_sigma_mps": max(profile.velocity_sigma_mps, 0.02),
+            "gps_latency_s": gps_latency_s,
+            # the MNAV's accelerometers and gyros (MnavNoise) at 50 Hz, and 2000-count wheels
+            "gyro_sigma_radps": 0.002 / math.sqrt(50.0) * 1.5, "accel_sigma_mps2": 0.05 / math.sqrt(50.0) * 2.0,
+            "wheel_speed_sigma_mps": 0.03, "carlike_sigma_radps": 0.01}
+
+
+class MnavDevice:
+    def __init__(self, seed: tuple[int, ...], profile: GpsProfile, shared: SharedGpsError,
+                 origin: tuple[float, float, float]) -> None:
+        rng = np.random.default_rng(seed)
+        self.gps_error = GpsErrorModel(profile, shared, rng)
+        self.emulator = MnavEmulator(seed=int(rng.integers(1 << 31)), packet="N", origin=origin, gps_error=self.gps_error)
+        self._out = bytearray()
+        self.silent = False
+
+    def update(self, truth: Truth) -> None:
+        frame = self.emulator.frame(truth)
+        if not self.silent:                 # a dead IMU/GPS unit sends nothing
+            self._out += frame
+
+    def inject(self, data: bytes) -> None:
+        """Bytes that are not the device's (line noise, a garbage burst)."""
+        self._out += data
+
+    def device_output(self) -> bytes:
+        out = bytes(self._out)
+        self._out.clear()
+        return out
+
+    def device_input(self, data: bytes) -> None:
+        self.emulator.receive(data)
+
+
+class EncoderDevice:
+    """The rotary encoder's input device: the counts since the last update as evdev records."""
+
+    def __init__(self, wheel_radius_m: float) -> None:
+        self.counts_per_m = COUNTS_PER_REV / (2.0 * math.pi * wheel_radius_m)
+        self.distance_m = 0.0
+        self.epoch_us = 0          # added to the records' stamps: the reader's CLOCK_MONOTONIC at t = 0
+        self.stuck = False
+        self._count = 0
+        self._last: tuple[int, float] | None = None
+        self._out = bytearray()
+
+    def update(self, t_us: int, speed_mps: float) -> None:
+        if self._last is not None:
+            t0, v0 = self._last
+            self.distance_m += 0.5 * (v0 + speed_mps) * (t_us - t0) * 1e-6
+            new = math.floor(self.distance_m * self.counts_per_m)
+            if self.stuck:                   # a broken line: no edges, the counts it missed are lost
+                self._count = new
+                self._last = (t_us, speed_mps)
+                return
+            delta = new - self._count
+            events: list[InputEvent] = []
+            sign = 1 if delta > 0 else -1
+            done = 0
+            while done != delta:
+                step = sign * min(MAX_STEP, abs(delta - done))
+                done += step
+                edge_us = self.epoch_us + t0 + int((t_us - t0) * done / delta)   # the last count's edge
+                events += [InputEvent.at(edge_us, EV_REL, REL_X, step), InputEvent.at(edge_us, EV_SYN, SYN_REPORT, 0)]
+            self._count = new
+            if events:
+                self._out += encode_events(events)
+        self._last = (t_us, speed_mps)
+
+    def device_output(self) -> bytes:
+        out = bytes(self._out)
+        self._out.clear()
+        return out
+
+    def device_input(self, data: bytes) -> None:
+        return None
+
+    def inject(self, data: bytes) -> None:
+        self._out += data
+
+
+class RobotDevices:
+    """A robot's MNAV, encoder and Maestro; ``sense`` before the runtime's tick, ``plant_inputs``
+    after it."""
+
+    def __init__(self, seed: tuple[int, ...], profile: GpsProfile, shared: SharedGpsError,
+                 origin: tuple[float, float, float], wheel_radius_m: float, actuator_map: ActuatorMap) -> None:
+        self.mnav = MnavDevice(seed, profile, shared, origin)
+        self.encoder = EncoderDevice(wheel_radius_m)
+        self.maestro = MaestroEmulator(actuator_map)
+
+    def sense(self, t_us: int, state: tuple[float, float, float, float, float],
+              rate: tuple[float, float, float, float, float], lever_m: float, length_m: float) -> None:
+        """Emit what the devices send at ``t_us``: ``state`` is the plant's (x, y, heading, v,
+        phi) of the CG and ``rate`` its time derivative."""
+        x, y, th, v, phi = state
+        w, accel = rate[2], rate[3]
+        yaw_accel = (accel * math.tan(phi) + v * rate[4] / math.cos(phi) ** 2) / length_m
+        vel_e = v * math.cos(th) - lever_m * w * math.sin(th)
+        vel_n = v * math.sin(th) + lever_m * w * math.cos(th)
+        self.mnav.update(Truth(t_us, x, y, th, v, accel, w, vel_e, vel_n, lever_m, yaw_accel))
+        self.encoder.update(t_us, v)
+
+    def plant_inputs(self, t_us: int) -> DriveCommand:
+        return self.maestro.plant_inputs(t_us)

@@ -1,0 +1,137 @@
+"""The car-like robot as the thesis controllers assume it (sections 2-3).
+
+State (x, y, theta, v, phi): CG position, heading, longitudinal speed, steering angle.
+
+* Kinematics (16)/(30)/(31) with a = b = d = L/2:
+  x' = v cos(theta) - d w sin(theta),  y' = v sin(theta) + d w cos(theta),  theta' = w,
+  w = v tan(phi) / L.
+* Drive dynamics (75) with tau = r F_dr:
+  v' = tau/(r m) - s(v) (F_uR + F_uF cos(phi) + F_w |sin(phi)|)/m + d v^2 tan^2(phi) / L^2.
+* Steering lag (23): phi' = (u - phi)/tau_s.
+
+Two departures from the printed model, both identical to it in the thesis's runs (forward
+motion, left turns): the friction forces resist the motion, ``s(v) = clip(v / v_eps, -1, 1)``
+(so a standing robot is not pushed backwards), and the lateral term uses |sin(phi)| (a
+cornering force brakes in right turns too; as printed it would push the robot forwards).
+
+Known property of (75), kept because it is the model the thesis controllers are designed
+on: the term d v^2 tan^2(phi)/L^2 (the CG's lateral velocity times the yaw rate) is there
+but the longitudinal share of the front wheel's lateral constraint force, which would
+cancel it, is not (the thesis treats F_w as a given friction). So a turning robot gains
+d w^2 of acceleration: 0.003 m/s^2 in the thesis scenario, but at 10 m/s and full steering
+it exceeds the friction and the model runs away. A richer plant (inertia, slip) would fix
+it; the scenarios stay inside the envelope where it does not matter.
+
+Limits: the drive torque is clipped to +-``drive_torque_limit_n_m`` and the steering command
+to +-``steer_limit_rad`` before it enters the lag, so phi never leaves the mechanical range.
+
+Integration: classic fixed-step RK4, step <= 1 ms, with the input held over each control
+period (sample and hold), so the plant is integrated independently of the control rate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from firmware_py.controllers.vehicle import VehicleModel
+
+
+@dataclass(frozen=True, slots=True)
+class PlantParams:
+    mass_kg: float = 7.0
+    length_m: float = 0.790575
+    wheel_radius_m: float = 0.142875
+    steer_tau_s: float = 0.25
+    friction_rear_n: float = 10.0       # F_uR
+    friction_front_n: float = 20.0      # F_uF
+    friction_lateral_n: float = 30.0    # F_w
+    steer_limit_rad: float = 0.6
+    drive_torque_limit_n_m: float = 100.0
+    friction_speed_eps_mps: float = 0.05  # below this speed Coulomb friction fades linearly
+    steer_rate_limit_radps: float = 8.0   # slew limit of the steering command (servo, 0.13 s/60 deg)
+    # from a command to the wheels acting on it (servo frame, ESC, a late loop): whole control
+    # periods, one-process runs only (robot processes have their own)
+    actuation_delay_s: float = 0.0
+
+    def nominal_model(self) -> VehicleModel:
+        """What the controllers are designed with: this body and its limits, not its friction."""
+        return VehicleModel(self.mass_kg, self.length_m, self.wheel_radius_m, self.steer_tau_s,
+                            self.steer_limit_rad, self.drive_torque_limit_n_m)
+
+
+def clip_inputs(tau_n_m: float, steer_cmd_rad: float, p: PlantParams) -> tuple[float, float]:
+    """The actuator limits; a non-finite input is refused (the runtime must never send one)."""
+    if not (math.isfinite(tau_n_m) and math.isfinite(steer_cmd_rad)):
+        raise ValueError(f"non-finite plant input tau={tau_n_m!r} u={steer_cmd_rad!r}")
+    tl, sl = p.drive_torque_limit_n_m, p.steer_limit_rad
+    return min(max(tau_n_m, -tl), tl), min(max(steer_cmd_rad, -sl), sl)
+
+
+State = tuple[float, float, float, float, float]   # x_m, y_m, heading_rad, speed_mps, steer_rad
+
+
+def _rhs(tau_n_m: float, steer_cmd_rad: float, p: PlantParams):
+    """The right-hand side for inputs already inside the limits, as a closure over the
+    constants (the innermost code of every simulation: kept to local names)."""
+    length = p.length_m
+    d = 0.5 * length
+    inv_l = 1.0 / length
+    inv_m = 1.0 / p.mass_kg
+    inv_eps = 1.0 / p.friction_speed_eps_mps
+    f_r, f_f, f_w = p.friction_rear_n, p.friction_front_n, p.friction_lateral_n
+    drive = tau_n_m / p.wheel_radius_m
+    u = steer_cmd_rad
+    inv_tau_s = 1.0 / p.steer_tau_s
+    cos, sin, tan = math.cos, math.sin, math.tan
+
+    def f(th: float, v: float, phi: float) -> State:
+        w = v * tan(phi) * inv_l
+        c = cos(th)
+        s = sin(th)
+        sv = v * inv_eps
+        sv = 1.0 if sv > 1.0 else (-1.0 if sv < -1.0 else sv)
+        sp = sin(phi)
+        friction = sv * (f_r + f_f * cos(phi) + f_w * (sp if sp >= 0.0 else -sp))
+        return (v * c - d * w * s, v * s + d * w * c, w,
+                (drive - friction) * inv_m + d * w * w, (u - phi) * inv_tau_s)
+
+    return f
+
+
+def derivative(state: State, tau_n_m: float, steer_cmd_rad: float, p: PlantParams) -> State:
+    """State derivative for inputs already inside the limits (see ``clip_inputs``)."""
+    return _rhs(tau_n_m, steer_cmd_rad, p)(state[2], state[3], state[4])
+
+
+def integrate(state: State, tau_n_m: float, steer_cmd_rad: float, p: PlantParams, step_s: float,
+              steps: int) -> State:
+    """``steps`` RK4 steps of ``step_s`` with the (clipped) input held constant."""
+    f = _rhs(*clip_inputs(tau_n_m, steer_cmd_rad, p), p)
+    h = step_s
+    h2 = 0.5 * h
+    h6 = h / 6.0
+    x, y, th, v, phi = state
+    for _ in range(steps):
+        k1 = f(th, v, phi)
+        k2 = f(th + h2 * k1[2], v + h2 * k1[3], phi + h2 * k1[4])
+        k3 = f(th + h2 * k2[2], v + h2 * k2[3], phi + h2 * k2[4])
+        k4 = f(th + h * k3[2], v + h * k3[3], phi + h * k3[4])
+        x += h6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
+        y += h6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
+        th += h6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
+        v += h6 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3])
+        phi += h6 * (k1[4] + 2.0 * (k2[4] + k3[4]) + k4[4])
+    return (x, y, th, v, phi)
+
+
+def yaw_rate(state: State, p: PlantParams) -> float:
+    return state[3] * math.tan(state[4]) / p.length_m
+
+
+def steady_circle_torque(speed_mps: float, steer_rad: float, p: PlantParams) -> float:
+    """Drive torque that holds (v, phi) constant, from (75): v' = 0."""
+    d = 0.5 * p.length_m
+    friction = (p.friction_rear_n + p.friction_front_n * math.cos(steer_rad)
+                + p.friction_lateral_n * abs(math.sin(steer_rad)))
+    return p.wheel_radius_m * (friction - p.mass_kg * d * (speed_mps * math.tan(steer_rad) / p.length_m) ** 2)
