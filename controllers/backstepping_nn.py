@@ -47,6 +47,8 @@ from firmware_py.controllers.vehicle import steering_for_yaw_rate
 from firmware_py.kernel.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
 
 NAME = "backstepping_nn"
+PARAM_PREFIX = "BSNN_"   # its parameters over MAVLink: BSNN_<GAIN>
+WIRE_INDEX = 0          # FOLL_CTRL and MAV_CMD_USER_2 param1 name it by this number
 N_INPUTS = 7
 N_OUTPUTS = 2
 N_NOISE_INPUTS = N_INPUTS   # the thesis adds noise to the network inputs

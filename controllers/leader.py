@@ -27,6 +27,10 @@ from firmware_py.controllers.vehicle import VehicleModel, steering_for_yaw_rate
 from firmware_py.kernel.messages import DriveCommand, VehicleState
 
 
+NAME = "leader"
+PARAM_PREFIX = "LDR_"    # the leader law's parameters over MAVLink: LDR_<GAIN>
+
+
 @dataclass(frozen=True)
 class LeaderGains:
     k_x_per_s: float = 1.0

@@ -49,6 +49,8 @@ from firmware_py.controllers.geometry import formation_errors
 from firmware_py.kernel.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
 
 NAME = "lyapunov_nn"
+PARAM_PREFIX = "LYAP_"   # its parameters over MAVLink: LYAP_<GAIN>
+WIRE_INDEX = 3          # FOLL_CTRL and MAV_CMD_USER_2 param1 name it by this number
 N_INPUTS = 7
 N_NOISE_INPUTS = N_INPUTS
 E_V_FLOOR_MPS = 1e-9     # the printed robust term divides by |e_v|; never by zero here

@@ -30,6 +30,8 @@ from firmware_py.controllers.vehicle import clip, steering_for_yaw_rate
 from firmware_py.kernel.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
 
 NAME = "offset_p"
+PARAM_PREFIX = "OFFP_"   # its parameters over MAVLink: OFFP_<GAIN>
+WIRE_INDEX = 4          # FOLL_CTRL and MAV_CMD_USER_2 param1 name it by this number
 N_NOISE_INPUTS = 0      # no neural network: the thesis input-noise test does not apply
 
 

@@ -36,6 +36,8 @@ from firmware_py.controllers.vehicle import VehicleModel, steering_for_yaw_rate
 from firmware_py.kernel.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
 
 NAME = "sdre"
+PARAM_PREFIX = "SDRE_"   # its parameters over MAVLink: SDRE_<GAIN>
+WIRE_INDEX = 1          # FOLL_CTRL and MAV_CMD_USER_2 param1 name it by this number
 N_NOISE_INPUTS = 0      # no neural network: the thesis input-noise test does not apply
 
 

@@ -40,6 +40,8 @@ from firmware_py.controllers.api import FollowerParams, StepResult, check_signs
 from firmware_py.kernel.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
 
 NAME = "sdre_nn"
+PARAM_PREFIX = "SDNN_"   # its parameters over MAVLink: SDNN_<GAIN>
+WIRE_INDEX = 2          # FOLL_CTRL and MAV_CMD_USER_2 param1 name it by this number
 N_INPUTS = 7
 N_NOISE_INPUTS = N_INPUTS
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from firmware_py.controllers import FORMATION_CONTROLLERS, PLANNED_CONTROLLERS
+from firmware_py.controllers import FORMATION_CONTROLLERS
 from firmware_py.controllers.api import FollowerParams
 from firmware_py.controllers.leader import LeaderGains
 from firmware_py.controllers.vehicle import VehicleModel
@@ -34,10 +34,6 @@ from firmware_py.hil.world.radio import RadioSpec
 
 class ScenarioError(TableError):
     """A scenario file that cannot be run; the message names the file and the key."""
-
-
-class NotSupportedYet(ScenarioError):
-    """A key of the scenario contract whose feature has not landed yet."""
 
 
 @dataclass(frozen=True)
@@ -182,9 +178,6 @@ class _Top:
     plant_step_s: float = 0.001
 
 
-_LATER: dict[str, str] = {}
-
-
 def _gains_file(name: str, source: str, where: str) -> dict[str, Any]:
     base = Path(source).parent if source != "<memory>" else Path.cwd()
     path = (base / name).resolve()
@@ -214,9 +207,6 @@ def from_dict(raw: dict[str, Any], source: str = "<memory>") -> Scenario:
 
 def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
     table = dict(raw)
-    for key, why in _LATER.items():
-        if key in table:
-            raise NotSupportedYet(f"{source}: [{key}] is not supported yet ({why})")
     plant_t = pop_table(table, "plant", source)
     nominal_t = pop_table(table, "nominal", source)
     radio_t = table.pop("radio", None)
@@ -300,11 +290,9 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         where = f"{source} [[followers]] {spec.name!r}"
         if spec.name in names:
             raise ScenarioError(f"{where} name: {spec.name!r} is used twice (or is 'leader')")
-        if spec.controller in PLANNED_CONTROLLERS:
-            raise NotSupportedYet(f"{where} controller: {spec.controller!r} is not supported yet")
         if spec.controller not in FORMATION_CONTROLLERS:
             raise ScenarioError(f"{where} controller: unknown {spec.controller!r}; expected one of "
-                                f"{', '.join(sorted(FORMATION_CONTROLLERS) + list(PLANNED_CONTROLLERS))}")
+                                f"{', '.join(FORMATION_CONTROLLERS)}")
         if "extra_control" in ft and spec.controller != "sdre_nn":
             raise ScenarioError(f"{where} extra_control: applies to controller 'sdre_nn' only")
         if "extra_control" in gains_t:

@@ -11,7 +11,8 @@ from hypothesis import given, settings, strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from firmware_py.onboard.link.params import ParamProtocol, from_wire
-from firmware_py.onboard.params import CONTROLLER_PREFIX, ParamError, ParamRegistry, ParamSpec, gains_from_params, gains_params
+from firmware_py.controllers import PARAM_PREFIXES
+from firmware_py.onboard.params import ParamError, ParamRegistry, ParamSpec, gains_from_params, gains_params
 
 GAINS_CLASS = {"leader": "LeaderGains"}   # every other controller module calls it Gains
 
@@ -221,10 +222,10 @@ def another_value(spec: ParamSpec) -> float:
     return spec.default * 2 if spec.default * 2 <= spec.max and spec.default != 0 else spec.max
 
 
-@pytest.mark.parametrize("module", sorted(CONTROLLER_PREFIX))
+@pytest.mark.parametrize("module", sorted(PARAM_PREFIXES))
 def test_every_controller_maps_to_parameters(module):
     gains = default_gains(module)
-    prefix = CONTROLLER_PREFIX[module]
+    prefix = PARAM_PREFIXES[module]
     specs = gains_params(prefix, gains)
     names = [s.name for s in specs]
     assert all(len(n) <= 16 and n.startswith(prefix) for n in names)

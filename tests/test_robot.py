@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 
+from firmware_py.controllers import FORMATION_CONTROLLERS
 from firmware_py.controllers.trajectories import build
 from firmware_py.controllers.vehicle import VehicleModel
 from firmware_py.onboard.link import commands as cmd
@@ -13,6 +14,7 @@ from firmware_py.onboard.link import leader as leader_msgs
 from firmware_py.drivers.radio.mavlink import MAV, MavCodec
 from firmware_py.onboard.link.telemetry import TelemetryRates
 from firmware_py.kernel.messages import LeaderState, VehicleState
+from firmware_py.onboard.modes import MODES
 from firmware_py.onboard.robot import ORIGIN, Robot, RobotSpec
 from firmware_py.hil.world.radio import RadioNetwork, RadioSpec
 
@@ -78,7 +80,7 @@ def test_commands_are_acked_and_applied():
     robot, gcs, net = follower()
     robot.hear_direct(LeaderState.from_vehicle(own()))
     gcs.send(command(2, cmd.CMD_SET_FORMATION, 6.0, -45.0))
-    gcs.send(command(2, cmd.CMD_SELECT_CONTROLLER, cmd.CONTROLLERS.index("lyapunov_nn")))
+    gcs.send(command(2, cmd.CMD_SELECT_CONTROLLER, FORMATION_CONTROLLERS["lyapunov_nn"].WIRE_INDEX))
     gcs.send(command(2, MAV.MAV_CMD_COMPONENT_ARM_DISARM, 0))
     gcs.send(command(2, 12345))
     tick(robot, net, 0)
@@ -86,7 +88,7 @@ def test_commands_are_acked_and_applied():
     assert acks == [(cmd.CMD_SET_FORMATION, MAV.MAV_RESULT_ACCEPTED), (cmd.CMD_SELECT_CONTROLLER, MAV.MAV_RESULT_ACCEPTED),
                     (MAV.MAV_CMD_COMPONENT_ARM_DISARM, MAV.MAV_RESULT_ACCEPTED), (12345, MAV.MAV_RESULT_UNSUPPORTED)]
     assert robot.setpoint.separation_m == 6.0 and robot.setpoint.bearing_rad == pytest.approx(math.radians(-45))
-    assert robot.controller == "lyapunov_nn" and robot.params.get("FOLL_CTRL") == cmd.CONTROLLERS.index("lyapunov_nn")
+    assert robot.controller == "lyapunov_nn" and robot.params.get("FOLL_CTRL") == FORMATION_CONTROLLERS["lyapunov_nn"].WIRE_INDEX
     assert not robot.armed and robot.command == (0.0, 0.0)          # disarmed: the safe stop
     texts = [t.text for t in gcs.of("STATUSTEXT")]
     assert "f1: controller lyapunov_nn" in texts and "f1: disarmed" in texts
@@ -94,7 +96,7 @@ def test_commands_are_acked_and_applied():
 
 def test_the_sdre_designs_refuse_the_front_point_formation_and_the_parameter_reverts():
     robot, gcs, net = follower(formation="front_point", controller="backstepping_nn")
-    gcs.send(command(2, cmd.CMD_SELECT_CONTROLLER, cmd.CONTROLLERS.index("sdre")))
+    gcs.send(command(2, cmd.CMD_SELECT_CONTROLLER, FORMATION_CONTROLLERS["sdre"].WIRE_INDEX))
     gcs.send(MAV.MAVLink_param_set_message(2, 1, b"FOLL_CTRL", 2.0, MAV.MAV_PARAM_TYPE_INT32))
     tick(robot, net, 0)
     assert [a.result for a in gcs.of("COMMAND_ACK")] == [MAV.MAV_RESULT_DENIED]
@@ -103,12 +105,12 @@ def test_the_sdre_designs_refuse_the_front_point_formation_and_the_parameter_rev
 
 def test_follower_mode_needs_the_followed_robot():
     robot, gcs, net = follower(start_mode="stop")
-    gcs.send(command(2, MAV.MAV_CMD_DO_SET_MODE, 1, cmd.MODE_NUMBERS["follower"]))
+    gcs.send(command(2, MAV.MAV_CMD_DO_SET_MODE, 1, MODES["follower"].rover_number))
     tick(robot, net, 0)
     assert robot.mode == "stop" and gcs.of("COMMAND_ACK")[-1].result == MAV.MAV_RESULT_DENIED
     leader = MavCodec(1)
     net.ports["gcs"].write(leader.encode(leader_msgs.follow_target(LeaderState.from_vehicle(own()), ORIGIN, 0.395)))
-    gcs.send(command(2, MAV.MAV_CMD_DO_SET_MODE, 1, cmd.MODE_NUMBERS["follower"]))
+    gcs.send(command(2, MAV.MAV_CMD_DO_SET_MODE, 1, MODES["follower"].rover_number))
     tick(robot, net, 20_000)
     assert robot.mode == "follower" and gcs.of("COMMAND_ACK")[-1].result == MAV.MAV_RESULT_ACCEPTED
     assert robot.link.received == 1 and robot.predictor.last is not None
@@ -145,7 +147,7 @@ def test_leader_state_goes_out_at_the_broadcast_rate_and_telemetry_at_its_rates(
         counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
     assert counts["FOLLOW_TARGET"] == 100 and counts["HEARTBEAT"] == 5 and counts["GLOBAL_POSITION_INT"] == 10
     hb = gcs.of("HEARTBEAT")[-1]
-    assert hb.custom_mode == cmd.MODE_NUMBERS["leader"] and hb.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED
+    assert hb.custom_mode == MODES["leader"].rover_number and hb.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED
     assert hb.type == MAV.MAV_TYPE_GROUND_ROVER and hb.system_status == MAV.MAV_STATE_ACTIVE
 
 

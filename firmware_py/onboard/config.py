@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, Literal
 from urllib.parse import urlparse
 
-from firmware_py.controllers import FORMATION_CONTROLLERS, trajectories
+from firmware_py.controllers import CONTROLLER_NAMES, FORMATION_CONTROLLERS, trajectories
 from firmware_py.controllers.api import FollowerParams
 from firmware_py.controllers.leader import LeaderGains
 from firmware_py.controllers.vehicle import VehicleModel
@@ -90,7 +90,7 @@ class CalibrationTable:
 
 @dataclass(frozen=True)
 class ControllerTable:
-    name: Literal["backstepping_nn", "sdre", "sdre_nn", "lyapunov_nn", "offset_p"] = "sdre"
+    name: Literal[CONTROLLER_NAMES] = "sdre"   # type: ignore[valid-type]  # one of the registry's names
     formation: Literal["thesis", "front_point"] = "thesis"
     follows_system_id: int = 1
     separation_m: float = 4.0774

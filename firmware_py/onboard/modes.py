@@ -24,7 +24,27 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-MODES = ("stop", "manual", "leader", "follower")
+
+
+@dataclass(frozen=True)
+class Mode:
+    """A mode the operator can request, numbered as ArduPilot Rover numbers its own
+    (``custom_mode``), so MAVProxy and QGroundControl show and set it by Rover's name."""
+
+    name: str
+    rover_number: int
+    rover_name: str
+
+
+# The one table of modes: HOLD is our stop, MANUAL the R/C pass-through, AUTO the leader's
+# trajectory, FOLLOW the formation controller.
+MODES: dict[str, Mode] = {m.name: m for m in (
+    Mode("stop", 4, "HOLD"),
+    Mode("manual", 0, "MANUAL"),
+    Mode("leader", 10, "AUTO"),
+    Mode("follower", 6, "FOLLOW"),
+)}
+MODE_BY_NUMBER: dict[int, Mode] = {m.rover_number: m for m in MODES.values()}
 
 
 @dataclass(frozen=True)

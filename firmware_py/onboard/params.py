@@ -52,15 +52,6 @@ INTEGER_TOLERANCE = 1e-6              # an integer parameter given 3.0000001 sto
 
 _NAME = re.compile(r"[A-Z][A-Z0-9_]*")
 
-CONTROLLER_PREFIX: dict[str, str] = {
-    "backstepping_nn": "BSNN_",
-    "sdre": "SDRE_",
-    "sdre_nn": "SDNN_",
-    "lyapunov_nn": "LYAP_",
-    "offset_p": "OFFP_",
-    "leader": "LDR_",
-}
-
 # (words, replacement), applied in order to a name that does not fit in 16 characters
 ABBREVIATIONS: tuple[tuple[str, str], ...] = (
     ("NN_INPUT_SCALE", "NN_INSCALE"),

@@ -35,7 +35,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from firmware_py.controllers import FORMATION_CONTROLLERS, leader as leader_law
+from firmware_py.controllers import CONTROLLER_NAMES, FORMATION_CONTROLLERS, PARAM_PREFIXES, leader as leader_law
 from firmware_py.controllers.api import FollowerParams
 from firmware_py.controllers.geometry import formation_errors
 from firmware_py.controllers.trajectories import Trajectory
@@ -49,14 +49,13 @@ from firmware_py.drivers.radio.tlog import TlogWriter
 from firmware_py.drivers.transport import Transport
 from firmware_py.estimator import leader_predictor
 from firmware_py.kernel.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
-from firmware_py.onboard.modes import FailsafeConfig, Health, Supervisor
-from firmware_py.onboard.params import CONTROLLER_PREFIX, ParamRegistry, ParamSpec, gains_from_params, gains_params
+from firmware_py.onboard.modes import MODES, FailsafeConfig, Health, Supervisor
+from firmware_py.onboard.params import ParamRegistry, ParamSpec, gains_from_params, gains_params
 from firmware_py.onboard.safety import SAFE_STOP, guard_command
 
-MODES = ("stop", "manual", "leader", "follower")
 ORIGIN = (37.9514, -91.7713, 300.0)      # Missouri S&T, the thesis's home: the default fleet origin
 PARAMS_PER_TICK = 10                     # PARAM_VALUEs streamed per report (500/s at 50 Hz)
-LEADER_PREFIX = CONTROLLER_PREFIX["leader"]
+LEADER_PREFIX = leader_law.PARAM_PREFIX
 
 
 @dataclass(frozen=True)
@@ -100,14 +99,14 @@ def build_params(spec: RobotSpec) -> ParamRegistry:
     specs: list[ParamSpec] = []
     for name, module in FORMATION_CONTROLLERS.items():
         gains = spec.gains if (name == spec.controller and spec.gains is not None) else module.Gains()
-        specs += gains_params(CONTROLLER_PREFIX[name], gains)
+        specs += gains_params(PARAM_PREFIXES[name], gains)
     specs += gains_params(LEADER_PREFIX, spec.leader_gains)
     specs += [
         ParamSpec("FORM_SEP_M", spec.setpoint.separation_m, 0.5, 100.0, "m", "desired separation L_LFD"),
         ParamSpec("FORM_BEAR_DEG", math.degrees(spec.setpoint.bearing_rad), -180.0, 180.0, "deg",
                   "desired bearing psi_LFD, counter-clockwise from the followed robot's heading"),
-        ParamSpec("FOLL_CTRL", float(cmd.CONTROLLERS.index(spec.controller)), 0, len(cmd.CONTROLLERS) - 1, "",
-                  "formation controller: " + ", ".join(f"{i}={n}" for i, n in enumerate(cmd.CONTROLLERS)),
+        ParamSpec("FOLL_CTRL", float(CONTROLLER_NAMES.index(spec.controller)), 0, len(CONTROLLER_NAMES) - 1, "",
+                  "formation controller: " + ", ".join(f"{i}={n}" for i, n in enumerate(CONTROLLER_NAMES)),
                   integer=True),
         ParamSpec("FOLL_SYSID", float(spec.follows_system_id), 1, 255, "", "system id of the robot followed",
                   integer=True),
@@ -164,7 +163,7 @@ class Robot:
         self._memory: Any = None
         self._follower_params: FollowerParams | None = None
         self._noise_rng = np.random.default_rng(spec.noise_seed) if spec.noise_seed is not None else None
-        self._select(cmd.CONTROLLERS[int(p.get("FOLL_CTRL"))])
+        self._select(CONTROLLER_NAMES[int(p.get("FOLL_CTRL"))])
         self.leader_gains = gains_from_params(p, LEADER_PREFIX, spec.leader_gains)
         self._leader_memory = leader_law.LeaderMemory()
         # the trajectory's own time: runs only while the leader mode drives, so the reference
@@ -201,7 +200,7 @@ class Robot:
 
     def _on_param(self, name: str, value: float) -> None:
         for controller in FORMATION_CONTROLLERS:
-            prefix = CONTROLLER_PREFIX[controller]
+            prefix = PARAM_PREFIXES[controller]
             if name.startswith(prefix):
                 self._gains[controller] = gains_from_params(self.params, prefix, self._gains_template(controller))
                 if controller == self.controller:
@@ -212,9 +211,9 @@ class Robot:
         elif name in ("FORM_SEP_M", "FORM_BEAR_DEG"):
             self.setpoint = FormationSetpoint.from_degrees(self.params.get("FORM_SEP_M"), self.params.get("FORM_BEAR_DEG"))
         elif name == "FOLL_CTRL":
-            wanted = cmd.CONTROLLERS[int(value)]
+            wanted = CONTROLLER_NAMES[int(value)]
             if wanted != self.controller and not self._select(wanted):
-                self._reverts.append((name, float(cmd.CONTROLLERS.index(self.controller))))
+                self._reverts.append((name, float(CONTROLLER_NAMES.index(self.controller))))
         elif name == "FOLL_SYSID":
             self.follows = int(value)
             self.predictor = leader_predictor.PredictorState(self._predictor_config)
@@ -229,7 +228,7 @@ class Robot:
         """Switch the formation controller (fresh memory); False if it cannot run here."""
         module = FORMATION_CONTROLLERS[controller]
         if controller not in self._gains:
-            self._gains[controller] = gains_from_params(self.params, CONTROLLER_PREFIX[controller],
+            self._gains[controller] = gains_from_params(self.params, PARAM_PREFIXES[controller],
                                                         self._gains_template(controller))
         s = self.spec
         params = FollowerParams(s.model, self._gains[controller], s.formation, s.input_noise_fraction,
@@ -375,7 +374,7 @@ class Robot:
         elif isinstance(request, cmd.SelectController):
             if request.controller != self.controller:
                 if self._select(request.controller):
-                    self.params.set("FOLL_CTRL", float(cmd.CONTROLLERS.index(self.controller)))
+                    self.params.set("FOLL_CTRL", float(CONTROLLER_NAMES.index(self.controller)))
                     self._persist()
                 else:
                     result = MAV.MAV_RESULT_DENIED

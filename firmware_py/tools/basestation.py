@@ -40,13 +40,13 @@ from typing import Any, Callable, Sequence, TextIO
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from firmware_py.controllers import CONTROLLER_NAMES
 from firmware_py.kernel.files import write_atomic
 
 GCS_SYSID = 255
 GCS_COMPID = mavlink2.MAV_COMP_ID_MISSIONPLANNER           # 190
-CONTROLLERS = ("backstepping_nn", "sdre", "sdre_nn", "lyapunov_nn", "offset_p")
 MAV_CMD_FORMATION = mavlink2.MAV_CMD_USER_1                # 31010: param1 separation m, param2 bearing deg
-MAV_CMD_CONTROLLER = mavlink2.MAV_CMD_USER_2               # 31011: param1 index into CONTROLLERS
+MAV_CMD_CONTROLLER = mavlink2.MAV_CMD_USER_2               # 31011: param1 the controller's WIRE_INDEX
 
 HEARTBEAT_WAIT_S = 10.0         # an action waits this long for its robot's first HEARTBEAT
 RETRY_S = 1.0                   # between two sends of one action
@@ -210,10 +210,10 @@ def parse_action(option: str, text: str) -> Action:
         return _command(label, sysid, MAV_CMD_FORMATION, separation_m, bearing_deg)
     if option == "--controller":
         sysid, rest = _split_sysid(option, text, "SYS:NAME")
-        if rest not in CONTROLLERS:
+        if rest not in CONTROLLER_NAMES:
             raise ActionSyntaxError(f"{option} {text!r}: unknown controller {rest!r}; "
-                                    f"expected one of {', '.join(CONTROLLERS)}")
-        return _command(label, sysid, MAV_CMD_CONTROLLER, float(CONTROLLERS.index(rest)))
+                                    f"expected one of {', '.join(CONTROLLER_NAMES)}")
+        return _command(label, sysid, MAV_CMD_CONTROLLER, float(CONTROLLER_NAMES.index(rest)))
     raise ActionSyntaxError(f"{option}: not an action option ({', '.join(ACTION_OPTIONS)})")
 
 
@@ -832,7 +832,7 @@ def build_parser() -> argparse.ArgumentParser:
                                   ("--mode", "SYS:MODE", "set the mode: HOLD, MANUAL, FOLLOW, AUTO or a number"),
                                   ("--arm", "SYS", "arm"), ("--disarm", "SYS", "disarm"),
                                   ("--formation", "SYS:SEP_M,BEARING_DEG", "set the formation setpoint"),
-                                  ("--controller", "SYS:NAME", f"select the controller: {', '.join(CONTROLLERS)}")):
+                                  ("--controller", "SYS:NAME", f"select the controller: {', '.join(CONTROLLER_NAMES)}")):
         p.add_argument(option, action=_InOrder, metavar=metavar, help=text + " (repeatable)")
     return p
 

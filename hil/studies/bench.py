@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from firmware_py.hil import SCENARIOS_DIR
-from firmware_py.controllers import FORMATION_CONTROLLERS, leader as leader_law
+from firmware_py.controllers import CONTROLLER_NAMES, FORMATION_CONTROLLERS, leader as leader_law
 from firmware_py.controllers.api import FollowerParams
 from firmware_py.kernel.messages import FormationSetpoint, LeaderState, VehicleState
 from firmware_py.hil.world import plant as plant_model
@@ -399,7 +399,7 @@ def runtime(seconds: float = 30.0, startup_seconds: float = 5.0) -> dict[str, An
     base = dataclasses.replace(base, duration_s=seconds)
     rows: dict[str, Any] = {}
     log_dir = Path(tempfile.mkdtemp(prefix="firmware-py-bench-log-"))
-    for name in ("offset_p", "backstepping_nn", "sdre", "sdre_nn", "lyapunov_nn"):
+    for name in ("offset_p", *(n for n in CONTROLLER_NAMES if n != "offset_p")):   # offset_p first: the baseline
         run_ = sim.run(base.with_controller(name), record_dir=log_dir / name)      # the recorder included
         follower_rows = []
         for f in run_.result["followers"]:

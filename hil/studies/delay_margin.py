@@ -22,10 +22,11 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
+from firmware_py.controllers import CONTROLLER_NAMES
 from firmware_py.hil import SCENARIOS_DIR
 
 SCENARIO = SCENARIOS_DIR / "thesis-fullstack.toml"
-CONTROLLERS = ("sdre", "sdre_nn", "lyapunov_nn", "backstepping_nn", "offset_p")
+CONTROLLERS = CONTROLLER_NAMES
 HOLD_M = 0.1
 
 

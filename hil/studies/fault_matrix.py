@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from firmware_py.hil import SCENARIOS_DIR
-from firmware_py.controllers import FORMATION_CONTROLLERS
+from firmware_py.controllers import CONTROLLER_NAMES, FORMATION_CONTROLLERS
 
 SCENARIO = SCENARIOS_DIR / "thesis-fullstack.toml"
 START_S, AFTER_S = 20.0, 20.0
@@ -38,7 +38,7 @@ SUITE: list[dict[str, Any]] = [
     {"kind": "manual_override", "duration_s": 3.0},
 ]
 QUICK = [(0, "sdre"), (1, "sdre"), (5, "sdre"), (6, "sdre"), (9, "sdre"), (11, "sdre")]
-CONTROLLERS = ("sdre", "sdre_nn", "lyapunov_nn", "backstepping_nn", "offset_p")
+CONTROLLERS = CONTROLLER_NAMES
 
 
 def case_scenario(fault: dict[str, Any], controller: str):

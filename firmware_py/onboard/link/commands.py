@@ -5,12 +5,11 @@
 | arm / disarm | COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM (400) | param1 1 arm, 0 disarm |
 | mode | COMMAND_LONG MAV_CMD_DO_SET_MODE (176), or SET_MODE (#11) | param2 / custom_mode: Rover's numbers |
 | formation setpoint | COMMAND_LONG MAV_CMD_USER_1 (31010) | param1 separation m, param2 bearing deg |
-| controller switch | COMMAND_LONG MAV_CMD_USER_2 (31011) | param1 index in ``CONTROLLERS`` |
+| controller switch | COMMAND_LONG MAV_CMD_USER_2 (31011) | param1 the controller's ``WIRE_INDEX`` |
 | capabilities | MAV_CMD_REQUEST_MESSAGE (512) for AUTOPILOT_VERSION, or MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES (520) | |
 
-Modes are numbered as ArduPilot Rover numbers its own (``MODE_NUMBERS``), so MAVProxy and
-QGroundControl show and set them by name: HOLD is our stop, MANUAL the R/C pass-through,
-AUTO the leader's trajectory, FOLLOW the formation controller. Every COMMAND_LONG gets a
+Modes are numbered as ArduPilot Rover numbers its own (``firmware_py.onboard.modes.MODES``),
+so MAVProxy and QGroundControl show and set them by name. Every COMMAND_LONG gets a
 COMMAND_ACK: the runtime decides ACCEPTED / DENIED / TEMPORARILY_REJECTED; commands not in
 the table get UNSUPPORTED.
 """
@@ -20,11 +19,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from firmware_py.controllers import by_wire_index
 from firmware_py.drivers.radio.mavlink import MAV
+from firmware_py.onboard.modes import MODE_BY_NUMBER
 
-MODE_NUMBERS = {"manual": 0, "stop": 4, "follower": 6, "leader": 10}   # ArduPilot Rover's MANUAL, HOLD, FOLLOW, AUTO
-MODE_NAMES = {number: name for name, number in MODE_NUMBERS.items()}
-CONTROLLERS = ("backstepping_nn", "sdre", "sdre_nn", "lyapunov_nn", "offset_p")
 CMD_SET_FORMATION = MAV.MAV_CMD_USER_1
 CMD_SELECT_CONTROLLER = MAV.MAV_CMD_USER_2
 
@@ -89,8 +87,8 @@ def decode(msg, system_id: int, component_id: int = 1) -> Request | None:
             return Invalid(f"formation {p1} m, {p2} deg")
         return SetFormation(float(p1), float(p2))
     if c == CMD_SELECT_CONTROLLER:
-        i = int(p1) if math.isfinite(p1) else -1
-        return SelectController(CONTROLLERS[i]) if 0 <= i < len(CONTROLLERS) and i == p1 else Invalid(f"controller {p1}")
+        name = by_wire_index(int(p1)) if math.isfinite(p1) and p1 == int(p1) else None
+        return SelectController(name) if name else Invalid(f"controller {p1}")
     if c == MAV.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES or (
             c == MAV.MAV_CMD_REQUEST_MESSAGE and int(p1) == MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION):
         return RequestVersion()
@@ -98,8 +96,8 @@ def decode(msg, system_id: int, component_id: int = 1) -> Request | None:
 
 
 def _mode(number: float) -> SetMode | Invalid:
-    name = MODE_NAMES.get(int(number)) if math.isfinite(number) and number == int(number) else None
-    return SetMode(name) if name else Invalid(f"mode {number}")
+    mode = MODE_BY_NUMBER.get(int(number)) if math.isfinite(number) and number == int(number) else None
+    return SetMode(mode.name) if mode else Invalid(f"mode {number}")
 
 
 def ack(msg, result: int):

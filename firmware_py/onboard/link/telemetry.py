@@ -30,7 +30,7 @@ from dataclasses import dataclass, fields
 
 import pymap3d
 
-from firmware_py.onboard.link.commands import MODE_NUMBERS
+from firmware_py.onboard.modes import MODES
 from firmware_py.drivers.radio.mavlink import MAV
 from firmware_py.kernel.messages import VehicleState
 
@@ -113,7 +113,7 @@ def _vector(t_us: int, name: str, values) -> object:
 def heartbeat(status: Status):
     base = MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (MAV.MAV_MODE_FLAG_SAFETY_ARMED if status.armed else 0)
     return MAV.MAVLink_heartbeat_message(MAV.MAV_TYPE_GROUND_ROVER, MAV.MAV_AUTOPILOT_GENERIC, base,
-                                         MODE_NUMBERS[status.mode], status.system_status, 3)
+                                         MODES[status.mode].rover_number, status.system_status, 3)
 
 
 def messages(stream: str, status: Status, origin: tuple[float, float, float]) -> list:
