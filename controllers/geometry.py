@@ -24,19 +24,10 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+from firmware_py.kernel.angles import wrap_angle
+
 Formation = Literal["thesis", "front_point"]
 FORMATIONS: tuple[str, ...] = ("thesis", "front_point")
-
-_TWO_PI = 2.0 * math.pi
-
-
-def wrap_angle(angle_rad: float) -> float:
-    """Wrap an angle to (-pi, pi]."""
-    wrapped = math.fmod(angle_rad + math.pi, _TWO_PI)
-    if wrapped <= 0.0:
-        wrapped += _TWO_PI
-    return wrapped - math.pi
-
 
 def rear_point(x_m: float, y_m: float, heading_rad: float, d_m: float) -> tuple[float, float]:
     """Point B: the rear axle, d behind the CG."""

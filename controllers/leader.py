@@ -21,7 +21,8 @@ from dataclasses import dataclass, field
 
 from firmware_py.controllers import speed_steer
 from firmware_py.controllers.api import StepResult, tick_dt
-from firmware_py.controllers.geometry import rear_point, wrap_angle
+from firmware_py.controllers.geometry import rear_point
+from firmware_py.kernel.angles import wrap_angle
 from firmware_py.controllers.trajectories import ReferenceState
 from firmware_py.controllers.vehicle import VehicleModel, steering_for_yaw_rate
 from firmware_py.kernel.messages import DriveCommand, VehicleState

@@ -25,7 +25,8 @@ import numpy as np
 
 from firmware_py.controllers import speed_steer
 from firmware_py.controllers.api import FollowerParams, StepResult, check_signs, tick_dt
-from firmware_py.controllers.geometry import desired_front_point, desired_pose, front_point, wrap_angle
+from firmware_py.controllers.geometry import desired_front_point, desired_pose, front_point
+from firmware_py.kernel.angles import wrap_angle
 from firmware_py.controllers.vehicle import clip, steering_for_yaw_rate
 from firmware_py.kernel.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
 

@@ -26,6 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from firmware_py.kernel import thesis_robot
+
 
 def sinc(x: float) -> float:
     """sin(x)/x, with its series near zero (never divides by a small number)."""
@@ -45,13 +47,13 @@ class SdcParams:
     """What the SDC matrices need besides the state: the robot, the nominal friction, the
     splitting parameters and the bias state."""
 
-    length_m: float = 0.790575
-    mass_kg: float = 7.0
-    wheel_radius_m: float = 0.142875
-    steer_tau_s: float = 0.25
-    friction_rear_n: float = 10.0
-    friction_front_n: float = 20.0
-    friction_lateral_n: float = 30.0
+    length_m: float = thesis_robot.LENGTH_M
+    mass_kg: float = thesis_robot.MASS_KG
+    wheel_radius_m: float = thesis_robot.WHEEL_RADIUS_M
+    steer_tau_s: float = thesis_robot.STEER_TAU_S
+    friction_rear_n: float = thesis_robot.FRICTION_REAR_N
+    friction_front_n: float = thesis_robot.FRICTION_FRONT_N
+    friction_lateral_n: float = thesis_robot.FRICTION_LATERAL_N
     alpha: float = 1.0
     alpha1: float = 1.0
     lambda_per_s: float = 0.01

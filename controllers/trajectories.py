@@ -30,7 +30,7 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
-from firmware_py.controllers.geometry import wrap_angle
+from firmware_py.kernel.angles import wrap_angle
 
 TRAJECTORIES: tuple[str, ...] = ("circle", "line", "figure8", "lane_change", "waypoints")
 

@@ -7,17 +7,18 @@ cope with without knowing them (the neural networks learn them, the baselines in
 from __future__ import annotations
 
 import math
+from firmware_py.kernel import thesis_robot
 from dataclasses import dataclass
 
 
 @dataclass(frozen=True, slots=True)
 class VehicleModel:
-    mass_kg: float = 7.0
-    length_m: float = 0.790575           # L; the CG sits at L/2 (a = b = d)
-    wheel_radius_m: float = 0.142875
-    steer_tau_s: float = 0.25            # steering lag, eq (23)
-    steer_limit_rad: float = 0.6
-    drive_torque_limit_n_m: float = 100.0
+    mass_kg: float = thesis_robot.MASS_KG
+    length_m: float = thesis_robot.LENGTH_M           # L; the CG sits at L/2 (a = b = d)
+    wheel_radius_m: float = thesis_robot.WHEEL_RADIUS_M
+    steer_tau_s: float = thesis_robot.STEER_TAU_S            # steering lag, eq (23)
+    steer_limit_rad: float = thesis_robot.STEER_LIMIT_RAD
+    drive_torque_limit_n_m: float = thesis_robot.DRIVE_TORQUE_LIMIT_N_M
 
     @property
     def d_m(self) -> float:

@@ -67,8 +67,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from firmware_py.controllers.geometry import wrap_angle
+from firmware_py.kernel.angles import wrap_angle
 from firmware_py.kernel.messages import ImuSample, VehicleState
+from firmware_py.kernel import thesis_robot
 
 PX, PY, TH, V, PHI, BG, BA, KW = range(8)
 N = 8
@@ -77,10 +78,10 @@ CHI2_999 = {1: 10.828, 2: 13.816}
 
 @dataclass(frozen=True)
 class NavConfig:
-    wheelbase_m: float = 0.790575
+    wheelbase_m: float = thesis_robot.LENGTH_M
     lever_m: float = 0.395         # reference point ahead of the rear axle (the CG: L/2)
-    steer_tau_s: float = 0.25
-    steer_limit_rad: float = 0.6
+    steer_tau_s: float = thesis_robot.STEER_TAU_S
+    steer_limit_rad: float = thesis_robot.STEER_LIMIT_RAD
     gyro_sigma_radps: float = 0.003          # white noise density x sqrt(rate)
     accel_sigma_mps2: float = 0.2
     gyro_bias_walk_radps2: float = 2e-5

@@ -27,6 +27,7 @@ from firmware_py.controllers import FORMATION_CONTROLLERS
 from firmware_py.controllers.api import FollowerParams
 from firmware_py.controllers.leader import LeaderGains
 from firmware_py.controllers.vehicle import VehicleModel
+from firmware_py.kernel import thesis_robot
 from firmware_py.kernel.tables import TableError, parse, pop_table
 from firmware_py.hil.world.plant import PlantParams
 from firmware_py.hil.world.radio import RadioSpec
@@ -71,8 +72,8 @@ class FollowerTable:
     name: str
     controller: str = "backstepping_nn"
     follows: str = "leader"
-    separation_m: float = math.sqrt(4.0 ** 2 + 0.790575 ** 2)
-    bearing_deg: float = math.degrees(math.atan2(4.0, 0.790575))
+    separation_m: float = math.sqrt(4.0 ** 2 + thesis_robot.LENGTH_M ** 2)
+    bearing_deg: float = math.degrees(math.atan2(4.0, thesis_robot.LENGTH_M))
     initial_error: InitialError = InitialError()
     formation: Literal["thesis", "front_point"] = "thesis"
     extra_control: bool = True

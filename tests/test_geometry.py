@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from firmware_py.controllers import geometry as g
+from firmware_py.kernel.angles import wrap_angle
 
 L = 0.790575
 D = L / 2
@@ -16,15 +17,15 @@ angles = st.floats(-20.0, 20.0, allow_nan=False)
 
 @given(angles)
 def test_wrap_angle_range_and_equivalence(a):
-    w = g.wrap_angle(a)
+    w = wrap_angle(a)
     assert -math.pi < w <= math.pi
     k = (a - w) / (2 * math.pi)
     assert abs(k - round(k)) < 1e-9
 
 
 def test_wrap_angle_pi_boundary():
-    assert g.wrap_angle(math.pi) == pytest.approx(math.pi)
-    assert g.wrap_angle(-math.pi) == pytest.approx(math.pi)
+    assert wrap_angle(math.pi) == pytest.approx(math.pi)
+    assert wrap_angle(-math.pi) == pytest.approx(math.pi)
 
 
 def test_thesis_separation_and_bearing():
@@ -43,7 +44,7 @@ def test_desired_pose_has_desired_separation_and_bearing(xl, yl, thl, sep_d, psi
     xd, yd, thd = g.desired_pose(xl, yl, thl, sep_d, psi_d, D)
     sep, bearing = g.separation_bearing(xl, yl, thl, xd, yd, thd, D)
     assert sep == pytest.approx(sep_d, rel=1e-9, abs=1e-9)
-    assert g.wrap_angle(bearing - psi_d) == pytest.approx(0.0, abs=1e-9)
+    assert wrap_angle(bearing - psi_d) == pytest.approx(0.0, abs=1e-9)
     err = g.formation_errors(xl, yl, thl, xd, yd, thd, sep_d, psi_d, D)
     assert abs(err.e1_m) < 1e-9 and abs(err.e2_m) < 1e-9 and abs(err.e3_rad) < 1e-12
 
@@ -66,7 +67,7 @@ def test_body_errors_equal_rotated_inertial_errors():
         err = g.formation_errors(xl, yl, thl, xf, yf, thf, sep_d, psi_d, D)
         assert err.e1_m == pytest.approx(e1, abs=1e-9)
         assert err.e2_m == pytest.approx(e2, abs=1e-9)
-        assert err.e3_rad == pytest.approx(g.wrap_angle(thl - thf), abs=1e-12)
+        assert err.e3_rad == pytest.approx(wrap_angle(thl - thf), abs=1e-12)
 
 
 def flow(x, y, th, v, phi, t):

@@ -56,9 +56,10 @@ import math
 from collections import deque
 
 from firmware_py.drivers.encoder.quadrature import COUNTS_PER_REV, EncoderError
+from firmware_py.kernel import thesis_robot
 from firmware_py.kernel.messages import WheelSpeed
 
-WHEEL_RADIUS_M = 0.142875             # drive wheel
+WHEEL_RADIUS_M = thesis_robot.WHEEL_RADIUS_M
 
 
 class SpeedError(EncoderError):

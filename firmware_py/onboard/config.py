@@ -36,6 +36,7 @@ from firmware_py.kernel.messages import FormationSetpoint
 from firmware_py.onboard.modes import FailsafeConfig
 from firmware_py.onboard.robot import ORIGIN, RobotSpec
 from firmware_py.kernel.tables import TableError, parse, pop_table
+from firmware_py.kernel import thesis_robot
 
 SCHEMES = ("serial", "pty", "sim", "replay", "evdev", "udpout", "udpin")
 
@@ -69,13 +70,13 @@ class DevicesTable:
 
 @dataclass(frozen=True)
 class VehicleTable:
-    mass_kg: float = 7.0
-    length_m: float = 0.790575
-    wheel_radius_m: float = 0.142875
-    steer_tau_s: float = 0.25
-    steer_limit_rad: float = 0.6
-    drive_torque_limit_n_m: float = 100.0
-    steer_rate_limit_radps: float = 8.0
+    mass_kg: float = thesis_robot.MASS_KG
+    length_m: float = thesis_robot.LENGTH_M
+    wheel_radius_m: float = thesis_robot.WHEEL_RADIUS_M
+    steer_tau_s: float = thesis_robot.STEER_TAU_S
+    steer_limit_rad: float = thesis_robot.STEER_LIMIT_RAD
+    drive_torque_limit_n_m: float = thesis_robot.DRIVE_TORQUE_LIMIT_N_M
+    steer_rate_limit_radps: float = thesis_robot.STEER_RATE_LIMIT_RADPS
 
 
 @dataclass(frozen=True)
@@ -258,7 +259,7 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
     robot = parse(RobotTable, robot_t, f"{source} [robot]")
     if robot.start_pose and len(robot.start_pose) != 3:
         raise ConfigError(f"{source} [robot] start_pose: [x_m, y_m, heading_rad], got {list(robot.start_pose)}")
-    if not 1 <= robot.system_id <= 254:
+    if not 1 <= thesis_robot.system_id <= 254:
         raise ConfigError(f"{source} [robot] system_id: must be 1..254, got {robot.system_id}")
     devices = parse(DevicesTable, devices_t, f"{source} [devices]")
     for key in ("mnav", "encoder", "pwm", "radio"):
@@ -290,7 +291,7 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
         module.check(FollowerParams(model, gains, controller.formation))
     except ValueError as exc:
         raise ConfigError(f"{source} [controller]: {exc}") from None
-    if robot.role == "follower" and controller.follows_system_id == robot.system_id:
+    if robot.role == "follower" and controller.follows_system_id == thesis_robot.system_id:
         raise ConfigError(f"{source} [controller] follows_system_id: a robot cannot follow itself")
     lgains_t = pop_table(leader_t, "gains", f"{source} [leader]")
     leader = parse(LeaderTable, leader_t, f"{source} [leader]")

@@ -48,6 +48,7 @@ from firmware_py.onboard.link.params import ParamProtocol
 from firmware_py.drivers.radio.tlog import TlogWriter
 from firmware_py.drivers.transport import Transport
 from firmware_py.estimator import leader_predictor
+from firmware_py.kernel.angles import wrap_angle
 from firmware_py.kernel.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
 from firmware_py.onboard.modes import MODES, FailsafeConfig, Health, Supervisor
 from firmware_py.onboard.params import ParamRegistry, ParamSpec, gains_from_params, gains_params
@@ -506,7 +507,7 @@ class Robot:
                                    own.heading_rad, sp.separation_m, sp.bearing_rad, self.spec.model.d_m,
                                    self.spec.formation)
             formation = (err.separation_m - sp.separation_m,
-                         math.degrees(math.remainder(err.bearing_rad - sp.bearing_rad, 2 * math.pi)),
+                         math.degrees(wrap_angle(err.bearing_rad - sp.bearing_rad)),
                          err.e1_m, err.e2_m, err.e3_rad)
         link = None
         if self.spec.role == "follower" and self._direct is None:

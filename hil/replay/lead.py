@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from firmware_py.hil import SCENARIOS_DIR
+from firmware_py.kernel.angles import wrap_angle
 from firmware_py.controllers.geometry import desired_pose, formation_errors
 from firmware_py.drivers.transport import SimDevices
 from firmware_py.onboard import config as config_mod
@@ -124,7 +125,7 @@ def run(log: Log, controller: str = "sdre", separation_m: float = 4.0774, bearin
                     tr["sep_est"].append(e2.separation_m - f.separation_m)
                 tr["t"].append((t - t0) * 1e-6)
                 tr["sep"].append(err.separation_m - f.separation_m)
-                tr["bear"].append(math.degrees(math.remainder(err.bearing_rad - math.radians(f.bearing_deg), 2 * math.pi)))
+                tr["bear"].append(math.degrees(wrap_angle(err.bearing_rad - math.radians(f.bearing_deg))))
                 tr["tau"].append(commands[f.name][0])
                 nxt = plant_model.integrate(own, *commands[f.name], p, sc.plant_step_s, substeps)
                 if not all(math.isfinite(c) for c in nxt) or abs(nxt[3]) > 60.0:

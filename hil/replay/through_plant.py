@@ -45,6 +45,7 @@ from firmware_py.drivers.transport import SimDevices
 from firmware_py.estimator import leader_predictor
 from firmware_py.onboard import config as config_mod
 from firmware_py.kernel.clock import SimClock
+from firmware_py.kernel.angles import wrap_angle
 from firmware_py.kernel.messages import DriveCommand, GpsFix, ImuSample, RcInput
 from firmware_py.hil.world import plant as plant_model
 from firmware_py.hil.world.emulators.maestro import MaestroEmulator
@@ -318,7 +319,7 @@ def run(log: Log, controller: str | None = None, overrides: dict[str, float] | N
                     own = plant.history[-1]
                     trace["est_dx"].append(est_now.state.x_m - own[0])
                     trace["est_dy"].append(est_now.state.y_m - own[1])
-                    trace["est_dth"].append(math.remainder(est_now.state.heading_rad - own[2], 2 * math.pi))
+                    trace["est_dth"].append(wrap_angle(est_now.state.heading_rad - own[2]))
 
                 i = bisect.bisect_right(lt, t) - 1
                 prediction = leader_predictor.predict(leader[i][1], t) if i >= 0 else None
@@ -330,7 +331,7 @@ def run(log: Log, controller: str | None = None, overrides: dict[str, float] | N
                                            sp.separation_m, sp.bearing_rad, 0.5 * v.length_m, cfg.controller.formation)
                     trace["t"].append((t - t_start) * 1e-6)
                     trace["sep"].append(err.separation_m - sp.separation_m)
-                    trace["bear"].append(math.degrees(math.remainder(err.bearing_rad - sp.bearing_rad, 2 * math.pi)))
+                    trace["bear"].append(math.degrees(wrap_angle(err.bearing_rad - sp.bearing_rad)))
                     trace["tau"].append(commands[-1].tau_drive_n_m)
                     trace["u"].append(commands[-1].steer_cmd_rad)
                     trace["x"].append(own[0])

@@ -37,7 +37,8 @@ import numpy as np
 
 from firmware_py.controllers import trajectories
 from firmware_py.controllers.api import FollowerParams
-from firmware_py.controllers.geometry import desired_pose, formation_errors, rear_point, wrap_angle
+from firmware_py.controllers.geometry import desired_pose, formation_errors, rear_point
+from firmware_py.kernel.angles import wrap_angle
 from firmware_py.estimator import leader_predictor
 from firmware_py.drivers.radio.tlog import TlogWriter
 from firmware_py.kernel.messages import FormationSetpoint, LeaderState, VehicleState

@@ -35,21 +35,22 @@ import math
 from dataclasses import dataclass
 
 from firmware_py.controllers.vehicle import VehicleModel
+from firmware_py.kernel import thesis_robot
 
 
 @dataclass(frozen=True, slots=True)
 class PlantParams:
-    mass_kg: float = 7.0
-    length_m: float = 0.790575
-    wheel_radius_m: float = 0.142875
-    steer_tau_s: float = 0.25
-    friction_rear_n: float = 10.0       # F_uR
-    friction_front_n: float = 20.0      # F_uF
-    friction_lateral_n: float = 30.0    # F_w
-    steer_limit_rad: float = 0.6
-    drive_torque_limit_n_m: float = 100.0
+    mass_kg: float = thesis_robot.MASS_KG
+    length_m: float = thesis_robot.LENGTH_M
+    wheel_radius_m: float = thesis_robot.WHEEL_RADIUS_M
+    steer_tau_s: float = thesis_robot.STEER_TAU_S
+    friction_rear_n: float = thesis_robot.FRICTION_REAR_N       # F_uR
+    friction_front_n: float = thesis_robot.FRICTION_FRONT_N      # F_uF
+    friction_lateral_n: float = thesis_robot.FRICTION_LATERAL_N    # F_w
+    steer_limit_rad: float = thesis_robot.STEER_LIMIT_RAD
+    drive_torque_limit_n_m: float = thesis_robot.DRIVE_TORQUE_LIMIT_N_M
     friction_speed_eps_mps: float = 0.05  # below this speed Coulomb friction fades linearly
-    steer_rate_limit_radps: float = 8.0   # slew limit of the steering command (servo, 0.13 s/60 deg)
+    steer_rate_limit_radps: float = thesis_robot.STEER_RATE_LIMIT_RADPS   # slew limit of the steering command (servo, 0.13 s/60 deg)
     # from a command to the wheels acting on it (servo frame, ESC, a late loop): whole control
     # periods, one-process runs only (robot processes have their own)
     actuation_delay_s: float = 0.0

@@ -30,15 +30,12 @@ import math
 import pymap3d
 
 from firmware_py.drivers.radio.mavlink import MAV
+from firmware_py.kernel.angles import wrap_angle
 from firmware_py.kernel.messages import LeaderState
 
 EST_POS, EST_VEL, EST_ACCEL, EST_ATT_RATES = 1, 2, 4, 8
 MIN_SPEED_MPS = 0.1
 MAX_HEADING_GAP_S = 1.0       # GLOBAL_POSITION_INT: a longer gap gives no yaw rate
-
-
-def wrap_angle(a: float) -> float:
-    return math.remainder(a, 2.0 * math.pi)
 
 
 def follow_target(state: LeaderState, origin: tuple[float, float, float], lever_m: float,

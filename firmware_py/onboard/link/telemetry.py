@@ -32,6 +32,7 @@ import pymap3d
 
 from firmware_py.onboard.modes import MODES
 from firmware_py.drivers.radio.mavlink import MAV
+from firmware_py.kernel.angles import wrap_angle
 from firmware_py.kernel.messages import VehicleState
 
 # SYS_STATUS sensor bits this robot has
@@ -127,7 +128,7 @@ def messages(stream: str, status: Status, origin: tuple[float, float, float]) ->
                                                min(status.drop_rate_permille, 10000), min(status.comm_errors, 65535),
                                                0, 0, 0, 0)]
     if stream == "attitude" and s is not None:
-        return [MAV.MAVLink_attitude_message(_ms(t), 0.0, 0.0, math.remainder(math.pi / 2.0 - s.heading_rad, 2 * math.pi),
+        return [MAV.MAVLink_attitude_message(_ms(t), 0.0, 0.0, wrap_angle(math.pi / 2.0 - s.heading_rad),
                                              0.0, 0.0, -s.yaw_rate_radps)]
     if stream in ("position", "local_position") and s is not None:
         c, sn = math.cos(s.heading_rad), math.sin(s.heading_rad)
