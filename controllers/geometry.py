@@ -22,12 +22,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, get_args
 
 from firmware_py.kernel.angles import wrap_angle
 
 Formation = Literal["thesis", "front_point"]
-FORMATIONS: tuple[str, ...] = ("thesis", "front_point")
+FORMATIONS: tuple[str, ...] = get_args(Formation)
 
 def rear_point(x_m: float, y_m: float, heading_rad: float, d_m: float) -> tuple[float, float]:
     """Point B: the rear axle, d behind the CG."""

@@ -26,7 +26,7 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass
-from typing import Protocol, Sequence
+from typing import Literal, Protocol, Sequence
 
 import numpy as np
 
@@ -253,3 +253,40 @@ def build(kind: str, x0: float, y0: float, heading_rad: float, speed_mps: float,
     else:
         raise ValueError(f"unknown trajectory {kind!r}; expected one of {TRAJECTORIES}")
     return Trajectory(path, profile)
+
+
+@dataclass(frozen=True)
+class StartPose:
+    """Where the leader's centre of gravity starts (m, m, rad)."""
+
+    x_m: float = 0.0
+    y_m: float = 0.0
+    heading_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class TrajectorySpec:
+    """The leader's reference trajectory as a robot's config (``[leader]``) and a scenario
+    (``[leader]``) both declare it: one table, one way to build it."""
+
+    trajectory: Literal["circle", "line", "figure8", "lane_change", "waypoints"] = "circle"
+    speed_mps: float = 5.0
+    radius_m: float = 60.0
+    turn: Literal["left", "right"] = "left"
+    start: StartPose = StartPose()
+    waypoints: tuple[tuple[float, float], ...] = ()
+    amplitude_m: float = 2.0
+    period_s: float = 20.0
+    stop_decel_mps2: float = 0.5
+
+    def build(self, length_m: float) -> Trajectory:
+        """The trajectory of the rear axle of a robot ``length_m`` long whose CG starts at
+        ``start`` (for ``waypoints``, heading along the first leg)."""
+        heading = self.start.heading_rad
+        if self.trajectory == "waypoints" and self.waypoints:
+            first = self.waypoints[0]
+            heading = math.atan2(first[1] - self.start.y_m, first[0] - self.start.x_m)
+        d = 0.5 * length_m
+        rx, ry = self.start.x_m - d * math.cos(heading), self.start.y_m - d * math.sin(heading)
+        return build(self.trajectory, rx, ry, heading, self.speed_mps, self.radius_m, self.turn,
+                     self.amplitude_m, self.period_s, self.waypoints, self.stop_decel_mps2)

@@ -25,7 +25,9 @@ from typing import Any, Literal
 
 from firmware_py.controllers import FORMATION_CONTROLLERS
 from firmware_py.controllers.api import FollowerParams
+from firmware_py.controllers.geometry import Formation
 from firmware_py.controllers.leader import LeaderGains
+from firmware_py.controllers.trajectories import TrajectorySpec
 from firmware_py.controllers.vehicle import VehicleModel
 from firmware_py.kernel import thesis_robot
 from firmware_py.kernel.tables import TableError, parse, pop_table
@@ -38,23 +40,10 @@ class ScenarioError(TableError):
 
 
 @dataclass(frozen=True)
-class StartPose:
-    x_m: float = 0.0
-    y_m: float = 0.0
-    heading_rad: float = 0.0
+class LeaderSpec(TrajectorySpec):
+    """The scenario's leader: its trajectory (the same table a robot's config holds) and the
+    gains of its tracking law."""
 
-
-@dataclass(frozen=True)
-class LeaderSpec:
-    trajectory: Literal["circle", "line", "figure8", "lane_change", "waypoints"] = "circle"
-    speed_mps: float = 5.0
-    radius_m: float = 60.0
-    turn: Literal["left", "right"] = "left"
-    start: StartPose = StartPose()
-    waypoints: tuple[tuple[float, float], ...] = ()
-    amplitude_m: float = 2.0
-    period_s: float = 20.0
-    stop_decel_mps2: float = 0.5
     gains: LeaderGains = LeaderGains()
 
 
@@ -75,7 +64,7 @@ class FollowerTable:
     separation_m: float = math.sqrt(4.0 ** 2 + thesis_robot.LENGTH_M ** 2)
     bearing_deg: float = math.degrees(math.atan2(4.0, thesis_robot.LENGTH_M))
     initial_error: InitialError = InitialError()
-    formation: Literal["thesis", "front_point"] = "thesis"
+    formation: Formation = "thesis"
     extra_control: bool = True
     gains_file: str = ""        # a TOML of gains (e.g. the tuner's), relative to this file
 

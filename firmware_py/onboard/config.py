@@ -26,6 +26,7 @@ from urllib.parse import urlparse
 
 from firmware_py.controllers import CONTROLLER_NAMES, FORMATION_CONTROLLERS, trajectories
 from firmware_py.controllers.api import FollowerParams
+from firmware_py.controllers.geometry import FORMATIONS
 from firmware_py.controllers.leader import LeaderGains
 from firmware_py.controllers.vehicle import VehicleModel
 from firmware_py.drivers.pwm.actuator import CalibrationError, ChannelCalibration
@@ -33,7 +34,7 @@ from firmware_py.onboard.link.telemetry import TelemetryRates
 from firmware_py.estimator.nav_filter import NavConfig
 from firmware_py.onboard.loop import RealtimeSettings
 from firmware_py.kernel.messages import FormationSetpoint
-from firmware_py.onboard.modes import FailsafeConfig
+from firmware_py.onboard.modes import MODES, FailsafeConfig
 from firmware_py.onboard.robot import ORIGIN, RobotSpec
 from firmware_py.kernel.tables import TableError, parse, pop_table
 from firmware_py.kernel import thesis_robot
@@ -51,7 +52,7 @@ class RobotTable:
     system_id: int = 1
     role: Literal["leader", "follower"] = "follower"
     origin: tuple[float, float, float] = ORIGIN       # the fleet's local frame: lat deg, lon deg, alt m
-    start_mode: Literal["stop", "manual", "leader", "follower"] = "stop"
+    start_mode: Literal[tuple(MODES)] = "stop"   # type: ignore[misc]  # a mode of the modes table
     start_armed: bool = False
     start_pose: tuple[float, ...] = ()                # x m, y m, heading rad: a known start (no GPS, indoors)
 
@@ -92,30 +93,10 @@ class CalibrationTable:
 @dataclass(frozen=True)
 class ControllerTable:
     name: Literal[CONTROLLER_NAMES] = "sdre"   # type: ignore[valid-type]  # one of the registry's names
-    formation: Literal["thesis", "front_point"] = "thesis"
+    formation: Literal[FORMATIONS] = "thesis"   # type: ignore[valid-type]
     follows_system_id: int = 1
     separation_m: float = 4.0774
     bearing_deg: float = 78.8199
-
-
-@dataclass(frozen=True)
-class StartTable:
-    x_m: float = 0.0
-    y_m: float = 0.0
-    heading_rad: float = 0.0
-
-
-@dataclass(frozen=True)
-class LeaderTable:
-    trajectory: Literal["circle", "line", "figure8", "lane_change", "waypoints"] = "circle"
-    speed_mps: float = 5.0
-    radius_m: float = 60.0
-    turn: Literal["left", "right"] = "left"
-    start: StartTable = StartTable()
-    waypoints: tuple[tuple[float, float], ...] = ()
-    amplitude_m: float = 2.0
-    period_s: float = 20.0
-    stop_decel_mps2: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -159,7 +140,7 @@ class RobotConfig:
     estimator: NavConfig
     controller: ControllerTable
     gains: Any
-    leader: LeaderTable
+    leader: trajectories.TrajectorySpec
     leader_gains: LeaderGains
     link: LinkTable
     failsafe: FailsafeConfig
@@ -180,13 +161,7 @@ class RobotConfig:
         return RealtimeSettings(self.loop.realtime_priority, self.loop.cpus, self.loop.lock_memory)
 
     def trajectory(self) -> trajectories.Trajectory:
-        spec, d = self.leader, 0.5 * self.vehicle.length_m
-        heading = spec.start.heading_rad
-        if spec.trajectory == "waypoints":
-            heading = math.atan2(spec.waypoints[0][1] - spec.start.y_m, spec.waypoints[0][0] - spec.start.x_m)
-        rx, ry = spec.start.x_m - d * math.cos(heading), spec.start.y_m - d * math.sin(heading)
-        return trajectories.build(spec.trajectory, rx, ry, heading, spec.speed_mps, spec.radius_m, spec.turn,
-                                  spec.amplitude_m, spec.period_s, spec.waypoints, spec.stop_decel_mps2)
+        return self.leader.build(self.vehicle.length_m)
 
     def signing_key(self) -> bytes | None:
         return read_key(self.link.signing_key_file, f"{self.source} [link] signing_key_file") \
@@ -259,7 +234,7 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
     robot = parse(RobotTable, robot_t, f"{source} [robot]")
     if robot.start_pose and len(robot.start_pose) != 3:
         raise ConfigError(f"{source} [robot] start_pose: [x_m, y_m, heading_rad], got {list(robot.start_pose)}")
-    if not 1 <= thesis_robot.system_id <= 254:
+    if not 1 <= robot.system_id <= 254:
         raise ConfigError(f"{source} [robot] system_id: must be 1..254, got {robot.system_id}")
     devices = parse(DevicesTable, devices_t, f"{source} [devices]")
     for key in ("mnav", "encoder", "pwm", "radio"):
@@ -291,10 +266,10 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
         module.check(FollowerParams(model, gains, controller.formation))
     except ValueError as exc:
         raise ConfigError(f"{source} [controller]: {exc}") from None
-    if robot.role == "follower" and controller.follows_system_id == thesis_robot.system_id:
+    if robot.role == "follower" and controller.follows_system_id == robot.system_id:
         raise ConfigError(f"{source} [controller] follows_system_id: a robot cannot follow itself")
     lgains_t = pop_table(leader_t, "gains", f"{source} [leader]")
-    leader = parse(LeaderTable, leader_t, f"{source} [leader]")
+    leader = parse(trajectories.TrajectorySpec, leader_t, f"{source} [leader]")
     if leader.trajectory == "waypoints" and not leader.waypoints:
         raise ConfigError(f"{source} [leader] waypoints: needed by trajectory = 'waypoints'")
     leader_gains = parse(LeaderGains, lgains_t, f"{source} [leader.gains]")
