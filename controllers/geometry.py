@@ -29,6 +29,7 @@ from firmware_py.kernel.angles import wrap_angle
 Formation = Literal["thesis", "front_point"]
 FORMATIONS: tuple[str, ...] = get_args(Formation)
 
+
 def rear_point(x_m: float, y_m: float, heading_rad: float, d_m: float) -> tuple[float, float]:
     """Point B: the rear axle, d behind the CG."""
     return x_m - d_m * math.cos(heading_rad), y_m - d_m * math.sin(heading_rad)
@@ -116,22 +117,6 @@ def formation_errors(
     else:
         raise ValueError(f"unknown formation {formation!r}; expected one of {FORMATIONS}")
     return FormationErrors(sep, bearing, wrap_angle(bearing + e3), e1, e2, e3)
-
-
-def error_dynamics(
-    e1_m: float, e2_m: float, e3_rad: float, separation_m: float, gamma_rad: float,
-    v_l: float, w_l: float, v_f: float, w_f: float, d_m: float,
-) -> tuple[float, float, float]:
-    """Time derivatives of (e_F1, e_F2, e_F3), eq (60), with L = 2d.
-
-    (59) is written as the notes simplify it:
-    e2' = v_L sin e3 + w_L (e1 - d) + w_L L_LF cos(gamma) - w_F (e1 + d).
-    """
-    de1 = v_l * math.cos(e3_rad) - v_f + w_l * (-separation_m * math.sin(gamma_rad) - e2_m) + w_f * e2_m
-    de2 = (v_l * math.sin(e3_rad) + w_l * (e1_m - d_m) + w_l * separation_m * math.cos(gamma_rad)
-           - w_f * (e1_m + d_m))
-    de3 = w_l - w_f
-    return de1, de2, de3
 
 
 def front_point_velocity(

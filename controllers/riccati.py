@@ -189,12 +189,6 @@ def solve(p: CareProblem, a: np.ndarray, warm: np.ndarray | None = None, tol: fl
     return CareSolution(s, p.r_inv_bt @ s, residual, "hamiltonian", steps)
 
 
-def solve_care(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, tol: float = 1e-9,
-               warm: np.ndarray | None = None) -> CareSolution:
-    """One-off convenience form of ``solve`` (builds the fixed parts every call)."""
-    return solve(CareProblem.of(b, q, r), a, warm, tol)
-
-
 @dataclass(frozen=True)
 class BiasedProblem:
     """A CARE whose last state is a stable, uncontrollable bias z (the SDRE's augmented state):

@@ -26,11 +26,23 @@ def _mnav_ss() -> Any:
     return SsDecoder()
 
 
+def _ssc32() -> Any:
+    from firmware_py.drivers.pwm.ssc32 import Ssc32CommandDecoder
+    return Ssc32CommandDecoder()
+
+
+def _ssc32_replies() -> Any:
+    from firmware_py.drivers.pwm.ssc32 import Ssc32ReplyDecoder
+    return Ssc32ReplyDecoder()
+
+
 DECODERS: dict[str, Callable[[], Any]] = {
     "mnav": _mnav,            # MNAV100CA device -> host frames
     "maestro": _maestro,      # Pololu Maestro host -> device commands
     "encoder": _encoder,      # rotary-encoder evdev input events
     "mnav-ss": _mnav_ss,      # MNAV 'SS' servo packets, host -> device
+    "ssc32": _ssc32,          # Lynxmotion SSC-32 host -> board commands
+    "ssc32-replies": _ssc32_replies,   # SSC-32 board -> host movement status
 }
 
 

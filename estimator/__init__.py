@@ -1,5 +1,2 @@
-"""Navigation filter and leader-state predictor (filterpy).
-
-Empty until the estimator issue lands; in the meantime the HIL runner feeds the controllers
-the true state (scenario ``[sensors] mode = "truth"``).
-"""
+"""Estimation on the robot: the navigation filter (``nav_filter``, filterpy's textbook
+symbols) and the followed robot's state predictor (``leader_predictor``)."""

@@ -1,8 +1,7 @@
 """Scenario files (TOML), as ``../shared/design/scenario-format.md`` specifies.
 
 Every key is declared once below with its default (the thesis's values). Unknown keys are
-errors naming the key and the file. Keys of the contract that later work implements
-(faults) are refused with "not supported yet" rather than ignored.
+errors naming the key and the file.
 
 Additions to the contract (allowed by it): top-level ``control_rate_hz`` (50) and
 ``plant_step_s`` (0.001); ``[leader]`` ``stop_decel_mps2`` (waypoints) and ``[leader.gains]``;

@@ -21,6 +21,14 @@ from firmware_py.kernel.clock import SimClock
 from firmware_py.kernel.messages import WheelTicks
 from firmware_py.hil.world.emulators.encoder import EvdevSimDevice, WheelEncoderEmulator
 
+
+def decode_event(record: bytes) -> InputEvent:
+    """One 24-byte record as an ``InputEvent`` (no plausibility check)."""
+    if len(record) != evdev.event_size:
+        raise evdev.EvdevError(f"an input event is {evdev.event_size} bytes, got {len(record)}")
+    return InputEvent(*evdev._EVENT.unpack(record))
+
+
 DPC_M = 2 * math.pi * 0.142875 / 2000          # distance per x4 count
 GRAY = [(0, 0), (0, 1), (1, 1), (1, 0)]         # +1 per step, left to right
 
@@ -179,7 +187,7 @@ def test_event_layout_is_24_bytes_little_endian():
     assert event_size == 24
     assert encode_events([InputEvent(12, 500_000, 2, 0, 1)]) == record(12, 500_000, 2, 0, 1)
     assert encode_events(step_events(12_500_000, -1)) == record(12, 500_000, 2, 0, -1) + record(12, 500_000, 0, 0, 0)
-    assert evdev.decode_event(record(1, 2, 3, 0, -5)) == InputEvent(1, 2, 3, 0, -5)
+    assert decode_event(record(1, 2, 3, 0, -5)) == InputEvent(1, 2, 3, 0, -5)
 
 
 def test_decoder_reads_the_fixture():

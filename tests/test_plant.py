@@ -6,6 +6,15 @@ import pytest
 
 from firmware_py.hil.world import plant as pl
 
+
+def steady_circle_torque(speed_mps: float, steer_rad: float, p: pl.PlantParams) -> float:
+    """Drive torque that holds (v, phi) constant, from (75): v' = 0."""
+    d = 0.5 * p.length_m
+    friction = (p.friction_rear_n + p.friction_front_n * math.cos(steer_rad)
+                + p.friction_lateral_n * abs(math.sin(steer_rad)))
+    return p.wheel_radius_m * (friction - p.mass_kg * d * (speed_mps * math.tan(steer_rad) / p.length_m) ** 2)
+
+
 P = pl.PlantParams()
 L, D = P.length_m, P.length_m / 2
 PHI_FD = math.atan(L / 56.0)
@@ -15,11 +24,11 @@ V_FD = 5.0 - (5.0 / 60.0) * 4.0
 def test_thesis_feed_forward_numbers():
     assert V_FD == pytest.approx(4.6667, abs=1e-4)
     assert PHI_FD == pytest.approx(0.01412, abs=1e-5)
-    assert pl.steady_circle_torque(V_FD, PHI_FD, P) == pytest.approx(4.344, abs=5e-4)
+    assert steady_circle_torque(V_FD, PHI_FD, P) == pytest.approx(4.344, abs=5e-4)
 
 
 def test_steady_circle_holds_with_the_exact_feed_forward():
-    tau = pl.steady_circle_torque(V_FD, PHI_FD, P)
+    tau = steady_circle_torque(V_FD, PHI_FD, P)
     s = (0.0, 0.0, 0.0, V_FD, PHI_FD)
     for _ in range(3000):           # 60 s at 50 Hz, 1 ms RK4
         s = pl.integrate(s, tau, PHI_FD, P, 0.001, 20)

@@ -22,6 +22,12 @@ from firmware_py.drivers.transport import open_transport, register_sim, unregist
 from firmware_py.kernel.messages import DriveCommand, PulseTargets
 from firmware_py.hil.world.emulators.maestro import MaestroChannelSettings, MaestroEmulator
 
+
+def encode_movement_reply(moving: bool) -> bytes:
+    """What the board answers to ``Q`` (the board's side)."""
+    return b"+" if moving else b"."
+
+
 ROOT = Path(__file__).resolve().parents[1]
 VEHICLE = VehicleModel()
 DRIVE = ChannelCalibration(channel=0, centre_us=1500.0, min_us=1000.0, max_us=2000.0)
@@ -259,7 +265,7 @@ def test_ssc32_fixtures_and_group_move():
         PulseTargets(0, ((5, 1600.4), (12, 1000.0))))
     assert group == b"#5P1600S750#12P1000S750T1000\r"
     assert codec.query_movement() == b"Q\r"
-    assert ssc32.encode_movement_reply(False) == b"." and ssc32.encode_movement_reply(True) == b"+"
+    assert encode_movement_reply(False) == b"." and encode_movement_reply(True) == b"+"
     replies = ssc32.Ssc32ReplyDecoder()
     assert replies.feed(b".x+", 9) == [ssc32.MovementStatus(9, False), ssc32.MovementStatus(9, True)]
     assert replies.counters.garbage_bytes == 1

@@ -15,6 +15,13 @@ from firmware_py.controllers.vehicle import VehicleModel
 from firmware_py.hil import scenario
 from firmware_py.hil.run import sim
 
+
+def solve_care(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, tol: float = 1e-9,
+               warm: np.ndarray | None = None) -> "riccati.CareSolution":
+    """One CARE, the problem built afresh."""
+    return riccati.solve(riccati.CareProblem.of(b, q, r), a, warm, tol)
+
+
 SCENARIOS = Path(__file__).resolve().parents[1] / "hil" / "scenarios"
 Q6 = np.diag([1400.0, 900.0, 900.0, 900.0, 1.0, 1.0])
 R = np.diag([1.0, 1.0e4])
@@ -88,7 +95,7 @@ def test_residual_is_small_and_solution_stabilising():
         b = rng.normal(0, 1, (5, 2))
         q = np.diag(rng.uniform(0.1, 10, 5))
         r = np.diag(rng.uniform(0.1, 10, 2))
-        sol = riccati.solve_care(a, b, q, r)
+        sol = solve_care(a, b, q, r)
         res = a.T @ sol.s + sol.s @ a + q - sol.s @ b @ np.linalg.solve(r, b.T) @ sol.s
         assert np.abs(res).max() <= 1e-8 * np.abs(q).max()
         assert np.linalg.eigvals(a - b @ sol.k).real.max() < 0
@@ -98,7 +105,7 @@ def test_a_bad_warm_start_falls_back_to_the_hamiltonian_method():
     rng = np.random.default_rng(4)
     a = rng.normal(0, 1, (5, 5)) + 3 * np.eye(5)                # open-loop unstable
     b, q, r = rng.normal(0, 1, (5, 2)), np.eye(5), np.eye(2)
-    sol = riccati.solve_care(a, b, q, r, warm=np.zeros((5, 5)))   # K = 0 does not stabilise A
+    sol = solve_care(a, b, q, r, warm=np.zeros((5, 5)))   # K = 0 does not stabilise A
     assert sol.method == "hamiltonian"
     np.testing.assert_allclose(sol.s, solve_continuous_are(a, b, q, r), rtol=1e-8, atol=1e-8)
 
@@ -107,9 +114,9 @@ def test_no_stabilising_solution_is_a_typed_error():
     a = np.diag([1.0, -1.0])                                     # the unstable mode is not actuated
     b = np.array([[0.0], [1.0]])
     with pytest.raises(riccati.RiccatiError, match="stabilis"):
-        riccati.solve_care(a, b, np.eye(2), np.eye(1))
+        solve_care(a, b, np.eye(2), np.eye(1))
     with pytest.raises(riccati.RiccatiError, match="not finite"):
-        riccati.solve_care(np.full((2, 2), np.nan), b, np.eye(2), np.eye(1))
+        solve_care(np.full((2, 2), np.nan), b, np.eye(2), np.eye(1))
     assert issubclass(riccati.RiccatiError, ArithmeticError)
 
 

@@ -95,18 +95,6 @@ def step_events(t_us: int, steps: int, code: int = REL_X) -> list[InputEvent]:
     return [InputEvent.at(t_us, EV_REL, code, steps), InputEvent.at(t_us, EV_SYN, SYN_REPORT, 0)]
 
 
-def position_events(t_us: int, position: int, code: int = ABS_X) -> list[InputEvent]:
-    """One absolute report: ``EV_ABS code position`` then ``SYN_REPORT``, both at ``t_us``."""
-    return [InputEvent.at(t_us, EV_ABS, code, position), InputEvent.at(t_us, EV_SYN, SYN_REPORT, 0)]
-
-
-def decode_event(record: bytes) -> InputEvent:
-    """One 24-byte record as an ``InputEvent`` (no plausibility check)."""
-    if len(record) != event_size:
-        raise EvdevError(f"an input event is {event_size} bytes, got {len(record)}")
-    return InputEvent(*_EVENT.unpack(record))
-
-
 class EvdevDecoder:
     """Bytes of the event stream in, ``WheelTicks`` out: one per SYN_REPORT that carried a
     count event (or closed a SYN_DROPPED gap), with the cumulative count and the number of

@@ -41,11 +41,6 @@ _PHASE_OF_AB = (0, 1, 3, 2)
 LINES_OF_PHASE: tuple[tuple[bool, bool], ...] = ((False, False), (False, True), (True, True), (True, False))
 
 
-def phase_of(a: bool, b: bool) -> int:
-    """The Gray-sequence phase 0..3 of the line levels ``a``, ``b`` (see the module docstring)."""
-    return _PHASE_OF_AB[(2 if a else 0) | (1 if b else 0)]
-
-
 class QuadratureDecoder:
     """x4 decoder fed with sampled A/B levels.
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Callable, Iterable, Protocol
+from typing import Callable, Iterable
 
 from firmware_py.drivers.counters import CodecCounters
 from firmware_py.drivers.encoder.evdev import EvdevDecoder
@@ -28,13 +28,6 @@ from firmware_py.drivers.encoder.quadrature import QuadratureDecoder
 from firmware_py.drivers.encoder.unwrap import Unwrapper, UnwrapError
 from firmware_py.drivers.transport import Transport
 from firmware_py.kernel.messages import WheelTicks
-
-
-class TickSource(Protocol):
-    last_edge_t_us: int | None
-    quality: float
-
-    def poll(self, t_us: int) -> WheelTicks | None: ...
 
 
 class SysfsCounterSource:

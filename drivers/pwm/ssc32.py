@@ -97,11 +97,6 @@ def encode_query_movement() -> bytes:
     return QUERY_MOVEMENT
 
 
-def encode_movement_reply(moving: bool) -> bytes:
-    """What the board answers to ``Q`` (device side: an emulator)."""
-    return b"+" if moving else b"."
-
-
 def encode_command(command: Ssc32Command) -> bytes:
     if isinstance(command, Ssc32GroupMove):
         return encode_group_move(command.moves, command.time_ms)

@@ -15,7 +15,6 @@ from __future__ import annotations
 import math
 import time
 import tomllib
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -30,7 +29,7 @@ from firmware_py.hil.world import plant as plant_model
 from firmware_py.hil.run.fullstack import SIM_EPOCH_UNIX_US, Fleet
 from firmware_py.hil.replay.open_loop import Log, RecordedPort, ReplayError, _runtime_config
 from firmware_py.hil.scenario import from_dict as scenario_from_dict
-from firmware_py.hil.run.sim import settling_time
+from firmware_py.hil.run.results import settling_time
 
 SCENARIO = SCENARIOS_DIR / "thesis-fullstack.toml"
 

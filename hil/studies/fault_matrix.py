@@ -13,7 +13,6 @@ from __future__ import annotations
 import os
 import tomllib
 from concurrent.futures import ProcessPoolExecutor
-from pathlib import Path
 from typing import Any
 
 from firmware_py.hil import SCENARIOS_DIR

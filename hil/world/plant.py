@@ -128,11 +128,3 @@ def integrate(state: State, tau_n_m: float, steer_cmd_rad: float, p: PlantParams
 
 def yaw_rate(state: State, p: PlantParams) -> float:
     return state[3] * math.tan(state[4]) / p.length_m
-
-
-def steady_circle_torque(speed_mps: float, steer_rad: float, p: PlantParams) -> float:
-    """Drive torque that holds (v, phi) constant, from (75): v' = 0."""
-    d = 0.5 * p.length_m
-    friction = (p.friction_rear_n + p.friction_front_n * math.cos(steer_rad)
-                + p.friction_lateral_n * abs(math.sin(steer_rad)))
-    return p.wheel_radius_m * (friction - p.mass_kg * d * (speed_mps * math.tan(steer_rad) / p.length_m) ** 2)
