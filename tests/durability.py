@@ -31,7 +31,8 @@ sys.path.insert(0, str(ROOT))
 import tomli_w  # noqa: E402
 
 from firmware_py.drivers.transport import PtyTransport
-from firmware_py.onboard import recorder
+from firmware_py.onboard.recorder.format import HEADER
+from firmware_py.onboard.recorder.reader import ReadStats, read_log
 
 FLUSH_S = 0.1
 SLACK_S = 0.35          # the loop's own wake-up lateness on this machine, and the kill's
@@ -72,12 +73,12 @@ def one_round(work: Path, rng: random.Random) -> dict:
         sock.close()
         for p in ptys.values():
             p.close()
-    stats = recorder.ReadStats()
+    stats = ReadStats()
     last_us, records, commands = None, 0, 0
-    for rec in recorder.read_log(work / "log", "f1", stats):
+    for rec in read_log(work / "log", "f1", stats):
         records += 1
         commands += rec.name == "DriveCommand"
-        if rec.kind != recorder.HEADER:
+        if rec.kind != HEADER:
             last_us = rec.t_us if last_us is None else max(last_us, rec.t_us)
     gap_s = None if last_us is None else (killed_us - last_us) * 1e-6
     ok = stats.corrupt_records == 0 and last_us is not None and gap_s <= FLUSH_S + SLACK_S

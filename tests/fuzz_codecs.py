@@ -162,7 +162,8 @@ class _RobotHarness:
         self.port.inbox += data
         self.t += 20_000
         self.robot.receive(self.t, 1_767_225_600_000_000 + self.t)
-        tau, u = self.robot.control(self.t)
+        out = self.robot.control(self.t)
+        tau, u = out.tau_drive_n_m, out.steer_cmd_rad
         if not (_m.isfinite(tau) and _m.isfinite(u)):
             raise AssertionError(f"non-finite command {tau}, {u}")
         if self.t % 200_000 == 0:
@@ -182,18 +183,18 @@ class _RecorderReader:
         self.buf = bytearray()
 
     def feed(self, data: bytes, t_us: int) -> list:
-        from firmware_py.onboard import recorder
+        from firmware_py.onboard.recorder.reader import ReadStats, parse_segment
         self.buf += data
-        stats = recorder.ReadStats()
-        return list(recorder._records(bytes(self.buf), "<fuzz>", stats))
+        stats = ReadStats()
+        return list(parse_segment(bytes(self.buf), "<fuzz>", stats))
 
 
 def recorder_frames() -> list[bytes]:
-    from firmware_py.onboard import recorder
-    return [recorder.encode_record(recorder.RAW_IN, b"mnav", 1000, bytes(range(40))),
-            recorder.encode_record(recorder.TOPIC, b"DriveCommand", 2000,
-                                   b'{"t_us":2000,"tau_drive_n_m":1.5,"steer_cmd_rad":0.1}'),
-            recorder.encode_record(recorder.EVENT, b"event", 3000, b'{"severity":4,"text":"x"}')]
+    from firmware_py.onboard.recorder.format import EVENT, RAW_IN, TOPIC, encode_record
+    return [encode_record(RAW_IN, b"mnav", 1000, bytes(range(40))),
+            encode_record(TOPIC, b"DriveCommand", 2000,
+                          b'{"t_us":2000,"tau_drive_n_m":1.5,"steer_cmd_rad":0.1}'),
+            encode_record(EVENT, b"event", 3000, b'{"severity":4,"text":"x"}')]
 
 
 def recorder_corpus() -> tuple[list[bytes], Callable[[list], int]]:
@@ -215,7 +216,7 @@ def make_decoder(name: str):
             _SHARED["robot"] = _RobotHarness()
         harness = _SHARED["robot"]
         spec = harness.robot.spec
-        harness.robot._decoders = {"radio": MavCodec(spec.system_id, key=spec.signing_key)}
+        harness.robot.session.decoders = {"radio": MavCodec(spec.system_id, key=spec.signing_key)}
         return harness
     return ADAPTERS[name]() if name in ADAPTERS else decoder(name)
 

@@ -15,7 +15,10 @@ from hypothesis import given, strategies as st
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from firmware_py.tools import basestation as bs
+from firmware_py.drivers.radio import stats
+from firmware_py.drivers.radio.tlog import TlogWriter
+from firmware_py.kernel import files
+from firmware_py.tools.basestation import actions, fleet, session
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))
@@ -24,16 +27,16 @@ OTHER_KEY = bytes(range(1, 33))
 # --- pure parts -------------------------------------------------------------------------
 
 def test_parse_actions():
-    p = bs.parse_action("--param", "2:SEP_KP=1.5")
+    p = actions.parse_action("--param", "2:SEP_KP=1.5")
     assert (p.sysid, p.name, p.value, p.label) == (2, "SEP_KP", 1.5, "--param 2:SEP_KP=1.5")
-    m = bs.parse_action("--mode", "3:follow")
+    m = actions.parse_action("--mode", "3:follow")
     assert (m.sysid, m.command, m.params[:2]) == (3, mav2.MAV_CMD_DO_SET_MODE,
                                                  (mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6))
-    assert bs.parse_action("--mode", "3:10").params[1] == 10
-    assert bs.parse_action("--arm", "4").params[0] == 1 and bs.parse_action("--disarm", "4").params[0] == 0
-    f = bs.parse_action("--formation", "2:1.5,-30")
+    assert actions.parse_action("--mode", "3:10").params[1] == 10
+    assert actions.parse_action("--arm", "4").params[0] == 1 and actions.parse_action("--disarm", "4").params[0] == 0
+    f = actions.parse_action("--formation", "2:1.5,-30")
     assert (f.command, f.params[:2]) == (31010, (1.5, -30.0))
-    c = bs.parse_action("--controller", "2:sdre_nn")
+    c = actions.parse_action("--controller", "2:sdre_nn")
     assert (c.command, c.params[0]) == (31011, 2.0)
     assert len(c.params) == 7
 
@@ -53,54 +56,54 @@ def test_parse_actions():
     ("--controller", "2:pid", "unknown controller"),
 ])
 def test_bad_actions_name_the_option(option, text, needle):
-    with pytest.raises(bs.ActionSyntaxError) as exc:
-        bs.parse_action(option, text)
+    with pytest.raises(actions.ActionSyntaxError) as exc:
+        actions.parse_action(option, text)
     assert str(exc.value).startswith(option) and needle in str(exc.value)
 
 
 def test_mode_names_and_numbers():
-    assert [bs.mode_number(n) for n in ("manual", "HOLD", "Follow", "auto", "stop", "leader", "16")] == \
+    assert [actions.mode_number(n) for n in ("manual", "HOLD", "Follow", "auto", "stop", "leader", "16")] == \
         [0, 4, 6, 10, 4, 10, 16]
     flag = mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     rover = mav2.MAV_TYPE_GROUND_ROVER
-    assert [bs.mode_name(rover, flag, n) for n in (0, 4, 6, 10, 77)] == ["MANUAL", "HOLD", "FOLLOW", "AUTO", "Mode(77)"]
-    assert bs.mode_name(rover, 0, 6) == "Mode(0x00)"
+    assert [fleet.mode_name(rover, flag, n) for n in (0, 4, 6, 10, 77)] == ["MANUAL", "HOLD", "FOLLOW", "AUTO", "Mode(77)"]
+    assert fleet.mode_name(rover, 0, 6) == "Mode(0x00)"
     with pytest.raises(ValueError):
-        bs.mode_number("warp")
+        actions.mode_number("warp")
 
 
 def test_sequence_gaps_per_stream_modulo_256():
-    assert bs.seq_gap(None, 17) == 0
-    assert bs.seq_gap(4, 5) == 0 and bs.seq_gap(4, 8) == 3
-    assert bs.seq_gap(255, 0) == 0 and bs.seq_gap(254, 2) == 3
-    link = bs.LinkStats()
+    assert stats.seq_gap(None, 17) == 0
+    assert stats.seq_gap(4, 5) == 0 and stats.seq_gap(4, 8) == 3
+    assert stats.seq_gap(255, 0) == 0 and stats.seq_gap(254, 2) == 3
+    link = fleet.link_stats()
     for compid, seq in [(1, 250), (1, 251), (191, 7), (1, 254), (1, 255), (191, 8), (1, 1)]:
-        link.record(compid, seq, 0.0)
-    assert (link.frames, link.lost) == (7, 3)
+        link.record(0, compid, seq)
+    assert (link.received, link.lost) == (7, 3)
     assert link.streams[1]["lost"] == 3 and link.streams[191]["lost"] == 0
     assert link.loss_pct() == pytest.approx(30.0)
 
 
 @given(st.integers(0, 255), st.lists(st.integers(0, 40), max_size=30))
 def test_loss_counts_exactly_what_was_skipped(first, skips):
-    link, seq = bs.LinkStats(), first
-    link.record(1, seq, 0.0)
+    link, seq = fleet.link_stats(), first
+    link.record(0, 1, seq)
     for k in skips:
         seq = (seq + 1 + k) % 256
-        link.record(1, seq, 0.0)
-    assert (link.frames, link.lost) == (len(skips) + 1, sum(skips))
+        link.record(0, 1, seq)
+    assert (link.received, link.lost) == (len(skips) + 1, sum(skips))
 
 
 def test_receive_rate_and_age():
-    link = bs.LinkStats()
+    link = fleet.link_stats()
     for i in range(100):                    # 10 Hz for 10 s
-        link.record(1, i, i * 0.1)
-    assert link.rate_hz(9.9) == pytest.approx(10.0, abs=0.3)
-    assert link.age_s(10.4) == pytest.approx(0.5)
-    young = bs.LinkStats()
+        link.record(i * 100_000, 1, i)
+    assert link.rate_hz(9_900_000) == pytest.approx(10.0, abs=0.3)
+    assert link.age_s(10_400_000) == pytest.approx(0.5)
+    young = fleet.link_stats()
     for i in range(5):
-        young.record(1, i, 0.5 * i)         # 2 Hz for 2 s: not diluted by the 5 s window
-    assert young.rate_hz(2.0) == pytest.approx(2.5)
+        young.record(500_000 * i, 1, i)     # 2 Hz for 2 s: not diluted by the 5 s window
+    assert young.rate_hz(2_000_000) == pytest.approx(2.5)
 
 
 def test_fleet_table():
@@ -109,7 +112,7 @@ def test_fleet_table():
                "named_values": {"SEP_ERR": 0.0314, "BEAR_ERR": -1.25},
                "link": {"rx_per_s": 18.04, "loss_pct": 2.0, "age_s": 0.12}}
     blank = {"sysid": 3, "link": {"rx_per_s": 0.0, "loss_pct": 0.0, "age_s": None}}
-    header, row, row2 = bs.format_fleet_table([vehicle, blank]).splitlines()
+    header, row, row2 = fleet.format_fleet_table([vehicle, blank]).splitlines()
     assert header.split() == ["sys", "mode", "armed", "status", "lat", "lon", "m/s", "SEP_ERR",
                               "BEAR_ERR", "rx/s", "loss%", "age", "s"]
     assert row.split() == ["2", "FOLLOW", "yes", "ACTIVE", "48.1234567", "11.5000000", "0.52", "0.031",
@@ -118,35 +121,52 @@ def test_fleet_table():
 
 
 def test_signing_timestamp_logic(tmp_path):
-    assert bs.mavlink_time(bs.MAVLINK_EPOCH_UNIX_S + 1.5) == 150_000
-    assert bs.start_timestamp(None, 1000) == 1000
-    assert bs.start_timestamp(500, 1000) == 1000
-    assert bs.start_timestamp(5000, 1000) == 5001          # the clock went back: never reuse
+    assert session.mavlink_time(session.MAVLINK_EPOCH_UNIX_S + 1.5) == 150_000
+    assert session.start_timestamp(None, 1000) == 1000
+    assert session.start_timestamp(500, 1000) == 1000
+    assert session.start_timestamp(5000, 1000) == 5001          # the clock went back: never reuse
     path = tmp_path / "fleet.key.timestamp"
-    assert bs.read_timestamp(path) is None
-    bs.write_timestamp(path, 123456789)
-    assert bs.read_timestamp(path) == 123456789 and path.read_text() == "123456789\n"
+    assert session.read_timestamp(path) is None
+    session.write_timestamp(path, 123456789)
+    assert session.read_timestamp(path) == 123456789 and path.read_text() == "123456789\n"
     assert list(tmp_path.iterdir()) == [path]               # no temporary left behind
     path.write_text("12x\n")
-    with pytest.raises(bs.KeyFileError, match=str(path)):
-        bs.read_timestamp(path)
+    with pytest.raises(files.KeyFileError, match=str(path)):
+        session.read_timestamp(path)
 
 
 def test_key_file(tmp_path):
     key = tmp_path / "fleet.key"
     key.write_text(KEY.hex() + "\n")
-    assert bs.read_key(key) == KEY
+    assert files.read_key(key) == KEY
     for bad in (KEY.hex()[:-1], "zz" + KEY.hex()[2:], KEY.hex()[:32] + "\n" + KEY.hex()[32:]):
         key.write_text(bad)
-        with pytest.raises(bs.KeyFileError, match=str(key)):
-            bs.read_key(key)
-    with pytest.raises(bs.KeyFileError, match="missing.key"):
-        bs.read_key(tmp_path / "missing.key")
+        with pytest.raises(files.KeyFileError, match=str(key)):
+            files.read_key(key)
+    with pytest.raises(files.KeyFileError, match="missing.key"):
+        files.read_key(tmp_path / "missing.key")
+    key.write_text(" ".join(KEY.hex()[i:i + 2] for i in range(0, 64, 2)))     # the pairs spaced out
+    with pytest.raises(files.KeyFileError, match="64 hex characters"):
+        files.read_key(key)
+    key.write_bytes(KEY.hex()[:-1].encode() + "\u00e9".encode())                # not ASCII
+    with pytest.raises(files.KeyFileError, match=str(key)):
+        files.read_key(key)
+    with pytest.raises(files.KeyFileError, match="fleet.*key"):
+        files.read_key(str(tmp_path / "fleet\x00.key"))                      # a NUL byte
 
 
-def test_tlog_record():
-    assert bs.tlog_record(1_700_000_000_123_457, b"\xfd\x01", 3) == \
-        struct.pack(">Q", 1_700_000_000_123_459) + b"\xfd\x01"
+def test_tlog_marks_the_direction_in_the_low_bits(tmp_path):
+    """MAVProxy's convention (3 sent, 0 received); without a direction the time is kept as given."""
+    path = tmp_path / "run.tlog"
+    path.write_bytes(b"old")
+    tlog = TlogWriter(path, append=False)
+    tlog.write(1_700_000_000_123_457, b"\xfd\x01", sent=True)
+    tlog.write(1_700_000_000_123_457, b"\xfd\x02", sent=False)
+    tlog.write(1_700_000_000_123_457, b"\xfd\x03")
+    tlog.close()
+    assert path.read_bytes() == (struct.pack(">Q", 1_700_000_000_123_459) + b"\xfd\x01"
+                                 + struct.pack(">Q", 1_700_000_000_123_456) + b"\xfd\x02"
+                                 + struct.pack(">Q", 1_700_000_000_123_457) + b"\xfd\x03")
 
 
 # --- a fake rover -----------------------------------------------------------------------
@@ -270,7 +290,7 @@ def test_actions_confirmed_fleet_loss_and_tlog(tmp_path, port, rovers, capsys):
     rovers.append(rover)
     out, tlog = tmp_path / "run.json", tmp_path / "run.tlog"
     t0 = time.time()
-    code = bs.main(["--url", f"udpin:127.0.0.1:{port}", "--quiet", "--json", str(out), "--tlog", str(tlog),
+    code = session.main(["--url", f"udpin:127.0.0.1:{port}", "--quiet", "--json", str(out), "--tlog", str(tlog),
                     "--param", "2:SEP_KP=2.5", "--mode", "2:follow", "--formation", "2:1.5,30",
                     "--controller", "2:sdre", "--arm", "2"])
     assert code == 0
@@ -298,7 +318,7 @@ def test_actions_confirmed_fleet_loss_and_tlog(tmp_path, port, rovers, capsys):
 def test_refused_param_and_denied_mode_fail(tmp_path, port, rovers, capsys):
     rovers.extend([FakeRover(port, sysid=2), FakeRover(port, sysid=3)])
     out = tmp_path / "run.json"
-    code = bs.main(["--url", f"udpin:127.0.0.1:{port}", "--duration", "1.3", "--json", str(out),
+    code = session.main(["--url", f"udpin:127.0.0.1:{port}", "--duration", "1.3", "--json", str(out),
                     "--param", "2:SEP_KP=150", "--mode", "2:FOLLOW", "--mode", "3:AUTO"])
     assert code == 1
     res = json.loads(out.read_text())
@@ -324,17 +344,17 @@ def test_refused_param_and_denied_mode_fail(tmp_path, port, rovers, capsys):
 ])
 def test_bad_syntax_exits_2_before_connecting(port, capsys, extra, needle):
     t = time.monotonic()
-    assert bs.main(["--url", f"udpin:127.0.0.1:{port}", *extra]) == 2
+    assert session.main(["--url", f"udpin:127.0.0.1:{port}", *extra]) == 2
     assert needle in capsys.readouterr().err and time.monotonic() - t < 0.5
 
 
 def test_bad_key_file_exits_2(tmp_path, port, capsys):
     missing = tmp_path / "nope.key"
-    assert bs.main(["--url", f"udpin:127.0.0.1:{port}", "--key-file", str(missing)]) == 2
+    assert session.main(["--url", f"udpin:127.0.0.1:{port}", "--key-file", str(missing)]) == 2
     assert str(missing) in capsys.readouterr().err
     short = tmp_path / "short.key"
     short.write_text("abcd\n")
-    assert bs.main(["--url", f"udpin:127.0.0.1:{port}", "--key-file", str(short)]) == 2
+    assert session.main(["--url", f"udpin:127.0.0.1:{port}", "--key-file", str(short)]) == 2
     err = capsys.readouterr().err
     assert str(short) in err and "64 hex characters" in err
 
@@ -347,24 +367,24 @@ def test_signed_link_and_timestamp_persisted(tmp_path, port, rovers):
     stamps = []
     for value in ("2", "3"):
         out = tmp_path / f"run{value}.json"
-        before = bs.mavlink_time(time.time())
-        assert bs.main(["--url", f"udpin:127.0.0.1:{port}", "--quiet", "--key-file", str(key),
+        before = session.mavlink_time(time.time())
+        assert session.main(["--url", f"udpin:127.0.0.1:{port}", "--quiet", "--key-file", str(key),
                         "--json", str(out), "--param", f"2:SEP_KP={value}"]) == 0
         res = json.loads(out.read_text())
         assert res["fleet"]["2"]["params"]["SEP_KP"] == float(value)
         sig = res["signing"]
         assert sig["enabled"] and sig["goodsig_count"] > 0 and sig["badsig_count"] == sig["reject_count"] == 0
-        stamps.append(bs.read_timestamp(bs.timestamp_path(key)))
+        stamps.append(session.read_timestamp(session.timestamp_path(key)))
         assert stamps[-1] >= before
     assert stamps[1] > stamps[0]
     assert rover.conn.mav.signing.goodsig_count > 0 and rover.conn.mav.signing.reject_count == 0
 
     # a persisted timestamp ahead of the clock (it went back 30 s) is still never reused
-    ahead = bs.mavlink_time(time.time()) + 30 * bs.MAVLINK_TIME_PER_S
-    bs.write_timestamp(bs.timestamp_path(key), ahead)
-    assert bs.main(["--url", f"udpin:127.0.0.1:{port}", "--quiet", "--key-file", str(key),
+    ahead = session.mavlink_time(time.time()) + 30 * session.MAVLINK_TIME_PER_S
+    session.write_timestamp(session.timestamp_path(key), ahead)
+    assert session.main(["--url", f"udpin:127.0.0.1:{port}", "--quiet", "--key-file", str(key),
                     "--param", "2:SEP_KP=4"]) == 0
-    assert bs.read_timestamp(bs.timestamp_path(key)) > ahead
+    assert session.read_timestamp(session.timestamp_path(key)) > ahead
 
 
 def test_unsigned_and_wrongly_signed_rovers_are_rejected(tmp_path, port, rovers):
@@ -372,12 +392,12 @@ def test_unsigned_and_wrongly_signed_rovers_are_rejected(tmp_path, port, rovers)
     key.write_text(KEY.hex())
     rovers.extend([FakeRover(port, sysid=2), FakeRover(port, sysid=3, key=OTHER_KEY)])
     out, tlog = tmp_path / "run.json", tmp_path / "run.tlog"
-    assert bs.main(["--url", f"udpin:127.0.0.1:{port}", "--quiet", "--key-file", str(key),
+    assert session.main(["--url", f"udpin:127.0.0.1:{port}", "--quiet", "--key-file", str(key),
                     "--duration", "0.6", "--json", str(out), "--tlog", str(tlog)]) == 0
     res = json.loads(out.read_text())
     assert res["fleet"] == {}
     sig = res["signing"]
     assert sig["badsig_count"] > 0 and sig["reject_count"] > sig["badsig_count"] and sig["goodsig_count"] == 0
     assert res["link"]["bad_frames"] == sig["reject_count"]
-    assert bs.read_timestamp(bs.timestamp_path(key)) is not None
+    assert session.read_timestamp(session.timestamp_path(key)) is not None
     assert {sysid for _, sysid, _ in read_tlog(tlog)} == {255}       # rejected frames are not logged

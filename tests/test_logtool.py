@@ -11,7 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from firmware_py.onboard import recorder
+from firmware_py.onboard.recorder.format import EVENT, RAW_IN, RAW_OUT, TOPIC, log_names
+from firmware_py.onboard.recorder.reader import ReadStats, read_log
+from firmware_py.onboard.recorder.writer import Recorder
 from firmware_py.kernel.messages import DriveCommand
 from firmware_py.tools import logtool
 from firmware_py.hil import scenario
@@ -40,15 +42,15 @@ def leader_copy(run, tmp_path) -> Path:
     return d / "leader.00000.fwrec"
 
 
-def direct_counts(path, name=None) -> tuple[Counter, recorder.ReadStats]:
-    stats = recorder.ReadStats()
-    c = Counter((logtool._kind_name(r.kind), r.name) for r in recorder.read_log(path, name, stats))
+def direct_counts(path, name=None) -> tuple[Counter, ReadStats]:
+    stats = ReadStats()
+    c = Counter((logtool._kind_name(r.kind), r.name) for r in read_log(path, name, stats))
     return c, stats
 
 
 def test_info_agrees_with_the_run(run):
     log, rate_hz = run
-    assert sorted(recorder.log_names(log)) == list(ROBOTS)
+    assert sorted(log_names(log)) == list(ROBOTS)
     d = logtool.info(log, "leader")
     assert d["robot"] == "leader"
     assert d["segments"]["count"] == 1 and d["segments"]["files"][0]["name"] == "leader.00000.fwrec"
@@ -62,13 +64,13 @@ def test_info_agrees_with_the_run(run):
     assert d["read"] == stats.as_dict()
     assert d["read"]["torn_tail"] is False and d["read"]["corrupt_records"] == 0
     assert d["first_t_us"] == 0 and d["duration_s"] == pytest.approx(DURATION_S, abs=0.05)
-    header = json.loads(next(recorder.read_log(log, "leader")).payload)
+    header = json.loads(next(read_log(log, "leader")).payload)
     assert d["unix_us"] == header["unix_us"] > 0
     assert d["wall_clock_start"].startswith(logtool._iso_utc(header["unix_us"])[:19])
     assert d["scenario"] == "thesis-fullstack"
     assert {"config", "scenario", "loop_t0_us"} <= set(d["metadata_keys"])
-    radio_out = sum(len(r.payload) for r in recorder.read_log(log, "leader")
-                    if r.kind == recorder.RAW_OUT and r.name == "radio")
+    radio_out = sum(len(r.payload) for r in read_log(log, "leader")
+                    if r.kind == RAW_OUT and r.name == "radio")
     assert d["raw_bytes"]["radio"]["out"] == radio_out > 0
     assert d["events_total"] == len(d["events"]) == sum(c for (k, _), c in want.items() if k == "event")
     assert d["events"][0]["kind"] == "runtime_start" and "loop_t0_us" in d["events"][0]["fields"]
@@ -118,8 +120,8 @@ def test_csv_round_trip(run, tmp_path):
     assert names[-2:] == ["events.csv", "raw.csv"]
     assert {"DriveCommand.csv", "VehicleState.csv", "GpsFix.csv", "ImuSample.csv"} <= set(names)
     assert not list((tmp_path / "csv").glob(".*"))               # no temporary file left
-    recs = list(recorder.read_log(log, "f1"))
-    commands = [(r.t_us, r.message()) for r in recs if r.kind == recorder.TOPIC and r.name == "DriveCommand"]
+    recs = list(read_log(log, "f1"))
+    commands = [(r.t_us, r.message()) for r in recs if r.kind == TOPIC and r.name == "DriveCommand"]
     with open(tmp_path / "csv/DriveCommand.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert list(rows[0]) == ["t_us", "msg.t_us", "tau_drive_n_m", "steer_cmd_rad"]
@@ -129,14 +131,14 @@ def test_csv_round_trip(run, tmp_path):
     assert any(c.tau_drive_n_m != 0.0 for _, c in got)
     with open(tmp_path / "csv/events.csv", newline="") as f:
         events = list(csv.DictReader(f))
-    want = [(r.t_us, r.name, r.json()) for r in recs if r.kind == recorder.EVENT]
+    want = [(r.t_us, r.name, r.json()) for r in recs if r.kind == EVENT]
     assert [(int(e["t_us"]), e["kind"], json.loads(e["fields"])) for e in events] == want
     with open(tmp_path / "csv/raw.csv", newline="") as f:
         raw = list(csv.DictReader(f))
-    want_raw = [r for r in recs if r.kind in (recorder.RAW_IN, recorder.RAW_OUT)]
+    want_raw = [r for r in recs if r.kind in (RAW_IN, RAW_OUT)]
     assert len(raw) == len(want_raw)
     assert all(int(a["length"]) == len(b.payload) and bytes.fromhex(a["head_hex"]) == b.payload[:32]
-               and a["direction"] == ("in" if b.kind == recorder.RAW_IN else "out") and a["port"] == b.name
+               and a["direction"] == ("in" if b.kind == RAW_IN else "out") and a["port"] == b.name
                for a, b in zip(raw, want_raw))
 
 
@@ -148,7 +150,7 @@ def test_csv_flattens_arrays_and_nested_objects(tmp_path):
         inner: dict
         empty: tuple
 
-    with recorder.Recorder(tmp_path / "log", "odd") as rec:
+    with Recorder(tmp_path / "log", "odd") as rec:
         rec.topic(10, Odd(10, (1, 2), {"a": 1.5, "b": [True, None]}, ()))
         rec.topic(20, Odd(20, (3, 4, 5), {"a": float("nan"), "b": [False, "x"]}, ()))
     paths = logtool.export_csv(tmp_path / "log", None, tmp_path / "csv")
@@ -168,7 +170,7 @@ def test_tlog_is_readable_by_pymavlink(run, tmp_path):
     counts = logtool.export_tlog(log, "leader", out)
     assert counts["frames_out"] > 0 and counts["frames_in"] > 0 and counts["unframed_bytes"] == 0
     assert counts["messages_out"]["FOLLOW_TARGET"] >= 2 * DURATION_S     # the leader's broadcast
-    header = json.loads(next(recorder.read_log(log, "leader")).payload)
+    header = json.loads(next(read_log(log, "leader")).payload)
     conn = mavutil.mavlink_connection(str(out))
     got: Counter = Counter()
     stamps = []
@@ -195,7 +197,7 @@ def test_plots_are_written(run, tmp_path):
 
 
 def test_a_log_without_data_skips_plots_and_exports_empty(tmp_path):
-    with recorder.Recorder(tmp_path / "log", "bare") as rec:
+    with Recorder(tmp_path / "log", "bare") as rec:
         rec.event(5, "event", severity=6, text="hello")
     assert logtool.plot(tmp_path / "log", None, tmp_path / "plots") == []
     paths = logtool.export_csv(tmp_path / "log", None, tmp_path / "csv")

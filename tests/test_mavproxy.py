@@ -14,7 +14,8 @@ import threading
 import time
 from pathlib import Path
 
-from firmware_py.onboard.robot import RobotSpec, build_params
+from firmware_py.onboard.robot import RobotSpec
+from firmware_py.onboard.robot_params import build_params
 from firmware_py.controllers.vehicle import VehicleModel
 
 BIN = Path(sys.executable).parent

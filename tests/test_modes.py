@@ -4,9 +4,10 @@ import math
 
 import pytest
 
+from firmware_py.controllers.trajectories import build
 from firmware_py.controllers.vehicle import VehicleModel
 from firmware_py.kernel.messages import DriveCommand, LeaderState, VehicleState
-from firmware_py.onboard.modes import Decision, FailsafeConfig, Health, Supervisor
+from firmware_py.onboard.modes import MODES, Decision, DeviceHealth, FailsafeConfig, Health, Supervisor
 from firmware_py.onboard.robot import Robot, RobotSpec
 
 OK = Health()
@@ -88,15 +89,45 @@ def test_an_out_of_range_command_is_replaced_by_the_safe_stop_and_counted(monkey
     from firmware_py.controllers import sdre
     monkeypatch.setattr(sdre, "step", lambda *a, **k: type("S", (), {
         "command": DriveCommand(0, 1e6, 0.0), "memory": None, "internals": {}})())
-    assert r.control(0) == (0.0, 0.0) and r.out_of_range == 1
-    assert any("out of range" in text for _, text in r.events)
+    assert r.control(0) == DriveCommand(0, 0.0, 0.0) and r.out_of_range == 1
+    assert any("out of range" in text for _, text in r.session.events)
 
 
 def test_a_controlled_stop_brakes_with_the_wheels_straight():
     r = robot()
     r.observe(VehicleState(0, 0.0, 0.0, 0.0, 4.0, 0.1, 0.0))
-    tau, u = r.control(0, Health(leader_age_s=10.0))
+    out = r.control(0)                            # nothing heard from the followed robot
+    tau, u = out.tau_drive_n_m, out.steer_cmd_rad
     m = VehicleModel()
     assert tau == pytest.approx(-m.mass_kg * m.wheel_radius_m * 1.0) and abs(u) <= 0.6
-    assert r.supervisor.decision.action == "controlled_stop"
+    assert r.supervisor.decision == Decision("follower", "controlled_stop", "leader")
     assert math.isfinite(tau)
+
+
+def test_only_the_modes_that_need_a_leader_get_the_leader_failsafes():
+    assert [m.name for m in MODES.values() if m.needs_leader] == ["follower"]
+    sup = Supervisor(requested="leader")
+    assert sup.update(Health(leader_age_s=None)) == Decision("leader", "run")
+
+
+def test_the_robot_completes_the_device_health_with_its_own_leader_terms():
+    r = robot()
+    r.observe(VehicleState(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    r.hear_direct(LeaderState(0, 30.0, 0.0, 0.0, 0.0, 0.0, 0.0))        # 30 m off: beyond the rejoin distance
+    r.control(0, DeviceHealth())
+    assert r.supervisor.decision == Decision("follower", "controlled_stop", "leader_far")
+    r.hear_direct(LeaderState(20_000, 5.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    r.control(20_000, DeviceHealth())
+    assert r.supervisor.decision == Decision("follower", "run") and r.followed is not None
+    r.control(40_000, DeviceHealth(imu_age_s=1.0))
+    assert r.supervisor.decision == Decision("stop", "stop", "imu")
+
+
+def test_the_trajectory_time_runs_only_while_the_leader_mode_drives():
+    traj = build("circle", 0.0, 0.0, 0.0, 5.0, 60.0, "left")
+    r = Robot(RobotSpec("leader", 1, "leader", VehicleModel(), trajectory=traj))
+    r.observe(VehicleState(0, 0.0, 0.0, 0.0, 5.0, 0.0, 0.0))
+    for k, armed in enumerate([True, True, True, False, False, True, True]):
+        r.armed = armed
+        r.control(1_000_000 + 20_000 * k)
+    assert r._trajectory_us == 3 * 20_000              # two steps, then paused, then one step again

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from firmware_py.onboard.link import commands as cmd
 from firmware_py.onboard.link import leader as leader_msgs
 from firmware_py.drivers.radio.mavlink import EPOCH_2015_UNIX_US, MAV, MavCodec, MavlinkError
+from firmware_py.drivers.radio.stats import LinkStats
 from firmware_py.drivers.transport import open_transport
 from firmware_py.onboard import robot
 from firmware_py.kernel.messages import LeaderState
@@ -30,6 +31,25 @@ def keyed(system_id, key=KEY):
     codec = MavCodec(system_id, key=key)
     codec.set_time(NOW_US)
     return codec
+
+
+# --- link statistics -------------------------------------------------------------------------
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.integers(0, 60_000), min_size=1, max_size=400), st.integers(0, 3_000_000))
+def test_the_followed_robots_link_rate_counts_the_2_s_window_and_the_100_newest(steps_us, after_us):
+    """The robot's configuration: arrivals at most 2 s old (one exactly 2 s old included),
+    the newest 100 at most, over the whole 2 s from the first arrival on."""
+    link, t, arrivals = LinkStats(2.0, max_kept=100), 0, []
+    for step in steps_us:
+        t += step
+        link.record(t)
+        arrivals.append(t)
+        now = t + after_us % 50_000
+        assert link.rate_hz(now) == len([a for a in arrivals[-100:] if now - a <= 2_000_000]) / 2.0
+    assert link.received == len(arrivals) and link.lost == 0 and link.streams == {}
+    assert link.rate_hz(t + after_us) == len([a for a in arrivals[-100:] if t + after_us - a <= 2_000_000]) / 2.0
+    assert LinkStats(2.0).rate_hz(0) == 0.0
 
 
 # --- codec -----------------------------------------------------------------------------------
@@ -118,8 +138,10 @@ def test_follow_target_round_trip(x, y, heading, v, w, t_ms):
     assert math.hypot(got.x_m - x, got.y_m - y) < 0.01          # degE7: 1.1 cm
     assert abs(math.remainder(got.heading_rad - heading, 2 * math.pi)) < 1e-5
     assert got.speed_mps == pytest.approx(v, abs=1e-4) and got.yaw_rate_radps == pytest.approx(w, abs=1e-6)
-    if abs(v) >= 0.1:
+    if abs(got.speed_mps) >= leader_msgs.MIN_SPEED_MPS:      # the rule applies to the speed as decoded
         assert got.steer_rad == pytest.approx(math.atan(0.790575 * w / v), abs=1e-4)
+    else:
+        assert got.steer_rad == 0.0
 
 
 def test_a_follow_target_without_attitude_is_refused():

@@ -19,9 +19,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import firmware_py.onboard.recorder as recorder
 from firmware_py.kernel.messages import DriveCommand, GpsFix, ImuSample, LeaderState, PulseTargets, RcInput, VehicleState, WheelSpeed
-from firmware_py.onboard.recorder import EVENT, HEADER, RAW_IN, RAW_OUT, TOPIC, ReadStats, Recorder, RecorderError, read_log, read_segment
+from firmware_py.onboard.recorder import writer
+from firmware_py.onboard.recorder.format import EVENT, HEADER, RAW_IN, RAW_OUT, TOPIC
+from firmware_py.onboard.recorder.reader import ReadStats, read_log, read_segment
+from firmware_py.onboard.recorder.writer import Recorder, RecorderError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -362,7 +364,7 @@ def test_poll_flushes_once_the_interval_has_passed(tmp_path):
 
 CHILD = r"""
 import sys
-from firmware_py.onboard.recorder import Recorder
+from firmware_py.onboard.recorder.writer import Recorder
 run = int(sys.argv[2])
 rec = Recorder(sys.argv[1], "kill", flush_interval_s=0.001, fsync_interval_s=None,
                rotate_bytes=48 * 1024, metadata={"run": run})
@@ -460,12 +462,12 @@ def test_a_write_that_fails_part_way_is_cut_back_to_whole_records(tmp_path, monk
             return real_write(fd, bytes(data[:max(1, len(data) // 2)]))
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(recorder, "_os_write", disk_full)
+    monkeypatch.setattr(writer, "_os_write", disk_full)
     for i in range(50):
         rec.event(i * 20_000, "tick", n=i, pad="x" * (i % 13))
         rec.poll(i * 20_000)
     assert rec.counters.write_errors > 0
-    monkeypatch.setattr(recorder, "_os_write", real_write)
+    monkeypatch.setattr(writer, "_os_write", real_write)
     rec.close()
     assert rec.counters.dropped_records == 0
     stats = ReadStats()
@@ -501,11 +503,10 @@ def test_a_segment_that_cannot_be_opened_is_retried(tmp_path):
 
 def test_the_periodic_fsync_does_not_block_the_loop(tmp_path, monkeypatch):
     import time as _time
-    from firmware_py.onboard import recorder as rmod
 
     def slow_sync(fd):                  # an SD card having a bad moment
         _time.sleep(0.3)
-    monkeypatch.setattr(rmod, "_fdatasync", slow_sync)
+    monkeypatch.setattr(writer, "_fdatasync", slow_sync)
     rec = Recorder(tmp_path, "car", flush_interval_s=0.0, fsync_interval_s=0.01)
     before = rec.counters.fsyncs
     rec.raw_in(1_000, "mnav", b"x" * 100)
@@ -516,4 +517,4 @@ def test_the_periodic_fsync_does_not_block_the_loop(tmp_path, monkeypatch):
     rec.poll(40_000)                    # due again while the first still runs: not queued twice
     rec.close()                         # waits for it, then syncs the rest itself
     assert rec.counters.fsyncs == before + 2 and rec.counters.write_errors == 0
-    assert [r.payload for r in read_log(tmp_path, "car") if r.kind == rmod.RAW_IN] == [b"x" * 100, b"y" * 100]
+    assert [r.payload for r in read_log(tmp_path, "car") if r.kind == RAW_IN] == [b"x" * 100, b"y" * 100]

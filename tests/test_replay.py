@@ -10,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from firmware_py.onboard import recorder
+from firmware_py.onboard.recorder.reader import read_log
+from firmware_py.onboard.recorder.writer import Recorder
 from firmware_py.hil.data import importers
 from firmware_py.hil.replay import open_loop as replay, through_plant as replay_plant
 from firmware_py.hil import scenario
@@ -79,7 +80,7 @@ def test_replay_is_deterministic(fleet_log):
 
 
 def test_a_log_without_configuration_is_refused(tmp_path):
-    rx = recorder.Recorder(tmp_path, "old", unix_us=0)
+    rx = Recorder(tmp_path, "old", unix_us=0)
     rx.event(0, "event", text="hello")
     rx.close()
     with pytest.raises(replay.ReplayError, match="no configuration"):
@@ -126,7 +127,7 @@ needs_data = pytest.mark.skipif(not (DATA / "comma2k19-example").is_dir(),
 def test_the_comma2k19_segment_replays_through_drivers_and_filter(tmp_path):
     from firmware_py.hil.data import datasets, estimate
     path = importers.import_dataset("comma2k19", tmp_path)
-    records = list(recorder.read_log(path))
+    records = list(read_log(path))
     names = {r.name for r in records}
     assert {"mnav", "encoder", "firmware_py.hil.data.importers.Truth"} <= names
     result = replay.report(replay.run(replay.load(tmp_path)))

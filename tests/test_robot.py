@@ -89,7 +89,7 @@ def test_commands_are_acked_and_applied():
                     (MAV.MAV_CMD_COMPONENT_ARM_DISARM, MAV.MAV_RESULT_ACCEPTED), (12345, MAV.MAV_RESULT_UNSUPPORTED)]
     assert robot.setpoint.separation_m == 6.0 and robot.setpoint.bearing_rad == pytest.approx(math.radians(-45))
     assert robot.controller == "lyapunov_nn" and robot.params.get("FOLL_CTRL") == FORMATION_CONTROLLERS["lyapunov_nn"].WIRE_INDEX
-    assert not robot.armed and robot.command == (0.0, 0.0)          # disarmed: the safe stop
+    assert not robot.armed and (robot.command.tau_drive_n_m, robot.command.steer_cmd_rad) == (0.0, 0.0)   # disarmed: the safe stop
     texts = [t.text for t in gcs.of("STATUSTEXT")]
     assert "f1: controller lyapunov_nn" in texts and "f1: disarmed" in texts
 
@@ -169,9 +169,9 @@ def test_a_frame_forged_by_a_crc_collision_is_refused_by_its_content():
     forged = MavCodec(250).feed(FORGING_PREFIX + frame)
     assert len(forged) == 1 and forged[0].get_type() == "FOLLOW_TARGET" and bytes(forged[0].get_msgbuf()) != frame
     net.ports["gcs"].write(FORGING_PREFIX + frame + frame)
-    tau, u = tick(robot, net, 0)
+    out = tick(robot, net, 0)
     assert robot.link.rejected == 1 and robot.link.received == 1      # the forged one refused, the next taken
-    assert math.isfinite(tau) and math.isfinite(u)
+    assert out.is_finite()
 
 
 def test_the_speed_limit_also_trusts_the_gps_ground_speed():
@@ -180,9 +180,9 @@ def test_the_speed_limit_also_trusts_the_gps_ground_speed():
     from firmware_py.kernel.messages import DriveCommand
     robot, _, _ = follower()
     robot.observe(own(), ground_speed_mps=18.0)
-    assert robot._guard(0, DriveCommand(0, 5.0, 0.0))[0] == 0.0 and robot.overspeed == 1
-    assert robot._guard(20_000, DriveCommand(20_000, -5.0, 0.0))[0] == -5.0
+    assert robot._guard(0, DriveCommand(0, 5.0, 0.0)).tau_drive_n_m == 0.0 and robot.overspeed == 1
+    assert robot._guard(20_000, DriveCommand(20_000, -5.0, 0.0)).tau_drive_n_m == -5.0
     robot.observe(own(), ground_speed_mps=10.0)
-    assert robot._guard(40_000, DriveCommand(40_000, 5.0, 0.0))[0] == 5.0
+    assert robot._guard(40_000, DriveCommand(40_000, 5.0, 0.0)).tau_drive_n_m == 5.0
     robot.observe(own(), None)                    # no fresh fix: the estimate alone
-    assert robot._guard(60_000, DriveCommand(60_000, 5.0, 0.0))[0] == 5.0 and robot.overspeed == 1
+    assert robot._guard(60_000, DriveCommand(60_000, 5.0, 0.0)).tau_drive_n_m == 5.0 and robot.overspeed == 1

@@ -240,7 +240,7 @@ def _short_fullstack_file(tmp: Path, duration_s: float) -> Path:
 
 
 def test_the_main_job_writes_a_report_folder(tmp_path, capsys):
-    from firmware_py.onboard import recorder
+    from firmware_py.onboard.recorder.reader import read_log
     from firmware_py.tools.cli import main
     report = tmp_path / "report"
     assert main(["sim", str(_short_fullstack_file(tmp_path, 6.0)), "--report", str(report), "--no-progress"]) == 0
@@ -252,7 +252,7 @@ def test_the_main_job_writes_a_report_folder(tmp_path, capsys):
     assert list((report / "plots").glob("*.png"))
     assert sorted(p.name for p in (report / "tlogs").glob("*.tlog")) == ["f1.tlog", "f2.tlog", "leader.tlog"]
     for robot in ("leader", "f1", "f2"):
-        records = list(recorder.read_log(next((report / "log").glob(f"{robot}.*"))))
+        records = list(read_log(next((report / "log").glob(f"{robot}.*"))))
         commands = [r for r in records if r.name == "DriveCommand"]
         assert len(commands) == 300                              # every control tick of 6 s at 50 Hz
         assert {r.name for r in records} >= {"mnav", "encoder", "pwm", "radio", "ImuSample", "GpsFix"}

@@ -11,7 +11,7 @@ from firmware_py.controllers.api import StepResult
 from firmware_py.kernel.messages import DriveCommand
 from firmware_py.onboard.safety import guard_command
 from firmware_py.hil import scenario
-from firmware_py.hil.run import sim
+from firmware_py.hil.run import results, sim
 
 
 def sample(traj, t_end, dt=0.05):
@@ -119,11 +119,11 @@ def test_settling_time_definition():
     t = np.arange(10.0)
     sep = np.array([1, 1, 0.01, 0.2, 0.01, 0.0, 0.0, 0.0, 0.0, 0.0])
     bearing = np.zeros(10)
-    assert sim.settling_time(t, sep, bearing) == 4.0
-    assert sim.settling_time(t, np.ones(10), bearing) is None
-    assert sim.settling_time(t, np.zeros(10), bearing) == 0.0
+    assert results.settling_time(t, sep, bearing) == 4.0
+    assert results.settling_time(t, np.ones(10), bearing) is None
+    assert results.settling_time(t, np.zeros(10), bearing) == 0.0
     bearing[6] = 2.0
-    assert sim.settling_time(t, sep, bearing) == 7.0
+    assert results.settling_time(t, sep, bearing) == 7.0
 
 
 def test_guard_replaces_non_finite_commands_and_clips_the_rest():

@@ -1,14 +1,47 @@
-"""Crash-safe file replacement, the one way every file the robot rewrites is written
-(parameters, signing timestamps, results): a temporary file in the same directory, flushed
-and fsynced, renamed onto the path, then the directory fsynced so that the rename itself
-survives a power loss. A crash leaves the old content or the new, never a torn file; on
-any failure the temporary file is removed and the old file is untouched."""
+"""Files every part of the project reads or writes the same way.
+
+``write_atomic``: crash-safe file replacement, the one way every file the robot rewrites is
+written (parameters, signing timestamps, results): a temporary file in the same directory,
+flushed and fsynced, renamed onto the path, then the directory fsynced so that the rename
+itself survives a power loss. A crash leaves the old content or the new, never a torn file;
+on any failure the temporary file is removed and the old file is untouched.
+
+``read_key``: the fleet's 32-byte signing key, from a file holding it as 64 hexadecimal
+characters (the robot's config and the base station read the same file)."""
 
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 from pathlib import Path
+
+_HEX_KEY = re.compile(r"[0-9a-fA-F]{64}")
+
+
+class KeyFileError(ValueError):
+    """A key file (or the signing-timestamp file kept beside it) that cannot be used; the
+    message names the file."""
+
+
+def read_key(path: str | os.PathLike[str]) -> bytes:
+    """The 32-byte key in ``path``: ASCII, exactly 64 hexadecimal characters on one line,
+    whitespace around them ignored. KeyFileError, naming the path, if the file cannot be
+    read or holds anything else."""
+    try:
+        text = Path(path).read_text(encoding="ascii")
+    except OSError as exc:
+        raise KeyFileError(f"{path}: cannot read the signing key: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise KeyFileError(f"{path}: expected the signing key as 64 hex characters (32 bytes), "
+                           f"found bytes that are not ASCII") from None
+    except ValueError as exc:               # a path with a NUL byte
+        raise KeyFileError(f"{str(path)!r}: not a usable path for the signing key: {exc}") from None
+    text = text.strip()
+    if not _HEX_KEY.fullmatch(text):
+        raise KeyFileError(f"{path}: expected the signing key as 64 hex characters (32 bytes) on one line, "
+                           f"found {len(text)} characters" + (" on several lines" if "\n" in text else ""))
+    return bytes.fromhex(text)
 
 
 def write_atomic(path: str | os.PathLike[str], data: str | bytes) -> None:

@@ -37,7 +37,7 @@ from firmware_py.kernel.messages import FormationSetpoint
 from firmware_py.onboard.modes import MODES, FailsafeConfig
 from firmware_py.onboard.robot import ORIGIN, RobotSpec
 from firmware_py.kernel.tables import TableError, parse, pop_table
-from firmware_py.kernel import thesis_robot
+from firmware_py.kernel import files, thesis_robot
 
 SCHEMES = ("serial", "pty", "sim", "replay", "evdev", "udpout", "udpin")
 
@@ -184,20 +184,12 @@ class RobotConfig:
 
 
 def read_key(path: str | Path, where: str) -> bytes:
-    """A fleet signing key: 64 hexadecimal characters (32 bytes) on one line."""
+    """A fleet signing key (``kernel.files.read_key``); ConfigError naming ``where`` if the
+    file cannot be used."""
     try:
-        text = Path(path).read_text().strip()
-    except OSError as exc:
-        raise ConfigError(f"{where}: cannot read {path}: {exc.strerror}") from None
-    except ValueError as exc:              # a path with a NUL byte (found by the fuzzer)
-        raise ConfigError(f"{where}: not a usable path {str(path)!r}: {exc}") from None
-    try:
-        key = bytes.fromhex(text)
-    except ValueError:
-        key = b""
-    if len(key) != 32:
-        raise ConfigError(f"{where}: {path} must hold 64 hexadecimal characters (a 32-byte key)")
-    return key
+        return files.read_key(path)
+    except files.KeyFileError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
 
 
 def _url(url: str, where: str, required: bool = True) -> None:

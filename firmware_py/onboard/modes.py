@@ -1,17 +1,34 @@
-"""Modes and failsafes: an explicit state machine, pure (health in, decision out).
+"""Modes and failsafes: the modes declared once, and an explicit state machine, pure
+(health in, decision out).
 
-The operator (base station, or the config at start) *requests* a mode: stop, manual,
-leader or follower. What *runs* is decided every control tick from the robot's health:
+The modes (``MODES``) are numbered as ArduPilot Rover numbers its own (``custom_mode``), so
+MAVProxy and QGroundControl show and set them by Rover's name; as Rover's mode classes, each
+declares what it needs and what it does when it starts driving (``enter``), on every tick it
+drives (``update``) and when it stops (``exit``), through the robot core (``Vehicle``):
+
+| mode | Rover | needs | drives |
+|---|---|---|---|
+| stop | HOLD (4) | nothing | no: neutral outputs |
+| manual | MANUAL (0) | nothing | no: neutral outputs (the MNAV's R/C pass-through drives the servos) |
+| leader | AUTO (10) | an own state, a trajectory | the leader law on the trajectory, whose time runs only while the mode drives (enter resumes it, exit pauses it) |
+| follower | FOLLOW (6) | an own state, a followed robot heard from | the formation controller on the followed robot's state; the leader failsafes apply |
+
+A mode drives while the supervisor lets it run (``run`` or ``predict``), the robot is armed
+and has an own state; otherwise the outputs are neutral (or the controlled stop).
+
+The operator (base station, or the config at start) *requests* a mode; a request the robot
+cannot meet (a need missing) is refused. What *runs* is decided every control tick from the
+robot's health:
 
 | cause | when | action | resume when it clears |
 |---|---|---|---|
 | ``rc_override`` | the MNAV's R/C manual switch is on | manual, at once (the MNAV drives the servos) | the requested mode, at once |
 | ``imu`` | no IMU sample for ``imu_timeout_s`` | stop (neutral outputs) | ``resume_imu`` (default off) |
 | ``actuator`` | the PWM controller's link is down | stop | ``resume_actuator`` (off) |
-| ``estimator`` | no estimate, or its position or heading unhealthy | stop | ``resume_estimator`` (off) |
+| ``estimator`` | no estimate, or its position or heading unhealthy (modes that need an own state) | stop | ``resume_estimator`` (off) |
 | ``gps`` | no fix for ``gps_timeout_s``: dead reckoning; once the filter's position is no longer healthy (its dead-reckoning bound) | run on, then stop | ``resume_gps`` (off) |
-| ``leader`` (followers) | the followed robot's state older than ``leader_stale_s``: predict; older than ``leader_timeout_s``: | predict, then controlled stop (decelerate at ``stop_decel_mps2``, wheels straight) | ``resume_leader`` (on) |
-| ``leader_far`` (followers) | the followed robot heard, but farther than ``rejoin_distance_m`` (after a long outage) | controlled stop | when it is within the distance again |
+| ``leader`` (modes that need a leader) | the followed robot's state older than ``leader_stale_s``: predict; older than ``leader_timeout_s``: | predict, then controlled stop (decelerate at ``stop_decel_mps2``, wheels straight) | ``resume_leader`` (on) |
+| ``leader_far`` (modes that need a leader) | the followed robot heard, but farther than ``rejoin_distance_m`` (after a long outage) | controlled stop | when it is within the distance again |
 
 A cause that clears without resume leaves the robot stopped with the request set to stop:
 the operator decides. Before a requested mode has run at all (start-up: no estimate yet, no
@@ -23,28 +40,112 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Protocol
+
+from firmware_py.kernel.messages import DriveCommand
+from firmware_py.onboard.safety import SAFE_STOP
 
 
+class Vehicle(Protocol):
+    """What the modes drive through: the robot core's laws (``firmware_py.onboard.robot.Robot``)."""
 
-@dataclass(frozen=True)
+    def resume_trajectory(self, t_us: int) -> None:
+        """The trajectory's time runs again from ``t_us``."""
+
+    def pause_trajectory(self) -> None:
+        """The trajectory's time stops (the reference waits where it is)."""
+
+    def track_trajectory(self, t_us: int) -> DriveCommand:
+        """The leader law's command on the trajectory."""
+
+    def hold_formation(self, t_us: int) -> DriveCommand:
+        """The formation controller's command on the followed robot's state."""
+
+
 class Mode:
-    """A mode the operator can request, numbered as ArduPilot Rover numbers its own
-    (``custom_mode``), so MAVProxy and QGroundControl show and set it by Rover's name."""
+    """A mode the operator can request: its name and Rover's number and name, what it needs,
+    and what it does (see the module docstring). Stateless: the state is the vehicle's."""
 
+    __slots__ = ()
     name: str
     rover_number: int
     rover_name: str
+    drives = False               # its update computes the outputs (else they are neutral)
+    needs_estimate = False       # an own state: refused without one; an unhealthy estimate is a failsafe
+    needs_trajectory = False     # refused without a trajectory
+    needs_leader = False         # refused before the followed robot is heard; the leader failsafes apply
+
+    def enter(self, vehicle: Vehicle, t_us: int) -> None:
+        """It starts driving at ``t_us``."""
+
+    def update(self, vehicle: Vehicle, t_us: int) -> DriveCommand:
+        """The drive command of a tick it drives."""
+        return DriveCommand(t_us, *SAFE_STOP)
+
+    def exit(self, vehicle: Vehicle) -> None:
+        """It stops driving."""
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.name!r})"
+
+
+class Hold(Mode):
+    """Neutral outputs: no drive torque, wheels straight."""
+
+    __slots__ = ()
+    name, rover_number, rover_name = "stop", 4, "HOLD"
+
+
+class Manual(Mode):
+    """The MNAV's R/C pass-through drives the servos; the runtime commands neutral."""
+
+    __slots__ = ()
+    name, rover_number, rover_name = "manual", 0, "MANUAL"
+
+
+class Auto(Mode):
+    """The leader: the leader law tracks the trajectory. The trajectory's time runs only while
+    the mode drives, so the reference starts where the robot starts (whatever the clock
+    reads) and waits through a stop."""
+
+    __slots__ = ()
+    name, rover_number, rover_name = "leader", 10, "AUTO"
+    drives = needs_estimate = needs_trajectory = True
+
+    def enter(self, vehicle: Vehicle, t_us: int) -> None:
+        vehicle.resume_trajectory(t_us)
+
+    def update(self, vehicle: Vehicle, t_us: int) -> DriveCommand:
+        return vehicle.track_trajectory(t_us)
+
+    def exit(self, vehicle: Vehicle) -> None:
+        vehicle.pause_trajectory()
+
+
+class Follow(Mode):
+    """The follower: the formation controller on the followed robot's state (heard, or
+    predicted through an outage)."""
+
+    __slots__ = ()
+    name, rover_number, rover_name = "follower", 6, "FOLLOW"
+    drives = needs_estimate = needs_leader = True
+
+    def update(self, vehicle: Vehicle, t_us: int) -> DriveCommand:
+        return vehicle.hold_formation(t_us)
 
 
 # The one table of modes: HOLD is our stop, MANUAL the R/C pass-through, AUTO the leader's
 # trajectory, FOLLOW the formation controller.
-MODES: dict[str, Mode] = {m.name: m for m in (
-    Mode("stop", 4, "HOLD"),
-    Mode("manual", 0, "MANUAL"),
-    Mode("leader", 10, "AUTO"),
-    Mode("follower", 6, "FOLLOW"),
-)}
+MODES: dict[str, Mode] = {m.name: m for m in (Hold(), Manual(), Auto(), Follow())}
 MODE_BY_NUMBER: dict[int, Mode] = {m.rover_number: m for m in MODES.values()}
+
+
+def mode_named(name: str) -> Mode:
+    """The mode called ``name``; ValueError if there is none."""
+    mode = MODES.get(name)
+    if mode is None:
+        raise ValueError(f"unknown mode {name!r}; expected one of {', '.join(MODES)}")
+    return mode
 
 
 @dataclass(frozen=True)
@@ -66,14 +167,26 @@ class FailsafeConfig:
 
 
 @dataclass(frozen=True)
-class Health:
-    """What the supervisor is told each tick (ages in seconds; inf: never)."""
+class DeviceHealth:
+    """What the runtime knows of its devices and its estimate each tick (ages in seconds;
+    inf: never)."""
 
     own_ok: bool = True                     # an estimate with healthy position and heading
     imu_age_s: float = 0.0
     gps_age_s: float = 0.0
     actuator_ok: bool = True
     manual_override: bool = False
+
+    def with_leader(self, age_s: float | None, distance_m: float | None) -> Health:
+        """These, with the robot core's terms of the followed robot: the supervisor's input."""
+        return Health(self.own_ok, self.imu_age_s, self.gps_age_s, self.actuator_ok, self.manual_override,
+                      age_s, distance_m)
+
+
+@dataclass(frozen=True)
+class Health(DeviceHealth):
+    """What the supervisor is told each tick: the devices' health and the followed robot's."""
+
     leader_age_s: float | None = 0.0        # followers; None: nothing heard yet
     leader_distance_m: float | None = None  # followers: to the (predicted) followed robot
 
@@ -91,24 +204,23 @@ RUN = "run"
 class Supervisor:
     def __init__(self, config: FailsafeConfig = FailsafeConfig(), requested: str = "stop") -> None:
         self.cfg = config
-        self.requested = requested
-        self.decision = Decision(requested if requested in ("stop", "manual") else "stop", "stop")
+        self.requested = mode_named(requested).name
+        # a mode that drives has not run yet: the robot stands
+        self.decision = Decision("stop" if MODES[requested].drives else requested, "stop")
         self.latched: str | None = None      # a hard cause that stopped the robot
         self.events: list[str] = []
         self._dead_reckoning = False
 
     def request(self, mode: str) -> None:
-        if mode not in MODES:
-            raise ValueError(f"unknown mode {mode!r}; expected one of {MODES}")
-        self.requested = mode
+        self.requested = mode_named(mode).name
         self.latched = None
 
-    def _hard_cause(self, h: Health) -> str | None:
+    def _hard_cause(self, h: Health, mode: Mode) -> str | None:
         if h.imu_age_s > self.cfg.imu_timeout_s:
             return "imu"
         if not h.actuator_ok:
             return "actuator"
-        if not h.own_ok:
+        if not h.own_ok and mode.needs_estimate:
             return "gps" if h.gps_age_s > self.cfg.gps_timeout_s else "estimator"
         return None
 
@@ -129,9 +241,10 @@ class Supervisor:
     def _decide(self, h: Health) -> Decision:
         if h.manual_override:
             return Decision("manual", "stop", "rc_override")
-        if self.requested in ("stop", "manual"):
-            return Decision(self.requested, "stop")
-        cause = self._hard_cause(h)
+        mode = MODES[self.requested]
+        if not mode.drives:
+            return Decision(mode.name, "stop")
+        cause = self._hard_cause(h, mode)
         if cause is not None:
             # a failsafe once the mode has run; before that (start-up: no estimate yet) it waits
             if self.decision.action != "stop" or self.latched is not None:
@@ -145,17 +258,17 @@ class Supervisor:
                 self.latched = None
                 self.requested = "stop"
                 return Decision("stop", "stop")
-        if self.requested == "follower":
+        if mode.needs_leader:
             age = h.leader_age_s
             if age is None or age > self.cfg.leader_timeout_s:
-                return Decision("follower", "controlled_stop", "leader")
+                return Decision(mode.name, "controlled_stop", "leader")
             if age > self.cfg.leader_stale_s:
-                return Decision("follower", "predict", "leader")
+                return Decision(mode.name, "predict", "leader")
             if h.leader_distance_m is not None and h.leader_distance_m > self.cfg.rejoin_distance_m:
                 # heard again but far away (after a long outage): the laws would floor it to catch
                 # up, faster than the IMU can follow; wait for the operator or for it to come back
-                return Decision("follower", "controlled_stop", "leader_far")
-        return Decision(self.requested, RUN)
+                return Decision(mode.name, "controlled_stop", "leader_far")
+        return Decision(mode.name, RUN)
 
     def _announce(self, old: Decision, new: Decision) -> None:
         if new.cause == "rc_override":

@@ -9,7 +9,7 @@ Tasks (``firmware_py.onboard.loop``):
 | task | rate | does |
 |---|---|---|
 | sensors | ``[loop] sensor_rate_hz`` (200) | read the MNAV as it arrives: IMU -> predict, GPS -> update, R/C -> manual override |
-| control | ``[loop] control_rate_hz`` (50) | encoder -> wheel speed -> update; the estimate and its health -> the robot core (broadcast, receive, supervisor, controller) -> actuators; telemetry; recorder |
+| control | ``[loop] control_rate_hz`` (50) | encoder -> wheel speed -> update; the estimate and the devices' health -> the robot core (broadcast, receive, supervisor, controller) -> actuators; telemetry; recorder |
 | housekeeping | 4 Hz | systemd watchdog (only the loop pings it: a stalled loop stops the pings), status, recorder flush |
 
 Time: the loop's clock (monotonic on the robot, simulated in HIL) and an injected wall clock
@@ -40,7 +40,7 @@ from firmware_py.kernel.clock import Clock
 from firmware_py.onboard.config import RobotConfig
 from firmware_py.onboard.loop import Loop, Task, apply_realtime
 from firmware_py.kernel.messages import DriveCommand, GpsFix, ImuSample, RcInput
-from firmware_py.onboard.modes import Health
+from firmware_py.onboard.modes import DeviceHealth
 from firmware_py.onboard.robot import Robot
 
 EVENTS_KEPT = 200               # the last transitions and notes, for the summary
@@ -129,7 +129,7 @@ class Runtime:
         self.events: deque[tuple[int, int, str]] = deque(maxlen=EVENTS_KEPT)   # (t_us, severity, text)
         self.recorder = None
         if config.recorder.enabled:
-            from firmware_py.onboard.recorder import Recorder
+            from firmware_py.onboard.recorder.writer import Recorder
             r = config.recorder
             self.recorder = Recorder(r.directory, config.robot.name, flush_interval_s=r.flush_interval_s,
                                      fsync_interval_s=r.fsync_interval_s, rotate_bytes=int(r.rotate_mb * 2 ** 20),
@@ -231,18 +231,16 @@ class Runtime:
         robot.observe(own, self._ground_speed_mps if fresh else None)
         robot.broadcast(t_us, unix_us)
         robot.receive(t_us, unix_us)
-        health = Health(own_ok=own is not None and est.position_ok and est.heading_ok,
-                        imu_age_s=self._age(self.last_imu_us, t_us), gps_age_s=self._age(self.last_fix_us, t_us),
-                        actuator_ok=self._actuator_ok(t_us), manual_override=self.mnav.manual_override,
-                        leader_age_s=robot.leader_age_s(t_us), leader_distance_m=robot.leader_distance_m(t_us))
-        tau, u = robot.control(t_us, health)
+        devices = DeviceHealth(own_ok=own is not None and est.position_ok and est.heading_ok,
+                               imu_age_s=self._age(self.last_imu_us, t_us), gps_age_s=self._age(self.last_fix_us, t_us),
+                               actuator_ok=self._actuator_ok(t_us), manual_override=self.mnav.manual_override)
+        command = robot.control(t_us, devices)
         t3 = time.perf_counter_ns()
-        command = DriveCommand(t_us, tau, u)
         self.actuators.send(command)
         if self.on_command is not None:
             self.on_command(command)
-        if not health.manual_override:          # under R/C the sensors task gives the steering
-            self.nav.steering_command(u)
+        if not devices.manual_override:         # under R/C the sensors task gives the steering
+            self.nav.steering_command(command.steer_cmd_rad)
         t4 = time.perf_counter_ns()
         robot.report(t_us, unix_us)
         t5 = time.perf_counter_ns()
@@ -347,7 +345,7 @@ class Runtime:
         of MNAV packets (fixes that would start the position 1 s in the past) and of encoder
         edges queued in the ports. Before the first tick; the bytes dropped per port."""
         stale = {name: len(t.read()) for name, t in (("mnav", self.mnav.transport), ("encoder", self.encoder.transport),
-                                                      *self.robot.ports.items())}
+                                                      *self.robot.session.ports.items())}
         if any(stale.values()):
             self.robot.event("discarded stale input at start: " + ", ".join(f"{n} {b} B" for n, b in stale.items() if b))
         return stale
@@ -356,7 +354,7 @@ class Runtime:
         self._task_us = None                       # what close writes is stamped with the clock
         self.actuators.close()
         self.robot.close()
-        for p in self.robot.ports.values():
+        for p in self.robot.session.ports.values():
             p.close()
         if self.recorder is not None:
             self.recorder.close()
@@ -374,7 +372,7 @@ class Runtime:
                 "startup_to_first_control_s": None if self.first_control_us is None
                 else (self.first_control_us - self.started_us) * 1e-6,
                 "nonfinite_commands": self.robot.nonfinite, "out_of_range_commands": self.robot.out_of_range,
-                "overspeed_ticks": self.robot.overspeed, "unencodable_messages": dict(self.robot.unencodable),
+                "overspeed_ticks": self.robot.overspeed, "unencodable_messages": dict(self.robot.session.unencodable),
                 "nav": {"rejected": dict(self.nav.counters.rejected), "reacquisitions": self.nav.counters.reacquisitions,
                         "imu_saturated": self.nav.counters.imu_saturated},
                 "mnav": self.mnav.decoder.counters.as_dict(), "encoder": self.encoder.counters.as_dict(),

@@ -46,7 +46,7 @@ def _cmd_gcs(args: list[str]) -> int:
 
 def _cmd_sim(args: argparse.Namespace) -> int:
     from firmware_py.hil import scenario
-    from firmware_py.hil.run import sim
+    from firmware_py.hil.run import results, sim
     sc = scenario.load(args.scenario)
     result, plots, tlogs, record = args.result, args.plots, args.tlogs, args.record
     if args.report:                     # the whole report folder
@@ -64,7 +64,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     if plots:
         from firmware_py.hil.run.plots import write_plots
         write_plots(out, plots)
-    table = summary_table(out.result)
+    table = results.summary_table(out.result)
     print(table)
     if args.report:
         from firmware_py.kernel.files import write_atomic
@@ -74,32 +74,6 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         print(f"run stopped at {out.aborted['t_s']:.2f} s: {out.aborted['reason']}", file=sys.stderr)
         return 3
     return 0
-
-
-def summary_table(result: dict[str, Any]) -> str:
-    """The terminal summary of a run: the formation per follower, then each runtime's loop."""
-    lines = [f"{result['scenario']}: {result['duration_s']:.0f} s simulated in {result['wall_s']:.2f} s "
-             f"({result['realtime_factor']:.1f}x real time)", "",
-             "| follower | controller | separation RMS (mm) | bearing RMS (deg) | settled (s) | non-finite |",
-             "|---|---|---|---|---|---|"]
-    for f in result["followers"]:
-        settle = f["settling_time_s"]
-        lines.append(f"| {f['name']} | {f['controller']} | {1000 * f['separation_error_rms_m']:.2f} | "
-                     f"{f['bearing_error_rms_deg']:.3f} | {'never' if settle is None else f'{settle:.1f}'} | "
-                     f"{f['nonfinite_commands']} |")
-    robots = {n: r for n, r in result.get("robots", {}).items() if "runtime" in r}
-    if robots:
-        est = result.get("estimation", {})
-        lines += ["", "| robot | mode (action) | control p50 / p99 (us) | overruns | position error RMS (m) | events |",
-                  "|---|---|---|---|---|---|"]
-        for name, r in robots.items():
-            rt = r["runtime"]
-            c = rt["loop"]["control"]
-            d = rt["decision"]
-            pos = est.get(name, {}).get("position_error_rms_m")
-            lines.append(f"| {name} | {d['mode']} ({d['action']}) | {c['run_us_p50'] or 0:.0f} / {c['run_us_p99'] or 0:.0f} "
-                         f"| {c['overruns']} | {'-' if pos is None else f'{pos:.3f}'} | {len(rt['events'])} |")
-    return "\n".join(lines)
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
@@ -216,7 +190,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def _cmd_compare(args: argparse.Namespace) -> int:
     from firmware_py.hil import scenario
-    from firmware_py.hil.run import sim
+    from firmware_py.hil.run import results, sim
     controllers = args.controller or ["backstepping_nn", "offset_p"]
     rows: dict[tuple[str, str], dict[str, Any]] = {}
     records = []
@@ -232,17 +206,9 @@ def _cmd_compare(args: argparse.Namespace) -> int:
                     rows.setdefault((base.name, f.name), {"formation": f.formation})[ctrl] = "n/a"
                 continue
             for f in res["followers"]:
-                cell = (f"{1000 * f['separation_error_rms_m']:.3f} / {f['bearing_error_rms_deg']:.4f} / "
-                        f"{f['drive_torque_max_abs_n_m']:.1f}" + ("" if f["converged"] else " (not settled)"))
-                rows.setdefault((base.name, f["name"]), {"formation": f["formation"]})[ctrl] = cell
+                rows.setdefault((base.name, f["name"]), {"formation": f["formation"]})[ctrl] = results.compare_cell(f)
                 records.append({"scenario": base.name, **f})
-    lines = ["| scenario | follower | formation | " + " | ".join(controllers) + " |",
-             "|---|---|---|" + "---:|" * len(controllers)]
-    for (name, follower), cells in rows.items():
-        lines.append(f"| {name} | {follower} | {cells['formation']} | "
-                     + " | ".join(cells.get(c, "") for c in controllers) + " |")
-    print("cells: separation RMS (mm) / bearing RMS (deg) / peak drive torque (N m), last 25 % of the run")
-    print("\n".join(lines))
+    print(results.compare_table(rows, controllers))
     if args.json:
         _write_json(args.json, records)
     return 0

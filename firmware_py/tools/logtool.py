@@ -1,4 +1,4 @@
-"""Tools over a robot's recorder log (the black box of ``firmware_py.onboard.recorder``), for
+"""Tools over a robot's recorder log (the black box of ``firmware_py.onboard.recorder``, read with its ``reader``), for
 ``python -m firmware_py log info|export|plot LOG``. Pure functions: nothing here prints.
 
 A log is named by a directory (``robot`` names whose, when it holds the segments of several
@@ -44,7 +44,8 @@ from itertools import islice
 from pathlib import Path
 from typing import IO, Any
 
-from firmware_py.onboard.recorder import EVENT, HEADER, RAW_IN, RAW_OUT, SUFFIX, TOPIC, Kind, ReadStats, Record, log_names, read_log, segment_files, segment_name
+from firmware_py.onboard.recorder.format import EVENT, HEADER, RAW_IN, RAW_OUT, SUFFIX, TOPIC, Kind, log_names, segment_files, segment_name
+from firmware_py.onboard.recorder.reader import ReadStats, Record, read_log
 
 MAX_EVENTS = 200                 # events listed by ``info``
 RAW_HEAD_BYTES = 32              # bytes of each raw record shown in raw.csv

@@ -31,7 +31,7 @@ from typing import Any
 from firmware_py.drivers.mnav import codec
 from firmware_py.drivers.mnav.driver import RC_CENTRE, RC_STEER_CHANNEL
 from firmware_py.kernel.messages import GpsFix, ImuSample
-from firmware_py.onboard.recorder import Recorder
+from firmware_py.onboard.recorder.writer import Recorder
 from firmware_py.hil.data.datasets import Recording, SteerSample, WheelSample, load_comma2k19, load_f1tenth
 from firmware_py.hil.world.devices import EncoderDevice
 from firmware_py.hil.data.estimate import config_for

@@ -25,7 +25,8 @@ from typing import Any, Callable
 
 from firmware_py.drivers.transport import SimDevices
 from firmware_py.onboard import config as config_mod
-from firmware_py.onboard import recorder
+from firmware_py.onboard.recorder.format import EVENT, HEADER, RAW_IN, SUFFIX, TOPIC, log_names, segment_name
+from firmware_py.onboard.recorder.reader import ReadStats, read_log
 from firmware_py.kernel.clock import SimClock
 from firmware_py.kernel.messages import DriveCommand
 
@@ -47,7 +48,7 @@ class Log:
     commands: list[DriveCommand]
     times: list[int]                                  # every record time from the start, in order
     topics: dict[str, list[tuple[int, dict[str, Any]]]]
-    stats: recorder.ReadStats
+    stats: ReadStats
     end_us: int = 0
 
     @property
@@ -60,13 +61,13 @@ def load(path: str | Path, robot: str | None = None) -> Log:
     directory (``robot`` names whose, when it holds several)."""
     path = Path(path)
     if path.is_file():
-        name = recorder.segment_name(path)
+        name = segment_name(path)
         if name is None:
-            raise ReplayError(f"{path}: not a recorder segment (NAME.NNNNN{recorder.SUFFIX})")
+            raise ReplayError(f"{path}: not a recorder segment (NAME.NNNNN{SUFFIX})")
         directory, robot = path.parent, robot or name
     elif path.is_dir():
         directory = path
-        names = recorder.log_names(path)
+        names = log_names(path)
         if robot is None:
             if len(names) != 1:
                 raise ReplayError(f"{path}: holds the logs of {names or 'no robot'}; name one with --robot")
@@ -75,7 +76,7 @@ def load(path: str | Path, robot: str | None = None) -> Log:
             raise ReplayError(f"{path}: no log of robot {robot!r} (there are {names})")
     else:
         raise ReplayError(f"{path}: no such log")
-    stats = recorder.ReadStats()
+    stats = ReadStats()
     header: dict[str, Any] | None = None
     params: dict[str, float] = {}
     loop_t0 = None
@@ -84,26 +85,26 @@ def load(path: str | Path, robot: str | None = None) -> Log:
     topics: dict[str, list[tuple[int, dict[str, Any]]]] = {}
     times: list[int] = []
     end = 0
-    for rec in recorder.read_log(directory, robot, stats):
-        if rec.kind == recorder.HEADER:
+    for rec in read_log(directory, robot, stats):
+        if rec.kind == HEADER:
             if header is None:
                 header = json.loads(rec.payload)
             continue
         end = max(end, rec.t_us)
-        if rec.kind == recorder.EVENT and rec.name == "runtime_start":
+        if rec.kind == EVENT and rec.name == "runtime_start":
             fields = json.loads(rec.payload)
             loop_t0, params = int(fields["loop_t0_us"]), dict(fields.get("params", {}))
             continue
-        if rec.kind == recorder.RAW_IN:
+        if rec.kind == RAW_IN:
             raw_in.setdefault(rec.name, []).append((rec.t_us, rec.payload))
-        elif rec.kind == recorder.TOPIC:
+        elif rec.kind == TOPIC:
             fields = json.loads(rec.payload)
             if rec.name == "DriveCommand":
                 commands.append(DriveCommand(int(fields["t_us"]), float(fields["tau_drive_n_m"]),
                                              float(fields["steer_cmd_rad"])))
             else:                          # by class name ("firmware_py.hil.data.importers.Truth" -> "Truth")
                 topics.setdefault(rec.name.rsplit(".", 1)[-1], []).append((rec.t_us, fields))
-        if rec.kind != recorder.EVENT and (not times or times[-1] != rec.t_us):
+        if rec.kind != EVENT and (not times or times[-1] != rec.t_us):
             times.append(rec.t_us)
     if header is None:
         raise ReplayError(f"{directory}: no readable header for robot {robot!r}")

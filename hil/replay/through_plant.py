@@ -51,7 +51,7 @@ from firmware_py.hil.world import plant as plant_model
 from firmware_py.hil.world.emulators.maestro import MaestroEmulator
 from firmware_py.hil.world.emulators.mnav import Truth, ideal_imu
 from firmware_py.hil.replay.open_loop import Log, RecordedPort, ReplayError, _runtime_config
-from firmware_py.hil.run.sim import settling_time
+from firmware_py.hil.run.results import settling_time
 
 PLANT_STEP_S = 0.001
 MAX_STEP = 64

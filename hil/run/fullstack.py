@@ -19,8 +19,9 @@ from __future__ import annotations
 
 import dataclasses
 import tempfile
+import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -28,12 +29,18 @@ from firmware_py.drivers.pwm.actuator import ActuatorMap
 from firmware_py.drivers.transport import SimDevices
 from firmware_py.onboard import config as robot_config_mod
 from firmware_py.kernel.clock import SimClock
+from firmware_py.onboard.robot import Robot
 from firmware_py.onboard.runtime import Runtime
 from firmware_py.hil.world.devices import SPEED_WINDOW_S, RobotDevices, estimator_table
+from firmware_py.hil.world.faults import FaultInjector
 from firmware_py.hil.world.gcs import GcsBridge
 from firmware_py.hil.world.gps_error import SharedGpsError, profile as gps_profile
 from firmware_py.hil.world.radio import RadioNetwork, RadioSpec
+from firmware_py.hil.run import results
 from firmware_py.hil.scenario import Scenario
+
+if TYPE_CHECKING:
+    from firmware_py.hil.run.sim import Tick
 
 MAX_ACCEL_MPS2 = 15.0                          # 3/4 of the MNAV100CA's 2 g
 SIM_EPOCH_UNIX_US = 1_767_225_600_000_000     # 2026-01-01: the wall clock of a simulated run
@@ -146,27 +153,37 @@ class Fleet:
 
 
 class FullStack:
-    """Every runtime in this process on one simulated clock, its devices as ``sim://``."""
+    """Every runtime in this process on one simulated clock, its devices as ``sim://`` (a
+    ``firmware_py.hil.run.sim.Stack``). The scenario's faults (``firmware_py.hil.world.faults``)
+    act on its devices and radio; ``run``'s inject hook gets the stack itself."""
+
+    plant_reads = 1
 
     def __init__(self, scenario: Scenario, system_ids: dict[str, int], start_steer: dict[str, float], *,
                  signing_key: bytes | None = None, record_dir: str | Path | None = None,
-                 tlog_dir: str | Path | None = None, key_dir: str | Path | None = None, realtime_wall_us=None) -> None:
+                 tlog_dir: str | Path | None = None) -> None:
         self.scenario = scenario
         self.clock = SimClock(0)
         self._sims = SimDevices("hil")
-        self.tag = self._sims.tag
+        self._lever_m = scenario.plant.length_m / 2.0
         self.runtimes: dict[str, Runtime] = {}
+        self.robots: dict[str, Robot] = {}          # the robot cores the run started with
         self.fleet: Fleet | None = None
-        wall = realtime_wall_us or (lambda: SIM_EPOCH_UNIX_US + self.clock.now_us())
+        self.network: RadioNetwork | None = None
+        self.faults: FaultInjector | None = None
         try:
-            self.fleet = Fleet(scenario, system_ids, self._register, tag=self.tag, signing_key=signing_key,
-                               record_dir=record_dir, tlog_dir=tlog_dir, key_dir=key_dir)
+            self.fleet = Fleet(scenario, system_ids, self._register, tag=self._sims.tag, signing_key=signing_key,
+                               record_dir=record_dir, tlog_dir=tlog_dir)
             self.network = self.fleet.network
             for name, raw in self.fleet.configs.items():
                 cfg = robot_config_mod.from_dict(raw, f"<hil {name}>")
-                runtime = Runtime(cfg, self.clock, wall, recorder_metadata={"scenario": scenario.name, "hil": True})
+                runtime = Runtime(cfg, self.clock, self._wall_us,
+                                  recorder_metadata={"scenario": scenario.name, "hil": True})
                 runtime.robot.start_steer(start_steer[name])
                 self.runtimes[name] = runtime
+            self.robots = {name: runtime.robot for name, runtime in self.runtimes.items()}
+            if scenario.faults:
+                self.faults = FaultInjector(scenario, self)
         except BaseException:
             self.close()
             raise
@@ -174,13 +191,43 @@ class FullStack:
     def _register(self, name: str, kind: str, device) -> str:
         return self._sims.add(f"{name}-{kind}", device)
 
-    def tick(self, t_us: int, states: dict[str, tuple], rates: dict[str, tuple], lever_m: float) -> dict[str, tuple[float, float]]:
-        """One control period's start: sense, run every runtime's due tasks; the plant's inputs."""
-        self.clock.set_us(t_us)
-        self.fleet.sense(t_us, states, rates, lever_m)
+    def _wall_us(self) -> int:
+        return SIM_EPOCH_UNIX_US + self.clock.now_us()
+
+    def start(self) -> None:
+        return None
+
+    def wait_until(self, wall_deadline_s: float, wall0_s: float) -> None:
+        ahead = wall_deadline_s - time.perf_counter()
+        if ahead > 0:
+            time.sleep(ahead)
+
+    def prepare(self, tick: Tick) -> FullStack:
+        return self
+
+    def step(self, tick: Tick) -> dict[str, tuple[float, float]]:
+        """One control period's start: the devices sense, every runtime runs its due tasks;
+        the plants' inputs."""
+        self.clock.set_us(tick.t_us)
+        self.fleet.sense(tick.t_us, tick.states, tick.rates, self._lever_m)
         for runtime in self.runtimes.values():
-            runtime.loop.run_due(t_us)
+            runtime.loop.run_due(tick.t_us)
+        return self.fleet.plant_inputs(tick.t_us)
+
+    def plant_inputs(self, t_us: int) -> dict[str, tuple[float, float]]:
         return self.fleet.plant_inputs(t_us)
+
+    def estimates(self) -> dict[str, Any]:
+        return {name: runtime.nav.estimate() if runtime.nav.ready else None for name, runtime in self.runtimes.items()}
+
+    def finals(self) -> tuple[dict[str, dict[str, Any]], dict[str, int]]:
+        finals = {name: results.robot_final(robot) for name, robot in self.robots.items()}
+        for name, runtime in self.runtimes.items():
+            finals[name]["runtime"] = runtime.summary()
+        return finals, {name: robot.nonfinite for name, robot in self.robots.items()}
+
+    def report(self, run: results.SimRun) -> dict[str, Any]:
+        return {} if self.faults is None else {"faults": self.faults.report()}
 
     def close(self) -> None:
         for runtime in self.runtimes.values():

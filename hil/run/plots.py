@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from firmware_py.hil.run.sim import FollowerTrace, SimRun, follower_errors
+from firmware_py.hil.run.results import FollowerTrace, SimRun, follower_errors
 
 # plot -> the thesis figures it corresponds to (sections 5, 7, 8; 8.17-8.25 are the same
 # plots of the U_EX = 0 ablation run)

@@ -23,16 +23,22 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import tomli_w
 
 from firmware_py.drivers.transport import PtyTransport
 from firmware_py.onboard.loop import RealtimeSettings, apply_realtime
+from firmware_py.hil.world.radio import RadioNetwork
+from firmware_py.hil.run import results
 from firmware_py.hil.run.fullstack import Fleet
-from firmware_py.hil.scenario import Scenario
+from firmware_py.hil.scenario import FaultSpec, Scenario
+
+if TYPE_CHECKING:
+    from firmware_py.hil.run.sim import Tick
 
 READY_TIMEOUT_S = 60.0
 PUMP_INTERVAL_S = 0.001
@@ -43,16 +49,46 @@ ENCODER_EDGE_LATENCY_S = 0.01
 ROBOT_PRIORITY = 20             # SCHED_FIFO for the robots where permitted (root, or RLIMIT_RTPRIO)
 DEVICE_PRIORITY = 30            # and above them the orchestrator: the devices never wait for a robot
 PTY_BAUD = {"mnav": 38400, "encoder": 115200, "pwm": 115200, "radio": 115200, "gcs": 115200}
+PLANT_READS = 4                 # per control period: the plant reads the pulses every 5 ms at 50 Hz
+
+
+class ProcessKills:
+    """The scenario's ``process_kill`` faults: each robot's process killed and restarted when due."""
+
+    def __init__(self, stack: ProcessStack, kills: list[FaultSpec]) -> None:
+        self._stack = stack
+        self._pending = list(kills)
+
+    def before_tick(self, t_us: int) -> None:
+        for fault in self._pending[:]:
+            if t_us >= fault.start_s * 1e6:
+                self._pending.remove(fault)
+                self._stack.kill_and_restart(fault.target, fault.start_s)
+
+    def after_tick(self, t_us: int) -> None:
+        return None
 
 
 class ProcessStack:
-    def __init__(self, scenario: Scenario, system_ids: dict[str, int], run_dir: str | Path, *,
+    """A robot process each, the orchestrator's devices between them over ptys (a
+    ``firmware_py.hil.run.sim.Stack``; see the module docstring). Its configs, logs and the
+    robots' summaries are in ``run_dir`` (default a fresh temporary directory); of the
+    scenario's faults it runs ``process_kill`` only."""
+
+    plant_reads = PLANT_READS
+
+    def __init__(self, scenario: Scenario, system_ids: dict[str, int], run_dir: str | Path | None = None, *,
                  signing_key: bytes | None = None, record_dir: str | Path | None = None,
                  tlog_dir: str | Path | None = None) -> None:
+        if any(f.kind != "process_kill" for f in scenario.faults):
+            raise ValueError(f"{scenario.source}: [[faults]] other than process_kill are injected in "
+                             f"one-process full-stack HIL, not with --realtime")
         self.scenario = scenario
-        self.run_dir = Path(run_dir).resolve()     # $NOTIFY_SOCKET must be an absolute path
+        self._system_ids = dict(system_ids)
+        # $NOTIFY_SOCKET must be an absolute path
+        self.run_dir = Path(run_dir or tempfile.mkdtemp(prefix="firmware-py-rt-")).resolve()
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.runtimes: dict[str, Any] = {}          # none in this process
+        self.robots: dict[str, Any] = {}           # no robot core in this process
         self.summaries: dict[str, dict[str, Any]] = {}
         self._pairs: list[tuple[PtyTransport, Any]] = []
         self._procs: dict[str, subprocess.Popen] = {}
@@ -64,11 +100,14 @@ class ProcessStack:
         self.baseline: dict[str, Any] | None = None   # the bare loop's timing (firmware_py.hil.run.bare_loop)
         self.watchdog_pings: dict[str, int] = {}
         self.fleet: Fleet | None = None
+        self.network: RadioNetwork | None = None
         self._epoch_us: int | None = None
         self.kills: list[dict[str, Any]] = []
-        self._pending_kills = [f for f in scenario.faults if f.kind == "process_kill"]
+        kills = [f for f in scenario.faults if f.kind == "process_kill"]
+        self.faults = ProcessKills(self, kills) if kills else None
         self._motion: dict[str, tuple[int, float, float]] = {}
-        self.notes = apply_realtime(RealtimeSettings(priority=DEVICE_PRIORITY))
+        self._lever_m = scenario.plant.length_m / 2.0
+        apply_realtime(RealtimeSettings(priority=DEVICE_PRIORITY))
         try:
             self.fleet = Fleet(scenario, system_ids, self._connect, tag="rt", signing_key=signing_key,
                                record_dir=record_dir, tlog_dir=tlog_dir, key_dir=self.run_dir)
@@ -158,8 +197,8 @@ class ProcessStack:
                 if fields.get("WATCHDOG") == "1":
                     self.watchdog_pings[name] += 1
 
-    def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> float:
-        """Pump until every robot has sent READY; the seconds it took."""
+    def start(self, timeout_s: float = READY_TIMEOUT_S) -> None:
+        """Pump until every robot has sent READY."""
         t0 = time.perf_counter()
         while not all(self.ready.values()):
             for name, proc in self._procs.items():
@@ -171,7 +210,6 @@ class ProcessStack:
                 raise RuntimeError(f"robots {late} not ready after {timeout_s:.0f} s")
             self.pump()
             time.sleep(PUMP_INTERVAL_S)
-        return time.perf_counter() - t0
 
     def wait_until(self, wall_deadline_s: float, wall0_s: float) -> None:
         """Pump the ptys (and advance the radio channel's time) until the deadline."""
@@ -193,19 +231,45 @@ class ProcessStack:
             if t_us > t0_us:
                 self.fleet.devices[name].encoder.update(t_us, v + a * (t_us - t0_us) * 1e-6)
 
-    def tick(self, t_us: int, states: dict[str, tuple], rates: dict[str, tuple], lever_m: float) -> dict[str, tuple[float, float]]:
-        for fault in self._pending_kills[:]:
-            if t_us >= fault.start_s * 1e6:
-                self._pending_kills.remove(fault)
-                self.kill_and_restart(fault.target, fault.start_s)
+    def prepare(self, tick: Tick) -> ProcessStack:
+        return self
+
+    def step(self, tick: Tick) -> dict[str, tuple[float, float]]:
+        """The devices sense the plants at the tick (the robots run at their own time)."""
+        t_us, states, rates = tick.t_us, tick.states, tick.rates
         if self._epoch_us is None:              # the input device stamps events on the robots' monotonic clock
             self._epoch_us = time.monotonic_ns() // 1000 - t_us
             for dev in self.fleet.devices.values():
                 dev.encoder.epoch_us = self._epoch_us
-        self.fleet.sense(t_us, states, rates, lever_m)
+        self.fleet.sense(t_us, states, rates, self._lever_m)
         self._motion = {n: (t_us, states[n][3], rates[n][3]) for n in states}
         self.pump()
         return self.fleet.plant_inputs(t_us)
+
+    def plant_inputs(self, t_us: int) -> dict[str, tuple[float, float]]:
+        return self.fleet.plant_inputs(t_us)
+
+    def estimates(self) -> dict[str, None]:
+        """None each: the robots' filters run in their processes."""
+        return {name: None for name in self.fleet.devices}
+
+    def finals(self) -> tuple[dict[str, dict[str, Any]], dict[str, int]]:
+        """From the summary each robot process wrote as it exited."""
+        finals = {name: {"system_id": self._system_ids[name], "mode": summary.get("final_mode"),
+                         "runtime": {**summary, "ready_after_s": self.ready_after_s.get(name)},
+                         "watchdog_pings": self.watchdog_pings.get(name, 0)}
+                  for name, summary in self.summaries.items()}
+        return finals, {name: summary.get("nonfinite_commands", 0) for name, summary in self.summaries.items()}
+
+    def report(self, run: results.SimRun) -> dict[str, Any]:
+        """The bare loop's timing beside the robot processes, and the kills' outcomes."""
+        out: dict[str, Any] = {}
+        if self.baseline is not None:
+            out["machine_baseline"] = self.baseline
+        if self.kills:
+            dt_c = 1.0 / self.scenario.control_rate_hz
+            out["faults"] = [results.kill_report(kill, run.followers, dt_c) for kill in self.kills]
+        return out
 
     def close(self, timeout_s: float = 15.0) -> None:
         for proc in self._procs.values():

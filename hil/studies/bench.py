@@ -444,7 +444,8 @@ def replay_speed(seconds: float = 60.0) -> dict[str, Any]:
     import dataclasses
     import shutil
     import tempfile
-    from firmware_py.onboard import recorder
+    from firmware_py.onboard.recorder.format import TOPIC
+    from firmware_py.onboard.recorder.reader import read_log
     from firmware_py.hil.replay import open_loop as replay_mod
     work = Path(tempfile.mkdtemp(prefix="firmware-py-bench-replay-"))
     try:
@@ -453,8 +454,8 @@ def replay_speed(seconds: float = 60.0) -> dict[str, Any]:
         rows = {}
         for robot in ("leader", "f1", "f2"):
             t0 = time.perf_counter()
-            for rec in recorder.read_log(work, robot):
-                if rec.kind == recorder.TOPIC:
+            for rec in read_log(work, robot):
+                if rec.kind == TOPIC:
                     _ = rec.payload.decode()
             read_s = time.perf_counter() - t0
             log = replay_mod.load(work, robot)

@@ -32,7 +32,7 @@ import numpy as np
 
 from firmware_py.controllers import FORMATION_CONTROLLERS
 from firmware_py.hil import scenario as scenario_mod
-from firmware_py.hil.run import sim
+from firmware_py.hil.run import results, sim
 
 FAIL_COST = 10.0
 SCALE = 10.0
@@ -67,7 +67,7 @@ SPACES: dict[str, tuple[Param, ...]] = {
 }
 
 
-def run_cost(run: sim.SimRun) -> float:
+def run_cost(run: results.SimRun) -> float:
     """J of one simulated run (see the module docstring)."""
     if run.aborted:
         return FAIL_COST

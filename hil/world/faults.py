@@ -197,7 +197,7 @@ class FaultInjector:
         if k == "leader_spoof":
             link = runtime.robot.link
             dec = sum(d.counters.unsigned_rejected + d.counters.bad_signature + d.counters.replayed
-                      for d in runtime.robot._decoders.values())
+                      for d in runtime.robot.session.decoders.values())
             return link.rejected + dec
         if k in ("encoder_stuck", "encoder_glitch"):
             return runtime.nav.counters.rejected.get("wheel_speed", 0) + runtime.nav.counters.speed_reacquisitions

@@ -33,7 +33,7 @@ import pymap3d
 from firmware_py.onboard.modes import MODES
 from firmware_py.drivers.radio.mavlink import MAV
 from firmware_py.kernel.angles import wrap_angle
-from firmware_py.kernel.messages import VehicleState
+from firmware_py.kernel.messages import DriveCommand, VehicleState
 
 # SYS_STATUS sensor bits this robot has
 SENSOR_GYRO = MAV.MAV_SYS_STATUS_SENSOR_3D_GYRO
@@ -75,7 +75,7 @@ class Status:
     comm_errors: int = 0
     state: VehicleState | None = None  # the robot's estimate
     formation: tuple[float, float, float, float, float] | None = None   # sep err m, bearing err deg, e1, e2, e3
-    command: tuple[float, float] | None = None                            # tau N m, steer u rad
+    command: DriveCommand | None = None            # the guarded command of the last control tick
     internal: float = math.nan          # one controller internal (e.g. the network's weight norm)
     leader_link: tuple[float, float, float] | None = None   # age s, rate Hz, loss %
 
@@ -145,7 +145,8 @@ def messages(stream: str, status: Status, origin: tuple[float, float, float]) ->
     if stream == "body_errors" and status.formation is not None:
         return [_vector(t, "BODY_ERR", status.formation[2:])]
     if stream == "internals" and status.command is not None:
-        return [_vector(t, "CTRL", (*status.command, status.internal))]
+        c = status.command
+        return [_vector(t, "CTRL", (c.tau_drive_n_m, c.steer_cmd_rad, status.internal))]
     if stream == "leader_link" and status.leader_link is not None:
         return [_vector(t, "LDR_LINK", status.leader_link)]
     return []

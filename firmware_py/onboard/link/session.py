@@ -1,0 +1,201 @@
+"""One robot's MAVLink application protocol: its ports, their codecs, what comes in and
+what goes out. What the messages mean to the robot is the application's (the robot core,
+``firmware_py.onboard.robot.Robot``, an ``Application``).
+
+In (``receive``): every port is read and every frame decoded (one codec per port each way:
+framing buffers, sequence numbers and signing are per link), written to the tlog, and
+dispatched:
+
+| message | from | goes to |
+|---|---|---|
+| FOLLOW_TARGET, GLOBAL_POSITION_INT | the followed system (``Application.follows``) | its state to ``Application.leader_heard`` (``leader_unusable`` if it cannot be used); once a FOLLOW_TARGET was heard, GLOBAL_POSITION_INT is not used (our robots send both) |
+| PARAM_* | anyone | the parameter protocol (``link.params``), its answers sent at once |
+| COMMAND_LONG, SET_MODE | to this system | the typed request (``link.commands``) to ``Application.request``, its result as COMMAND_ACK; AUTOPILOT_VERSION answered here |
+| FILE_TRANSFER_PROTOCOL | | refused |
+
+Out: the robot's own state as FOLLOW_TARGET on the radio port (``broadcast``, on absolute
+deadlines: no burst after a stall), and to the base station (``report``: on the gcs port if
+there is one, else the radio) the telemetry due (``link.telemetry``), the parameter stream
+and the events queued (``events``) as STATUSTEXT. A message a field of which its type cannot
+carry is dropped and counted (``unencodable``); every frame sent goes to the tlog too.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections import deque
+from typing import Callable, Protocol
+
+from firmware_py.drivers.radio.mavlink import MAV, MavCodec, StreamStats
+from firmware_py.drivers.radio.tlog import TlogWriter
+from firmware_py.drivers.transport import Transport
+from firmware_py.kernel.messages import LeaderState, VehicleState
+from firmware_py.onboard.link import commands as cmd
+from firmware_py.onboard.link import leader as leader_msgs
+from firmware_py.onboard.link import telemetry as tm
+from firmware_py.onboard.link.params import ParamProtocol
+from firmware_py.onboard.params import ParamRegistry
+
+PARAMS_PER_TICK = 10                     # PARAM_VALUEs streamed per report (500/s at 50 Hz)
+
+
+class Application(Protocol):
+    """What the link serves."""
+
+    follows: int                         # the system id whose states are the followed robot's
+
+    def leader_heard(self, state: LeaderState, t_us: int) -> None:
+        """The followed robot's state, arrived at ``t_us``."""
+
+    def leader_unusable(self) -> None:
+        """A state from the followed system that could not be used."""
+
+    def request(self, request: cmd.Request) -> int:
+        """Carry out an operator's request; the MAV_RESULT to answer it with."""
+
+
+class LinkSession:
+    """The link of the robot ``system_id`` over ``ports`` (by name: ``radio``, ``gcs``),
+    serving the parameters ``params``. ``origin``: the fleet's (the local frame's geodetic
+    origin); ``length_m``: the followed robot's wheelbase (its states' steering angle);
+    ``lever_m``: the broadcast own state's CG ahead of the rear axle; ``persist``: saves the
+    parameters after a PARAM_SET."""
+
+    def __init__(self, system_id: int, ports: dict[str, Transport], params: ParamRegistry, *,
+                 origin: tuple[float, float, float], length_m: float, lever_m: float,
+                 signing_key: bytes | None = None, telemetry: tm.TelemetryRates = tm.TelemetryRates(),
+                 tlog: TlogWriter | None = None, persist: Callable[[], None] | None = None) -> None:
+        self.system_id = system_id
+        self.ports = dict(ports)
+        self.origin = origin
+        self.lever_m = lever_m
+        self.tlog = tlog
+        self.encoders = {name: MavCodec(system_id, key=signing_key) for name in self.ports}
+        self.decoders = {name: MavCodec(system_id, key=signing_key) for name in self.ports}
+        self.param_protocol = ParamProtocol(params, system_id, persist=persist)
+        self.schedule = tm.Schedule(telemetry)
+        self.events: deque[tuple[int, str]] = deque()   # (severity, text) to go out as STATUSTEXT
+        self.unencodable: dict[str, int] = {}          # messages dropped: a field out of its type's range
+        self._length_m = length_m
+        self._gpi = leader_msgs.GlobalPositionTracker(origin, length_m)
+        self._follow_target_seen = False
+        self._next_broadcast_us = 0
+
+    # -- in -----------------------------------------------------------------------------------
+
+    def receive(self, t_us: int, unix_us: int, app: Application) -> None:
+        """Read every port and dispatch every message in it (see the module docstring)."""
+        for name, port in self.ports.items():
+            data = port.read()
+            if not data:
+                continue
+            decoder = self.decoders[name]
+            decoder.set_time(unix_us)
+            for msg in decoder.feed(data, t_us):
+                if self.tlog is not None:
+                    self.tlog.write(unix_us, bytes(msg.get_msgbuf()))
+                self._dispatch(name, msg, t_us, unix_us, app)
+
+    def _dispatch(self, port: str, msg, t_us: int, unix_us: int, app: Application) -> None:
+        kind = msg.get_type()
+        if kind in ("FOLLOW_TARGET", "GLOBAL_POSITION_INT"):
+            if msg.get_srcSystem() == app.follows:
+                self._leader(kind, msg, t_us, app)
+            return
+        if kind.startswith("PARAM_"):
+            for reply in self.param_protocol.handle(msg):
+                self._send(port, reply, unix_us)
+            return
+        if kind == "FILE_TRANSFER_PROTOCOL":
+            reply = cmd.ftp_refusal(msg, self.system_id)
+            if reply is not None:
+                self._send(port, reply, unix_us)
+            return
+        if kind in ("COMMAND_LONG", "SET_MODE"):
+            self._command(port, msg, unix_us, app)
+
+    def _leader(self, kind: str, msg, t_us: int, app: Application) -> None:
+        state = (leader_msgs.from_follow_target(msg, self.origin, self._length_m)
+                 if kind == "FOLLOW_TARGET" else self._gpi.update(msg))
+        if state is None:
+            app.leader_unusable()
+            return
+        if kind == "FOLLOW_TARGET":
+            self._follow_target_seen = True
+        elif self._follow_target_seen:
+            return                   # our robots send both: FOLLOW_TARGET is the one to use
+        app.leader_heard(state, t_us)
+
+    def _command(self, port: str, msg, unix_us: int, app: Application) -> None:
+        request = cmd.decode(msg, self.system_id)
+        if request is None:
+            if msg.get_type() == "COMMAND_LONG" and cmd.for_us(msg, self.system_id):
+                self._send(port, cmd.ack(msg, MAV.MAV_RESULT_UNSUPPORTED), unix_us)
+            return
+        if isinstance(request, cmd.RequestVersion):
+            self._send(port, cmd.autopilot_version(), unix_us)
+            result = MAV.MAV_RESULT_ACCEPTED
+        else:
+            result = app.request(request)
+        reply = cmd.ack(msg, result)
+        if reply is not None:
+            self._send(port, reply, unix_us)
+
+    def stream(self, port: str, system_id: int, component_id: int = 1) -> StreamStats | None:
+        """What ``port`` received from (``system_id``, ``component_id``): frames and gaps."""
+        decoder = self.decoders.get(port)
+        return None if decoder is None else decoder.streams.get((system_id, component_id))
+
+    # -- out ----------------------------------------------------------------------------------
+
+    def broadcast(self, t_us: int, unix_us: int, own: VehicleState | None, rate_hz: float) -> None:
+        """``own`` as FOLLOW_TARGET on the radio port, at ``rate_hz`` (0: never)."""
+        if own is None or rate_hz <= 0.0 or t_us < self._next_broadcast_us:
+            return
+        period = int(1e6 / rate_hz)
+        self._next_broadcast_us += period                 # absolute deadlines; no burst after a stall
+        if self._next_broadcast_us <= t_us:
+            self._next_broadcast_us = t_us + period
+        msg = leader_msgs.follow_target(LeaderState.from_vehicle(own), self.origin, self.lever_m)
+        self._send("radio", msg, unix_us)
+
+    def report(self, t_us: int, unix_us: int, status: Callable[[int], tm.Status]) -> None:
+        """To the base station: the telemetry due (``status(t_us)`` asked only then), the
+        parameter stream's next values, the events queued."""
+        port = "gcs" if "gcs" in self.ports else "radio"
+        if port not in self.ports:
+            return
+        due = self.schedule.due(t_us)
+        if due:
+            now = status(t_us)
+            for name in due:
+                for msg in tm.messages(name, now, self.origin):
+                    self._send(port, msg, unix_us)
+        for msg in self.param_protocol.pending(PARAMS_PER_TICK):
+            self._send(port, msg, unix_us)
+        while self.events:
+            severity, text = self.events.popleft()
+            self._send(port, tm.statustext(text, severity), unix_us)
+
+    def _send(self, port: str, msg, unix_us: int) -> None:
+        if port not in self.ports:
+            port = "radio" if "radio" in self.ports else "gcs"
+            if port not in self.ports:
+                return
+        encoder = self.encoders[port]
+        encoder.set_time(unix_us)
+        try:
+            frame = encoder.encode(msg)
+        except (struct.error, ValueError, OverflowError, TypeError):
+            # a value the message cannot carry (a position beyond int32 degE7, a NaN in an
+            # integer field): that message is dropped and counted, the loop goes on
+            self.unencodable[msg.get_type()] = self.unencodable.get(msg.get_type(), 0) + 1
+            return
+        self.ports[port].write(frame)
+        if self.tlog is not None:
+            self.tlog.write(unix_us, frame)
+
+    def close(self) -> None:
+        """Close the tlog (the ports are their opener's)."""
+        if self.tlog is not None:
+            self.tlog.close()

@@ -1,0 +1,304 @@
+"""What a scenario run recorded and what it sums up to.
+
+The runner (``firmware_py.hil.run.sim``) records per control tick each follower's formation
+(``FollowerTrace``) and, with emulated sensors, each robot's navigation errors against the
+truth (``record_navigation``); ``SimRun`` holds the run. ``summarise`` is
+its result, following the contract of ``../shared/design/scenario-format.md``: errors over the
+last 25 % of the run from the true poses, the settling time, the non-finite commands, the
+closest two robots came, the loop's timing, the radio's load and the estimation errors.
+``summary_table`` and ``compare_table`` are the terminal tables of the ``sim`` and
+``compare`` commands.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from firmware_py.kernel.angles import wrap_angle
+from firmware_py.kernel.messages import FormationSetpoint, VehicleState
+from firmware_py.hil.scenario import FollowerSpec, Scenario
+
+if TYPE_CHECKING:
+    from firmware_py.onboard.robot import Robot
+    from firmware_py.hil.world.radio import RadioNetwork
+
+SETTLING_SEPARATION_M = 0.05
+SETTLING_BEARING_DEG = 1.0
+ESTIMATION_SETTLE_S = 10.0      # estimation errors are reported after the filters' first 10 s
+MODEM_BYTES_PER_S = 11_520      # 115200 baud, 8N1
+ESTIMATION_KEYS = ("t", "pos", "head", "speed", "steer", "rel")
+
+
+@dataclass
+class FollowerTrace:
+    """Per-tick record of one follower (lists of floats; arrays after the run)."""
+
+    name: str
+    controller: str
+    formation: str
+    follows: str
+    setpoint: FormationSetpoint
+    columns: dict[str, list[float]] = field(default_factory=dict)
+
+    def append(self, tick: int, **values: float) -> None:
+        """Values of control tick ``tick``; ticks a column missed (no estimate yet, nothing
+        heard from the leader) read NaN."""
+        for key, value in values.items():
+            column = self.columns.setdefault(key, [])
+            column.extend([math.nan] * (tick - len(column)))
+            column.append(value)
+
+    def array(self, key: str) -> np.ndarray:
+        column = self.columns[key]
+        length = max(len(c) for c in self.columns.values())
+        return np.asarray(column + [math.nan] * (length - len(column)), dtype=float)
+
+
+@dataclass
+class SimRun:
+    scenario: Scenario
+    t_s: np.ndarray
+    positions: dict[str, np.ndarray]          # robot -> (ticks, 3): x, y, heading
+    followers: list[FollowerTrace]
+    nonfinite: dict[str, int]
+    tick_us: np.ndarray
+    wall_s: float
+    result: dict[str, Any]
+    aborted: dict[str, Any] | None = None   # why the run stopped early, if it did
+    radio: dict[str, dict[str, Any]] = field(default_factory=dict)
+    estimation: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)   # emulated sensors only
+    robots: dict[str, dict[str, Any]] = field(default_factory=dict)   # each runtime's final mode and changes
+
+
+# -- per tick ----------------------------------------------------------------------------------
+
+def record_navigation(estimation: dict[str, dict[str, list[float]]], estimates: dict[str, Any] | None, t_s: float,
+                      truth: dict[str, VehicleState], followers: Sequence[FollowerSpec]) -> None:
+    """Into ``estimation`` (per robot, its errors at the ticks it had an estimate): each
+    robot's navigation estimate at ``t_s`` against its true state, and each follower's
+    estimated position relative to the robot it follows. ``estimates`` per robot (None before
+    its filter is ready); None instead: the robots observe the truth, nothing to record."""
+    if estimates is None:
+        return
+    believed = {}
+    for name, est in estimates.items():
+        believed[name] = None if est is None else est.state
+        _record_estimate(estimation.setdefault(name, {k: [] for k in ESTIMATION_KEYS}), t_s, est, truth[name])
+    for f in followers:
+        _record_relative(estimation[f.name], believed[f.name], believed[f.follows], truth[f.name], truth[f.follows])
+
+
+def _record_estimate(rec: dict[str, list[float]], t_s: float, est, truth: VehicleState) -> None:
+    if est is None:
+        return
+    s = est.state
+    rec["t"].append(t_s)
+    rec["pos"].append(math.hypot(s.x_m - truth.x_m, s.y_m - truth.y_m))
+    rec["head"].append(wrap_angle(s.heading_rad - truth.heading_rad))
+    rec["speed"].append(s.speed_mps - truth.speed_mps)
+    rec["steer"].append(s.steer_rad - truth.steer_rad)
+
+
+def _record_relative(rec: dict[str, list[float]], own: VehicleState | None, lead: VehicleState | None,
+                     own_truth: VehicleState, lead_truth: VehicleState) -> None:
+    if own is None or lead is None or len(rec["rel"]) >= len(rec["t"]):
+        return
+    rec["rel"].append(math.hypot((own.x_m - lead.x_m) - (own_truth.x_m - lead_truth.x_m),
+                                 (own.y_m - lead.y_m) - (own_truth.y_m - lead_truth.y_m)))
+
+
+# -- what a run sums up to ---------------------------------------------------------------------
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(x)))) if x.size else 0.0
+
+
+def settling_time(t_s: np.ndarray, sep_err_m: np.ndarray, bearing_err_deg: np.ndarray) -> float | None:
+    """First time after which |separation error| < 5 cm and |bearing error| < 1 deg hold to the end."""
+    outside = (np.abs(sep_err_m) >= SETTLING_SEPARATION_M) | (np.abs(bearing_err_deg) >= SETTLING_BEARING_DEG)
+    if not outside.any():
+        return float(t_s[0])
+    last = int(np.flatnonzero(outside)[-1])
+    return None if last + 1 >= t_s.size else float(t_s[last + 1])
+
+
+def follower_errors(trace: FollowerTrace) -> tuple[np.ndarray, np.ndarray]:
+    """Separation error (m) and bearing error (deg) per tick, from the true poses."""
+    sep = trace.array("separation_m") - trace.setpoint.separation_m
+    bearing = np.degrees(np.angle(np.exp(1j * (trace.array("bearing_rad") - trace.setpoint.bearing_rad))))
+    return sep, bearing
+
+
+def estimation_summary(est: dict[str, np.ndarray]) -> dict[str, float | None]:
+    keep = est["t"] >= ESTIMATION_SETTLE_S
+    if not keep.any():
+        return {}
+    out: dict[str, float | None] = {
+        "position_error_rms_m": _rms(est["pos"][keep]),
+        "heading_error_rms_deg": math.degrees(_rms(est["head"][keep])),
+        "speed_error_rms_mps": _rms(est["speed"][keep]),
+        "steer_error_rms_rad": _rms(est["steer"][keep]),
+    }
+    if est["rel"].size == est["t"].size:
+        out["relative_position_error_rms_m"] = _rms(est["rel"][keep])
+    return out
+
+
+def link_report(robots: dict[str, Robot], network: RadioNetwork, duration_s: float) -> dict[str, Any]:
+    """What went over the radio: per robot frames and bytes sent (radio and base-station
+    link), the followers' view of the robot they follow, and the fleet's share of one modem."""
+    robots_out: dict[str, Any] = {}
+    total = 0
+    for name, robot in robots.items():
+        sent = {port: transport.counters.bytes_out for port, transport in robot.session.ports.items()}
+        total += sum(sent.values())
+        entry: dict[str, Any] = {"bytes_sent": sent, "frames_sent": network.frames_sent.get(name, 0),
+                                 "decoder": {port: dec.counters.as_dict() for port, dec in robot.session.decoders.items()}}
+        if robot.spec.role == "follower":
+            entry["leader_states_received"] = robot.link.received
+            entry["leader_states_rejected"] = robot.link.rejected
+        robots_out[name] = entry
+    return {"robots": robots_out, "fleet_bytes_per_s": total / duration_s,
+            "modem_fraction": total / duration_s / MODEM_BYTES_PER_S}
+
+
+def robot_final(robot: Robot) -> dict[str, Any]:
+    """A robot core's state at the end of the run (the result's ``robots``)."""
+    return {"system_id": robot.spec.system_id, "mode": robot.mode, "armed": robot.armed,
+            "controller": robot.controller, "params_changed": robot.params.changed()}
+
+
+def kill_report(kill: dict[str, Any], traces: list[FollowerTrace], dt_c: float) -> dict[str, Any]:
+    """A killed and restarted robot process: how long it was gone, and when (a follower) it
+    was back in formation (|separation error| < 0.1 m and |bearing error| < 2 deg for 2 s)."""
+    out = {"kind": "process_kill", "target": kill["robot"], "start_s": kill["t_s"],
+           "restart_ready_after_s": kill.get("ready_after_s"), "action": "restart", "expected": ["restart"]}
+    trace = next((t for t in traces if t.name == kill["robot"]), None)
+    recovered = None
+    if trace is not None and kill.get("ready_after_s") is not None:
+        sep, bearing = follower_errors(trace)
+        good = (abs(sep) < 0.1) & (abs(bearing) < 2.0)
+        k0 = int((kill["t_s"] + kill["ready_after_s"]) / dt_c)
+        need = int(2.0 / dt_c)
+        run = 0
+        for k in range(k0, good.size):
+            run = run + 1 if good[k] else 0
+            if run >= need:
+                recovered = (k - need + 1) * dt_c - kill["t_s"]
+                break
+    out.update(recovered_after_s=recovered, as_expected=kill.get("ready_after_s") is not None)
+    return out
+
+
+def summarise(sim: SimRun) -> dict[str, Any]:
+    """The run's result (the JSON of ``sim --result``)."""
+    sc = sim.scenario
+    n = sim.t_s.size
+    tail = slice(int(math.floor(0.75 * n)), n)
+    followers = []
+    for trace in sim.followers:
+        sep, bearing = follower_errors(trace)
+        body = [trace.array(k)[tail] for k in ("body_e1_m", "body_e2_m", "body_e3_rad")]
+        settle = None if sim.aborted else settling_time(sim.t_s, sep, bearing)
+        followers.append({
+            "name": trace.name,
+            "controller": trace.controller,
+            "formation": trace.formation,
+            "follows": trace.follows,
+            "separation_error_rms_m": _rms(sep[tail]),
+            "separation_error_max_m": float(np.max(np.abs(sep[tail]))),
+            "bearing_error_rms_deg": _rms(bearing[tail]),
+            "bearing_error_max_deg": float(np.max(np.abs(bearing[tail]))),
+            "body_error_rms": [_rms(b) for b in body],
+            "body_error_mean": [float(np.mean(b)) for b in body],
+            "settling_time_s": settle,
+            "converged": settle is not None,
+            "drive_torque_max_abs_n_m": float(np.max(np.abs(trace.array("tau_n_m")))),
+            "steer_command_max_abs_rad": float(np.max(np.abs(trace.array("steer_cmd_rad")))),
+            "nonfinite_commands": sim.nonfinite.get(trace.name),   # None: the robot reported nothing
+        })
+        if sim.radio:
+            followers[-1]["radio"] = sim.radio["robots"][trace.name]
+    names = list(sim.positions)
+    min_sep = math.inf
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            dist = np.hypot(*(sim.positions[a][:, :2] - sim.positions[b][:, :2]).T)
+            min_sep = min(min_sep, float(dist.min()))
+    budget_us = 1e6 / sc.control_rate_hz
+    result = {
+        "scenario": sc.name,
+        "duration_s": sc.duration_s,
+        "wall_s": sim.wall_s,
+        "realtime_factor": sc.duration_s / sim.wall_s if sim.wall_s > 0 else math.inf,
+        "followers": followers,
+        "min_separation_between_robots_m": min_sep,
+        "faults": [],
+        "loop": {
+            "ticks": int(n),
+            "overruns": int(np.count_nonzero(sim.tick_us > budget_us)),
+            "tick_us_p50": float(np.percentile(sim.tick_us, 50)),
+            "tick_us_p99": float(np.percentile(sim.tick_us, 99)),
+        },
+    }
+    if sim.robots:
+        result["robots"] = sim.robots
+    if sim.radio:
+        result["radio"] = {k: v for k, v in sim.radio.items() if k != "robots"}
+    if sim.estimation:
+        result["estimation"] = {"gps_profile": sc.sensors.gps_profile, "after_s": ESTIMATION_SETTLE_S,
+                                **{n: estimation_summary(e) for n, e in sim.estimation.items()}}
+    if sim.aborted:
+        result["aborted"] = sim.aborted
+    return result
+
+
+# -- the terminal tables -----------------------------------------------------------------------
+
+def summary_table(result: dict[str, Any]) -> str:
+    """The terminal summary of a run: the formation per follower, then each runtime's loop."""
+    lines = [f"{result['scenario']}: {result['duration_s']:.0f} s simulated in {result['wall_s']:.2f} s "
+             f"({result['realtime_factor']:.1f}x real time)", "",
+             "| follower | controller | separation RMS (mm) | bearing RMS (deg) | settled (s) | non-finite |",
+             "|---|---|---|---|---|---|"]
+    for f in result["followers"]:
+        settle = f["settling_time_s"]
+        lines.append(f"| {f['name']} | {f['controller']} | {1000 * f['separation_error_rms_m']:.2f} | "
+                     f"{f['bearing_error_rms_deg']:.3f} | {'never' if settle is None else f'{settle:.1f}'} | "
+                     f"{f['nonfinite_commands']} |")
+    robots = {n: r for n, r in result.get("robots", {}).items() if "runtime" in r}
+    if robots:
+        est = result.get("estimation", {})
+        lines += ["", "| robot | mode (action) | control p50 / p99 (us) | overruns | position error RMS (m) | events |",
+                  "|---|---|---|---|---|---|"]
+        for name, r in robots.items():
+            rt = r["runtime"]
+            c = rt["loop"]["control"]
+            d = rt["decision"]
+            pos = est.get(name, {}).get("position_error_rms_m")
+            lines.append(f"| {name} | {d['mode']} ({d['action']}) | {c['run_us_p50'] or 0:.0f} / {c['run_us_p99'] or 0:.0f} "
+                         f"| {c['overruns']} | {'-' if pos is None else f'{pos:.3f}'} | {len(rt['events'])} |")
+    return "\n".join(lines)
+
+
+def compare_cell(follower: dict[str, Any]) -> str:
+    """One follower's cell of ``compare_table``, from its entry in a run's result."""
+    return (f"{1000 * follower['separation_error_rms_m']:.3f} / {follower['bearing_error_rms_deg']:.4f} / "
+            f"{follower['drive_torque_max_abs_n_m']:.1f}" + ("" if follower["converged"] else " (not settled)"))
+
+
+def compare_table(rows: dict[tuple[str, str], dict[str, str]], controllers: list[str]) -> str:
+    """The ``compare`` command's markdown table: per (scenario, follower) its formation and
+    one cell per controller (``compare_cell``, or "n/a" where the controller refused)."""
+    lines = ["cells: separation RMS (mm) / bearing RMS (deg) / peak drive torque (N m), last 25 % of the run",
+             "| scenario | follower | formation | " + " | ".join(controllers) + " |",
+             "|---|---|---|" + "---:|" * len(controllers)]
+    for (name, follower), cells in rows.items():
+        lines.append(f"| {name} | {follower} | {cells['formation']} | "
+                     + " | ".join(cells.get(c, "") for c in controllers) + " |")
+    return "\n".join(lines)
