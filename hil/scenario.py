@@ -29,7 +29,7 @@ from firmware_py.controllers.leader import LeaderGains
 from firmware_py.controllers.trajectories import TrajectorySpec
 from firmware_py.controllers.vehicle import VehicleModel
 from firmware_py.kernel import thesis_robot
-from firmware_py.kernel.tables import TableError, parse, pop_table
+from firmware_py.kernel.tables import TableError, load_toml, parse, pop_table
 from firmware_py.hil.world.plant import PlantParams
 from firmware_py.hil.world.radio import RadioSpec
 
@@ -330,12 +330,4 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
 
 
 def load(path: str | Path) -> Scenario:
-    path = Path(path)
-    try:
-        with path.open("rb") as fh:
-            raw = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ScenarioError(f"{path}: no such scenario file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
-    return from_dict(raw, str(path))
+    return from_dict(load_toml(path, ScenarioError, "scenario"), str(path))

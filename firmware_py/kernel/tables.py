@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import tomllib
 import types
 import typing
 from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
@@ -93,6 +95,20 @@ def parse(cls: type[T], table: dict[str, Any], where: str) -> T:
         return cls(**values)
     except TypeError as exc:   # a required key is missing
         raise TableError(f"{where}: {exc}") from None
+
+
+def load_toml(path: str | os.PathLike[str], error: type[TableError], what: str) -> dict[str, Any]:
+    """The TOML file at ``path`` as a dict; a missing or malformed file is an ``error`` that
+    names the file (``what``: 'config', 'scenario', ...)."""
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise error(f"{path}: no such {what} file") from None
+    except IsADirectoryError:
+        raise error(f"{path}: is a directory, not a {what} file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{path}: not valid TOML: {exc}") from None
 
 
 def pop_table(table: dict[str, Any], key: str, where: str) -> dict[str, Any]:

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -36,7 +35,7 @@ from firmware_py.onboard.loop import RealtimeSettings
 from firmware_py.kernel.messages import FormationSetpoint
 from firmware_py.onboard.modes import MODES, FailsafeConfig
 from firmware_py.onboard.robot import ORIGIN, RobotSpec
-from firmware_py.kernel.tables import TableError, parse, pop_table
+from firmware_py.kernel.tables import TableError, load_toml, parse, pop_table
 from firmware_py.kernel import files, thesis_robot
 
 SCHEMES = ("serial", "pty", "sim", "replay", "evdev", "udpout", "udpin")
@@ -288,12 +287,4 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
 
 
 def load(path: str | Path) -> RobotConfig:
-    path = Path(path)
-    try:
-        with path.open("rb") as fh:
-            raw = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such config file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    return from_dict(raw, str(path))
+    return from_dict(load_toml(path, ConfigError, "config"), str(path))

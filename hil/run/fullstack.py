@@ -152,7 +152,20 @@ class Fleet:
             self.bridge.close()
 
 
-class FullStack:
+class OneProcessStack:
+    """What the stacks that run in this process share: nothing to start, and a run asked to
+    keep to the wall clock sleeps until each tick's deadline."""
+
+    def start(self) -> None:
+        return None
+
+    def wait_until(self, wall_deadline_s: float, wall0_s: float) -> None:
+        ahead = wall_deadline_s - time.perf_counter()
+        if ahead > 0:
+            time.sleep(ahead)
+
+
+class FullStack(OneProcessStack):
     """Every runtime in this process on one simulated clock, its devices as ``sim://`` (a
     ``firmware_py.hil.run.sim.Stack``). The scenario's faults (``firmware_py.hil.world.faults``)
     act on its devices and radio; ``run``'s inject hook gets the stack itself."""
@@ -194,13 +207,6 @@ class FullStack:
     def _wall_us(self) -> int:
         return SIM_EPOCH_UNIX_US + self.clock.now_us()
 
-    def start(self) -> None:
-        return None
-
-    def wait_until(self, wall_deadline_s: float, wall0_s: float) -> None:
-        ahead = wall_deadline_s - time.perf_counter()
-        if ahead > 0:
-            time.sleep(ahead)
 
     def prepare(self, tick: Tick) -> FullStack:
         return self

@@ -53,7 +53,7 @@ from firmware_py.hil.world import plant as plant_model
 from firmware_py.hil.world.gcs import GcsBridge
 from firmware_py.hil.world.radio import RadioNetwork
 from firmware_py.hil.run import results
-from firmware_py.hil.run.fullstack import SIM_EPOCH_UNIX_US, FullStack
+from firmware_py.hil.run.fullstack import SIM_EPOCH_UNIX_US, FullStack, OneProcessStack
 from firmware_py.hil.run.results import FollowerTrace, SimRun
 from firmware_py.hil.scenario import Scenario
 
@@ -210,7 +210,7 @@ class Stack(Protocol):
         """Stop every robot and release the devices."""
 
 
-class TruthStack:
+class TruthStack(OneProcessStack):
     """The robot cores in this process, on the true states (truth mode): see the module
     docstring."""
 
@@ -234,13 +234,6 @@ class TruthStack:
             self.robots[spec.name] = Robot(spec, ports, tlog)
             self.robots[spec.name].start_steer(states[spec.name][4])      # the servo starts where the wheels are
 
-    def start(self) -> None:
-        return None
-
-    def wait_until(self, wall_deadline_s: float, wall0_s: float) -> None:
-        ahead = wall_deadline_s - time.perf_counter()
-        if ahead > 0:
-            time.sleep(ahead)
 
     def prepare(self, tick: Tick) -> RadioNetwork | None:
         """Each robot observes its true state and (on the radio) broadcasts it; without a
