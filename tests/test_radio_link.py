@@ -263,3 +263,9 @@ def test_with_signing_a_spoofed_leader_is_rejected_and_the_formation_holds():
     assert f1["radio"]["decoder"]["radio"]["unsigned_rejected"] == 10 * 20
     open_link = sim.run(fleet(1, duration_s=40.0, signing=False, latency_s=0.0, loss=0.0), inject=spoofer())
     assert open_link.result["followers"][0]["separation_error_rms_m"] > 1.0   # the same spoof, unsigned: driven off
+
+
+def test_a_statustext_is_ascii_cut_to_50_characters():
+    from firmware_py.onboard.link.telemetry import statustext
+    got = MavCodec(2).feed(MavCodec(1).encode(statustext("GPS lost: 3° off " + "x" * 60)))[0]
+    assert got.text == ("GPS lost: 3? off " + "x" * 60)[:50]

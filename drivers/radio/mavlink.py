@@ -30,6 +30,8 @@ from dataclasses import asdict, dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from firmware_py.drivers.radio.stats import seq_gap
+
 MAV = mavlink2
 V1, V2 = mavlink2.PROTOCOL_MARKER_V1, mavlink2.PROTOCOL_MARKER_V2
 SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
@@ -261,7 +263,7 @@ class MavCodec:
         seq = msg.get_seq()
         stream = self.streams.get(key)
         if stream is not None:
-            gap = (seq - stream.seq - 1) % 256
+            gap = seq_gap(stream.seq, seq)
             stream.lost += gap
             stream.received += 1
             stream.seq = seq

@@ -33,9 +33,9 @@ from typing import Any, Callable
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from firmware_py.onboard.link.telemetry import statustext
 from firmware_py.onboard.params import ParamError, ParamRegistry, ParamSpec
 
-STATUSTEXT_LENGTH = 50   # MAVLink STATUSTEXT text is char[50]
 
 
 @dataclass
@@ -65,11 +65,6 @@ def from_wire(value: float, spec: ParamSpec, current: float) -> float:
         if np.float32(candidate) == f32:
             return candidate
     return float(str(f32))
-
-
-def statustext(severity: int, text: str) -> Any:
-    return mavlink2.MAVLink_statustext_message(
-        severity, text.encode("ascii", errors="replace")[:STATUSTEXT_LENGTH])
 
 
 class ParamProtocol:
@@ -129,14 +124,14 @@ class ParamProtocol:
         if name not in self.registry:
             self.counters.unknown_names += 1
             self.counters.sets_rejected += 1
-            return [statustext(mavlink2.MAV_SEVERITY_WARNING, f"PARAM_SET {name} refused: unknown")]
+            return [statustext(f"PARAM_SET {name} refused: unknown", mavlink2.MAV_SEVERITY_WARNING)]
         spec, index = self.registry.spec(name), self.registry.index(name)
         try:
             self.registry.set(name, from_wire(msg.param_value, spec, self.registry.get(name)))
         except ParamError as exc:
             self.counters.sets_rejected += 1
             return [self._value(index),
-                    statustext(mavlink2.MAV_SEVERITY_WARNING, f"PARAM_SET {name} refused: {exc.reason}")]
+                    statustext(f"PARAM_SET {name} refused: {exc.reason}", mavlink2.MAV_SEVERITY_WARNING)]
         self.counters.sets_accepted += 1
         out = [self._value(index)]
         if self._persist is not None and self.registry.dirty:
@@ -144,8 +139,7 @@ class ParamProtocol:
                 self._persist()
             except OSError as exc:
                 self.counters.persist_failures += 1
-                out.append(statustext(mavlink2.MAV_SEVERITY_WARNING,
-                                      f"{name} set, not saved: {exc.strerror or exc}"))
+                out.append(statustext(f"{name} set, not saved: {exc.strerror or exc}", mavlink2.MAV_SEVERITY_WARNING))
         if not spec.live:
-            out.append(statustext(mavlink2.MAV_SEVERITY_NOTICE, f"{name} takes effect at restart"))
+            out.append(statustext(f"{name} takes effect at restart", mavlink2.MAV_SEVERITY_NOTICE))
         return out

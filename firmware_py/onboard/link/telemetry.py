@@ -152,5 +152,10 @@ def messages(stream: str, status: Status, origin: tuple[float, float, float]) ->
     return []
 
 
+STATUSTEXT_LENGTH = 50   # MAVLink STATUSTEXT text is char[50]
+
+
 def statustext(text: str, severity: int = MAV.MAV_SEVERITY_INFO):
-    return MAV.MAVLink_statustext_message(severity, text.encode()[:50])
+    """The robot's one STATUSTEXT encoder: ASCII (anything else becomes '?', which every
+    MAVLink peer shows as sent), cut to 50 characters."""
+    return MAV.MAVLink_statustext_message(severity, text.encode("ascii", errors="replace")[:STATUSTEXT_LENGTH])
