@@ -10,17 +10,20 @@ from firmware_py.tools.cli import main
 def captures(tmp_path):
     from firmware_py.drivers.encoder.evdev import encode_events, step_events
     from firmware_py.drivers.mnav import codec
-    from firmware_py.drivers.pwm import maestro, mnav_ss
+    from firmware_py.drivers.pwm import maestro, mnav_ss, ssc32
     gps = codec.GpsFields(1, 2, 3, -917713000, 379514000, 300000, 77)
     return {
         "mnav": (codec.encode_frame("N", tuple(range(14)), (32768,) * 8, 0, gps) * 3 + b"junk", "GpsFix", 3),
         "maestro": (maestro.encode_set_target(0, 6000) + b"\x01" + maestro.encode_get_position(3), "SetTarget", 2),
         "encoder": (encode_events(step_events(1_000_000, 1) + step_events(2_000_000, -1)), "WheelTicks", 4),
         "mnav-ss": (mnav_ss.encode_counts([32768] * 9) * 2, "SsPacket", 2),
+        "ssc32": (ssc32.encode_group_move([ssc32.Ssc32Move(0, 1500), ssc32.Ssc32Move(1, 1600)], 20)
+                  + ssc32.QUERY_MOVEMENT, "Ssc32GroupMove", 2),
+        "ssc32-replies": (b".+x.", "MovementStatus", 3),
     }
 
 
-@pytest.mark.parametrize("device", ["mnav", "maestro", "encoder", "mnav-ss"])
+@pytest.mark.parametrize("device", ["mnav", "maestro", "encoder", "mnav-ss", "ssc32", "ssc32-replies"])
 def test_dump_prints_frames_and_counters(device, tmp_path, capsys):
     data, first_type, frames = captures(tmp_path)[device]
     path = tmp_path / f"{device}.bin"

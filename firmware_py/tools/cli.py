@@ -310,6 +310,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from firmware_py.drivers.registry import DECODERS
     parser = argparse.ArgumentParser(prog="python -m firmware_py", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -413,7 +414,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("dump", help="decode a raw byte capture of a device, one JSON object per frame")
     p.add_argument("file")
-    p.add_argument("--device", required=True, help="mnav | maestro | encoder | mnav-ss")
+    p.add_argument("--device", required=True, help=" | ".join(DECODERS))
     p.add_argument("--format", choices=["jsonl", "text"], default="jsonl")
     p.add_argument("--chunk", type=int, default=4096, help="bytes fed to the decoder at a time")
     p.set_defaults(func=_cmd_dump)
