@@ -143,3 +143,61 @@ def test_profiles_and_their_validation():
         ge.GpsProfile("bad", white_sigma_m=1.0, shared_sigma_m=1.0, shared_tau_s=0.0, velocity_sigma_mps=0.0)
     with pytest.raises(ge.GpsProfileError):
         ge.GpsErrorModel(RTK, ge.SharedGpsError(STD, np.random.default_rng(0)), np.random.default_rng(1))
+
+
+def test_receivers_own_errors_make_their_errors_correlated_but_not_identical():
+    """Two receivers of one scenario: shared 3 m / 60 s, own 0.5 m / 10 s, white 0.3 m. Over
+    20 000 fixes 1 s apart (D = 2000 T of the own process), the measured correlation of their
+    errors per axis sits at the profile's (0.962) within 0.01, and the difference of their
+    fixes has the std of both receivers' own and white parts (sqrt(2 (0.5^2 + 0.3^2)) = 0.825 m)
+    within 5 %."""
+    p = ge.GpsProfile("test", white_sigma_m=0.3, shared_sigma_m=3.0, shared_tau_s=60.0, velocity_sigma_mps=0.1,
+                      own_sigma_m=0.5, own_tau_s=10.0)
+    shared = ge.SharedGpsError(p, np.random.default_rng(1))
+    a, b = (ge.GpsErrorModel(p, shared, np.random.default_rng(seed)) for seed in (2, 3))
+    times = [int(k * 1e6) for k in range(20_000)]
+    both = np.array([(a.error_m(t), b.error_m(t)) for t in times])   # the shared process moves forward
+    ea, eb = both[:, 0], both[:, 1]
+    assert p.correlation() == pytest.approx(9.0 / (9.0 + 0.25 + 0.09))
+    for axis in (0, 1):
+        assert np.corrcoef(ea[:, axis], eb[:, axis])[0, 1] == pytest.approx(p.correlation(), abs=0.01)
+        assert np.std(ea[:, axis] - eb[:, axis]) == pytest.approx(math.sqrt(2 * (0.25 + 0.09)), rel=0.05)
+    assert not np.allclose(ea, eb)
+
+
+def test_without_an_own_part_the_receiver_draws_exactly_as_before():
+    """own_sigma_m = 0 draws nothing more: the shipped profiles' errors are unchanged."""
+    shared1, shared2 = (ge.SharedGpsError(STD, np.random.default_rng(4)) for _ in range(2))
+    plain = ge.GpsErrorModel(STD, shared1, np.random.default_rng(5))
+    rng = np.random.default_rng(5)
+    for k in range(50):
+        t = k * 250_000
+        se, sn = shared2.sample_m(t)
+        we, wn = STD.white_sigma_m * rng.standard_normal(2)
+        assert plain.error_m(t) == (se + float(we), sn + float(wn))
+
+
+def test_a_receiver_fixes_at_its_own_epochs():
+    """4 Hz fixes inside 50 Hz packets: a receiver with phase 130 ms fixes in the first packet
+    at or after 130 ms + k 250 ms, one with phase 0 at k 250 ms."""
+    from firmware_py.hil.world.emulators.mnav import MnavEmulator, Truth
+    fix_times = {}
+    for phase_us in (0, 130_000):
+        mnav = MnavEmulator(seed=1, gps_phase_us=phase_us)
+        seen, previous = [], None
+        for k in range(40):                                   # 50 Hz for 0.8 s
+            t = k * 20_000
+            mnav.frame(Truth(t, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.395, 0.0))
+            if mnav._gps is not previous:                     # a new fix's fields
+                seen.append(t)
+                previous = mnav._gps
+        fix_times[phase_us] = seen
+    assert fix_times[0] == [0, 260_000, 500_000, 760_000]
+    assert fix_times[130_000] == [140_000, 380_000, 640_000]
+    with pytest.raises(ValueError, match="gps_phase_us"):
+        MnavEmulator(gps_phase_us=250_000)
+
+
+def test_an_own_error_time_constant_must_be_positive():
+    with pytest.raises(ge.GpsProfileError, match="own_tau_s"):
+        ge.GpsProfile("bad", 0.1, 0.0, 60.0, 0.1, own_sigma_m=0.1, own_tau_s=0.0)

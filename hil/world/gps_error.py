@@ -4,17 +4,24 @@ Formation control needs the followers' positions relative to the leader, and GPS
 mostly common to nearby receivers (the same satellites, the same atmosphere, the same orbit
 and clock errors). So a robot's position error here is
 
-    error = shared(t) + white
+    error = shared(t) + own(t) + white
 
 * ``shared(t)``: one slowly varying error for the whole scenario, the same for every robot,
   a first-order Gauss-Markov process per axis with standard deviation ``shared_sigma_m`` and
   correlation time ``shared_tau_s``; stepped exactly for any interval,
   ``x_{k+1} = exp(-dt/T) x_k + sigma sqrt(1 - exp(-2 dt/T)) n_k``, so its statistics do not
   depend on the sampling rate, and it starts from its stationary distribution.
+* ``own(t)``: each receiver's own slowly varying error (multipath, its tracking loops and
+  antenna), a Gauss-Markov process per axis with ``own_sigma_m`` and ``own_tau_s``, independent
+  between receivers. It is why nearby receivers' errors are strongly correlated but not
+  identical: the correlation of two receivers' errors on an axis is
+  ``shared_sigma^2 / (shared_sigma^2 + own_sigma^2 + white_sigma^2)``.
 * ``white``: each receiver's own noise, independent per fix and per axis.
 
-Differencing two robots' fixes cancels the shared part: what is left has the white variance
-of both, which is what the relative-positioning design relies on.
+Each receiver samples the shared process at its own fix times (``MnavEmulator``'s
+``gps_phase_us``): receivers that fix at different epochs see it at different instants.
+Differencing two robots' fixes cancels the shared part up to its change between their epochs;
+what is left is both receivers' own and white errors.
 
 Profiles (issue 6 item 4):
 
@@ -53,14 +60,24 @@ class GpsProfile:
     shared_sigma_m: float
     shared_tau_s: float
     velocity_sigma_mps: float
+    own_sigma_m: float = 0.0
+    own_tau_s: float = 10.0
 
     def __post_init__(self) -> None:
-        for field in ("white_sigma_m", "shared_sigma_m", "velocity_sigma_mps"):
+        for field in ("white_sigma_m", "shared_sigma_m", "velocity_sigma_mps", "own_sigma_m"):
             value = getattr(self, field)
             if not (math.isfinite(value) and value >= 0.0):
                 raise GpsProfileError(f"{self.name}: {field} must be finite and >= 0, got {value!r}")
-        if not (math.isfinite(self.shared_tau_s) and self.shared_tau_s > 0.0):
-            raise GpsProfileError(f"{self.name}: shared_tau_s must be finite and > 0, got {self.shared_tau_s!r}")
+        for field in ("shared_tau_s", "own_tau_s"):
+            value = getattr(self, field)
+            if not (math.isfinite(value) and value > 0.0):
+                raise GpsProfileError(f"{self.name}: {field} must be finite and > 0, got {value!r}")
+
+    def correlation(self) -> float:
+        """The correlation of two receivers' position errors on one axis (same instant)."""
+        shared = self.shared_sigma_m ** 2
+        total = shared + self.own_sigma_m ** 2 + self.white_sigma_m ** 2
+        return shared / total if total > 0.0 else 0.0
 
 
 PROFILES: dict[str, GpsProfile] = {
@@ -131,6 +148,7 @@ class GpsErrorModel:
         self._shared = shared
         self._rng = rng
         self._last: tuple[int, tuple[float, float]] | None = None
+        self._own_m = np.zeros(2)
 
     def error_m(self, t_us: int) -> tuple[float, float]:
         """The (east, north) position error of this robot's fix at ``t_us``."""
@@ -139,8 +157,16 @@ class GpsErrorModel:
                 raise QueryTimeError(f"GPS error asked at {t_us} us after {self._last[0]} us")
             if t_us == self._last[0]:
                 return self._last[1]
+        p = self.profile
         se, sn = self._shared.sample_m(t_us)
-        we, wn = self.profile.white_sigma_m * self._rng.standard_normal(2)
+        if p.own_sigma_m > 0.0:
+            if self._last is None:
+                self._own_m = p.own_sigma_m * self._rng.standard_normal(2)       # stationary start
+            else:
+                self._own_m = gauss_markov_step(self._own_m, (t_us - self._last[0]) * 1e-6, p.own_sigma_m,
+                                                p.own_tau_s, self._rng.standard_normal(2))
+            se, sn = se + float(self._own_m[0]), sn + float(self._own_m[1])
+        we, wn = p.white_sigma_m * self._rng.standard_normal(2)
         value = (se + float(we), sn + float(wn))
         self._last = (t_us, value)
         return value

@@ -73,7 +73,7 @@ class MnavEmulator:
                  origin: tuple[float, float, float] = (37.9514, -91.7713, 300.0),
                  field_ned_t: tuple[float, float, float] = (2.2e-5, 0.0, 4.5e-5),
                  noise: MnavNoise = MnavNoise(), manual_override: bool = False, itow_bytes: int = 2,
-                 gps_error=None) -> None:
+                 gps_error=None, gps_phase_us: int = 0) -> None:
         self.packet = packet
         self.rng = np.random.default_rng(seed)
         self.noise = noise
@@ -88,7 +88,9 @@ class MnavEmulator:
         self.manual_override = manual_override
         self._history: list[Truth] = []           # for the GPS latency
         self._gps: codec.GpsFields | None = None
-        self._next_gps_us = 0
+        if not 0 <= gps_phase_us < self.gps_period_us:
+            raise ValueError(f"gps_phase_us must be in [0, {self.gps_period_us}), got {gps_phase_us}")
+        self._next_gps_us = gps_phase_us    # this receiver's fix epochs: phase + k / gps_rate_hz
         self.gps_available = True
         # host side
         self.baud = 38400
