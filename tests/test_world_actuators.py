@@ -1,0 +1,72 @@
+"""The HIL world's ESC and servo: exact without errors; trim, gain, dead band and the servo
+frame act as documented; each robot draws its own errors from the scenario's spread."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from firmware_py.drivers.pwm.actuator import ActuatorMap, ChannelCalibration
+from firmware_py.hil.world.actuators import ActuatorErrors, Actuators, ActuatorSpread
+from firmware_py.kernel.messages import DriveCommand
+
+DRIVE = ChannelCalibration(0, 1500.0, 1000.0, 2000.0, 1, 25.0)
+STEER = ChannelCalibration(1, 1500.0, 1100.0, 1900.0, 1, 0.0)
+
+
+def robot_map() -> ActuatorMap:
+    return ActuatorMap(DRIVE, STEER, 100.0, 0.6)
+
+
+def pulses_for(tau: float, steer: float, t_us: int = 0):
+    m = robot_map()
+    return m.to_pulses(DriveCommand(t_us, tau, steer))
+
+
+def test_without_errors_the_devices_are_the_exact_inverse_of_the_robots_map():
+    dev = Actuators(robot_map())
+    for tau, steer in ((0.0, 0.0), (37.5, -0.21), (-100.0, 0.6), (3.0, 0.013)):
+        p = pulses_for(tau, steer)
+        assert dev.inputs(p) == robot_map().to_command(p)
+
+
+def test_trim_gain_and_dead_band_act():
+    dev = Actuators(robot_map(), ActuatorErrors(steer_trim_rad=0.01, steer_gain=0.9, drive_gain=0.8, drive_deadband=0.05))
+    straight = dev.inputs(pulses_for(0.0, 0.0))
+    assert straight.steer_cmd_rad == pytest.approx(0.01, abs=1e-9)            # trim: straight is not straight
+    assert straight.tau_drive_n_m == 0.0
+    turn = dev.inputs(pulses_for(0.0, 0.3))
+    assert turn.steer_cmd_rad == pytest.approx(0.9 * 0.3 + 0.01, abs=1e-6)
+    assert dev.inputs(pulses_for(4.0, 0.0)).tau_drive_n_m == 0.0               # inside the 5 N m dead band
+    assert dev.inputs(pulses_for(52.5, 0.0)).tau_drive_n_m == pytest.approx(0.8 * 50.0, rel=1e-6)
+    assert dev.inputs(pulses_for(-100.0, 0.0)).tau_drive_n_m == pytest.approx(-80.0, rel=1e-6)
+
+
+def test_the_servo_reads_its_pulse_once_per_frame():
+    dev = Actuators(robot_map(), ActuatorErrors(servo_frame_s=0.02))
+    got = []
+    for k, steer in enumerate((0.1, 0.2, 0.3, 0.4, 0.5, 0.6)):             # a new command every 10 ms
+        got.append(dev.inputs(pulses_for(0.0, steer, t_us=k * 10_000)).steer_cmd_rad)
+    # frames start at 0, 20 and 40 ms: the pulse read then holds for the frame
+    assert got == pytest.approx([0.1, 0.1, 0.3, 0.3, 0.5, 0.5], abs=1e-6)
+
+
+def test_each_robot_draws_its_own_errors_and_no_spread_draws_nothing():
+    spread = ActuatorSpread(steer_trim_rad=0.01, steer_gain_error=0.05, drive_gain_error=0.1, drive_deadband=0.03)
+    a, b = (spread.draw(np.random.default_rng(seed)) for seed in (1, 2))
+    assert a != b
+    for e in (a, b):
+        assert abs(e.steer_trim_rad) <= 0.01 and abs(e.steer_gain - 1.0) <= 0.05 and abs(e.drive_gain - 1.0) <= 0.1
+        assert e.drive_deadband == 0.03
+    rng = np.random.default_rng(3)
+    state = rng.bit_generator.state
+    assert ActuatorSpread().draw(rng) == ActuatorErrors() and rng.bit_generator.state == state
+
+
+@pytest.mark.parametrize("bad", [dict(steer_gain=0.0), dict(drive_deadband=1.0), dict(servo_frame_s=-0.02),
+                                 dict(steer_trim_rad=math.nan)])
+def test_impossible_devices_are_refused(bad):
+    with pytest.raises(ValueError):
+        ActuatorErrors(**bad)
