@@ -7,10 +7,12 @@ Additions to the contract (allowed by it): top-level ``control_rate_hz`` (50) an
 ``plant_step_s`` (0.001); ``[leader]`` ``stop_decel_mps2`` (waypoints) and ``[leader.gains]``;
 ``[plant]`` ``friction_speed_eps_mps``, ``steer_rate_limit_radps``, ``actuation_delay_s``; ``[nominal]`` (the body the
 controllers are designed with); per follower ``[followers.gains]`` by the controller's own
-gain names and ``gains_file``; ``[radio] signing``. Without a ``[radio]`` table the link is
+gain names and ``gains_file``; ``[radio] signing``, ``jitter_s``, ``loss_burst_frames``. Without a ``[radio]`` table the link is
 ideal (the followed robot's state every tick); with one, each robot's runtime broadcasts its
 state as MAVLink frames over ``firmware_py.hil.world.radio``'s channel and each follower's runtime decodes them
 into its ``firmware_py.estimator.leader_predictor``.
+``[world]`` ``clock_offset_s``, ``clock_drift_ppm``: each robot's own monotonic clock
+(``firmware_py.hil.world.clocks``), one-process full-stack runs only.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from firmware_py.controllers.vehicle import VehicleModel
 from firmware_py.kernel import thesis_robot
 from firmware_py.kernel.tables import TableError, load_toml, parse, pop_table
 from firmware_py.hil.world.plant import PlantParams
-from firmware_py.hil.world.radio import RadioSpec
+from firmware_py.hil.world.radio import RadioSpec, burst_transitions
 
 
 class ScenarioError(TableError):
@@ -85,6 +87,9 @@ class SensorsSpec:
     mode: Literal["truth", "emulated"] = "truth"
     noise_fraction: float = 0.01
     gps_profile: Literal["standard", "rtk"] = "standard"
+    # "own": each robot's receiver fixes at its own epochs (a phase drawn from the seed within
+    # the 4 Hz period); "shared": every receiver at the same instants
+    gps_epochs: Literal["shared", "own"] = "shared"
 
 
 @dataclass(frozen=True)
@@ -93,6 +98,22 @@ class GcsSpec:
     2, 3, ... in file order), e.g. ``url = "udpout:127.0.0.1:14550"``."""
 
     url: str = ""
+
+
+@dataclass(frozen=True)
+class WorldSpec:
+    """``[world]``: what the world gives each robot beyond its plant and devices, here its own
+    monotonic clock (``firmware_py.hil.world.clocks``): each robot's clock offset is drawn from
+    the seed uniformly in [0, ``clock_offset_s``], its drift in [-``clock_drift_ppm``,
+    +``clock_drift_ppm``] ppm. One-process full-stack runs only (``[sensors] mode = "emulated"``,
+    not ``--realtime``); the defaults are one clock shared by every robot."""
+
+    clock_offset_s: float = 0.0
+    clock_drift_ppm: float = 0.0
+
+    def clock_keys(self) -> list[str]:
+        """The clock keys set to something other than their defaults."""
+        return [k for k in ("clock_offset_s", "clock_drift_ppm") if getattr(self, k) != 0.0]
 
 
 @dataclass(frozen=True)
@@ -122,6 +143,7 @@ class Scenario:
     source: str = "<memory>"
     gcs: GcsSpec | None = None
     faults: tuple[FaultSpec, ...] = ()
+    world: WorldSpec = WorldSpec()
 
     def controller_model(self) -> VehicleModel:
         """What every robot's controller knows of its body: [nominal] over [plant], the plant's limits."""
@@ -200,6 +222,7 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
     nominal_t = pop_table(table, "nominal", source)
     radio_t = table.pop("radio", None)
     gcs_t = table.pop("gcs", None)
+    world_t = pop_table(table, "world", source)
     leader_t = pop_table(table, "leader", source)
     sensors_t = pop_table(table, "sensors", source)
     followers_raw = table.pop("followers", [])
@@ -250,6 +273,15 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
             raise ScenarioError(f"{source} [radio] latency_s: must not be negative")
         if not 0.0 <= radio.loss_fraction < 1.0:
             raise ScenarioError(f"{source} [radio] loss_fraction: must be in [0, 1)")
+        if not radio.jitter_s >= 0.0:
+            raise ScenarioError(f"{source} [radio] jitter_s: must not be negative")
+        if not radio.loss_burst_frames >= 1.0:
+            raise ScenarioError(f"{source} [radio] loss_burst_frames: must be at least 1 (frames)")
+        if radio.loss_burst_frames > 1.0:
+            try:
+                burst_transitions(radio.loss_fraction, radio.loss_burst_frames)
+            except ValueError as e:
+                raise ScenarioError(f"{source} [radio] {e}") from None
 
     gcs = None
     if gcs_t is not None:
@@ -260,8 +292,9 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
             raise ScenarioError(f"{source} [gcs] url: required (e.g. \"udpout:127.0.0.1:14550\")")
 
     sensors = parse(SensorsSpec, sensors_t, f"{source} [sensors]")
-    if sensors.mode == "truth" and "gps_profile" in sensors_t:
-        raise ScenarioError(f"{source} [sensors] gps_profile: applies to mode = 'emulated' only")
+    for key in ("gps_profile", "gps_epochs"):
+        if sensors.mode == "truth" and key in sensors_t:
+            raise ScenarioError(f"{source} [sensors] {key}: applies to mode = 'emulated' only")
     if not 0.0 <= sensors.noise_fraction <= 1.0:
         raise ScenarioError(f"{source} [sensors] noise_fraction: must be in [0, 1]")
 
@@ -325,8 +358,17 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
     if faults and sensors.mode != "emulated":
         raise ScenarioError(f"{source} [[faults]]: fault injection needs [sensors] mode = \"emulated\" "
                             f"(the faults act on the devices and the radio of the full stack)")
+    world = parse(WorldSpec, world_t, f"{source} [world]")
+    if not (math.isfinite(world.clock_offset_s) and world.clock_offset_s >= 0.0):
+        raise ScenarioError(f"{source} [world] clock_offset_s: must be a finite number of seconds >= 0, "
+                            f"got {world.clock_offset_s!r}")
+    if not (math.isfinite(world.clock_drift_ppm) and 0.0 <= world.clock_drift_ppm < 1e6):
+        raise ScenarioError(f"{source} [world] clock_drift_ppm: must be in [0, 1e6) ppm, got {world.clock_drift_ppm!r}")
+    if sensors.mode != "emulated" and world.clock_keys():
+        raise ScenarioError(f"{source} [world] {', '.join(world.clock_keys())}: the robots' own clocks act only in "
+                            f"one-process full-stack runs ([sensors] mode = \"emulated\", not --realtime)")
     return Scenario(top.name, top.duration_s, top.seed, top.control_rate_hz, top.plant_step_s, plant,
-                    leader, tuple(followers), sensors, radio, nominal, source, gcs, tuple(faults))
+                    leader, tuple(followers), sensors, radio, nominal, source, gcs, tuple(faults), world)
 
 
 def load(path: str | Path) -> Scenario:

@@ -201,3 +201,24 @@ def test_a_receiver_fixes_at_its_own_epochs():
 def test_an_own_error_time_constant_must_be_positive():
     with pytest.raises(ge.GpsProfileError, match="own_tau_s"):
         ge.GpsProfile("bad", 0.1, 0.0, 60.0, 0.1, own_sigma_m=0.1, own_tau_s=0.0)
+
+
+def test_own_gps_epochs_act_in_the_full_stack():
+    """``[sensors] gps_epochs = "own"``: the fleet's receivers fix at different phases."""
+    import dataclasses
+    from pathlib import Path
+    from firmware_py.hil import scenario as scenario_mod
+    from firmware_py.hil.run.fullstack import FullStack
+    from firmware_py.hil.run.sim import build_trajectory, initial_states, system_ids
+    sc = scenario_mod.load(Path(__file__).resolve().parents[1] / "hil" / "scenarios" / "thesis-fullstack.toml")
+    phases = {}
+    for epochs in ("shared", "own"):
+        s = dataclasses.replace(sc, sensors=dataclasses.replace(sc.sensors, gps_epochs=epochs))
+        states = initial_states(s, build_trajectory(s))
+        stack = FullStack(s, system_ids(s), {n: st[4] for n, st in states.items()})
+        try:
+            phases[epochs] = {name: dev.mnav.emulator._next_gps_us for name, dev in stack.fleet.devices.items()}
+        finally:
+            stack.close()
+    assert set(phases["shared"].values()) == {0}
+    assert len(set(phases["own"].values())) == len(phases["own"]) and all(0 <= p < 250_000 for p in phases["own"].values())

@@ -1,18 +1,26 @@
 """Full-stack HIL in one process (``[sensors] mode = "emulated"``): every robot's real
 runtime (``firmware_py.onboard.runtime.Runtime``: drivers, navigation filter, modes and failsafes,
 controller, actuator map, MAVLink, recorder), built from a robot configuration like the one
-on the robot, against its devices' emulators (``firmware_py.hil.world.devices``) and the plant, on one
-simulated clock: deterministic for a seed and faster than real time.
+on the robot, against its devices' emulators (``firmware_py.hil.world.devices``) and the plant, on
+simulated time: deterministic for a seed and faster than real time.
 
 Each robot's configuration is generated from the scenario (``robot_config``) and read by the
 same parser as ``deploy/robot.toml``; its devices are ``sim://`` URLs. The robots talk over
 ``firmware_py.hil.world.radio``'s channel (the scenario's ``[radio]``, or an ideal 20 Hz link without one) and,
 with ``[gcs]``, to a base station.
 
+Time: the plant, the radio, the faults and the metrics are on the world's time t (the
+stack's ``clock``); each runtime reads its own monotonic clock (``clocks[name]``, a
+``firmware_py.hil.world.clocks.RobotClock``: the scenario's ``[world]`` offset and drift; by
+default the world's time itself), and its encoder's records are stamped on that clock.
+
 Per control tick: the devices emit what they send at t (the MNAV packet, the encoder's
-records), every runtime runs its tasks due at t (leader first, so its broadcast is on the
-air for the followers at zero latency), and the Maestro emulators turn the PWM bytes
-written into the plant's inputs for the next control period.
+records), every runtime runs its tasks due by its own clock at t (leader first, so its
+broadcast is on the air for the followers at zero latency), and the Maestro emulators turn
+the PWM bytes written into the plant's inputs for the next control period. A runtime whose
+clock has passed two deadlines of a task since the last tick (a fast clock, now and then)
+runs the earlier one at its deadline and then the rest at its time now: it ticks as often as
+its clock says, never skipping a period the world's tick granularity hid from it.
 """
 
 from __future__ import annotations
@@ -31,7 +39,8 @@ from firmware_py.onboard import config as robot_config_mod
 from firmware_py.kernel.clock import SimClock
 from firmware_py.onboard.robot import Robot
 from firmware_py.onboard.runtime import Runtime
-from firmware_py.hil.world.devices import SPEED_WINDOW_S, RobotDevices, estimator_table
+from firmware_py.hil.world.clocks import RobotClock, robot_clocks
+from firmware_py.hil.world.devices import GPS_PERIOD_US, SPEED_WINDOW_S, RobotDevices, estimator_table
 from firmware_py.hil.world.faults import FaultInjector
 from firmware_py.hil.world.gcs import GcsBridge
 from firmware_py.hil.world.gps_error import SharedGpsError, profile as gps_profile
@@ -121,8 +130,12 @@ class Fleet:
         self.devices: dict[str, RobotDevices] = {}
         self.configs: dict[str, dict[str, Any]] = {}
         for idx, (name, sysid) in enumerate(system_ids.items()):
+            phase_us = 0                             # "shared": every receiver fixes at the same instants
+            if scenario.sensors.gps_epochs == "own":     # each receiver at its own phase of the 4 Hz period
+                phase_us = int(np.random.default_rng((scenario.seed, 9, idx)).integers(0, GPS_PERIOD_US))
             dev = self.devices[name] = RobotDevices((scenario.seed, 5, idx), prof, shared, origin,
-                                                    m.wheel_radius_m, ActuatorMap.for_vehicle(m, cal.drive, cal.steering))
+                                                    m.wheel_radius_m, ActuatorMap.for_vehicle(m, cal.drive, cal.steering),
+                                                    gps_phase_us=phase_us)
             urls = {kind: connect(name, kind, device)
                     for kind, device in (("mnav", dev.mnav), ("encoder", dev.encoder), ("pwm", dev.maestro),
                                          ("radio", self.network.port(name)))}
@@ -165,10 +178,28 @@ class OneProcessStack:
             time.sleep(ahead)
 
 
+def run_due_local(loop, local_us: int) -> None:
+    """Run ``loop``'s tasks due by ``local_us`` (its robot's clock now). A task with more than
+    one deadline passed runs first at its earliest (nothing else due later runs before it),
+    so that every deadline is run once; the last run is at ``local_us``. A loop that does not
+    move on past the deadline it was run at (a stopped robot) is left there."""
+    while True:
+        due = [(loop.deadline_us(t), loop.period_us[t.name]) for t in loop.tasks if loop.deadline_us(t) <= local_us]
+        if not due:
+            return
+        if all(deadline + period > local_us for deadline, period in due):
+            loop.run_due(local_us)
+            return
+        earliest = min(deadline for deadline, _ in due)
+        if loop.run_due(earliest) <= earliest:
+            return
+
+
 class FullStack(OneProcessStack):
-    """Every runtime in this process on one simulated clock, its devices as ``sim://`` (a
-    ``firmware_py.hil.run.sim.Stack``). The scenario's faults (``firmware_py.hil.world.faults``)
-    act on its devices and radio; ``run``'s inject hook gets the stack itself."""
+    """Every runtime in this process on simulated time, each on its own clock (``clocks``),
+    its devices as ``sim://`` (a ``firmware_py.hil.run.sim.Stack``). The scenario's faults
+    (``firmware_py.hil.world.faults``) act on its devices and radio; ``run``'s inject hook
+    gets the stack itself."""
 
     plant_reads = 1
 
@@ -176,7 +207,10 @@ class FullStack(OneProcessStack):
                  signing_key: bytes | None = None, record_dir: str | Path | None = None,
                  tlog_dir: str | Path | None = None) -> None:
         self.scenario = scenario
-        self.clock = SimClock(0)
+        self.clock = SimClock(0)                    # the world's time
+        w = scenario.world
+        self.clocks: dict[str, RobotClock] = robot_clocks(self.clock, system_ids, scenario.seed,
+                                                          w.clock_offset_s, w.clock_drift_ppm)
         self._sims = SimDevices("hil")
         self._lever_m = scenario.plant.length_m / 2.0
         self.runtimes: dict[str, Runtime] = {}
@@ -190,7 +224,8 @@ class FullStack(OneProcessStack):
             self.network = self.fleet.network
             for name, raw in self.fleet.configs.items():
                 cfg = robot_config_mod.from_dict(raw, f"<hil {name}>")
-                runtime = Runtime(cfg, self.clock, self._wall_us,
+                self.fleet.devices[name].encoder.reader_clock = self.clocks[name]
+                runtime = Runtime(cfg, self.clocks[name], self._wall_us,
                                   recorder_metadata={"scenario": scenario.name, "hil": True})
                 runtime.robot.start_steer(start_steer[name])
                 self.runtimes[name] = runtime
@@ -216,8 +251,8 @@ class FullStack(OneProcessStack):
         the plants' inputs."""
         self.clock.set_us(tick.t_us)
         self.fleet.sense(tick.t_us, tick.states, tick.rates, self._lever_m)
-        for runtime in self.runtimes.values():
-            runtime.loop.run_due(tick.t_us)
+        for name, runtime in self.runtimes.items():
+            run_due_local(runtime.loop, self.clocks[name].now_us())
         return self.fleet.plant_inputs(tick.t_us)
 
     def plant_inputs(self, t_us: int) -> dict[str, tuple[float, float]]:

@@ -55,7 +55,7 @@ from firmware_py.hil.world.radio import RadioNetwork
 from firmware_py.hil.run import results
 from firmware_py.hil.run.fullstack import SIM_EPOCH_UNIX_US, FullStack, OneProcessStack
 from firmware_py.hil.run.results import FollowerTrace, SimRun
-from firmware_py.hil.scenario import Scenario
+from firmware_py.hil.scenario import Scenario, ScenarioError
 
 RUNAWAY_SPEED_MPS = 50.0   # a 7 kg robot this fast means the simulated plant has run away
 
@@ -95,15 +95,7 @@ def initial_states(scenario: Scenario, traj: trajectories.Trajectory) -> dict[st
 
 
 def build_trajectory(scenario: Scenario) -> trajectories.Trajectory:
-    spec = scenario.leader
-    d = 0.5 * scenario.plant.length_m
-    heading = spec.start.heading_rad
-    if spec.trajectory == "waypoints":
-        first = spec.waypoints[0]
-        heading = math.atan2(first[1] - spec.start.y_m, first[0] - spec.start.x_m)
-    rx, ry = rear_point(spec.start.x_m, spec.start.y_m, heading, d)
-    return trajectories.build(spec.trajectory, rx, ry, heading, spec.speed_mps, spec.radius_m, spec.turn,
-                              spec.amplitude_m, spec.period_s, spec.waypoints, spec.stop_decel_mps2)
+    return scenario.leader.build(scenario.plant.length_m)
 
 
 def follower_params(scenario: Scenario, follower) -> FollowerParams:
@@ -283,7 +275,14 @@ def make_stack(scenario: Scenario, traj: trajectories.Trajectory, states: dict[s
                realtime: bool = False, tlog_dir: str | Path | None = None, record_dir: str | Path | None = None,
                run_dir: str | Path | None = None) -> Stack:
     """What runs the scenario's robots: the truth stack, or with emulated sensors every
-    robot's runtime, in this process or (``realtime``) a process each (see ``run``)."""
+    robot's runtime, in this process or (``realtime``) a process each (see ``run``). The
+    robots' own clocks (``[world]`` clock keys) are refused where they do not act."""
+    clock_keys = scenario.world.clock_keys()
+    if clock_keys and (realtime or scenario.sensors.mode != "emulated"):
+        where = "a real-time run (--realtime)" if scenario.sensors.mode == "emulated" else "truth mode"
+        raise ScenarioError(f"{scenario.source} [world] {', '.join(clock_keys)}: the robots' own clocks act only "
+                            f"in one-process full-stack runs ([sensors] mode = \"emulated\", without --realtime), "
+                            f"not in {where}")
     if scenario.sensors.mode != "emulated":
         return TruthStack(scenario, traj, states, tlog_dir=tlog_dir)
     if realtime:

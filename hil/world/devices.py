@@ -7,7 +7,8 @@ inputs. The robot's runtime opens them by URL like the real ones
 * MNAV100CA ('N' packets at the control rate): IMU with bias, noise, quantisation and the
   device's saturation, at the CG (lever term included); GPS at 4 Hz, 0.1 s late, with the
   scenario's error profile (white plus the part shared by every robot, ``firmware_py.hil.world.gps_error``).
-* Wheel encoder: REL_X steps (at most 64 counts per record) stamped at their edge times,
+* Wheel encoder: REL_X steps (at most 64 counts per record) stamped at their edge times (on
+  the reading robot's own clock),
   from the rear wheel's travel (trapezoidal over each tick: exact for a constant acceleration).
 * Maestro: the emulator of ``firmware_py.hil.world.emulators.maestro``: commands in, servo pulses out, through
   the inverse actuator map to drive torque and steering command.
@@ -35,6 +36,9 @@ MAX_STEP = 64
 SPEED_WINDOW_S = 0.02          # the M/T span of one control tick or more: the lag is 10-20 ms
 
 
+GPS_PERIOD_US = 250_000          # the MNAV's GPS: 4 Hz fixes (the emulator's default rate)
+
+
 def estimator_table(profile: GpsProfile, gps_latency_s: float = 0.1) -> dict[str, Any]:
     """The ``[estimator]`` settings for these devices."""
     return {"gps_pos_sigma_m": max(profile.white_sigma_m, 0.02),
@@ -47,10 +51,11 @@ def estimator_table(profile: GpsProfile, gps_latency_s: float = 0.1) -> dict[str
 
 class MnavDevice:
     def __init__(self, seed: tuple[int, ...], profile: GpsProfile, shared: SharedGpsError,
-                 origin: tuple[float, float, float]) -> None:
+                 origin: tuple[float, float, float], gps_phase_us: int = 0) -> None:
         rng = np.random.default_rng(seed)
         self.gps_error = GpsErrorModel(profile, shared, rng)
-        self.emulator = MnavEmulator(seed=int(rng.integers(1 << 31)), packet="N", origin=origin, gps_error=self.gps_error)
+        self.emulator = MnavEmulator(seed=int(rng.integers(1 << 31)), packet="N", origin=origin, gps_error=self.gps_error,
+                                     gps_phase_us=gps_phase_us)
         self._out = bytearray()
         self.silent = False
 
@@ -79,6 +84,9 @@ class EncoderDevice:
         self.counts_per_m = COUNTS_PER_REV / (2.0 * math.pi * wheel_radius_m)
         self.distance_m = 0.0
         self.epoch_us = 0          # added to the records' stamps: the reader's CLOCK_MONOTONIC at t = 0
+        # the reader's own clock (``firmware_py.hil.world.clocks.RobotClock``): the records are
+        # stamped with its reading at each edge's world time (plus ``epoch_us``); None: world time
+        self.reader_clock = None
         self.stuck = False
         self._count = 0
         self._last: tuple[int, float] | None = None
@@ -100,12 +108,17 @@ class EncoderDevice:
             while done != delta:
                 step = sign * min(MAX_STEP, abs(delta - done))
                 done += step
-                edge_us = self.epoch_us + t0 + int((t_us - t0) * done / delta)   # the last count's edge
+                edge_us = self._stamp_us(t0 + int((t_us - t0) * done / delta))   # the last count's edge
                 events += [InputEvent.at(edge_us, EV_REL, REL_X, step), InputEvent.at(edge_us, EV_SYN, SYN_REPORT, 0)]
             self._count = new
             if events:
                 self._out += encode_events(events)
         self._last = (t_us, speed_mps)
+
+    def _stamp_us(self, world_us: int) -> int:
+        """An edge at world time ``world_us`` as the reader's CLOCK_MONOTONIC stamps it."""
+        local = world_us if self.reader_clock is None else self.reader_clock.local_us(world_us)
+        return self.epoch_us + local
 
     def device_output(self) -> bytes:
         out = bytes(self._out)
@@ -124,8 +137,9 @@ class RobotDevices:
     after it."""
 
     def __init__(self, seed: tuple[int, ...], profile: GpsProfile, shared: SharedGpsError,
-                 origin: tuple[float, float, float], wheel_radius_m: float, actuator_map: ActuatorMap) -> None:
-        self.mnav = MnavDevice(seed, profile, shared, origin)
+                 origin: tuple[float, float, float], wheel_radius_m: float, actuator_map: ActuatorMap,
+                 gps_phase_us: int = 0) -> None:
+        self.mnav = MnavDevice(seed, profile, shared, origin, gps_phase_us)
         self.encoder = EncoderDevice(wheel_radius_m)
         self.maestro = MaestroEmulator(actuator_map)
 
