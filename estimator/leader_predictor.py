@@ -28,6 +28,13 @@ the floor right, what is left is the window minimum's excess over the true faste
 known to be zero and ``t_local = t_sender`` exactly; ``d`` is still measured (it is then the
 minimum latency) and reported.
 
+With ``timing = "timesync"`` the offset comes from a two-way exchange instead
+(``estimator.time_sync``, MAVLink TIMESYNC: no floor to configure, the error is half the round
+trip's asymmetry): the follower hands it in (``with_sync_offset``, the sender's clock minus
+ours) and the sender's time maps as ``t_local = t_sender - offset``; until it has one, the
+one-way mapping above stands. ``d`` is measured and reported either way, and the band below
+is always about ``d``.
+
 Robustness: non-finite packets, duplicates (same sender time as the last accepted) and
 out-of-order packets (older than the last accepted) are counted and dropped. A packet whose
 ``arrival - t_sender`` leaves the band ``d +- clock_jump_s`` is *suspect*: it is dropped; if
@@ -51,6 +58,8 @@ from dataclasses import dataclass, replace
 
 from firmware_py.kernel.messages import LeaderState
 
+TIMINGS = ("one_way", "timesync")
+
 
 class PredictorConfigError(ValueError):
     """A predictor setting out of its range."""
@@ -68,6 +77,8 @@ class PredictorConfig:
     ``jump_confirm_packets``: consecutive agreeing suspects that confirm a clock jump.
     ``latency_floor_s``: the link's known minimum one-way latency, taken off ``d``.
     ``synchronised_clocks``: sender and receiver share one clock (offset known to be zero).
+    ``timing``: ``"one_way"`` (``d - latency_floor_s``) or ``"timesync"`` (the two-way offset
+    handed in by ``with_sync_offset``, one-way until there is one).
     """
 
     length_m: float
@@ -78,8 +89,11 @@ class PredictorConfig:
     jump_confirm_packets: int = 3
     latency_floor_s: float = 0.0
     synchronised_clocks: bool = False
+    timing: str = "one_way"
 
     def __post_init__(self) -> None:
+        if self.timing not in TIMINGS:
+            raise PredictorConfigError(f"timing must be one of {', '.join(TIMINGS)}, got {self.timing!r}")
         for name in ("length_m", "stale_after_s", "clock_jump_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
@@ -101,7 +115,8 @@ class PredictorState:
     ``last`` is the newest accepted packet as sent (sender's clock); ``delays_us`` the
     ``arrival - t_sender`` of the accepted packets in the window, oldest first;
     ``transport_delay_us`` their minimum (None before the first packet); ``suspects`` the
-    pending ``(arrival - t_sender, packet)`` pairs outside the band.
+    pending ``(arrival - t_sender, packet)`` pairs outside the band; ``sync_offset_us`` the
+    two-way estimate of the sender's clock minus ours (None: none yet, or one-way timing).
     """
 
     config: PredictorConfig
@@ -115,6 +130,7 @@ class PredictorState:
     non_finite: int = 0
     delay_outliers: int = 0
     clock_resets: int = 0
+    sync_offset_us: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -125,7 +141,8 @@ class LeaderPrediction:
     validity of the packet predicted from. ``horizon_s``: the extrapolation actually applied
     (age clamped to [0, max_horizon_s]). ``transport_delay_s``: the current ``d`` (offset +
     minimum latency). ``clock_offset_s``: what was added to the sender's time to map it
-    (``d - latency_floor_s``, or 0 with synchronised clocks).
+    (``d - latency_floor_s``; minus the two-way offset with TIMESYNC timing; 0 with
+    synchronised clocks).
     """
 
     state: LeaderState
@@ -184,12 +201,19 @@ def update(state: PredictorState, message: LeaderState, arrival_us: int) -> Pred
     return _accept(state, message, delay_us)
 
 
+def with_sync_offset(state: PredictorState, offset_us: float | None) -> PredictorState:
+    """``state`` with the two-way estimate of the sender's clock minus ours (None: none)."""
+    return replace(state, sync_offset_us=offset_us)
+
+
 def clock_offset_us(state: PredictorState) -> float | None:
     """What maps the sender's time to local time (None before the first packet)."""
     if state.transport_delay_us is None:
         return None
     if state.config.synchronised_clocks:
         return 0.0
+    if state.config.timing == "timesync" and state.sync_offset_us is not None:
+        return -state.sync_offset_us
     return state.transport_delay_us - state.config.latency_floor_s * 1e6
 
 

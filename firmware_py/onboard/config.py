@@ -7,7 +7,7 @@ Tables: ``[robot]`` identity and start state; ``[devices]`` the transports by UR
 encoder; ``[estimator]`` navigation-filter settings; ``[controller]`` (+ ``[controller.gains]``
 by the controller's own gain names) the formation controller and setpoint; ``[leader]``
 (+ ``[leader.gains]``) the leader's trajectory; ``[link]`` broadcast rate, signing key file,
-telemetry rates; ``[failsafe]`` timeouts and resume rules; ``[loop]`` rates and real-time
+the followed robot's timing (one-way with a latency floor, or TIMESYNC at a rate), telemetry rates; ``[failsafe]`` timeouts and resume rules; ``[loop]`` rates and real-time
 settings; ``[recorder]``; ``[params]`` the parameter overrides file.
 
 The parameter registry is built from it (``RobotSpec``): what the base station changes is
@@ -102,7 +102,9 @@ class ControllerTable:
 class LinkTable:
     broadcast_rate_hz: float = 20.0           # own-state FOLLOW_TARGET; 0 when nobody follows this robot
     signing_key_file: str = ""                # 64 hex characters; "": unsigned
-    latency_floor_s: float = 0.01             # the modem's smallest latency (the leader predictor)
+    latency_floor_s: float = 0.01             # the modem's smallest latency (the leader predictor, one_way)
+    leader_timing: Literal["one_way", "timesync"] = "one_way"   # how the followed robot's clock maps to ours
+    timesync_rate_hz: float = 1.0             # TIMESYNC requests to the followed robot (leader_timing = timesync)
     tlog_dir: str = ""                        # telemetry logs; "": none
     telemetry: TelemetryRates = TelemetryRates()
 
@@ -174,9 +176,11 @@ class RobotConfig:
             r.origin, controller=c.name, gains=self.gains, formation=c.formation,
             setpoint=FormationSetpoint.from_degrees(c.separation_m, c.bearing_deg),
             follows_system_id=c.follows_system_id,
-            predictor=PredictorConfig(self.vehicle.length_m, latency_floor_s=self.link.latency_floor_s),
+            predictor=PredictorConfig(self.vehicle.length_m, latency_floor_s=self.link.latency_floor_s,
+                                      timing=self.link.leader_timing),
             trajectory=self.trajectory() if r.role == "leader" else None, leader_gains=self.leader_gains,
-            leader_rate_hz=self.link.broadcast_rate_hz, telemetry=self.link.telemetry, signing_key=self.signing_key(),
+            leader_rate_hz=self.link.broadcast_rate_hz, timesync_rate_hz=self.link.timesync_rate_hz,
+            telemetry=self.link.telemetry, signing_key=self.signing_key(),
             params_file=Path(self.params.file) if self.params.file else None, start_mode=r.start_mode,
             start_armed=r.start_armed, failsafe=self.failsafe)
         return dataclasses.replace(spec, **overrides)
@@ -267,6 +271,8 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
     link = parse(LinkTable, link_t, f"{source} [link]")
     if not 0.0 <= link.broadcast_rate_hz <= 50.0:
         raise ConfigError(f"{source} [link] broadcast_rate_hz: must be in [0, 50], got {link.broadcast_rate_hz}")
+    if not 0.0 <= link.timesync_rate_hz <= 10.0:
+        raise ConfigError(f"{source} [link] timesync_rate_hz: must be in [0, 10], got {link.timesync_rate_hz}")
     failsafe = parse(FailsafeConfig, fs_t, f"{source} [failsafe]")
     for name in ("imu_timeout_s", "gps_timeout_s", "leader_stale_s", "leader_timeout_s", "stop_decel_mps2"):
         _positive(getattr(failsafe, name), f"{source} [failsafe] {name}")

@@ -6,7 +6,9 @@ in HIL (the simulator calls them on its simulated clock). Per control tick:
 1. ``observe(own)``: the robot's own state (the navigation filter's estimate; truth in
    truth-mode HIL), or None while it has none;
 2. ``broadcast(t)``: its state to the robots that follow it, as FOLLOW_TARGET at
-   ``BCAST_RATE_HZ`` on the radio port (every robot does: a follower can be followed);
+   ``BCAST_RATE_HZ`` on the radio port (every robot does: a follower can be followed); with the
+   predictor's ``"timesync"`` timing, TIMESYNC requests to the followed robot at
+   ``timesync_rate_hz`` (its clock's offset from ours maps its states' times);
 3. ``receive(t)``: every port read, every message dispatched (``link.session``): the
    followed robot's state (by system id, ``FOLL_SYSID``) into the leader predictor;
    parameter requests; commands, carried out here and answered with COMMAND_ACK;
@@ -81,6 +83,7 @@ class RobotSpec:
     leader_gains: leader_law.LeaderGains = leader_law.LeaderGains()
     # links
     leader_rate_hz: float = 20.0
+    timesync_rate_hz: float = 1.0                # TIMESYNC requests to the followed robot (predictor timing "timesync")
     telemetry: tm.TelemetryRates = tm.TelemetryRates()
     signing_key: bytes | None = None
     params_file: Path | None = None
@@ -278,6 +281,8 @@ class Robot:
         if self._direct is not None:
             state, age = self._direct, 0.0
         else:
+            if self._predictor_config.timing == "timesync":
+                self.predictor = leader_predictor.with_sync_offset(self.predictor, self.session.peer_offset_us(t_us))
             prediction = leader_predictor.predict(self.predictor, t_us)
             state = None if prediction is None else prediction.state
             age = None if self.predictor.last is None else leader_predictor.age_s(self.predictor, t_us)
@@ -297,6 +302,8 @@ class Robot:
 
     def broadcast(self, t_us: int, unix_us: int) -> None:
         self.session.broadcast(t_us, unix_us, self.own, self.params.get("BCAST_RATE_HZ"))
+        if self._predictor_config.timing == "timesync" and self.follows != self.spec.system_id:
+            self.session.sync(t_us, unix_us, self.follows, self.spec.timesync_rate_hz)
 
     def receive(self, t_us: int, unix_us: int) -> None:
         self.session.receive(t_us, unix_us, self)

@@ -11,6 +11,8 @@ dispatched:
 | FOLLOW_TARGET, GLOBAL_POSITION_INT | the followed system (``Application.follows``) | its state to ``Application.leader_heard`` (``leader_unusable`` if it cannot be used); once a FOLLOW_TARGET was heard, GLOBAL_POSITION_INT is not used (our robots send both) |
 | PARAM_* | anyone | the parameter protocol (``link.params``), its answers sent at once |
 | COMMAND_LONG, SET_MODE | to this system | the typed request (``link.commands``) to ``Application.request``, its result as COMMAND_ACK; AUTOPILOT_VERSION answered here |
+| TIMESYNC request (``tc1 = 0``) | to this system, or broadcast | answered at once on the port it came by: ``tc1`` = our clock (ns), ``ts1`` echoed |
+| TIMESYNC answer | the system we sync with | if its ``ts1`` is one of our pending requests: a sample for the clock-offset estimate (``estimator.time_sync``) |
 | FILE_TRANSFER_PROTOCOL | | refused |
 
 Out: the robot's own state as FOLLOW_TARGET on the radio port (``broadcast``, on absolute
@@ -18,6 +20,14 @@ deadlines: no burst after a stall), and to the base station (``report``: on the 
 there is one, else the radio) the telemetry due (``link.telemetry``), the parameter stream
 and the events queued (``events``) as STATUSTEXT. A message a field of which its type cannot
 carry is dropped and counted (``unencodable``); every frame sent goes to the tlog too.
+
+Time sync (``sync``): TIMESYNC requests to a peer (the followed robot) on the radio port at a
+rate, ``ts1`` = our monotonic clock in ns (the clock the robot's states are stamped with), the
+last ``SYNC_PENDING`` kept to match the answers; ``peer_offset_us`` is the peer's clock minus
+ours. The dialect's TIMESYNC (ardupilotmega, pymavlink) carries no target fields, so a request
+is a broadcast that every robot on the channel answers; a dialect that has
+``target_system``/``target_component`` gets them set (the request to the peer, the answer to the
+requester), and then a request addressed to another system is not answered.
 """
 
 from __future__ import annotations
@@ -29,6 +39,7 @@ from typing import Callable, Protocol
 from firmware_py.drivers.radio.mavlink import MAV, MavCodec, StreamStats
 from firmware_py.drivers.radio.tlog import TlogWriter
 from firmware_py.drivers.transport import Transport
+from firmware_py.estimator import time_sync
 from firmware_py.kernel.messages import LeaderState, VehicleState
 from firmware_py.onboard.link import commands as cmd
 from firmware_py.onboard.link import leader as leader_msgs
@@ -37,6 +48,24 @@ from firmware_py.onboard.link.params import ParamProtocol
 from firmware_py.onboard.params import ParamRegistry
 
 PARAMS_PER_TICK = 10                     # PARAM_VALUEs streamed per report (500/s at 50 Hz)
+SYNC_PENDING = 8                         # TIMESYNC requests kept to match their answers
+TIMESYNC_TARGETED = "target_system" in MAV.MAVLink_timesync_message.fieldnames
+
+
+def timesync_message(tc1_ns: int, ts1_ns: int, target_system: int = 0, target_component: int = 0):
+    """A TIMESYNC (a request with ``tc1_ns = 0``); the target only where the dialect carries one."""
+    if TIMESYNC_TARGETED:
+        return MAV.MAVLink_timesync_message(tc1_ns, ts1_ns, target_system, target_component)
+    return MAV.MAVLink_timesync_message(tc1_ns, ts1_ns)
+
+
+def timesync_answer(msg, system_id: int, now_ns: int):
+    """The answer to the TIMESYNC request ``msg`` at our ``now_ns``; None if it is not a
+    request or is addressed to another system."""
+    if msg.tc1 != 0 or getattr(msg, "target_system", 0) not in (0, system_id):
+        return None
+    # tc1 = 0 would read as a request: at our clock's very start the answer says 1 ns
+    return timesync_message(max(now_ns, 1), msg.ts1, msg.get_srcSystem(), msg.get_srcComponent())
 
 
 class Application(Protocol):
@@ -64,7 +93,8 @@ class LinkSession:
     def __init__(self, system_id: int, ports: dict[str, Transport], params: ParamRegistry, *,
                  origin: tuple[float, float, float], length_m: float, lever_m: float,
                  signing_key: bytes | None = None, telemetry: tm.TelemetryRates = tm.TelemetryRates(),
-                 tlog: TlogWriter | None = None, persist: Callable[[], None] | None = None) -> None:
+                 tlog: TlogWriter | None = None, persist: Callable[[], None] | None = None,
+                 time_sync_config: time_sync.TimeSyncConfig = time_sync.TimeSyncConfig()) -> None:
         self.system_id = system_id
         self.ports = dict(ports)
         self.origin = origin
@@ -80,6 +110,11 @@ class LinkSession:
         self._gpi = leader_msgs.GlobalPositionTracker(origin, length_m)
         self._follow_target_seen = False
         self._next_broadcast_us = 0
+        self._sync_config = time_sync_config
+        self.time_sync = time_sync.TimeSyncState(time_sync_config)   # the peer's clock against ours
+        self._sync_peer: int | None = None
+        self._sync_pending: deque[int] = deque(maxlen=SYNC_PENDING)
+        self._next_sync_us = 0
 
     # -- in -----------------------------------------------------------------------------------
 
@@ -113,6 +148,23 @@ class LinkSession:
             return
         if kind in ("COMMAND_LONG", "SET_MODE"):
             self._command(port, msg, unix_us, app)
+            return
+        if kind == "TIMESYNC":
+            self._timesync(port, msg, t_us, unix_us)
+
+    def _timesync(self, port: str, msg, t_us: int, unix_us: int) -> None:
+        now_ns = t_us * 1000
+        if msg.tc1 == 0:
+            reply = timesync_answer(msg, self.system_id, now_ns)
+            if reply is not None:
+                self._send(port, reply, unix_us)
+            return
+        if msg.get_srcSystem() != self._sync_peer or msg.ts1 not in self._sync_pending:
+            return                   # an answer to someone else's request, or a stale one
+        if getattr(msg, "target_system", 0) not in (0, self.system_id):
+            return
+        self._sync_pending.remove(msg.ts1)
+        self.time_sync = time_sync.update(self.time_sync, msg.ts1, msg.tc1, now_ns)
 
     def _leader(self, kind: str, msg, t_us: int, app: Application) -> None:
         state = (leader_msgs.from_follow_target(msg, self.origin, self._length_m)
@@ -158,6 +210,27 @@ class LinkSession:
             self._next_broadcast_us = t_us + period
         msg = leader_msgs.follow_target(LeaderState.from_vehicle(own), self.origin, self.lever_m)
         self._send("radio", msg, unix_us)
+
+    def sync(self, t_us: int, unix_us: int, peer: int, rate_hz: float) -> None:
+        """A TIMESYNC request to system ``peer`` on the radio port, at ``rate_hz`` (0: never).
+        A new peer starts the estimate afresh."""
+        if peer != self._sync_peer:
+            self._sync_peer = peer
+            self.time_sync = time_sync.TimeSyncState(self._sync_config)
+            self._sync_pending.clear()
+        if rate_hz <= 0.0 or t_us < self._next_sync_us:
+            return
+        period = int(1e6 / rate_hz)
+        self._next_sync_us += period                      # absolute deadlines; no burst after a stall
+        if self._next_sync_us <= t_us:
+            self._next_sync_us = t_us + period
+        ts1_ns = t_us * 1000
+        self._sync_pending.append(ts1_ns)
+        self._send("radio", timesync_message(0, ts1_ns, peer, 0), unix_us)
+
+    def peer_offset_us(self, t_us: int) -> float | None:
+        """The sync peer's clock minus ours at our ``t_us`` (None before enough exchanges)."""
+        return time_sync.offset_us(self.time_sync, t_us)
 
     def report(self, t_us: int, unix_us: int, status: Callable[[int], tm.Status]) -> None:
         """To the base station: the telemetry due (``status(t_us)`` asked only then), the
