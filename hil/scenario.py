@@ -32,6 +32,7 @@ from firmware_py.controllers.trajectories import TrajectorySpec
 from firmware_py.controllers.vehicle import VehicleModel
 from firmware_py.kernel import thesis_robot
 from firmware_py.kernel.tables import TableError, load_toml, parse, pop_table
+from firmware_py.hil.world.actuators import ActuatorSpread
 from firmware_py.hil.world.plant import PlantParams
 from firmware_py.hil.world.radio import RadioSpec, burst_transitions
 
@@ -144,6 +145,7 @@ class Scenario:
     gcs: GcsSpec | None = None
     faults: tuple[FaultSpec, ...] = ()
     world: WorldSpec = WorldSpec()
+    actuators: ActuatorSpread = ActuatorSpread()
 
     def controller_model(self) -> VehicleModel:
         """What every robot's controller knows of its body: [nominal] over [plant], the plant's limits."""
@@ -223,6 +225,7 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
     radio_t = table.pop("radio", None)
     gcs_t = table.pop("gcs", None)
     world_t = pop_table(table, "world", source)
+    actuators_t = pop_table(table, "actuators", source)
     leader_t = pop_table(table, "leader", source)
     sensors_t = pop_table(table, "sensors", source)
     followers_raw = table.pop("followers", [])
@@ -367,8 +370,17 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
     if sensors.mode != "emulated" and world.clock_keys():
         raise ScenarioError(f"{source} [world] {', '.join(world.clock_keys())}: the robots' own clocks act only in "
                             f"one-process full-stack runs ([sensors] mode = \"emulated\", not --realtime)")
+    actuators = parse(ActuatorSpread, actuators_t, f"{source} [actuators]")
+    for key in ("steer_trim_rad", "steer_gain_error", "drive_gain_error", "drive_deadband", "servo_frame_s"):
+        value = getattr(actuators, key)
+        if not 0.0 <= value < (1.0 if key.endswith(("error", "deadband")) else math.inf):
+            raise ScenarioError(f"{source} [actuators] {key}: must be >= 0"
+                                + (" and < 1" if key.endswith(("error", "deadband")) else "") + f", got {value!r}")
+    if actuators_t and sensors.mode != "emulated":
+        raise ScenarioError(f"{source} [actuators]: the ESC and servo act on the Maestro's pulses, which only the "
+                            f"full stack has ([sensors] mode = \"emulated\")")
     return Scenario(top.name, top.duration_s, top.seed, top.control_rate_hz, top.plant_step_s, plant,
-                    leader, tuple(followers), sensors, radio, nominal, source, gcs, tuple(faults), world)
+                    leader, tuple(followers), sensors, radio, nominal, source, gcs, tuple(faults), world, actuators)
 
 
 def load(path: str | Path) -> Scenario:

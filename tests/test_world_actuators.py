@@ -70,3 +70,50 @@ def test_each_robot_draws_its_own_errors_and_no_spread_draws_nothing():
 def test_impossible_devices_are_refused(bad):
     with pytest.raises(ValueError):
         ActuatorErrors(**bad)
+
+
+def test_actuator_errors_act_in_the_full_stack_and_each_robot_has_its_own():
+    """40 s of the thesis fleet (one process, rtk): an ESC dead band of 5 % and the servo's
+    20 ms frame take f1 (sdre) from 5.7 mm to about 24 mm separation RMS; without
+    ``[actuators]`` the devices are exact."""
+    import dataclasses
+    from pathlib import Path
+    from firmware_py.hil import scenario
+    from firmware_py.hil.run import sim
+    sc = dataclasses.replace(scenario.load(Path(__file__).resolve().parents[1] / "hil" / "scenarios" / "thesis-fullstack.toml"),
+                             duration_s=40.0)
+    exact = sim.run(sc).result["followers"][0]["separation_error_rms_m"]
+    worn = sim.run(dataclasses.replace(sc, actuators=ActuatorSpread(drive_deadband=0.05, servo_frame_s=0.02))).result
+    assert worn["followers"][0]["separation_error_rms_m"] > 2.0 * exact
+    assert all(f["nonfinite_commands"] == 0 for f in worn["followers"])
+
+
+def test_each_robot_in_the_fleet_draws_its_own_errors():
+    import dataclasses
+    from pathlib import Path
+    from firmware_py.hil import scenario
+    from firmware_py.hil.run.fullstack import FullStack
+    from firmware_py.hil.run.sim import build_trajectory, initial_states, system_ids
+    sc = scenario.load(Path(__file__).resolve().parents[1] / "hil" / "scenarios" / "thesis-fullstack.toml")
+    sc = dataclasses.replace(sc, actuators=ActuatorSpread(steer_trim_rad=0.01, drive_gain_error=0.1))
+    states = initial_states(sc, build_trajectory(sc))
+    stack = FullStack(sc, system_ids(sc), {n: s[4] for n, s in states.items()})
+    try:
+        errors = [dev.actuators.errors for dev in stack.fleet.devices.values()]
+    finally:
+        stack.close()
+    assert len(set(errors)) == len(errors) and all(abs(e.steer_trim_rad) <= 0.01 for e in errors)
+
+
+@pytest.mark.parametrize("table, message", [({"sensors": {"mode": "truth", "gps_profile": None}, "actuators": {"steer_trim_rad": 0.01}}, "ESC and servo"),
+                                            ({"actuators": {"drive_deadband": 1.5}}, "drive_deadband"),
+                                            ({"actuators": {"steer_trim": 0.01}}, "steer_trim")])
+def test_the_actuators_table_is_checked(table, message, tmp_path):
+    import tomllib
+    from pathlib import Path
+    from firmware_py.hil import scenario
+    raw = tomllib.loads((Path(__file__).resolve().parents[1] / "hil" / "scenarios" / "thesis-fullstack.toml").read_text())
+    for key, value in table.items():
+        raw[key] = {k: v for k, v in {**raw.get(key, {}), **value}.items() if v is not None}
+    with pytest.raises(scenario.ScenarioError, match=message):
+        scenario.from_dict(raw, "x.toml")

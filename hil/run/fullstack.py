@@ -135,7 +135,9 @@ class Fleet:
                 phase_us = int(np.random.default_rng((scenario.seed, 9, idx)).integers(0, GPS_PERIOD_US))
             dev = self.devices[name] = RobotDevices((scenario.seed, 5, idx), prof, shared, origin,
                                                     m.wheel_radius_m, ActuatorMap.for_vehicle(m, cal.drive, cal.steering),
-                                                    gps_phase_us=phase_us)
+                                                    gps_phase_us=phase_us,
+                                                    actuator_errors=scenario.actuators.draw(
+                                                        np.random.default_rng((scenario.seed, 10, idx))))
             urls = {kind: connect(name, kind, device)
                     for kind, device in (("mnav", dev.mnav), ("encoder", dev.encoder), ("pwm", dev.maestro),
                                          ("radio", self.network.port(name)))}

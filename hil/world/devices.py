@@ -28,6 +28,7 @@ from firmware_py.drivers.encoder.evdev import EV_REL, EV_SYN, REL_X, SYN_REPORT,
 from firmware_py.drivers.encoder.quadrature import COUNTS_PER_REV
 from firmware_py.drivers.pwm.actuator import ActuatorMap
 from firmware_py.kernel.messages import DriveCommand
+from firmware_py.hil.world.actuators import ActuatorErrors, Actuators
 from firmware_py.hil.world.emulators.maestro import MaestroEmulator
 from firmware_py.hil.world.emulators.mnav import MnavEmulator, Truth
 from firmware_py.hil.world.gps_error import GpsErrorModel, GpsProfile, SharedGpsError
@@ -138,10 +139,11 @@ class RobotDevices:
 
     def __init__(self, seed: tuple[int, ...], profile: GpsProfile, shared: SharedGpsError,
                  origin: tuple[float, float, float], wheel_radius_m: float, actuator_map: ActuatorMap,
-                 gps_phase_us: int = 0) -> None:
+                 gps_phase_us: int = 0, actuator_errors: ActuatorErrors = ActuatorErrors()) -> None:
         self.mnav = MnavDevice(seed, profile, shared, origin, gps_phase_us)
         self.encoder = EncoderDevice(wheel_radius_m)
         self.maestro = MaestroEmulator(actuator_map)
+        self.actuators = Actuators(actuator_map, actuator_errors)     # the ESC and servo on its outputs
 
     def sense(self, t_us: int, state: tuple[float, float, float, float, float],
               rate: tuple[float, float, float, float, float], lever_m: float, length_m: float) -> None:
@@ -156,4 +158,6 @@ class RobotDevices:
         self.encoder.update(t_us, v)
 
     def plant_inputs(self, t_us: int) -> DriveCommand:
-        return self.maestro.plant_inputs(t_us)
+        """What the ESC and servo make of the Maestro's pulses at ``t_us``."""
+        self.maestro.advance_to(t_us)
+        return self.actuators.inputs(self.maestro.pulses())
