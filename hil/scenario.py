@@ -5,8 +5,8 @@ errors naming the key and the file.
 
 Additions to the contract (allowed by it): top-level ``control_rate_hz`` (50) and
 ``plant_step_s`` (0.001); ``[leader]`` ``stop_decel_mps2`` (waypoints) and ``[leader.gains]``;
-``[plant]`` ``friction_speed_eps_mps``, ``steer_rate_limit_radps``, ``actuation_delay_s``; ``[nominal]`` (the body the
-controllers are designed with); per follower ``[followers.gains]`` by the controller's own
+``[plant]`` ``friction_speed_eps_mps``, ``steer_rate_limit_radps``, ``actuation_delay_s``; ``[robot]`` (what every
+robot's configuration says, see ``RobotSpec``); per follower ``[followers.gains]`` by the controller's own
 gain names and ``gains_file``; ``[radio] signing``, ``jitter_s``, ``loss_burst_frames``. Without a ``[radio]`` table the link is
 ideal (the followed robot's state every tick); with one, each robot's runtime broadcasts its
 state as MAVLink frames over ``firmware_py.hil.world.radio``'s channel and each follower's runtime decodes them
@@ -32,6 +32,8 @@ from firmware_py.controllers.trajectories import TrajectorySpec
 from firmware_py.controllers.vehicle import VehicleModel
 from firmware_py.kernel import thesis_robot
 from firmware_py.kernel.tables import TableError, load_toml, parse, pop_table
+from firmware_py.onboard import config as robot_config_mod
+from firmware_py.onboard.config import VehicleTable
 from firmware_py.hil.world.actuators import ActuatorSpread
 from firmware_py.hil.world.plant import PlantParams
 from firmware_py.hil.world.radio import RadioSpec, burst_transitions
@@ -117,15 +119,49 @@ class WorldSpec:
         return [k for k in ("clock_offset_s", "clock_drift_ppm") if getattr(self, k) != 0.0]
 
 
-@dataclass(frozen=True)
-class NominalSpec:
-    """``[nominal]``: the body the controllers are designed with, where it differs from the
-    simulated plant (campaigns perturb the plant and keep this). Defaults: [plant]'s values."""
+ROBOT_TABLES = ("vehicle", "calibration", "estimator", "link", "failsafe")
+ROBOT_LINK_KEYS = ("latency_floor_s", "leader_timing", "timesync_rate_hz")
 
-    mass_kg: float | None = None
-    length_m: float | None = None
-    wheel_radius_m: float | None = None
-    steer_tau_s: float | None = None
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """``[robot]``: what every robot's configuration says beyond the shipped defaults, in the
+    robot config's own tables (``deploy/robot.toml``): ``[robot.vehicle]`` (the body and limits
+    its controllers and filter are designed with), ``[robot.calibration]``,
+    ``[robot.estimator]``, ``[robot.failsafe]`` and ``[robot.link]`` (``latency_floor_s``,
+    ``leader_timing``, ``timesync_rate_hz``). The world (``[plant]``, ``[radio]``,
+    ``[sensors]``, ``[world]``, ``[actuators]``) is never copied into a robot: a robot knows
+    what its config says and nothing else."""
+
+    tables: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
+    vehicle: VehicleTable = VehicleTable()
+
+    def model(self) -> VehicleModel:
+        v = self.vehicle
+        return VehicleModel(v.mass_kg, v.length_m, v.wheel_radius_m, v.steer_tau_s, v.steer_limit_rad,
+                            v.drive_torque_limit_n_m)
+
+
+def _robot_spec(robot_t: dict[str, Any], source: str) -> RobotSpec:
+    where = f"{source} [robot]"
+    for key, value in robot_t.items():
+        if key not in ROBOT_TABLES:
+            raise ScenarioError(f"{where} {key}: not a robot table the scenario sets; expected one of "
+                                f"{', '.join(ROBOT_TABLES)} (the HIL sets the robot's identity, devices, "
+                                f"controller and recorder)")
+        if not isinstance(value, dict):
+            raise ScenarioError(f"{where} {key}: expected a table")
+    for key in robot_t.get("link", {}):
+        if key not in ROBOT_LINK_KEYS:
+            raise ScenarioError(f"{where} link {key}: not settable by a scenario; expected one of "
+                                f"{', '.join(ROBOT_LINK_KEYS)}")
+    trial = {"robot": {"system_id": 2}, "devices": {k: "sim://check" for k in ("mnav", "encoder", "pwm", "radio")},
+             **robot_t}
+    try:
+        cfg = robot_config_mod.from_dict(trial, where)
+    except robot_config_mod.ConfigError as exc:
+        raise ScenarioError(str(exc)) from None
+    return RobotSpec({k: dict(v) for k, v in robot_t.items()}, cfg.vehicle)
 
 
 @dataclass(frozen=True)
@@ -140,7 +176,7 @@ class Scenario:
     followers: tuple[FollowerSpec, ...]
     sensors: SensorsSpec
     radio: RadioSpec | None = None        # None: an ideal link (the leader's state every tick)
-    nominal: NominalSpec = NominalSpec()
+    robot: RobotSpec = RobotSpec()
     source: str = "<memory>"
     gcs: GcsSpec | None = None
     faults: tuple[FaultSpec, ...] = ()
@@ -148,10 +184,9 @@ class Scenario:
     actuators: ActuatorSpread = ActuatorSpread()
 
     def controller_model(self) -> VehicleModel:
-        """What every robot's controller knows of its body: [nominal] over [plant], the plant's limits."""
-        model = self.plant.nominal_model()
-        overrides = {k: v for k, v in dataclasses.asdict(self.nominal).items() if v is not None}
-        return dataclasses.replace(model, **overrides)
+        """What every robot's controller knows of its body: its configuration's ``[vehicle]``
+        (the shipped defaults, or ``[robot.vehicle]``), never the plant's."""
+        return self.robot.model()
 
     def with_controller(self, controller: str) -> "Scenario":
         """The same scenario with every follower on ``controller`` at its default gains."""
@@ -164,22 +199,100 @@ class Scenario:
 
 FAULT_KINDS = ("radio_blackout", "latency_spike", "radio_loss", "leader_spoof", "gps_loss", "imu_loss",
                "encoder_stuck", "encoder_glitch", "actuator_link_loss", "mnav_garbage", "manual_override",
-               "process_kill")
+               "process_kill", "loop_stall", "tick_jitter", "sensor_latency", "actuation_delay")
+# when a robot's loop runs and when its devices' bytes reach it: ``firmware_py.hil.world.faults``
+TIMING_FAULT_KINDS = ("loop_stall", "tick_jitter", "sensor_latency", "actuation_delay")
+# the keys each kind takes beside kind, start_s, duration_s and target (any other is refused)
+FAULT_KEYS: dict[str, tuple[str, ...]] = {
+    "radio_loss": ("loss_fraction",), "latency_spike": ("latency_s",), "leader_spoof": ("rate_hz",),
+    "encoder_glitch": ("rate_hz",), "mnav_garbage": ("rate_hz",), "loop_stall": ("period_s", "until_s"),
+    "tick_jitter": ("jitter_s",), "sensor_latency": ("latency_s", "jitter_s"),
+    "actuation_delay": ("latency_s", "jitter_s")}
+FAULT_REQUIRED_KEYS: dict[str, tuple[str, ...]] = {
+    "tick_jitter": ("jitter_s",), "sensor_latency": ("latency_s",), "actuation_delay": ("latency_s",)}
 
 
 @dataclass(frozen=True)
 class FaultSpec:
-    """A scheduled fault (``[[faults]]``), full-stack HIL only; see ``firmware_py.hil.world.faults``."""
+    """A scheduled fault (``[[faults]]``), full-stack HIL only; see ``firmware_py.hil.world.faults``.
+    Every kind takes ``start_s``, ``duration_s`` and ``target``, and only its own keys of
+    ``FAULT_KEYS``. The timing kinds:
+
+    - ``loop_stall``: the target's loop does not run for ``duration_s`` from ``start_s`` (each
+      stall's length); with ``period_s`` > 0 a stall starts every ``period_s`` (at ``start_s +
+      k period_s``) while it starts before ``until_s`` (default: the run's end).
+    - ``tick_jitter``: from ``start_s`` for ``duration_s``, each wake of the target's loop is
+      late by an exponential draw of mean ``jitter_s`` (required), capped at one control period.
+    - ``sensor_latency``: the bytes the target's MNAV and encoder send from ``start_s`` for
+      ``duration_s`` reach it ``latency_s`` (required) later, plus an exponential extra of mean
+      ``jitter_s``, in order.
+    - ``actuation_delay``: the PWM bytes the target writes reach its Maestro ``latency_s``
+      (required) later, plus an exponential extra of mean ``jitter_s``, in order.
+    """
 
     kind: Literal["radio_blackout", "latency_spike", "radio_loss", "leader_spoof", "gps_loss", "imu_loss",
                   "encoder_stuck", "encoder_glitch", "actuator_link_loss", "mnav_garbage", "manual_override",
-                  "process_kill"]              # process_kill: kill -9 and restart the target's process (--realtime)
+                  "process_kill",              # process_kill: kill -9 and restart the target's process (--realtime)
+                  "loop_stall", "tick_jitter", "sensor_latency", "actuation_delay"]
     start_s: float
     duration_s: float = 1.0
     target: str = ""                   # a robot's name; "": every follower
     loss_fraction: float = 0.3         # radio_loss
-    latency_s: float = 0.5             # latency_spike: the extra delay
+    latency_s: float = 0.5             # latency_spike: the extra delay; sensor_latency, actuation_delay: the fixed delay
     rate_hz: float = 20.0              # leader_spoof, encoder_glitch, mnav_garbage: events per second
+    jitter_s: float = 0.0              # tick_jitter: mean lateness; sensor_latency, actuation_delay: mean extra delay
+    period_s: float = 0.0              # loop_stall: a stall every period_s (0: one stall)
+    until_s: float | None = None       # loop_stall with period_s: no stall starts at or after it (None: the run's end)
+
+    def windows_s(self, run_s: float) -> list[tuple[float, float]]:
+        """The intervals ``[from, to)`` the fault acts in, s, in a run of ``run_s``: one, or a
+        repeating loop_stall's every stall."""
+        if self.kind != "loop_stall" or self.period_s == 0.0:
+            return [(self.start_s, self.start_s + self.duration_s)]
+        until = min(run_s if self.until_s is None else self.until_s, run_s)
+        out = [(self.start_s, self.start_s + self.duration_s)]
+        while (begin := self.start_s + len(out) * self.period_s) < until:
+            out.append((begin, begin + self.duration_s))
+        return out
+
+    def end_s(self, run_s: float) -> float:
+        """When the fault's last interval ends, s."""
+        return self.windows_s(run_s)[-1][1]
+
+
+def _check_fault(fault: FaultSpec, given: dict[str, Any], where: str) -> None:
+    """The keys ``given`` for ``fault`` apply to its kind and hold values it can use."""
+    k = fault.kind
+    own = FAULT_KEYS.get(k, ())
+    for key in given:
+        if key not in ("kind", "start_s", "duration_s", "target") + own:
+            raise ScenarioError(f"{where} {key}: does not apply to kind {k!r} (it takes "
+                                f"{', '.join(('start_s', 'duration_s', 'target') + own)})")
+    for key in FAULT_REQUIRED_KEYS.get(k, ()):
+        if key not in given:
+            raise ScenarioError(f"{where} {key}: required for kind {k!r}")
+    if fault.start_s < 0.0 or not fault.duration_s > 0.0:
+        raise ScenarioError(f"{where}: start_s must be >= 0 and duration_s > 0")
+    if not 0.0 < fault.loss_fraction <= 1.0:
+        raise ScenarioError(f"{where} loss_fraction: must be in (0, 1], got {fault.loss_fraction!r}")
+    if fault.latency_s < 0.0:
+        raise ScenarioError(f"{where} latency_s: must be >= 0 s, got {fault.latency_s!r}")
+    if not fault.rate_hz > 0.0:
+        raise ScenarioError(f"{where} rate_hz: must be positive, got {fault.rate_hz!r}")
+    if fault.jitter_s < 0.0 or (k == "tick_jitter" and fault.jitter_s == 0.0):
+        raise ScenarioError(f"{where} jitter_s: must be {'> 0' if k == 'tick_jitter' else '>= 0'} s, "
+                            f"got {fault.jitter_s!r}")
+    if k in ("sensor_latency", "actuation_delay") and fault.latency_s + fault.jitter_s == 0.0:
+        raise ScenarioError(f"{where} latency_s: a {k} needs a delay (latency_s or jitter_s > 0)")
+    if fault.period_s < 0.0 or (fault.period_s > 0.0 and not fault.period_s > fault.duration_s):
+        raise ScenarioError(f"{where} period_s: must be 0 (one stall) or longer than duration_s "
+                            f"({fault.duration_s!r} s), got {fault.period_s!r}")
+    if fault.until_s is not None:
+        if fault.period_s == 0.0:
+            raise ScenarioError(f"{where} until_s: applies to a repeating loop_stall (period_s > 0)")
+        if not fault.until_s > fault.start_s:
+            raise ScenarioError(f"{where} until_s: must be after start_s ({fault.start_s!r} s), "
+                                f"got {fault.until_s!r}")
 
 
 @dataclass(frozen=True)
@@ -221,7 +334,7 @@ def from_dict(raw: dict[str, Any], source: str = "<memory>") -> Scenario:
 def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
     table = dict(raw)
     plant_t = pop_table(table, "plant", source)
-    nominal_t = pop_table(table, "nominal", source)
+    robot_t = pop_table(table, "robot", source)
     radio_t = table.pop("radio", None)
     gcs_t = table.pop("gcs", None)
     world_t = pop_table(table, "world", source)
@@ -262,10 +375,7 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         raise ScenarioError(f"{source} [leader] radius_m: {leader.radius_m} m is tighter than the robot can "
                             f"turn ({min_radius:.2f} m at the steering limit)")
 
-    nominal = parse(NominalSpec, nominal_t, f"{source} [nominal]")
-    for name, value in dataclasses.asdict(nominal).items():
-        if value is not None:
-            _positive(value, f"{source} [nominal] {name}")
+    robot = _robot_spec(robot_t, source)
     radio = None
     if radio_t is not None:
         if not isinstance(radio_t, dict):
@@ -333,7 +443,7 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         if spec.controller == "sdre_nn":
             gains = dataclasses.replace(gains, extra_control=spec.extra_control)
         try:
-            module.check(FollowerParams(plant.nominal_model(), gains, spec.formation))
+            module.check(FollowerParams(robot.model(), gains, spec.formation))
         except ValueError as exc:
             raise ScenarioError(f"{where} [followers.gains]: {exc}") from None
         names.add(spec.name)
@@ -349,14 +459,11 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         if not isinstance(ft, dict):
             raise ScenarioError(f"{where}: expected a table")
         fault = parse(FaultSpec, dict(ft), where)
-        if fault.start_s < 0.0 or not fault.duration_s > 0.0:
-            raise ScenarioError(f"{where}: start_s must be >= 0 and duration_s > 0")
+        _check_fault(fault, ft, where)
         if fault.target and fault.target not in names:
             raise ScenarioError(f"{where} target: no robot {fault.target!r}")
         if fault.kind == "process_kill" and not fault.target:
             raise ScenarioError(f"{where} target: process_kill needs the robot whose process to kill")
-        if not 0.0 < fault.loss_fraction <= 1.0 or fault.latency_s < 0.0 or not fault.rate_hz > 0.0:
-            raise ScenarioError(f"{where}: loss_fraction in (0, 1], latency_s >= 0, rate_hz > 0")
         faults.append(fault)
     if faults and sensors.mode != "emulated":
         raise ScenarioError(f"{source} [[faults]]: fault injection needs [sensors] mode = \"emulated\" "
@@ -380,7 +487,7 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         raise ScenarioError(f"{source} [actuators]: the ESC and servo act on the Maestro's pulses, which only the "
                             f"full stack has ([sensors] mode = \"emulated\")")
     return Scenario(top.name, top.duration_s, top.seed, top.control_rate_hz, top.plant_step_s, plant,
-                    leader, tuple(followers), sensors, radio, nominal, source, gcs, tuple(faults), world, actuators)
+                    leader, tuple(followers), sensors, radio, robot, source, gcs, tuple(faults), world, actuators)
 
 
 def load(path: str | Path) -> Scenario:

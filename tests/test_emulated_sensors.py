@@ -17,6 +17,8 @@ def thesis(gps_profile: str, duration_s: float, seed: int = 1) -> scenario.Scena
     raw = tomllib.loads(THESIS.read_text())
     raw.update(duration_s=duration_s, seed=seed)
     raw["sensors"] = {"mode": "emulated", "gps_profile": gps_profile}
+    if gps_profile == "rtk":                     # the robots' config says what their receiver is
+        raw["robot"] = {"estimator": {"gps_pos_sigma_m": 0.03, "gps_vel_sigma_mps": 0.05}}
     return scenario.from_dict(raw, "thesis-sec7 (emulated)")
 
 

@@ -17,7 +17,9 @@ import pytest
 
 from firmware_py.hil.world import gps_error as ge
 
-STD = ge.PROFILES["standard"]
+# the model's shared and white parts alone (the shipped profiles add each receiver's own part)
+STD = ge.GpsProfile("shared-and-white", white_sigma_m=1.5, shared_sigma_m=3.0, shared_tau_s=60.0,
+                    velocity_sigma_mps=0.1)
 RTK = ge.PROFILES["rtk"]
 
 
@@ -111,17 +113,18 @@ def test_queries_going_back_in_time_are_refused():
         shared.sample_m(1_000_000)
 
 
-def test_rtk_is_centimetre_level_with_no_shared_part():
+def test_rtk_is_centimetre_level_and_two_rovers_differ_by_their_own_parts():
+    """The shipped rtk profile over 20 000 fixes 1 s apart (667 own correlation times): two
+    rovers' difference has the std of both own and white parts, sqrt(2 (0.01^2 + 0.01^2)) =
+    2 cm per axis, within 5 %; neither is ever a decimetre off."""
     shared = ge.SharedGpsError(RTK, np.random.default_rng(20))
     a = ge.GpsErrorModel(RTK, shared, np.random.default_rng(21))
     b = ge.GpsErrorModel(RTK, shared, np.random.default_rng(22))
-    times_us = range(0, 5_000 * 250_000, 250_000)
-    both = np.array([(a.error_m(t), b.error_m(t)) for t in times_us])
+    both = np.array([(a.error_m(t), b.error_m(t)) for t in range(0, 20_000 * 1_000_000, 1_000_000)])
     ea, eb = both[:, 0], both[:, 1]
-    assert ea.std(axis=0) == pytest.approx([0.02, 0.02], rel=0.05)   # std of the estimate ~1 %
-    assert (ea - eb).std(axis=0) == pytest.approx([0.02 * math.sqrt(2)] * 2, rel=0.05)
-    assert np.abs(ea).max() < 0.1
-    assert shared.sample_m(10**10) == (0.0, 0.0)
+    assert (ea - eb).std(axis=0) == pytest.approx([0.02] * 2, rel=0.05)
+    assert np.abs(ea).max() < 0.12
+    assert not np.allclose(ea - eb, 0.0, atol=0.005)
 
 
 @pytest.mark.parametrize("name, sigma_mps", [("standard", 0.1), ("rtk", 0.02)])
@@ -133,8 +136,11 @@ def test_velocity_noise_per_profile(name, sigma_mps):
 
 
 def test_profiles_and_their_validation():
-    assert (STD.white_sigma_m, STD.shared_sigma_m, STD.shared_tau_s) == (1.5, 3.0, 60.0)
-    assert (RTK.white_sigma_m, RTK.shared_sigma_m) == (0.02, 0.0)
+    # as the module says: strongly correlated between robots, not identical
+    assert ge.profile("standard").correlation() == pytest.approx(0.90, abs=0.01)
+    assert RTK.correlation() == pytest.approx(0.67, abs=0.005)
+    # the standard receivers' slow relative error (both own parts) stays within half a metre
+    assert math.sqrt(2.0) * ge.profile("standard").own_sigma_m < 0.5
     with pytest.raises(ge.GpsProfileError):
         ge.profile("dgps")
     with pytest.raises(ValueError):
@@ -166,7 +172,7 @@ def test_receivers_own_errors_make_their_errors_correlated_but_not_identical():
 
 
 def test_without_an_own_part_the_receiver_draws_exactly_as_before():
-    """own_sigma_m = 0 draws nothing more: the shipped profiles' errors are unchanged."""
+    """own_sigma_m = 0 draws nothing more than the shared and white parts."""
     shared1, shared2 = (ge.SharedGpsError(STD, np.random.default_rng(4)) for _ in range(2))
     plain = ge.GpsErrorModel(STD, shared1, np.random.default_rng(5))
     rng = np.random.default_rng(5)
@@ -209,13 +215,12 @@ def test_own_gps_epochs_act_in_the_full_stack():
     from pathlib import Path
     from firmware_py.hil import scenario as scenario_mod
     from firmware_py.hil.run.fullstack import FullStack
-    from firmware_py.hil.run.sim import build_trajectory, initial_states, system_ids
+    from firmware_py.hil.run.sim import system_ids
     sc = scenario_mod.load(Path(__file__).resolve().parents[1] / "hil" / "scenarios" / "thesis-fullstack.toml")
     phases = {}
     for epochs in ("shared", "own"):
         s = dataclasses.replace(sc, sensors=dataclasses.replace(sc.sensors, gps_epochs=epochs))
-        states = initial_states(s, build_trajectory(s))
-        stack = FullStack(s, system_ids(s), {n: st[4] for n, st in states.items()})
+        stack = FullStack(s, system_ids(s))
         try:
             phases[epochs] = {name: dev.mnav.emulator._next_gps_us for name, dev in stack.fleet.devices.items()}
         finally:

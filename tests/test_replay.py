@@ -23,9 +23,22 @@ FULLSTACK = ROOT / "hil" / "scenarios" / "thesis-fullstack.toml"
 
 @pytest.fixture(scope="module")
 def fleet_log(tmp_path_factory) -> Path:
-    """A 20 s full-stack run of the thesis fleet, recorded."""
+    """A 20 s full-stack run of the thesis fleet in its honest world, recorded."""
     out = tmp_path_factory.mktemp("fleet") / "log"
     sc = dataclasses.replace(scenario.load(FULLSTACK), duration_s=20.0)
+    sim.run(sc, record_dir=out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def one_clock_log(tmp_path_factory) -> Path:
+    """The same fleet with one clock for every robot, GPS fixes at the same epochs and exact
+    actuators: the world the closed-loop replay rebuilds today."""
+    from firmware_py.hil.world.actuators import ActuatorSpread
+    out = tmp_path_factory.mktemp("one-clock") / "log"
+    sc = scenario.load(FULLSTACK)
+    sc = dataclasses.replace(sc, duration_s=20.0, world=scenario.WorldSpec(), actuators=ActuatorSpread(),
+                             sensors=dataclasses.replace(sc.sensors, gps_epochs="shared"))
     sim.run(sc, record_dir=out)
     return out
 
@@ -33,10 +46,11 @@ def fleet_log(tmp_path_factory) -> Path:
 @pytest.mark.parametrize("robot", ["leader", "f1", "f2"])
 def test_open_loop_replay_is_bit_identical(fleet_log, robot):
     log = replay.load(fleet_log, robot)
-    assert len(log.commands) == 1000
+    n = len(log.commands)
+    assert abs(n - 1000) <= 1                   # 20 s at 50 Hz on the robot's own (drifting) clock
     out = replay.run(log)
     result = replay.report(out)
-    assert result["commands_total"] == result["commands_identical"] == 1000
+    assert result["commands_total"] == result["commands_identical"] == n
     assert result["first_divergence_t_s"] is None and "first_divergence" not in result
     assert result["log"]["torn_tail"] is False
 
@@ -47,7 +61,7 @@ def test_a_changed_gain_is_reported_at_its_first_tick(fleet_log):
     changed = replay.run(log, {"BSNN_K1": 12.0})
     result = replay.compare(log.commands, changed.commands, log.loop_t0_us)
     first = result["first_divergence"]
-    assert result["commands_identical"] < 1000 and result["commands_identical"] >= first["tick"]
+    assert result["commands_identical"] < len(log.commands) and result["commands_identical"] >= first["tick"]
     # the first differing tick is where the torque law first acts with a nonzero error
     i = first["tick"]
     assert base.commands[i] == log.commands[i] != changed.commands[i]
@@ -96,18 +110,26 @@ def test_the_replay_command_writes_the_result_keys(fleet_log, tmp_path, capsys):
     result = json.loads(out.read_text())
     for key in ("commands_total", "commands_identical", "first_divergence_t_s", "realtime_factor"):
         assert key in result
-    assert "1000 of 1000 commands bit-identical" in capsys.readouterr().out
+    n = result["commands_total"]
+    assert abs(n - 1000) <= 1 and f"{n} of {n} commands bit-identical" in capsys.readouterr().out
 
 
 # -- closed loop through a simulated plant ----------------------------------------------------
 
 @pytest.mark.parametrize("controller", [None, "lyapunov_nn"])
-def test_closed_loop_replay_converges(fleet_log, controller):
-    result = replay_plant.run(replay.load(fleet_log, "f1"), controller)
+def test_closed_loop_replay_converges(one_clock_log, controller):
+    result = replay_plant.run(replay.load(one_clock_log, "f1"), controller)
     assert result["aborted"] is None and result["nonfinite_commands"] == 0
     assert result["controller"] == (controller or "sdre")
     assert result["separation_error_rms_m"] < 0.05 and result["bearing_error_rms_deg"] < 1.0
     assert result["estimate_error_rms_m"] < 0.05          # the re-encoded sensors agree with the plant
+
+
+@pytest.mark.xfail(strict=True, reason="the closed-loop replay does not yet rebuild the sensor inputs of a robot "
+                                       "whose clock is offset and drifts from the world's")
+def test_closed_loop_replay_rebuilds_a_log_recorded_on_a_robots_own_clock(fleet_log):
+    result = replay_plant.run(replay.load(fleet_log, "f1"))
+    assert result["estimate_error_rms_m"] < 0.05
 
 
 def test_closed_loop_replay_needs_a_follower(fleet_log):

@@ -73,18 +73,33 @@ def test_impossible_devices_are_refused(bad):
 
 
 def test_actuator_errors_act_in_the_full_stack_and_each_robot_has_its_own():
-    """40 s of the thesis fleet (one process, rtk): an ESC dead band of 5 % and the servo's
-    20 ms frame take f1 (sdre) from 5.7 mm to about 24 mm separation RMS; without
-    ``[actuators]`` the devices are exact."""
+    """40 s of the thesis fleet (one process, rtk, its honest world): with an ESC dead band of
+    5 % and the servo's 20 ms frame every follower commands more drive torque to get the same
+    push (the dead band acts on its pulses); with exact devices it does not."""
     import dataclasses
     from pathlib import Path
     from firmware_py.hil import scenario
     from firmware_py.hil.run import sim
     sc = dataclasses.replace(scenario.load(Path(__file__).resolve().parents[1] / "hil" / "scenarios" / "thesis-fullstack.toml"),
                              duration_s=40.0)
-    exact = sim.run(sc).result["followers"][0]["separation_error_rms_m"]
-    worn = sim.run(dataclasses.replace(sc, actuators=ActuatorSpread(drive_deadband=0.05, servo_frame_s=0.02))).result
-    assert worn["followers"][0]["separation_error_rms_m"] > 2.0 * exact
+    def commanded_torque(actuators):
+        """Each follower's commanded drive torque (what its map turns into pulses), per tick."""
+        taus = {f.name: [] for f in sc.followers}
+
+        def inject(t_us, stack):
+            for name, values in taus.items():
+                values.append(stack.robots[name].command.tau_drive_n_m)
+        run = sim.run(dataclasses.replace(sc, actuators=actuators), inject=inject)
+        return run, {name: np.asarray(v) for name, v in taus.items()}
+
+    _, exact = commanded_torque(ActuatorSpread())
+    worn_run, worn_tau = commanded_torque(ActuatorSpread(drive_deadband=0.05, servo_frame_s=0.02))
+    worn = worn_run.result
+    # the followers push through the ESC's 5 N m dead band that their own maps do not know:
+    # over the last quarter their mean drive torque command rises by most of it
+    for name, tau in exact.items():
+        tail = slice(3 * len(tau) // 4, None)
+        assert np.mean(worn_tau[name][tail]) - np.mean(tau[tail]) > 2.5
     assert all(f["nonfinite_commands"] == 0 for f in worn["followers"])
 
 
@@ -93,11 +108,10 @@ def test_each_robot_in_the_fleet_draws_its_own_errors():
     from pathlib import Path
     from firmware_py.hil import scenario
     from firmware_py.hil.run.fullstack import FullStack
-    from firmware_py.hil.run.sim import build_trajectory, initial_states, system_ids
+    from firmware_py.hil.run.sim import system_ids
     sc = scenario.load(Path(__file__).resolve().parents[1] / "hil" / "scenarios" / "thesis-fullstack.toml")
     sc = dataclasses.replace(sc, actuators=ActuatorSpread(steer_trim_rad=0.01, drive_gain_error=0.1))
-    states = initial_states(sc, build_trajectory(sc))
-    stack = FullStack(sc, system_ids(sc), {n: s[4] for n, s in states.items()})
+    stack = FullStack(sc, system_ids(sc))
     try:
         errors = [dev.actuators.errors for dev in stack.fleet.devices.values()]
     finally:
@@ -105,7 +119,9 @@ def test_each_robot_in_the_fleet_draws_its_own_errors():
     assert len(set(errors)) == len(errors) and all(abs(e.steer_trim_rad) <= 0.01 for e in errors)
 
 
-@pytest.mark.parametrize("table, message", [({"sensors": {"mode": "truth", "gps_profile": None}, "actuators": {"steer_trim_rad": 0.01}}, "ESC and servo"),
+@pytest.mark.parametrize("table, message", [({"sensors": {"mode": "truth", "gps_profile": None, "gps_epochs": None},
+                                              "world": {"clock_offset_s": None, "clock_drift_ppm": None},
+                                              "actuators": {"steer_trim_rad": 0.01}}, "ESC and servo"),
                                             ({"actuators": {"drive_deadband": 1.5}}, "drive_deadband"),
                                             ({"actuators": {"steer_trim": 0.01}}, "steer_trim")])
 def test_the_actuators_table_is_checked(table, message, tmp_path):

@@ -25,6 +25,7 @@ SCENARIOS = Path(__file__).resolve().parents[1] / "hil" / "scenarios"
 def fullstack_scenario(duration_s: float, world: dict | None = None, **changes) -> scenario.Scenario:
     raw = tomllib.loads((SCENARIOS / "thesis-fullstack.toml").read_text())
     raw.update(duration_s=duration_s, **changes)
+    raw.pop("world", None)                       # the one shared clock unless ``world`` says
     if world is not None:
         raw["world"] = world
     return scenario.from_dict(raw, "thesis-fullstack (clocks)")

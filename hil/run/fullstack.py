@@ -40,7 +40,7 @@ from firmware_py.kernel.clock import SimClock
 from firmware_py.onboard.robot import Robot
 from firmware_py.onboard.runtime import Runtime
 from firmware_py.hil.world.clocks import RobotClock, robot_clocks
-from firmware_py.hil.world.devices import GPS_PERIOD_US, SPEED_WINDOW_S, RobotDevices, estimator_table
+from firmware_py.hil.world.devices import GPS_PERIOD_US, RobotDevices
 from firmware_py.hil.world.faults import FaultInjector
 from firmware_py.hil.world.gcs import GcsBridge
 from firmware_py.hil.world.gps_error import SharedGpsError, profile as gps_profile
@@ -67,30 +67,30 @@ def _plain(value: Any) -> Any:
 def robot_config(scenario: Scenario, name: str, system_id: int, urls: dict[str, str], *, follows_system_id: int = 1,
                  broadcast_rate_hz: float = 20.0, signing_key_file: str = "", record_dir: str | Path | None = None,
                  tlog_dir: str | Path | None = None) -> dict[str, Any]:
-    """The robot's configuration (the ``deploy/robot.toml`` layout) for HIL."""
-    p, m = scenario.plant, scenario.controller_model()
+    """The robot's configuration (the ``deploy/robot.toml`` layout) for HIL: the shipped
+    defaults, the scenario's ``[robot]`` tables, and what the HIL itself decides (identity,
+    devices, mission, controller, recorder). Nothing of the world -- plant, radio channel,
+    sensors' errors, clocks, actuators -- reaches it."""
     leader = scenario.leader
     follower = next((f for f in scenario.followers if f.name == name), None)
+    own = scenario.robot.tables
     raw: dict[str, Any] = {
         "robot": {"name": name, "system_id": system_id, "role": "follower" if follower else "leader",
                   "start_mode": "follower" if follower else "leader", "start_armed": True},
         "devices": {"mnav": urls["mnav"], "mnav_startup": True, "encoder": urls["encoder"], "pwm": urls["pwm"],
                     "pwm_protocol": "maestro", "radio": urls["radio"], "gcs": urls.get("gcs", "")},
-        "vehicle": {"mass_kg": m.mass_kg, "length_m": m.length_m, "wheel_radius_m": m.wheel_radius_m,
-                    "steer_tau_s": m.steer_tau_s, "steer_limit_rad": m.steer_limit_rad,
-                    "drive_torque_limit_n_m": m.drive_torque_limit_n_m, "steer_rate_limit_radps": p.steer_rate_limit_radps},
-        "calibration": {"speed_window_s": SPEED_WINDOW_S},
-        "estimator": estimator_table(gps_profile(scenario.sensors.gps_profile)),
+        "vehicle": dict(own.get("vehicle", {})),
+        "calibration": dict(own.get("calibration", {})),
+        "estimator": dict(own.get("estimator", {})),
         "leader": {"trajectory": leader.trajectory, "speed_mps": leader.speed_mps, "radius_m": leader.radius_m,
                    "turn": leader.turn, "start": _plain(leader.start), "waypoints": _plain(leader.waypoints),
                    "amplitude_m": leader.amplitude_m, "period_s": leader.period_s,
                    "stop_decel_mps2": leader.stop_decel_mps2, "gains": _plain(leader.gains)},
         "link": {"broadcast_rate_hz": broadcast_rate_hz, "signing_key_file": signing_key_file,
-                 "latency_floor_s": scenario.radio.latency_s if scenario.radio else 0.0,
-                 "tlog_dir": str(tlog_dir) if tlog_dir else ""},
+                 "tlog_dir": str(tlog_dir) if tlog_dir else "", **own.get("link", {})},
         "loop": {"control_rate_hz": scenario.control_rate_hz, "sensor_rate_hz": scenario.control_rate_hz},
         # as deploy/robot.toml: no faster than the MNAV's accelerometers (+-2 g) can follow
-        "failsafe": {"max_accel_mps2": MAX_ACCEL_MPS2},
+        "failsafe": {"max_accel_mps2": MAX_ACCEL_MPS2, **own.get("failsafe", {})},
         "recorder": {"enabled": record_dir is not None, "directory": str(record_dir or ""), "flush_interval_s": 1.0},
         "params": {"file": ""},
     }
@@ -125,8 +125,10 @@ class Fleet:
             key_path.parent.mkdir(parents=True, exist_ok=True)
             key_path.write_text(signing_key.hex() + "\n")
             key_file = str(key_path)
+        # the ESC and servo as built: the plant's limits on the shipped calibration (what a
+        # robot believes of them is its config's; the difference is a calibration error)
         cal = robot_config_mod.CalibrationTable()
-        m = scenario.controller_model()
+        body = scenario.plant.nominal_model()
         self.devices: dict[str, RobotDevices] = {}
         self.configs: dict[str, dict[str, Any]] = {}
         for idx, (name, sysid) in enumerate(system_ids.items()):
@@ -134,7 +136,8 @@ class Fleet:
             if scenario.sensors.gps_epochs == "own":     # each receiver at its own phase of the 4 Hz period
                 phase_us = int(np.random.default_rng((scenario.seed, 9, idx)).integers(0, GPS_PERIOD_US))
             dev = self.devices[name] = RobotDevices((scenario.seed, 5, idx), prof, shared, origin,
-                                                    m.wheel_radius_m, ActuatorMap.for_vehicle(m, cal.drive, cal.steering),
+                                                    body.wheel_radius_m,
+                                                    ActuatorMap.for_vehicle(body, cal.drive, cal.steering),
                                                     gps_phase_us=phase_us,
                                                     actuator_errors=scenario.actuators.draw(
                                                         np.random.default_rng((scenario.seed, 10, idx))))
@@ -201,11 +204,21 @@ class FullStack(OneProcessStack):
     """Every runtime in this process on simulated time, each on its own clock (``clocks``),
     its devices as ``sim://`` (a ``firmware_py.hil.run.sim.Stack``). The scenario's faults
     (``firmware_py.hil.world.faults``) act on its devices and radio; ``run``'s inject hook
-    gets the stack itself."""
+    gets the stack itself.
+
+    With a timing fault (``loop_stall``, ``tick_jitter``, ``sensor_latency``,
+    ``actuation_delay``) the world also acts between the ticks: the plants read their inputs
+    at every plant step (``plant_reads``), and before each read -- and before each tick's
+    sensing, for what falls just before it -- the stack runs, in world-time order, the late
+    wakes of the robots whose loop a fault times (the world's clock and the radio's set to the
+    wake; the runtime called once, ``loop.run_due`` at its local time) and hands the Maestros
+    the delayed PWM bytes due. Such a robot's loop runs at the ticks as without faults
+    whenever its wake is not late. Without a timing fault every runtime runs at the ticks
+    only (``run_due_local``)."""
 
     plant_reads = 1
 
-    def __init__(self, scenario: Scenario, system_ids: dict[str, int], start_steer: dict[str, float], *,
+    def __init__(self, scenario: Scenario, system_ids: dict[str, int], *,
                  signing_key: bytes | None = None, record_dir: str | Path | None = None,
                  tlog_dir: str | Path | None = None) -> None:
         self.scenario = scenario
@@ -220,6 +233,7 @@ class FullStack(OneProcessStack):
         self.fleet: Fleet | None = None
         self.network: RadioNetwork | None = None
         self.faults: FaultInjector | None = None
+        self._timed = False                         # a timing fault: the world acts between the ticks
         try:
             self.fleet = Fleet(scenario, system_ids, self._register, tag=self._sims.tag, signing_key=signing_key,
                                record_dir=record_dir, tlog_dir=tlog_dir)
@@ -229,11 +243,13 @@ class FullStack(OneProcessStack):
                 self.fleet.devices[name].encoder.reader_clock = self.clocks[name]
                 runtime = Runtime(cfg, self.clocks[name], self._wall_us,
                                   recorder_metadata={"scenario": scenario.name, "hil": True})
-                runtime.robot.start_steer(start_steer[name])
                 self.runtimes[name] = runtime
             self.robots = {name: runtime.robot for name, runtime in self.runtimes.items()}
             if scenario.faults:
                 self.faults = FaultInjector(scenario, self)
+            self._timed = self.faults is not None and self.faults.timing
+            if self._timed:
+                self.plant_reads = int(round(1.0 / (scenario.control_rate_hz * scenario.plant_step_s)))
         except BaseException:
             self.close()
             raise
@@ -244,6 +260,10 @@ class FullStack(OneProcessStack):
     def _wall_us(self) -> int:
         return SIM_EPOCH_UNIX_US + self.clock.now_us()
 
+    def wait_until(self, wall_deadline_s: float, wall0_s: float) -> None:
+        """Never waits: this stack runs on simulated time only (in real time the robots are
+        processes, ``firmware_py.hil.run.processes``)."""
+        return None
 
     def prepare(self, tick: Tick) -> FullStack:
         return self
@@ -251,14 +271,52 @@ class FullStack(OneProcessStack):
     def step(self, tick: Tick) -> dict[str, tuple[float, float]]:
         """One control period's start: the devices sense, every runtime runs its due tasks;
         the plants' inputs."""
-        self.clock.set_us(tick.t_us)
-        self.fleet.sense(tick.t_us, tick.states, tick.rates, self._lever_m)
+        t_us = tick.t_us
+        if self._timed:
+            self._between_ticks(t_us, inclusive=False)
+        self.clock.set_us(t_us)
+        self.fleet.sense(t_us, tick.states, tick.rates, self._lever_m)
+        if not self._timed:
+            for name, runtime in self.runtimes.items():
+                run_due_local(runtime.loop, self.clocks[name].now_us())
+            return self.fleet.plant_inputs(t_us)
+        self.faults.after_sense(t_us)
+        self._between_ticks(t_us, inclusive=True)
+        loops = self.faults.loops
         for name, runtime in self.runtimes.items():
-            run_due_local(runtime.loop, self.clocks[name].now_us())
-        return self.fleet.plant_inputs(tick.t_us)
+            timing = loops.get(name)
+            if timing is None:
+                run_due_local(runtime.loop, self.clocks[name].now_us())
+            elif timing.schedule(t_us):
+                run_due_local(runtime.loop, self.clocks[name].now_us())
+                timing.plan()
+        return self.fleet.plant_inputs(t_us)
 
     def plant_inputs(self, t_us: int) -> dict[str, tuple[float, float]]:
+        if self._timed:
+            self._between_ticks(t_us, inclusive=True)
         return self.fleet.plant_inputs(t_us)
+
+    def _between_ticks(self, t_us: int, inclusive: bool) -> None:
+        """Run the late wakes due before ``t_us`` (``inclusive``: or at it) in world-time order
+        (robots in fleet order at the same instant), each after the delayed PWM bytes due by
+        then; then the PWM bytes due by ``t_us``."""
+        faults = self.faults
+        order = list(self.runtimes)
+        while True:
+            due = [(timing.pending_us, order.index(name), name) for name, timing in faults.loops.items()
+                   if timing.pending_us is not None
+                   and (timing.pending_us < t_us or (inclusive and timing.pending_us == t_us))]
+            if not due:
+                break
+            wake_us, _, name = min(due)
+            faults.deliver(wake_us)
+            self.clock.set_us(wake_us)
+            self.network.advance(wake_us)
+            timing = faults.loops[name]
+            self.runtimes[name].loop.run_due(timing.wake())
+            timing.plan()
+        faults.deliver(t_us)
 
     def estimates(self) -> dict[str, Any]:
         return {name: runtime.nav.estimate() if runtime.nav.ready else None for name, runtime in self.runtimes.items()}

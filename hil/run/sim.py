@@ -289,7 +289,7 @@ def make_stack(scenario: Scenario, traj: trajectories.Trajectory, states: dict[s
         from firmware_py.hil.run.processes import ProcessStack
         return ProcessStack(scenario, system_ids(scenario), run_dir, signing_key=fleet_key(scenario),
                             record_dir=record_dir, tlog_dir=tlog_dir)
-    return FullStack(scenario, system_ids(scenario), {n: s[4] for n, s in states.items()},
+    return FullStack(scenario, system_ids(scenario),
                      signing_key=fleet_key(scenario), record_dir=record_dir, tlog_dir=tlog_dir)
 
 

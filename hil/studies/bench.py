@@ -58,7 +58,7 @@ def _median_call_us(fn, calls: int = 2000, rounds: int = 5) -> float:
 
 def step_costs(sc: scenario_mod.Scenario) -> dict[str, Any]:
     """Median CPU time of one controller step, and of one RK4 plant step as the baseline."""
-    model = sc.plant.nominal_model()
+    model = sc.controller_model()
     leader = LeaderState(1_000_000, 0.0, 0.0, 0.3, 5.0, 0.0132, 5.0 / 60.0)
     own = VehicleState(1_000_000, -0.9, 4.0, 0.32, 4.6, 0.0141, 0.083)
     setpoint = FormationSetpoint.from_degrees(4.0774, 78.8199)
@@ -130,7 +130,7 @@ def riccati_sequence(scenario_path: str | Path = RICCATI_SCENARIO) -> tuple[list
     out = sim.run(sc)
     tr = out.followers[0]
     g = follower.gains
-    p = sdre.sdc_params(sc.plant.nominal_model(), g)
+    p = sdre.sdc_params(sc.controller_model(), g)
     b = sdc.b_matrix(p)
     cols = {k: tr.array(k) for k in ("e1_m", "e2_m", "e3_rad", "e_v_mps", "e_phi_rad", "leader_speed_mps",
                                       "leader_yaw_rate_radps", "separation_m", "bearing_rad", "v_fd_mps",

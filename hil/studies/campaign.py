@@ -3,8 +3,8 @@
 A campaign file names a base scenario, the controllers to compare, and what to vary, either
 as a Monte Carlo (``runs`` samples, each drawn once from the campaign's seed and flown by
 every controller: a paired comparison) or as a grid (every combination of the listed
-values). Varied quantities change the *simulated* robot and world; the controllers keep the
-base scenario's nominal model (``[nominal]``) and their gains.
+values). Varied quantities change the *simulated* robot and world; the robots keep their
+configuration (the shipped defaults or the base's ``[robot]``) and their gains.
 
     name = "robustness"
     seed = 7
@@ -169,12 +169,10 @@ def from_dict(raw: dict[str, Any], path: Path) -> Campaign:
 
 def build_scenario(camp: Campaign, controller: str, sample: dict[str, float], index: int) -> scenario_mod.Scenario:
     """The base scenario with this sample applied to the simulated world and ``controller`` on
-    every follower; the controllers keep the base's nominal model."""
+    every follower; the robots keep their configuration."""
     base = camp.base
     sc = base if all(f.controller == controller for f in base.followers) else base.with_controller(controller)
     p = sc.plant
-    nominal = scenario_mod.NominalSpec(*(v if v is not None else getattr(p, k)
-                                         for k, v in dataclasses.asdict(sc.nominal).items()))
     fs = sample.get("friction_scale", 1.0)
     plant = dataclasses.replace(p, friction_rear_n=p.friction_rear_n * fs, friction_front_n=p.friction_front_n * fs,
                                 friction_lateral_n=p.friction_lateral_n * fs,
@@ -192,7 +190,7 @@ def build_scenario(camp: Campaign, controller: str, sample: dict[str, float], in
                                 heading_rad=sample.get("initial_heading_rad", e.heading_rad))
         followers.append(dataclasses.replace(f, initial_error=e))
     sensors = dataclasses.replace(sc.sensors, noise_fraction=sample.get("noise_fraction", sc.sensors.noise_fraction))
-    return dataclasses.replace(sc, name=f"{camp.name}#{index}", plant=plant, nominal=nominal, radio=radio,
+    return dataclasses.replace(sc, name=f"{camp.name}#{index}", plant=plant, radio=radio,
                                followers=tuple(followers), sensors=sensors, seed=camp.seed * 100003 + index)
 
 

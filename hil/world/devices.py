@@ -13,14 +13,13 @@ inputs. The robot's runtime opens them by URL like the real ones
 * Maestro: the emulator of ``firmware_py.hil.world.emulators.maestro``: commands in, servo pulses out, through
   the inverse actuator map to drive torque and steering command.
 
-What the filter is told of these sensors (``estimator_table``): the MNAV's noise densities,
-the encoder's resolution, the profile's GPS figures. A runtime learns nothing else from HIL.
+None of it reaches a robot's configuration: what its filter is told of these sensors is what
+its config says (``[robot.estimator]`` in a scenario, else the shipped defaults).
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
 
@@ -34,20 +33,7 @@ from firmware_py.hil.world.emulators.mnav import MnavEmulator, Truth
 from firmware_py.hil.world.gps_error import GpsErrorModel, GpsProfile, SharedGpsError
 
 MAX_STEP = 64
-SPEED_WINDOW_S = 0.02          # the M/T span of one control tick or more: the lag is 10-20 ms
-
-
 GPS_PERIOD_US = 250_000          # the MNAV's GPS: 4 Hz fixes (the emulator's default rate)
-
-
-def estimator_table(profile: GpsProfile, gps_latency_s: float = 0.1) -> dict[str, Any]:
-    """The ``[estimator]`` settings for these devices."""
-    return {"gps_pos_sigma_m": max(profile.white_sigma_m, 0.02),
-            "gps_vel_sigma_mps": max(profile.velocity_sigma_mps, 0.02),
-            "gps_latency_s": gps_latency_s,
-            # the MNAV's accelerometers and gyros (MnavNoise) at 50 Hz, and 2000-count wheels
-            "gyro_sigma_radps": 0.002 / math.sqrt(50.0) * 1.5, "accel_sigma_mps2": 0.05 / math.sqrt(50.0) * 2.0,
-            "wheel_speed_sigma_mps": 0.03, "carlike_sigma_radps": 0.01}
 
 
 class MnavDevice:

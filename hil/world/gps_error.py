@@ -23,12 +23,17 @@ Each receiver samples the shared process at its own fix times (``MnavEmulator``'
 Differencing two robots' fixes cancels the shared part up to its change between their epochs;
 what is left is both receivers' own and white errors.
 
-Profiles (issue 6 item 4):
+Profiles (per horizontal axis, 1 sigma):
 
-* ``standard``: 1.5 m white, 3 m shared Gauss-Markov with 60 s correlation, velocity 0.1 m/s.
-* ``rtk``: 2 cm white, no shared part, velocity 0.02 m/s. An RTK fix is relative to the base
-  station; the base's own survey error would shift every robot by the same constant, which
-  cancels in the relative positions and is not modelled.
+* ``standard`` (a single-frequency code receiver such as the MNAV100CA's): 1.0 m white per
+  fix; 0.15 m of its own, 30 s correlation (multipath at its antenna, its tracking loops);
+  3 m shared, 60 s correlation (orbits, satellite clocks, the ionosphere: common to receivers
+  a few metres apart); velocity 0.1 m/s. Correlation between two robots' errors: 0.90; their
+  relative position error is the own and white parts of both: per axis about 1.4 m per fix
+  before any filtering, 0.21 m for the slow part that no filter removes (0.3 m in the plane).
+* ``rtk`` (a carrier-phase fix against one base station, datasheets' "1 cm + 1 ppm"): 1 cm
+  white; 1 cm of its own, 30 s correlation (multipath); 2 cm shared, 600 s correlation (the
+  base station's residual, common to every rover on it); velocity 0.02 m/s. Correlation 0.67.
 
 Time is injected (``t_us`` of the simulated clock), randomness comes from generators the
 scenario seeds, so a HIL run is repeatable.
@@ -81,10 +86,10 @@ class GpsProfile:
 
 
 PROFILES: dict[str, GpsProfile] = {
-    "standard": GpsProfile("standard", white_sigma_m=1.5, shared_sigma_m=3.0, shared_tau_s=60.0,
-                           velocity_sigma_mps=0.1),
-    "rtk": GpsProfile("rtk", white_sigma_m=0.02, shared_sigma_m=0.0, shared_tau_s=60.0,
-                      velocity_sigma_mps=0.02),
+    "standard": GpsProfile("standard", white_sigma_m=1.0, shared_sigma_m=3.0, shared_tau_s=60.0,
+                           velocity_sigma_mps=0.1, own_sigma_m=0.15, own_tau_s=30.0),
+    "rtk": GpsProfile("rtk", white_sigma_m=0.01, shared_sigma_m=0.02, shared_tau_s=600.0,
+                      velocity_sigma_mps=0.02, own_sigma_m=0.01, own_tau_s=30.0),
 }
 
 
