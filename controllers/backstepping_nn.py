@@ -41,7 +41,7 @@ from typing import Literal
 import numpy as np
 
 from firmware_py.controllers import nn
-from firmware_py.controllers.api import FollowerParams, StepResult, check_signs, tick_dt
+from firmware_py.controllers.api import FollowerParams, StepResult, check_signs, tick_timing
 from firmware_py.controllers.geometry import FormationErrors, formation_errors, front_point_velocity
 from firmware_py.controllers.vehicle import steering_for_yaw_rate
 from firmware_py.kernel.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
@@ -138,7 +138,7 @@ def step(follower: VehicleState, leader: LeaderState, setpoint: FormationSetpoin
          params: FollowerParams[Gains], memory: Memory, noise: np.ndarray | None = None) -> StepResult:
     g = params.gains
     model = params.model
-    dt = tick_dt(follower.t_us, memory.t_us, params.nominal_dt_s, params.max_dt_s)
+    dt = tick_timing(follower.t_us, memory.t_us, params.nominal_dt_s).dt_s   # bounded after a gap
     v_fd, w_fd, err = velocity_law(follower, leader, setpoint, params)
     phi_fd = steering_for_yaw_rate(w_fd, v_fd, model, g.min_speed_mps)
     v_f, phi_f = follower.speed_mps, follower.steer_rad

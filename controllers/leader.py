@@ -20,7 +20,7 @@ import math
 from dataclasses import dataclass, field
 
 from firmware_py.controllers import speed_steer
-from firmware_py.controllers.api import StepResult, tick_dt
+from firmware_py.controllers.api import StepResult, tick_timing
 from firmware_py.controllers.geometry import rear_point
 from firmware_py.kernel.angles import wrap_angle
 from firmware_py.controllers.trajectories import ReferenceState
@@ -48,8 +48,8 @@ class LeaderMemory:
 
 
 def step(state: VehicleState, ref: ReferenceState, model: VehicleModel, gains: LeaderGains,
-         memory: LeaderMemory, nominal_dt_s: float = 0.02, max_dt_s: float = 0.1) -> StepResult:
-    dt = tick_dt(state.t_us, memory.t_us, nominal_dt_s, max_dt_s)
+         memory: LeaderMemory, nominal_dt_s: float = 0.02) -> StepResult:
+    dt = tick_timing(state.t_us, memory.t_us, nominal_dt_s).dt_s    # the speed integral's step, bounded
     rx, ry = rear_point(state.x_m, state.y_m, state.heading_rad, model.d_m)
     c, s = math.cos(state.heading_rad), math.sin(state.heading_rad)
     dx, dy = ref.x_m - rx, ref.y_m - ry

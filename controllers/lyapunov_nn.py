@@ -44,7 +44,7 @@ import numpy as np
 
 from firmware_py.controllers import nn
 from firmware_py.controllers import sdre as sdre_core
-from firmware_py.controllers.api import FollowerParams, StepResult, check_signs, tick_dt
+from firmware_py.controllers.api import FollowerParams, StepResult, check_signs, tick_timing
 from firmware_py.controllers.geometry import formation_errors
 from firmware_py.kernel.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
 
@@ -113,8 +113,9 @@ def step(follower: VehicleState, leader: LeaderState, setpoint: FormationSetpoin
     model = params.model
     length, d = model.length_m, model.d_m
     rm, tau_s = model.wheel_radius_m * model.mass_kg, model.steer_tau_s
-    dt = tick_dt(follower.t_us, memory.ff.t_us, params.nominal_dt_s, params.max_dt_s)
-    ff = sdre_core.feedforward(leader, setpoint, model, memory.ff, follower.t_us, dt, g.rate_filter_s, g.min_speed_mps)
+    timing = tick_timing(follower.t_us, memory.ff.t_us, params.nominal_dt_s)
+    ff = sdre_core.feedforward(leader, setpoint, model, memory.ff, follower.t_us, timing, g.rate_filter_s,
+                               g.min_speed_mps)
     err = formation_errors(leader.x_m, leader.y_m, leader.heading_rad, follower.x_m, follower.y_m,
                            follower.heading_rad, setpoint.separation_m, setpoint.bearing_rad, d)
     e1, e2, e3 = err.e1_m, err.e2_m, err.e3_rad
@@ -157,7 +158,7 @@ def step(follower: VehicleState, leader: LeaderState, setpoint: FormationSetpoin
              + (tau_s / g.k5) * g.k3 * v_fd * sin3 / (length * cos_phi * den) + phi_fd - e_phi + g.k5_small * sin_phi)
         s1 = g.k4 * e_v
     s2 = g.k5 * sin_phi
-    nets = memory.nets.learned(phi, (s1, s2), (g.nn_gain1, g.nn_gain2), (g.nn_k_new1, g.nn_k_new2), dt)
+    nets = memory.nets.learned(phi, (s1, s2), (g.nn_gain1, g.nn_gain2), (g.nn_k_new1, g.nn_k_new2), timing.dt_s)
     w1_norm, w2_norm = nets.norms()
     internals = {"e1_m": e1, "e2_m": e2, "e3_rad": e3, "v_fd_mps": v_fd, "phi_fd_rad": phi_fd,
                  "w_fd_radps": leader.yaw_rate_radps, "e_v_mps": e_v, "e_phi_rad": e_phi,

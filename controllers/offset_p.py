@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from firmware_py.controllers import speed_steer
-from firmware_py.controllers.api import FollowerParams, StepResult, check_signs, tick_dt
+from firmware_py.controllers.api import FollowerParams, StepResult, check_signs, tick_timing
 from firmware_py.controllers.geometry import desired_front_point, desired_pose, front_point
 from firmware_py.kernel.angles import wrap_angle
 from firmware_py.controllers.vehicle import clip, steering_for_yaw_rate
@@ -71,7 +71,7 @@ def step(follower: VehicleState, leader: LeaderState, setpoint: FormationSetpoin
     g = params.gains
     model = params.model
     d = model.d_m
-    dt = tick_dt(follower.t_us, memory.t_us, params.nominal_dt_s, params.max_dt_s)
+    dt = tick_timing(follower.t_us, memory.t_us, params.nominal_dt_s).dt_s   # bounded after a gap
     if params.formation == "front_point":
         tx, ty = desired_front_point(leader.x_m, leader.y_m, leader.heading_rad,
                                      setpoint.separation_m, setpoint.bearing_rad, d)

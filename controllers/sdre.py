@@ -2,18 +2,51 @@
 
 Each control tick: E = [e_F1, e_F2, e_F3, e_vF, e_phiF, z0], A(E) and B from ``sdc``
 (section 7: the nominal friction is in A), K(E) from the CARE (``riccati``, warm-started from
-the previous tick), U = [tau_F, u] = -K(E) E (203).
+the previous tick), U = [tau_F, u] = -K(E) E (203), plus the integral action below.
 
 Feed-forward (the thesis leaves it open): the rigid-formation motion of the desired pose,
 v_FD = v_L - w_L L_LFD sin(psi_LFD), w_FD = w_L, phi_FD = atan(L w_FD / v_FD) (74) -- on the
 thesis circle 4.6667 m/s and 0.01412 rad. Its rates (in a46, a56) are filtered backward
-differences over the ticks.
+differences over the ticks, restarted from zero after a gap between ticks (``api.tick_timing``).
 
 Working at the robot's rate and limits (see the README for the measurements): the weights
 are in physical units, Q on the errors and R = diag(1/tau_ref^2, 1/u_ref^2) on the drive
 torque (N m) and the steering command (rad); the thesis's R = I prices a radian of steering
 like a newton-metre of torque, so its gain asks for 12 rad of steering and, sampled at
 50 Hz, diverges.
+
+Integral action (the thesis has none, and gives no gain for it). A steering trim, a steering
+or drive gain error, a friction other than the nominal one in A: each is an input error d
+(the wheels get U + d), which -K(E) E can only balance with a standing error -- on the thesis
+circle about 34 mm of lateral error per 0.01 rad of trim. Each input gets an integral of the
+position part of its own Riccati command:
+
+    U = -K(E) E + I,   I' = k_I * (-K_p(E) e_p),   e_p = (e_F1, e_F2, e_F3),  K_p = K[:, 0:3]
+
+with k_I = diag(``ki_per_s``) (drive, steering), in 1/s. Why this form:
+
+* it integrates exactly the combination of errors by which the optimal law itself pushes
+  each input, so it needs no weights of its own (an integral state in the CARE would need Q
+  weights for it that the thesis never gives, and changes K(E) everywhere, with or without an
+  error to absorb), and it is zero at the formation: no error, no integration;
+* its rest point depends on the estimated pose only, not on the speed and steering estimates:
+  in a steady formation the heading error follows from the other two, so K_p e_p = 0 leaves
+  e_p = 0. The robot has no steering sensor and its filter's phi leans on the commanded u, so
+  a trim leaves e_phiF biased, and an integral of the whole -K E would balance that bias with
+  a position error. (A bias of the pose estimate itself no integral can see.)
+* a disturbance observer from the model would need E' from the estimates (noise) and the
+  model's unknown friction.
+
+Anti-windup: a channel's integral does not move while its command is at or beyond the
+actuator's limit (``VehicleModel``) and the signal pushes further, the steering integral not
+while the robot stands (|v_F| < ``min_speed_mps``: steering moves nothing), and each is
+clipped to ``i_limit_n_m`` / ``i_limit_rad`` (defaults: about twice the thesis circle's whole
+drive torque, five times a 0.01 rad trim). The integrals step with the tick's bounded dt
+(``api.tick_timing``), are held through a safe stop, and start from zero whenever the law is
+(re)initialised (``init``: a fresh memory). Default k_I = 0.5/s for both inputs: a 2 s time
+constant, slower than the position loop (settled in about 3 s from the scenarios' initial
+errors) so the two do not fight; 0.2 to 1/s measured alike in full-stack HIL with the
+``[actuators]`` errors.
 
 Fallback when the Riccati equation has no usable solution (``RiccatiError``): the last good
 gain for up to ``fallback_hold_s``, then a safe stop (no torque, wheels straight), counted
@@ -22,6 +55,7 @@ in the internals. The controller is pure; everything it carries is in its memory
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -30,9 +64,9 @@ from typing import Literal
 import numpy as np
 
 from firmware_py.controllers import riccati, sdc
-from firmware_py.controllers.api import FollowerParams, StepResult, check_signs, tick_dt
+from firmware_py.controllers.api import FollowerParams, StepResult, TickTiming, check_signs, tick_timing
 from firmware_py.controllers.geometry import FormationErrors, formation_errors
-from firmware_py.controllers.vehicle import VehicleModel, steering_for_yaw_rate
+from firmware_py.controllers.vehicle import VehicleModel, clip, steering_for_yaw_rate
 from firmware_py.kernel.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
 
 NAME = "sdre"
@@ -59,13 +93,25 @@ class Gains:
     fallback_hold_s: float = 0.5         # last good gain this long, then a safe stop
     riccati_tol: float = 1e-9
     min_speed_mps: float = 0.1
+    # integral action (module docstring; the thesis gives none): the rate at which each input's
+    # integral takes up the position part of its Riccati command, (drive, steering) in 1/s (0: off),
+    # and the integrals' bounds
+    ki_per_s: tuple[float, ...] = (0.5, 0.5)
+    i_limit_n_m: float = 10.0
+    i_limit_rad: float = 0.05
 
     def validate(self) -> None:
         check_weights(self.q_diag, self.r_diag)
         if self.a46 not in ("corrected", "printed"):
             raise ValueError(f"a46 must be 'corrected' or 'printed', got {self.a46!r}")
         check_signs(self, ("lambda_per_s", "z0"),
-                    ("friction_rear_n", "friction_front_n", "friction_lateral_n", "rate_filter_s", "fallback_hold_s"))
+                    ("friction_rear_n", "friction_front_n", "friction_lateral_n", "rate_filter_s", "fallback_hold_s",
+                     "i_limit_n_m", "i_limit_rad"))
+        if len(self.ki_per_s) != 2 or not all(math.isfinite(k) and k >= 0.0 for k in self.ki_per_s):
+            raise ValueError(f"gain ki_per_s needs 2 finite values >= 0 (drive, steering), got {self.ki_per_s!r}")
+        if not (math.isfinite(self.i_limit_n_m) and math.isfinite(self.i_limit_rad)):
+            raise ValueError(f"gains i_limit_n_m and i_limit_rad must be finite, got "
+                             f"{self.i_limit_n_m!r} and {self.i_limit_rad!r}")
 
 
 def check_weights(q_diag: tuple[float, ...], r_diag: tuple[float, ...]) -> None:
@@ -93,6 +139,7 @@ class Memory:
     k_good: np.ndarray | None = None     # last good gain
     t_good_us: int | None = None
     riccati_failures: int = 0
+    integral: tuple[float, float] = (0.0, 0.0)   # sdre's integral action (N m, rad); sdre_nn leaves it 0
 
 
 def require_thesis_formation(name: str, params: FollowerParams) -> None:
@@ -117,13 +164,15 @@ def sdc_params(model: VehicleModel, g: Gains) -> sdc.SdcParams:
 
 
 def feedforward(leader: LeaderState, setpoint: FormationSetpoint, model: VehicleModel, previous: Feedforward,
-                t_us: int, dt_s: float, filter_s: float, min_speed_mps: float) -> Feedforward:
-    """Rigid-formation v_FD, phi_FD and their filtered rates."""
+                t_us: int, timing: TickTiming, filter_s: float, min_speed_mps: float) -> Feedforward:
+    """Rigid-formation v_FD, phi_FD and their filtered rates; the rates start from zero on the
+    first tick and after a gap (``timing.restart``, see ``api.tick_timing``)."""
     w_l = leader.yaw_rate_radps
     v_fd = leader.speed_mps - w_l * setpoint.separation_m * math.sin(setpoint.bearing_rad)
     phi_fd = steering_for_yaw_rate(w_l, v_fd, model, min_speed_mps)
-    if previous.t_us is None:
+    if previous.t_us is None or timing.restart:
         return Feedforward(t_us, v_fd, phi_fd, 0.0, 0.0)
+    dt_s = timing.dt_s
     blend = dt_s / (filter_s + dt_s)
     v_rate = previous.v_fd_rate + blend * ((v_fd - previous.v_fd) / dt_s - previous.v_fd_rate)
     phi_rate = previous.phi_fd_rate + blend * ((phi_fd - previous.phi_fd) / dt_s - previous.phi_fd_rate)
@@ -182,7 +231,7 @@ def riccati_gain(problem: riccati.BiasedProblem, a: np.ndarray, t_us: int, tol: 
 class Tick:
     """One tick of the SDRE core: the feed-forward, the error state, the gain (or None)."""
 
-    dt_s: float
+    dt_s: float                  # bounded (``api.tick_timing``)
     ff: Feedforward
     e: np.ndarray
     err: FormationErrors
@@ -198,14 +247,15 @@ def solve_tick(follower: VehicleState, leader: LeaderState, setpoint: FormationS
     with the fallback; shared by ``sdre`` and ``sdre_nn`` (whose gains carry the same names)."""
     g = params.gains
     model = params.model
-    dt = tick_dt(follower.t_us, memory.ff.t_us, params.nominal_dt_s, params.max_dt_s)
-    ff = feedforward(leader, setpoint, model, memory.ff, follower.t_us, dt, g.rate_filter_s, g.min_speed_mps)
+    timing = tick_timing(follower.t_us, memory.ff.t_us, params.nominal_dt_s)
+    ff = feedforward(leader, setpoint, model, memory.ff, follower.t_us, timing, g.rate_filter_s, g.min_speed_mps)
     e, op, err = error_state(follower, leader, setpoint, ff, model, g.z0)
     out = riccati_gain(problem_for(p, g.q_diag, g.r_diag), sdc.a_matrix(e, op, p, friction), follower.t_us,
                        g.riccati_tol, g.fallback_hold_s, memory.s, memory.k_good, memory.t_good_us,
                        memory.riccati_failures)
-    tick = Tick(dt, ff, e, err, out.k, out.s, out.failures, out.newton_steps)
-    return tick, Memory(ff, out.s if out.s is not None else memory.s, out.k_good, out.t_good_us, out.failures)
+    tick = Tick(timing.dt_s, ff, e, err, out.k, out.s, out.failures, out.newton_steps)
+    return tick, dataclasses.replace(memory, ff=ff, s=out.s if out.s is not None else memory.s, k_good=out.k_good,
+                                     t_good_us=out.t_good_us, riccati_failures=out.failures)
 
 
 def core_internals(tick: Tick, leader: LeaderState) -> dict[str, float]:
@@ -216,9 +266,36 @@ def core_internals(tick: Tick, leader: LeaderState) -> dict[str, float]:
             "riccati_failures": float(tick.failures), "newton_steps": float(tick.newton_steps)}
 
 
+def integrate(integral: tuple[float, float], signal: tuple[float, float], command: tuple[float, float],
+              speed_mps: float, params: FollowerParams[Gains], dt_s: float) -> tuple[float, float]:
+    """(I_tau, I_u) one step on: each channel's integral moves by ``ki * signal * dt`` unless its
+    term is off (ki = 0), its command is at or beyond the actuator's limit with the signal
+    pushing further, or (steering) the robot stands; then it is clipped to its bound."""
+    g, model = params.gains, params.model
+    out = []
+    for i, (acc, sig, cmd, rate, bound, limit) in enumerate(zip(
+            integral, signal, command, g.ki_per_s, (g.i_limit_n_m, g.i_limit_rad),
+            (model.drive_torque_limit_n_m, model.steer_limit_rad))):
+        saturated = (cmd >= limit and sig > 0.0) or (cmd <= -limit and sig < 0.0)
+        standing = i == 1 and abs(speed_mps) < g.min_speed_mps     # steering moves nothing at rest
+        if rate > 0.0 and not saturated and not standing and math.isfinite(sig):
+            acc = clip(acc + rate * sig * dt_s, bound)
+        out.append(acc)
+    return out[0], out[1]
+
+
 def step(follower: VehicleState, leader: LeaderState, setpoint: FormationSetpoint, params: FollowerParams[Gains],
          memory: Memory, noise: np.ndarray | None = None) -> StepResult:
     tick, memory = solve_tick(follower, leader, setpoint, params, sdc_params(params.model, params.gains), True, memory)
-    tau, u = (0.0, 0.0) if tick.k is None else (-(tick.k @ tick.e)).tolist()   # no gain: safe stop
-    internals = core_internals(tick, leader) | {"u_opt_tau_n_m": tau, "u_opt_steer_rad": u}
+    i_tau, i_u = memory.integral
+    if tick.k is None:                 # no gain: safe stop, the integrals held
+        tau_opt = u_opt = tau = u = 0.0
+    else:
+        tau_opt, u_opt = (-(tick.k @ tick.e)).tolist()
+        tau, u = tau_opt + i_tau, u_opt + i_u
+        sig_tau, sig_u = (-(tick.k[:, :3] @ tick.e[:3])).tolist()     # the position part of -K E
+        integral = integrate(memory.integral, (sig_tau, sig_u), (tau, u), follower.speed_mps, params, tick.dt_s)
+        memory = dataclasses.replace(memory, integral=integral)
+    internals = core_internals(tick, leader) | {"u_opt_tau_n_m": tau_opt, "u_opt_steer_rad": u_opt,
+                                                "integral_tau_n_m": i_tau, "integral_steer_rad": i_u}
     return StepResult(DriveCommand(follower.t_us, tau, u), memory, internals)

@@ -11,9 +11,11 @@ from scipy.linalg import solve_continuous_are
 
 from firmware_py.controllers import riccati, sdc, sdre, sdre_nn
 from firmware_py.controllers.api import FollowerParams
+from firmware_py.controllers.geometry import desired_pose
 from firmware_py.controllers.vehicle import VehicleModel
 from firmware_py.hil import scenario
 from firmware_py.hil.run import sim
+from firmware_py.kernel.messages import FormationSetpoint, LeaderState, VehicleState
 
 
 def solve_care(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, tol: float = 1e-9,
@@ -256,3 +258,121 @@ def test_lyapunov_nn_gains_are_validated():
         lyapunov_nn.Gains(variant="other").validate()
     with pytest.raises(ValueError, match="k4"):
         lyapunov_nn.Gains(k4=0.0).validate()
+
+
+# -- integral action ---------------------------------------------------------------------------
+
+SETPOINT = (4.0774, 78.8199)
+
+
+def circle_with_trim(ki_per_s, trim_rad=0.01, duration_s=30.0):
+    """sdre driving the thesis model -- kinematics (16)/(30), drive (75) with the SDRE's own
+    nominal friction, steering lag (23) -- on the leader's 60 m circle, from the desired pose,
+    with a steering trim: the wheels get u + trim. The mean (e_F1, e_F2, e_F3) of the last
+    second and the integrals at the end."""
+    model = VehicleModel()
+    gains = dataclasses.replace(sdre.Gains(), ki_per_s=ki_per_s)
+    params = FollowerParams(model, gains)
+    length, d, rm = model.length_m, model.d_m, model.wheel_radius_m * model.mass_kg
+    sp = FormationSetpoint.from_degrees(*SETPOINT)
+    v_l, phi_l = 5.0, math.atan(length / 60.0)
+    w_l = v_l * math.tan(phi_l) / length
+
+    def leader(t_us):
+        t = t_us * 1e-6
+        th = w_l * t
+        return LeaderState(t_us, v_l / w_l * math.sin(th) + d * (math.cos(th) - 1.0),
+                           v_l / w_l * (1.0 - math.cos(th)) + d * math.sin(th), th, v_l, phi_l, w_l)
+
+    def rhs(x, tau, u):
+        _, _, th, v, phi = x
+        w = v * math.tan(phi) / length
+        friction = (gains.friction_rear_n + gains.friction_front_n * math.cos(phi)
+                    + gains.friction_lateral_n * abs(math.sin(phi)))
+        return np.array((v * math.cos(th) - d * w * math.sin(th), v * math.sin(th) + d * w * math.cos(th), w,
+                         tau / rm - friction / model.mass_kg + d * w * w, (u - phi) / model.steer_tau_s))
+
+    xd, yd, thd = desired_pose(0.0, 0.0, 0.0, sp.separation_m, sp.bearing_rad, d)
+    v_fd = v_l - w_l * sp.separation_m * math.sin(sp.bearing_rad)
+    x = np.array((xd, yd, thd, v_fd, math.atan(w_l * length / v_fd)))
+    memory, errors = sdre.init(params, 0), []
+    h = 0.005
+    for k in range(int(duration_s / 0.02)):
+        t_us = 20_000 * k
+        own = VehicleState(t_us, *x.tolist(), x[3] * math.tan(x[4]) / length)
+        out = sdre.step(own, leader(t_us), sp, params, memory)
+        memory = out.memory
+        errors.append((out.internals["e1_m"], out.internals["e2_m"], out.internals["e3_rad"]))
+        tau = min(max(out.command.tau_drive_n_m, -model.drive_torque_limit_n_m), model.drive_torque_limit_n_m)
+        u = min(max(out.command.steer_cmd_rad, -model.steer_limit_rad), model.steer_limit_rad) + trim_rad
+        for _ in range(4):                       # RK4, 5 ms, the command held over the tick
+            k1 = rhs(x, tau, u)
+            k2 = rhs(x + 0.5 * h * k1, tau, u)
+            k3 = rhs(x + 0.5 * h * k2, tau, u)
+            k4 = rhs(x + h * k3, tau, u)
+            x = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return np.mean(errors[-50:], axis=0), memory.integral
+
+
+def test_the_integral_takes_up_a_steering_trim():
+    without, i_without = circle_with_trim((0.0, 0.0))
+    with_term, (_, i_u) = circle_with_trim(sdre.Gains().ki_per_s)
+    assert abs(without[1]) > 0.02                          # the trim's standing lateral error
+    assert i_without == (0.0, 0.0)
+    assert np.all(np.abs(with_term[:2]) < 1e-3) and abs(with_term[2]) < 1e-3
+    assert i_u == pytest.approx(-0.01, abs=1e-3)           # the integral is the trim's opposite
+
+
+def far_from_the_formation(t_us, back_m, side_m):
+    model = VehicleModel()
+    sp = FormationSetpoint.from_degrees(*SETPOINT)
+    phi_l = math.atan(model.length_m / 60.0)
+    leader = LeaderState(t_us, 0.0, 0.0, 0.3, 5.0, phi_l, 5.0 * math.tan(phi_l) / model.length_m)
+    xd, yd, thd = desired_pose(0.0, 0.0, 0.3, sp.separation_m, sp.bearing_rad, model.d_m)
+    c, s = math.cos(thd), math.sin(thd)
+    own = VehicleState(t_us, xd - back_m * c + side_m * s, yd - back_m * s - side_m * c, thd, 4.667, 0.0141, 0.083)
+    return own, leader, sp
+
+
+def hold_error(model, back_m, side_m, ticks=200):
+    params = FollowerParams(model, sdre.Gains())
+    memory = sdre.init(params, 0)
+    for k in range(ticks):
+        out = sdre.step(*far_from_the_formation(20_000 * k, back_m, side_m), params, memory)
+        memory = out.memory
+    return out, memory
+
+
+def test_the_integral_does_not_wind_up_while_saturated_and_is_bounded():
+    model = VehicleModel()
+    out, memory = hold_error(model, 20.0, 3.0)             # 20 m behind, 3 m aside: both commands saturated
+    assert out.command.tau_drive_n_m > model.drive_torque_limit_n_m
+    assert out.command.steer_cmd_rad > model.steer_limit_rad
+    assert memory.integral == (0.0, 0.0)
+    # the same error with limits it does not reach: the integrals run to their bounds and stop there
+    unlimited = dataclasses.replace(model, drive_torque_limit_n_m=1e6, steer_limit_rad=100.0)
+    g = sdre.Gains()
+    assert hold_error(unlimited, 20.0, 3.0)[1].integral == (g.i_limit_n_m, g.i_limit_rad)
+    assert hold_error(model, -0.3, -0.2, ticks=400)[1].integral == (-g.i_limit_n_m, -g.i_limit_rad)
+    assert sdre.init(FollowerParams(model, g), 0).integral == (0.0, 0.0)    # (re)initialised: reset
+
+
+def test_the_steering_integral_holds_while_standing():
+    params = FollowerParams(VehicleModel(), sdre.Gains())
+
+    def steering_integral(speed_mps):
+        memory = sdre.init(params, 0)
+        for k in range(50):
+            own, leader, sp = far_from_the_formation(20_000 * k, 0.3, 0.2)
+            memory = sdre.step(dataclasses.replace(own, speed_mps=speed_mps), leader, sp, params, memory).memory
+        return memory.integral[1]
+
+    assert steering_integral(0.0) == 0.0 and steering_integral(4.667) != 0.0
+
+
+@pytest.mark.parametrize("change, match", [({"ki_per_s": (0.5,)}, "ki_per_s"), ({"ki_per_s": (0.5, -1.0)}, "ki_per_s"),
+                                           ({"i_limit_n_m": -1.0}, "i_limit_n_m"),
+                                           ({"i_limit_rad": math.inf}, "i_limit")])
+def test_integral_gains_are_validated(change, match):
+    with pytest.raises(ValueError, match=match):
+        sdre.Gains(**change).validate()
