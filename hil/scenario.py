@@ -6,13 +6,13 @@ errors naming the key and the file.
 Additions to the contract (allowed by it): top-level ``control_rate_hz`` (50) and
 ``plant_step_s`` (0.001); ``[leader]`` ``stop_decel_mps2`` (waypoints) and ``[leader.gains]``;
 ``[plant]`` ``friction_speed_eps_mps``, ``steer_rate_limit_radps``, ``actuation_delay_s``; ``[robot]`` (what every
-robot's configuration says, see ``RobotSpec``); per follower ``[followers.gains]`` by the controller's own
+robot's configuration says, see ``RobotTables``); per follower ``[followers.gains]`` by the controller's own
 gain names and ``gains_file``; ``[radio] signing``, ``jitter_s``, ``loss_burst_frames``. Without a ``[radio]`` table the link is
 ideal (the followed robot's state every tick); with one, each robot's runtime broadcasts its
 state as MAVLink frames over ``firmware_py.hil.world.radio``'s channel and each follower's runtime decodes them
 into its ``firmware_py.estimator.leader_predictor``.
 ``[world]`` ``clock_offset_s``, ``clock_drift_ppm``: each robot's own monotonic clock
-(``firmware_py.hil.world.clocks``), one-process full-stack runs only.
+(``firmware_py.hil.world.clocks``), full-stack runs (one process and real time).
 """
 
 from __future__ import annotations
@@ -108,8 +108,9 @@ class WorldSpec:
     """``[world]``: what the world gives each robot beyond its plant and devices, here its own
     monotonic clock (``firmware_py.hil.world.clocks``): each robot's clock offset is drawn from
     the seed uniformly in [0, ``clock_offset_s``], its drift in [-``clock_drift_ppm``,
-    +``clock_drift_ppm``] ppm. One-process full-stack runs only (``[sensors] mode = "emulated"``,
-    not ``--realtime``); the defaults are one clock shared by every robot."""
+    +``clock_drift_ppm``] ppm. Full-stack runs only (``[sensors] mode = "emulated"``; in real
+    time each robot process runs on the host's CLOCK_MONOTONIC with its offset and drift); the
+    defaults are one clock shared by every robot."""
 
     clock_offset_s: float = 0.0
     clock_drift_ppm: float = 0.0
@@ -124,7 +125,7 @@ ROBOT_LINK_KEYS = ("latency_floor_s", "leader_timing", "timesync_rate_hz")
 
 
 @dataclass(frozen=True)
-class RobotSpec:
+class RobotTables:
     """``[robot]``: what every robot's configuration says beyond the shipped defaults, in the
     robot config's own tables (``deploy/robot.toml``): ``[robot.vehicle]`` (the body and limits
     its controllers and filter are designed with), ``[robot.calibration]``,
@@ -142,7 +143,7 @@ class RobotSpec:
                             v.drive_torque_limit_n_m)
 
 
-def _robot_spec(robot_t: dict[str, Any], source: str) -> RobotSpec:
+def _robot_spec(robot_t: dict[str, Any], source: str) -> RobotTables:
     where = f"{source} [robot]"
     for key, value in robot_t.items():
         if key not in ROBOT_TABLES:
@@ -161,7 +162,7 @@ def _robot_spec(robot_t: dict[str, Any], source: str) -> RobotSpec:
         cfg = robot_config_mod.from_dict(trial, where)
     except robot_config_mod.ConfigError as exc:
         raise ScenarioError(str(exc)) from None
-    return RobotSpec({k: dict(v) for k, v in robot_t.items()}, cfg.vehicle)
+    return RobotTables({k: dict(v) for k, v in robot_t.items()}, cfg.vehicle)
 
 
 @dataclass(frozen=True)
@@ -176,7 +177,7 @@ class Scenario:
     followers: tuple[FollowerSpec, ...]
     sensors: SensorsSpec
     radio: RadioSpec | None = None        # None: an ideal link (the leader's state every tick)
-    robot: RobotSpec = RobotSpec()
+    robot: RobotTables = RobotTables()
     source: str = "<memory>"
     gcs: GcsSpec | None = None
     faults: tuple[FaultSpec, ...] = ()
@@ -476,7 +477,7 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         raise ScenarioError(f"{source} [world] clock_drift_ppm: must be in [0, 1e6) ppm, got {world.clock_drift_ppm!r}")
     if sensors.mode != "emulated" and world.clock_keys():
         raise ScenarioError(f"{source} [world] {', '.join(world.clock_keys())}: the robots' own clocks act only in "
-                            f"one-process full-stack runs ([sensors] mode = \"emulated\", not --realtime)")
+                            f"full-stack runs ([sensors] mode = \"emulated\")")
     actuators = parse(ActuatorSpread, actuators_t, f"{source} [actuators]")
     for key in ("steer_trim_rad", "steer_gain_error", "drive_gain_error", "drive_deadband", "servo_frame_s"):
         value = getattr(actuators, key)

@@ -39,7 +39,7 @@ from firmware_py.onboard import config as robot_config_mod
 from firmware_py.kernel.clock import SimClock
 from firmware_py.onboard.robot import Robot
 from firmware_py.onboard.runtime import Runtime
-from firmware_py.hil.world.clocks import RobotClock, robot_clocks
+from firmware_py.hil.world.clocks import RobotClock, clocks_report, robot_clocks
 from firmware_py.hil.world.devices import GPS_PERIOD_US, RobotDevices
 from firmware_py.hil.world.faults import FaultInjector
 from firmware_py.hil.world.gcs import GcsBridge
@@ -328,7 +328,10 @@ class FullStack(OneProcessStack):
         return finals, {name: robot.nonfinite for name, robot in self.robots.items()}
 
     def report(self, run: results.SimRun) -> dict[str, Any]:
-        return {} if self.faults is None else {"faults": self.faults.report()}
+        out: dict[str, Any] = {"robot_clocks": clocks_report(self.clocks)}
+        if self.faults is not None:
+            out["faults"] = self.faults.report()
+        return out
 
     def close(self) -> None:
         for runtime in self.runtimes.values():

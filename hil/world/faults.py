@@ -1,8 +1,8 @@
 """Fault injection in full-stack HIL (the scenario's ``[[faults]]``) and what each fault did.
 
 Every fault acts where it would on the fleet -- on a device's bytes, on the radio channel, on a
-cable -- never inside a robot's runtime, which finds out as it would on the road. ``target``
-names one robot; empty, every follower.
+cable, on when a robot's loop gets the processor -- never inside a robot's runtime, which finds
+out as it would on the road. ``target`` names one robot; empty, every follower.
 
 | kind | what happens | expected behaviour |
 |---|---|---|
@@ -17,16 +17,43 @@ names one robot; empty, every follower.
 | ``actuator_link_loss`` | the PWM controller's USB link is unplugged | stop (stays stopped: ``resume_actuator`` off) |
 | ``mnav_garbage`` | 40-byte bursts of noise in the MNAV's stream at ``rate_hz`` | continue (the decoder resynchronises) |
 | ``manual_override`` | the R/C switch is on | manual at once; the mode resumes when it is off |
+| ``loop_stall`` | the target's loop does not run for ``duration_s`` (every ``period_s`` until ``until_s``); its devices keep sending, its outputs stop (the Maestro holds the last pulses, its radio is silent); it wakes once at the stall's end | <= 1 s: continue (the formation recovers); longer: stop (controlled or not) rather than drive on a stale estimate -- as measured the runtime continues (2 s: the formation recovers slowly; 3 s: it is lost while the supervisor runs) |
+| ``tick_jitter`` | each wake of the target's loop is late by an exponential draw of mean ``jitter_s`` (at most one control period) | continue |
+| ``sensor_latency`` | the MNAV's and the encoder's bytes reach the target ``latency_s`` (+ exponential ``jitter_s``) later, in order | continue |
+| ``actuation_delay`` | the target's PWM bytes reach its Maestro ``latency_s`` (+ exponential ``jitter_s``) later, in order | continue (the supervisor cannot see it; how well the formation holds is the delay margin's question) |
 
 Behaviour as measured: the worst decision the target's supervisor took from the fault's start
 to 5 s after its end (run < predict < controlled stop < stop; manual), ``reject`` for a spoof
 whose frames were refused while it kept running. Detection: the first tick its supervisor left
 "run" or a counter of the fault's kind moved (gated wheel speeds, refused frames, decoder
-resyncs). Recovery: from the fault's end until it runs again.
+resyncs, the control task's skipped periods). Recovery: from the fault's end until it runs
+again. A loop_stall's end is its last stall's.
+
+What each timing fault did is in its report's ``applied``:
+
+- ``loop_stall``: ``stalls`` (stalls that held a wake of the loop; a stall between two wakes
+  holds none) and ``stalled_s`` (their total, from each held wake to the wake at the stall's end).
+- ``tick_jitter``: ``wakes`` (late wakes), ``late_s_mean`` and ``late_s_max`` (the lateness applied).
+- ``sensor_latency``, ``actuation_delay``: ``chunks`` (the device's writes delayed: an MNAV packet
+  or a tick's encoder records; a PWM write), ``delay_s_mean`` and ``delay_s_max`` (from the
+  write to its arrival: the fixed and random delays, and the wait behind an earlier chunk that
+  keeps the bytes in order), per device in ``by_device``.
+
+The timing faults need the world to act between the control ticks. A robot's loop
+(``LoopTiming``) runs as without faults at each tick (``run_due_local``) until a wake is
+late or held: then it runs once at the wake's world time, ``loop.run_due(local)`` -- each due
+task once, the periods it missed skipped, as the real loop after a late wake. The devices'
+bytes go through ``DelayLine``s (the stack pulls the sensors' bytes after each sense; the
+Maestro gets its delayed bytes at their arrival). ``firmware_py.hil.run.fullstack.FullStack``
+runs the late wakes and the deliveries in time order and, with a timing fault, has the plants
+read their inputs at every plant step. The jitter and delay draws come from the scenario's
+seed, one stream per fault, target and device.
 """
 
 from __future__ import annotations
 
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -36,10 +63,11 @@ from firmware_py.drivers.encoder.evdev import EV_REL, EV_SYN, REL_X, SYN_REPORT,
 from firmware_py.onboard.link import leader as leader_msgs
 from firmware_py.drivers.radio.mavlink import MavCodec
 from firmware_py.kernel.messages import LeaderState
-from firmware_py.hil.scenario import FaultSpec, Scenario
+from firmware_py.hil.scenario import TIMING_FAULT_KINDS, FaultSpec, Scenario
 
 SEVERITY = {"run": 0, "predict": 1, "controlled_stop": 2, "stop": 3}
 WATCH_AFTER_S = 5.0
+LONGEST_HARMLESS_STALL_S = 1.0       # loop_stall: up to this long the formation recovers (thesis-fullstack, measured)
 
 
 def expected(fault: FaultSpec, dead_reckoning_s: float = 15.0, leader_stale_s: float = 1.0,
@@ -50,8 +78,11 @@ def expected(fault: FaultSpec, dead_reckoning_s: float = 15.0, leader_stale_s: f
         if d <= leader_stale_s:
             return {"continue", "predict"}
         return {"predict"} if d < leader_timeout_s else {"controlled_stop"}
-    if k in ("latency_spike", "radio_loss", "encoder_stuck", "encoder_glitch", "mnav_garbage"):
+    if k in ("latency_spike", "radio_loss", "encoder_stuck", "encoder_glitch", "mnav_garbage",
+             "tick_jitter", "sensor_latency", "actuation_delay"):
         return {"continue"}
+    if k == "loop_stall":
+        return {"continue"} if d <= LONGEST_HARMLESS_STALL_S else {"controlled_stop", "stop"}
     if k == "leader_spoof":
         return {"reject"}
     if k == "gps_loss":
@@ -61,9 +92,15 @@ def expected(fault: FaultSpec, dead_reckoning_s: float = 15.0, leader_stale_s: f
     return {"manual"}
 
 
+def _us(t_s: float) -> int:
+    return int(round(t_s * 1e6))
+
+
 @dataclass
 class Watch:
-    """One fault on one robot: what its supervisor and counters did."""
+    """One fault on one robot: what its supervisor and counters did, and what a timing fault
+    applied (``samples``: lateness or delays, us; ``delays``: a delay fault's part in each of
+    its devices' lines; the stalls)."""
 
     fault: FaultSpec
     target: str
@@ -74,7 +111,199 @@ class Watch:
     counter0: int | None = None
     last_action: str = "run"
     refused: int = 0
+    samples: list[int] = field(default_factory=list)
+    delays: list[tuple[str, Delay]] = field(default_factory=list)
+    stalls: int = 0
+    stalled_us: int = 0
 
+    def applied(self) -> dict[str, Any]:
+        """What the fault did (see the module docstring); empty for the kinds that act on state."""
+        k = self.fault.kind
+        if k == "loop_stall":
+            return {"stalls": self.stalls, "stalled_s": self.stalled_us / 1e6}
+        if k == "tick_jitter":
+            return {"wakes": len(self.samples), **_mean_max(self.samples, "late_s")}
+        if k in ("sensor_latency", "actuation_delay"):
+            every = [s for _, d in self.delays for s in d.samples]
+            return {"chunks": len(every), **_mean_max(every, "delay_s"),
+                    "by_device": {name: {"chunks": len(d.samples), **_mean_max(d.samples, "delay_s")}
+                                  for name, d in self.delays}}
+        return {}
+
+
+def _mean_max(samples_us: list[int], key: str) -> dict[str, float | None]:
+    if not samples_us:
+        return {f"{key}_mean": None, f"{key}_max": None}
+    return {f"{key}_mean": float(np.mean(samples_us)) / 1e6, f"{key}_max": max(samples_us) / 1e6}
+
+
+# -- the robots' loops ----------------------------------------------------------------------------
+
+class LoopTiming:
+    """When one robot's loop wakes, under the loop_stall and tick_jitter faults on it.
+
+    After each run of the loop (``plan``), a jitter fault acting at the world time of the
+    loop's next deadline makes that wake late by its draw (exponential, capped at ``cap_us``):
+    the wake is pending at the deadline's world time plus the draw. Otherwise the loop runs at
+    the next tick as without faults (``schedule``: True, the stack runs ``run_due_local``). A
+    wake that falls in a stall moves to the stall's end. A pending wake (``pending_us``, world
+    time) is run by the stack: ``wake`` gives the loop's local time then, for
+    ``loop.run_due``."""
+
+    def __init__(self, loop, clock, cap_us: int) -> None:
+        self.loop, self.clock, self.cap_us = loop, clock, cap_us
+        self.stalls: list[tuple[int, int, Watch]] = []                                  # [from, to) us
+        self.jitters: list[tuple[int, int, float, np.random.Generator, Watch]] = []
+        self.pending_us: int | None = None
+        self._planned = False
+
+    def plan(self) -> None:
+        """After a run of the loop: its next wake, late if a jitter fault acts at its deadline."""
+        self._planned = True
+        deadline_us = self.clock.world_us_at(self.loop.next_deadline_us())
+        late, jittered = 0, False
+        for begin, end, mean_s, rng, watch in self.jitters:
+            if begin <= deadline_us < end:
+                draw = min(int(round(rng.exponential(mean_s) * 1e6)), self.cap_us)
+                watch.samples.append(draw)
+                late, jittered = late + draw, True
+        if jittered:
+            self.pending_us = self._after_stalls(deadline_us + min(late, self.cap_us))
+
+    def schedule(self, t_us: int) -> bool:
+        """At a tick (world ``t_us``, after the devices sensed): whether the loop runs now as
+        without faults; a loop with a task due in a stall gets its wake at the stall's end."""
+        if not self._planned:
+            self.plan()
+        if self.pending_us is not None or self.loop.next_deadline_us() > self.clock.local_us(t_us):
+            return False
+        wake = self._after_stalls(t_us)
+        if wake == t_us:
+            return True
+        self.pending_us = wake
+        return False
+
+    def _after_stalls(self, wake_us: int) -> int:
+        moved = True
+        while moved:
+            moved = False
+            for begin, end, watch in self.stalls:
+                if begin <= wake_us < end:
+                    watch.stalls += 1
+                    watch.stalled_us += end - wake_us
+                    wake_us, moved = end, True
+        return wake_us
+
+    def wake(self) -> int:
+        """The pending wake is run now: the loop's local time at it."""
+        w, self.pending_us = self.pending_us, None
+        return self.clock.local_us(w)
+
+
+# -- the devices' bytes ---------------------------------------------------------------------------
+
+@dataclass
+class Delay:
+    """One fault's part in a delay line: where it acts (world us), its fixed delay, the mean
+    of its exponential extra, its draws, and the delays applied while it acted (us)."""
+
+    windows_us: list[tuple[int, int]]
+    latency_us: int
+    jitter_s: float
+    rng: np.random.Generator
+    samples: list[int] = field(default_factory=list)
+
+    def acting(self, t_us: int) -> bool:
+        return any(a <= t_us < b for a, b in self.windows_us)
+
+    def draw_us(self) -> int:
+        extra = int(round(self.rng.exponential(self.jitter_s) * 1e6)) if self.jitter_s > 0.0 else 0
+        return self.latency_us + extra
+
+
+class DelayLine:
+    """Bytes through a link that delays them: a chunk put in at ``t`` is due at ``max(the
+    previous chunk's due time, t + the acting faults' delays)``, so the line never reorders.
+    With no fault acting and nothing on its way a chunk goes straight through (``idle``)."""
+
+    def __init__(self) -> None:
+        self.delays: list[Delay] = []
+        self._queue: deque[tuple[int, bytes]] = deque()
+        self._last_us = 0
+
+    def idle(self, t_us: int) -> bool:
+        return not self._queue and not any(d.acting(t_us) for d in self.delays)
+
+    def put(self, t_us: int, data: bytes) -> None:
+        acting = [d for d in self.delays if d.acting(t_us)]
+        due = max(self._last_us, t_us + sum(d.draw_us() for d in acting))
+        for d in acting:
+            d.samples.append(due - t_us)
+        self._last_us = due
+        self._queue.append((due, data))
+
+    def pop_due(self, t_us: int) -> list[tuple[int, bytes]]:
+        out = []
+        while self._queue and self._queue[0][0] <= t_us:
+            out.append(self._queue.popleft())
+        return out
+
+    @property
+    def queued(self) -> bool:
+        return bool(self._queue)
+
+
+class DelayedSensor:
+    """A device's bytes to its robot through a ``DelayLine``: the stack pulls what the device
+    sent after each sense (``pull``); the robot's reads (the device's ``device_output``) get
+    what is due by the world's time ``now()``."""
+
+    def __init__(self, device, now: Callable[[], int]) -> None:
+        self.line = DelayLine()
+        self._source = device.device_output
+        self._now = now
+        device.device_output = self.device_output
+
+    def pull(self, t_us: int) -> None:
+        if self.line.idle(t_us):
+            return                               # the bytes wait in the device as without the fault
+        data = self._source()
+        if data:
+            self.line.put(t_us, data)
+
+    def device_output(self) -> bytes:
+        out = b"".join(data for _, data in self.line.pop_due(self._now()))
+        if not self.line.queued:
+            out += self._source()
+        return out
+
+
+class DelayedActuator:
+    """The bytes a robot writes to its Maestro through a ``DelayLine``: each write is stamped
+    with the world's time ``now()``; ``deliver(t)`` hands the Maestro what is due by ``t``, each
+    chunk at its due time."""
+
+    def __init__(self, maestro, now: Callable[[], int]) -> None:
+        self.line = DelayLine()
+        self._maestro = maestro
+        self._sink = maestro.device_input
+        self._now = now
+        maestro.device_input = self.device_input
+
+    def device_input(self, data: bytes) -> None:
+        t_us = self._now()
+        if self.line.idle(t_us):
+            self._sink(data)
+        else:
+            self.line.put(t_us, bytes(data))
+
+    def deliver(self, t_us: int) -> None:
+        for due, data in self.line.pop_due(t_us):
+            self._maestro.advance_to(due)
+            self._sink(data)
+
+
+# -- the injector ---------------------------------------------------------------------------------
 
 @dataclass
 class FaultInjector:
@@ -82,15 +311,50 @@ class FaultInjector:
     stack: Any                                   # firmware_py.hil.run.fullstack.FullStack
     rng: np.random.Generator = field(init=False)
     watches: list[Watch] = field(default_factory=list)
+    loops: dict[str, LoopTiming] = field(default_factory=dict)       # the robots whose loop a fault times
+    sensors: list[DelayedSensor] = field(default_factory=list)
+    actuators: list[DelayedActuator] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.rng = np.random.default_rng((self.scenario.seed, 11))
-        followers = [f.name for f in self.scenario.followers]
-        for fault in self.scenario.faults:
+        sc = self.scenario
+        followers = [f.name for f in sc.followers]
+        robots = list(self.stack.runtimes)
+        lines: dict[tuple[str, str], DelayedSensor | DelayedActuator] = {}
+        now = self.stack.clock.now_us
+        cap_us = _us(1.0 / sc.control_rate_hz)
+        for i, fault in enumerate(sc.faults):
             if fault.kind == "process_kill":
-                raise ValueError(f"{self.scenario.source}: process_kill kills a robot's process: run with --realtime")
+                raise ValueError(f"{sc.source}: process_kill kills a robot's process: run with --realtime")
             for target in ([fault.target] if fault.target else followers):
-                self.watches.append(Watch(fault, target))
+                watch = Watch(fault, target)
+                self.watches.append(watch)
+                k, idx = fault.kind, robots.index(target)
+                if k in ("loop_stall", "tick_jitter"):
+                    timing = self.loops.get(target)
+                    if timing is None:
+                        timing = self.loops[target] = LoopTiming(self.stack.runtimes[target].loop,
+                                                                 self.stack.clocks[target], cap_us)
+                    if k == "loop_stall":
+                        timing.stalls += [(_us(a), _us(b), watch) for a, b in fault.windows_s(sc.duration_s)]
+                    else:
+                        timing.jitters.append((_us(fault.start_s), _us(fault.start_s + fault.duration_s),
+                                               fault.jitter_s, np.random.default_rng((sc.seed, 12, i, idx)), watch))
+                elif k in ("sensor_latency", "actuation_delay"):
+                    dev = self.stack.fleet.devices[target]
+                    chosen = (("mnav", dev.mnav), ("encoder", dev.encoder)) if k == "sensor_latency" \
+                        else (("pwm", dev.maestro),)
+                    for j, (name, device) in enumerate(chosen):
+                        line = lines.get((target, name))
+                        if line is None:
+                            line = lines[(target, name)] = (DelayedSensor(device, now) if name != "pwm"
+                                                            else DelayedActuator(device, now))
+                            (self.actuators if name == "pwm" else self.sensors).append(line)
+                        delay = Delay([(_us(fault.start_s), _us(fault.start_s + fault.duration_s))],
+                                      _us(fault.latency_s), fault.jitter_s,
+                                      np.random.default_rng((sc.seed, 13, i, idx, j)))
+                        line.line.delays.append(delay)
+                        watch.delays.append((name, delay))
         self._delayed: set[int] = set()
         self._seen: dict[str, int] = {}
         self._next_event_us: dict[int, int] = {}
@@ -104,6 +368,29 @@ class FaultInjector:
                 self._captured.append(frame)
             send(sender, frame)
         network.send = capture
+
+    @property
+    def timing(self) -> bool:
+        """Whether a fault acts between the control ticks (a timing fault)."""
+        return any(f.kind in TIMING_FAULT_KINDS for f in self.scenario.faults)
+
+    def _span_us(self, fault: FaultSpec) -> tuple[int, int]:
+        """When the fault starts and ends (a loop_stall: its last stall's end), us."""
+        if fault.kind in TIMING_FAULT_KINDS:
+            return _us(fault.start_s), _us(fault.end_s(self.scenario.duration_s))
+        return int(fault.start_s * 1e6), int((fault.start_s + fault.duration_s) * 1e6)
+
+    # -- between the ticks (the timing faults) ----------------------------------------------------
+
+    def after_sense(self, t_us: int) -> None:
+        """The sensors' bytes sent at ``t_us`` onto their delay lines."""
+        for sensor in self.sensors:
+            sensor.pull(t_us)
+
+    def deliver(self, t_us: int) -> None:
+        """The delayed PWM bytes due by ``t_us`` to their Maestros."""
+        for actuator in self.actuators:
+            actuator.deliver(t_us)
 
     # -- per tick -------------------------------------------------------------------------------
 
@@ -171,7 +458,7 @@ class FaultInjector:
     def after_tick(self, t_us: int) -> None:
         for w in self.watches:
             f = w.fault
-            start, end = int(f.start_s * 1e6), int((f.start_s + f.duration_s) * 1e6)
+            start, end = self._span_us(f)
             if t_us < start or t_us > end + int(WATCH_AFTER_S * 1e6):
                 continue
             runtime = self.stack.runtimes[w.target]
@@ -204,15 +491,15 @@ class FaultInjector:
         if k == "mnav_garbage":
             c = runtime.mnav.decoder.counters
             return c.resyncs + c.garbage_bytes + c.checksum_errors
-        if k in ("radio_loss", "latency_spike"):
-            return 0
+        if k in ("loop_stall", "tick_jitter"):
+            return runtime.loop.stats["control"].skipped
         return 0
 
     def report(self) -> list[dict[str, Any]]:
         out = []
         for w in self.watches:
             f = w.fault
-            end_us = int((f.start_s + f.duration_s) * 1e6)
+            end_us = self._span_us(f)[1]
             if w.manual:
                 behaviour = "manual"
             elif f.kind == "leader_spoof" and w.worst == "run" and w.refused > 0:
@@ -224,5 +511,5 @@ class FaultInjector:
                         "detected_after_s": None if w.detected_us is None else w.detected_us * 1e-6 - f.start_s,
                         "action": behaviour, "expected": sorted(want), "as_expected": behaviour in want,
                         "recovered_after_s": None if w.recovered_us is None else (w.recovered_us - end_us) * 1e-6,
-                        "refused": w.refused})
+                        "refused": w.refused, "applied": w.applied()})
         return out
