@@ -7,8 +7,11 @@ cope with without knowing them (the neural networks learn them, the baselines in
 from __future__ import annotations
 
 import math
-from firmware_py.kernel import thesis_robot
 from dataclasses import dataclass
+
+from firmware_py.kernel import thesis_robot
+from firmware_py.kernel.angles import wrap_angle
+from firmware_py.kernel.messages import VehicleState
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,3 +46,38 @@ def steering_for_yaw_rate(yaw_rate_radps: float, speed_mps: float, model: Vehicl
     """
     v = speed_mps if abs(speed_mps) >= min_speed_mps else math.copysign(min_speed_mps, speed_mps)
     return clip(math.atan(yaw_rate_radps * model.length_m / v), model.steer_limit_rad)
+
+
+PREDICTION_STEP_S = 0.005
+
+
+def predict_state(state: VehicleState, ahead_s: float, steer_cmd_rad: float | tuple[tuple[float, float], ...],
+                  model: VehicleModel) -> VehicleState:
+    """``state`` carried ``ahead_s`` forward on the car-like kinematics: the speed held, the
+    steering following its commands through the first-order lag (eq (23)), the yaw rate
+    v tan(phi) / L from it; stamped ``ahead_s`` later. ``steer_cmd_rad``: one command for the
+    whole interval, or the commands the wheels will see in turn as ``(duration_s, rad)``
+    (the last one held to the end). A command computed now acts on the robot as it will be
+    when the command reaches the wheels."""
+    if not ahead_s > 0.0:
+        return state
+    schedule = ((ahead_s, steer_cmd_rad),) if isinstance(steer_cmd_rad, (int, float)) else tuple(steer_cmd_rad)
+    n = max(1, math.ceil(ahead_s / PREDICTION_STEP_S))
+    h = ahead_s / n
+    keep = math.exp(-h / model.steer_tau_s)
+    x, y, th, v, phi = state.x_m, state.y_m, state.heading_rad, state.speed_mps, state.steer_rad
+    w = state.yaw_rate_radps
+    segment, segment_end = 0, schedule[0][0]
+    for k in range(n):
+        while (k + 0.5) * h > segment_end and segment + 1 < len(schedule):
+            segment += 1
+            segment_end += schedule[segment][0]
+        u = schedule[segment][1]
+        phi = u + (phi - u) * keep
+        w_next = v * math.tan(phi) / model.length_m
+        mid = th + 0.25 * (w + w_next) * h
+        x += v * h * math.cos(mid)
+        y += v * h * math.sin(mid)
+        th += 0.5 * (w + w_next) * h
+        w = w_next
+    return VehicleState(state.t_us + int(round(ahead_s * 1e6)), x, y, wrap_angle(th), v, phi, w)

@@ -1,6 +1,7 @@
 """One robot's runtime over a real MAVLink link: parameters that change the controller,
 commands and their acks, mode needs, persistence, telemetry."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -186,3 +187,42 @@ def test_the_speed_limit_also_trusts_the_gps_ground_speed():
     assert robot._guard(40_000, DriveCommand(40_000, 5.0, 0.0)).tau_drive_n_m == 5.0
     robot.observe(own(), None)                    # no fresh fix: the estimate alone
     assert robot._guard(60_000, DriveCommand(60_000, 5.0, 0.0)).tau_drive_n_m == 5.0 and robot.overspeed == 1
+
+
+# -- the acting instant -------------------------------------------------------------------------
+
+def test_predict_state_follows_an_arc_and_the_steering_lag():
+    from firmware_py.controllers.vehicle import predict_state
+    phi = math.atan(MODEL.length_m / 60.0)                   # a 60 m circle at 5 m/s
+    start = VehicleState(1_000, 0.0, 0.0, 0.0, 5.0, phi, 5.0 / 60.0)
+    p = predict_state(start, 0.2, phi, MODEL)
+    assert p.t_us == 201_000
+    assert (p.x_m, p.y_m) == pytest.approx((60.0 * math.sin(1.0 / 60.0), 60.0 * (1.0 - math.cos(1.0 / 60.0))), abs=1e-6)
+    # a step of the command: the wheels follow through the lag, the later command acts later
+    straight = VehicleState(0, 0.0, 0.0, 0.0, 5.0, 0.0, 0.0)
+    now = predict_state(straight, 0.1, 0.2, MODEL)
+    late = predict_state(straight, 0.1, ((0.05, 0.0), (0.05, 0.2)), MODEL)
+    assert now.steer_rad == pytest.approx(0.2 * (1.0 - math.exp(-0.1 / MODEL.steer_tau_s)), rel=1e-9)
+    assert late.steer_rad == pytest.approx(0.2 * (1.0 - math.exp(-0.05 / MODEL.steer_tau_s)), rel=1e-9)
+    assert 0.0 < late.y_m < now.y_m
+    assert predict_state(straight, 0.0, 0.2, MODEL) is straight
+
+
+def test_the_formation_law_is_given_both_robots_as_they_will_be_when_its_command_acts():
+    lead_state = LeaderState(0, 0.0, 0.0, 0.0, 5.0, 0.013, 0.083)
+    seen = {}
+    for latency in (0.0, 0.1):
+        robot, _, _ = follower(actuation_latency_s=latency)
+        for k in range(60):                                   # 50 Hz ticks
+            t = k * 20_000
+            robot.observe(own(t))
+            robot.hear_direct(dataclasses.replace(lead_state, t_us=t, x_m=5.0 * t * 1e-6))
+            robot.control(t)
+        seen[latency] = (robot.lead_s(), robot.followed, robot._sent)
+    lead0, followed0, _ = seen[0.0]
+    assert lead0 == 0.0 and followed0.t_us == 59 * 20_000           # as they are now
+    lead1, followed1, sent = seen[0.1]
+    assert lead1 == pytest.approx(0.1 + 0.01)                          # latency plus half the 20 ms tick
+    assert followed1.t_us == 59 * 20_000 + 110_000
+    assert followed1.x_m == pytest.approx(followed0.x_m + 5.0 * 0.11, abs=0.01)
+    assert len(sent) <= 7                                               # only the commands still on their way

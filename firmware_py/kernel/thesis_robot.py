@@ -11,6 +11,9 @@ STEER_TAU_S = 0.25                  # steering lag, eq (23)
 STEER_LIMIT_RAD = 0.6
 STEER_RATE_LIMIT_RADPS = 8.0        # the servo's slew (0.13 s/60 deg)
 DRIVE_TORQUE_LIMIT_N_M = 100.0
+# from a command to the wheels: an R/C servo reads its pulse once per 20 ms frame (10 ms on
+# average); measure the robot's own at commissioning (a steering step, the yaw rate's answer)
+ACTUATION_LATENCY_S = 0.01
 
 # the friction forces of the thesis's simulations (section 7): the plant's, and the SDRE
 # designs' nominal values

@@ -77,6 +77,7 @@ class VehicleTable:
     steer_limit_rad: float = thesis_robot.STEER_LIMIT_RAD
     drive_torque_limit_n_m: float = thesis_robot.DRIVE_TORQUE_LIMIT_N_M
     steer_rate_limit_radps: float = thesis_robot.STEER_RATE_LIMIT_RADPS
+    actuation_latency_s: float = thesis_robot.ACTUATION_LATENCY_S   # a command to the wheels: commands act then
 
 
 @dataclass(frozen=True)
@@ -173,7 +174,7 @@ class RobotConfig:
         r, c = self.robot, self.controller
         spec = RobotSpec(
             r.name, r.system_id, r.role, self.model, self.vehicle.steer_rate_limit_radps, self.loop.control_rate_hz,
-            r.origin, controller=c.name, gains=self.gains, formation=c.formation,
+            r.origin, actuation_latency_s=self.vehicle.actuation_latency_s, controller=c.name, gains=self.gains, formation=c.formation,
             setpoint=FormationSetpoint.from_degrees(c.separation_m, c.bearing_deg),
             follows_system_id=c.follows_system_id,
             predictor=PredictorConfig(self.vehicle.length_m, latency_floor_s=self.link.latency_floor_s,
@@ -237,7 +238,11 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
     _url(devices.gcs, f"{source} [devices] gcs", required=False)
     vehicle = parse(VehicleTable, vehicle_t, f"{source} [vehicle]")
     for field in dataclasses.fields(VehicleTable):
-        _positive(getattr(vehicle, field.name), f"{source} [vehicle] {field.name}")
+        if field.name != "actuation_latency_s":
+            _positive(getattr(vehicle, field.name), f"{source} [vehicle] {field.name}")
+    if not (math.isfinite(vehicle.actuation_latency_s) and 0.0 <= vehicle.actuation_latency_s <= 0.5):
+        raise ConfigError(f"{source} [vehicle] actuation_latency_s: must be in [0, 0.5] s, "
+                          f"got {vehicle.actuation_latency_s!r}")
     try:
         calibration = parse(CalibrationTable, cal_t, f"{source} [calibration]")
     except CalibrationError as exc:

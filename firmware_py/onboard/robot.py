@@ -27,6 +27,7 @@ timestamps, tlogs); both are passed in, never read here.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 from dataclasses import dataclass
@@ -39,7 +40,7 @@ from firmware_py.controllers import FORMATION_CONTROLLERS, leader as leader_law
 from firmware_py.controllers.api import FollowerParams
 from firmware_py.controllers.geometry import formation_errors
 from firmware_py.controllers.trajectories import Trajectory
-from firmware_py.controllers.vehicle import VehicleModel
+from firmware_py.controllers.vehicle import VehicleModel, predict_state
 from firmware_py.drivers.radio.mavlink import MAV
 from firmware_py.drivers.radio.stats import LinkStats
 from firmware_py.drivers.radio.tlog import TlogWriter
@@ -54,6 +55,7 @@ from firmware_py.onboard.link.session import LinkSession
 from firmware_py.onboard.modes import MODES, DeviceHealth, FailsafeConfig, Mode, Supervisor, mode_named
 from firmware_py.onboard.safety import SAFE_STOP, guard_command
 
+PERIOD_SMOOTHING = 0.02                 # the control interval's running mean: about a second of ticks
 ORIGIN = (37.9514, -91.7713, 300.0)      # Missouri S&T, the thesis's home: the default fleet origin
 
 
@@ -68,6 +70,9 @@ class RobotSpec:
     steer_rate_limit_radps: float = 8.0
     control_rate_hz: float = 50.0
     origin: tuple[float, float, float] = ORIGIN
+    # a command acts this long after it is computed, plus half the control period it is held
+    # for: the formation law is given both robots as they will be then (0: as they are now)
+    actuation_latency_s: float = 0.0
     # follower
     controller: str = "backstepping_nn"
     gains: Any = None                            # the chosen controller's gains (None: its defaults)
@@ -151,6 +156,8 @@ class Robot:
         self._driving: Mode | None = None              # the mode whose update runs
         self._applied_steer: float | None = None
         self._last_control_us: int | None = None
+        self._period_s = 1.0 / spec.control_rate_hz   # the control ticks' mean interval, as they come
+        self._sent: collections.deque[tuple[int, float]] = collections.deque()   # (t_us, steer) still on their way
         self._reverts: list[tuple[str, float]] = []
         self.overspeed = 0                              # ticks whose drive torque the speed limit cut
         self.params.subscribe(self._on_param)
@@ -315,6 +322,10 @@ class Robot:
         """The guarded drive command of what the supervisor lets run. ``devices``: the
         runtime's health of its devices and estimate (None: all well, the own state as
         observed: truth-mode HIL); the followed robot's terms are this robot's own."""
+        if self._last_control_us is not None:
+            nominal = 1.0 / self.spec.control_rate_hz
+            interval = min(max((t_us - self._last_control_us) * 1e-6, 0.0), 2.5 * nominal)   # a stall is not the rate
+            self._period_s += PERIOD_SMOOTHING * (interval - self._period_s)
         self._leader = leader = self._leader_terms(t_us)
         if devices is None:
             devices = DeviceHealth(own_ok=self.own is not None)
@@ -363,15 +374,60 @@ class Robot:
         self._leader_memory = out.memory
         return out.command
 
+    def lead_s(self) -> float:
+        """How far ahead of now this tick's command acts: the actuation latency plus half the
+        interval it is held for (the control ticks' mean interval, measured as they come);
+        0 when ``actuation_latency_s`` is 0."""
+        latency = self.spec.actuation_latency_s
+        return latency + 0.5 * self._period_s if latency > 0.0 else 0.0
+
+    def _acting(self, t_us: int) -> tuple[VehicleState | None, VehicleState | None]:
+        """Both robots as they will be when this tick's command acts (``lead_s``): this one
+        carried forward on its kinematics toward the steering it was last commanded, the
+        followed one predicted to the same instant."""
+        own, followed = self.own, self._leader.state
+        lead = self.lead_s()
+        if lead == 0.0 or own is None or followed is None:
+            return own, followed
+        m = self.spec.model
+        own = predict_state(own, lead, self._steer_schedule(t_us, lead), m)
+        if self._direct is not None:
+            p = predict_state(followed, lead, followed.steer_rad, m)
+            followed = LeaderState(p.t_us, p.x_m, p.y_m, p.heading_rad, p.speed_mps, p.steer_rad, p.yaw_rate_radps)
+        else:
+            prediction = leader_predictor.predict(self.predictor, t_us + int(round(lead * 1e6)))
+            if prediction is not None:
+                followed = prediction.state
+        return own, followed
+
+    def _steer_schedule(self, t_us: int, lead_s: float) -> tuple[tuple[float, float], ...]:
+        """The steering commands the wheels see from now to ``lead_s`` ahead: those sent in the
+        last ``actuation_latency_s``, each acting that much after it was sent, as
+        ``(duration_s, rad)``; the newest held to the end."""
+        latency_us = int(round(self.spec.actuation_latency_s * 1e6))
+        sent = self._sent
+        while len(sent) > 1 and sent[1][0] <= t_us - latency_us:
+            sent.popleft()                       # acting already: the one before it is done
+        if not sent:
+            return ((lead_s, self.own.steer_rad),)
+        schedule, at_us = [], t_us
+        for k, (sent_us, steer) in enumerate(sent):
+            until_us = sent[k + 1][0] + latency_us if k + 1 < len(sent) else t_us + int(round(lead_s * 1e6))
+            if until_us > at_us:
+                schedule.append(((until_us - at_us) * 1e-6, steer))
+                at_us = until_us
+        return tuple(schedule) or ((lead_s, sent[-1][1]),)
+
     def hold_formation(self, t_us: int) -> DriveCommand:
-        followed = self.followed = self._leader.state
+        own, followed = self._acting(t_us)
+        self.followed = followed
         if followed is None:
             return DriveCommand(t_us, *SAFE_STOP)
         module = FORMATION_CONTROLLERS[self.controller]
         noise = None
         if self._noise_rng is not None and module.N_NOISE_INPUTS:
             noise = self._noise_rng.standard_normal(module.N_NOISE_INPUTS)
-        step = module.step(self.own, followed, self.setpoint, self._follower_params, self._memory, noise)
+        step = module.step(own, followed, self.setpoint, self._follower_params, self._memory, noise)
         if step.command.is_finite():
             self._memory = step.memory     # a non-finite step must not poison what was learned
         self.internals = dict(step.internals)
@@ -415,6 +471,8 @@ class Robot:
             tau = 0.0
         self.nonfinite += not finite
         self._applied_steer = u
+        if self.spec.actuation_latency_s > 0.0:
+            self._sent.append((t_us, u))
         self._last_control_us = t_us
         return DriveCommand(t_us, tau, u)
 
