@@ -100,12 +100,10 @@ def test_world_table_is_parsed_strictly():
         scenario.from_dict({"world": 3, "followers": [{"name": "f1"}]}, "x.toml")
 
 
-def test_robot_clocks_are_refused_in_truth_mode_and_in_real_time():
-    with pytest.raises(scenario.ScenarioError, match=r"x\.toml \[world\] clock_drift_ppm: .*one-process"):
+def test_robot_clocks_are_refused_in_truth_mode():
+    with pytest.raises(scenario.ScenarioError, match=r"x\.toml \[world\] clock_drift_ppm: .*full-stack runs"):
         scenario.from_dict({"world": {"clock_drift_ppm": 5.0}, "followers": [{"name": "f1"}]}, "x.toml")
     sc = fullstack_scenario(1.0, {"clock_offset_s": 1.0})
-    with pytest.raises(scenario.ScenarioError, match=r"\[world\] clock_offset_s: .*not in a real-time run"):
-        sim.run(sc, realtime=True)
     truth = dataclasses.replace(sc, sensors=dataclasses.replace(sc.sensors, mode="truth"), radio=None)
     with pytest.raises(scenario.ScenarioError, match=r"\[world\] clock_offset_s: .*not in truth mode"):
         sim.run(truth)
@@ -173,6 +171,8 @@ def test_default_clocks_are_the_one_shared_clock(monkeypatch):
     own = sim.run(sc)
 
     class Shared:                       # the world's clock itself, as the encoder's reader
+        offset_us, drift_ppm = 0, 0.0
+
         def __init__(self, world):
             self.world = world
 

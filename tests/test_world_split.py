@@ -64,12 +64,12 @@ def test_no_robot_config_value_comes_from_the_world():
     assert other.plant != kind.plant and other.radio != kind.radio and other.world != kind.world
     a, b = fleet_configs(kind), fleet_configs(other)
     assert without_mission(a) == without_mission(b)
+    robot_tables = base_raw()["robot"]
     for raw in a.values():
         cfg = robot_config.from_dict(raw, "hil robot")
-        # the shipped defaults, not the world's channel or receiver
+        # the shipped defaults and the scenario's [robot] tables, not the world's channel or receiver
         assert cfg.link.latency_floor_s == robot_config.LinkTable().latency_floor_s
-        assert cfg.estimator.gps_pos_sigma_m == robot_config.from_dict(
-            {"devices": raw["devices"], "robot": {"system_id": 9}}).estimator.gps_pos_sigma_m
+        assert cfg.estimator.gps_pos_sigma_m == robot_tables["estimator"]["gps_pos_sigma_m"]
         assert cfg.vehicle == robot_config.VehicleTable()
     assert kind.controller_model() == other.controller_model()
 

@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from firmware_py.kernel.clock import MonotonicClock
+from firmware_py.kernel.clock import Clock, MonotonicClock
 from firmware_py.onboard.config import ConfigError, load
 from firmware_py.kernel.files import write_atomic
 from firmware_py.onboard.sdnotify import Notifier
@@ -30,7 +30,10 @@ def _line(summary: dict) -> str:
             f"wake lateness p99 {c['late_us_p99'] or 0:.0f} us")
 
 
-def run(config_path: str | Path, duration_s: float | None = None, summary_path: str | Path | None = None) -> int:
+def run(config_path: str | Path, duration_s: float | None = None, summary_path: str | Path | None = None,
+        clock: Clock | None = None) -> int:
+    """The robot's process on ``clock`` (default the operating system's monotonic clock); the
+    exit status."""
     from firmware_py.onboard.runtime import Runtime
     t_start = time.perf_counter()
     try:
@@ -38,7 +41,7 @@ def run(config_path: str | Path, duration_s: float | None = None, summary_path: 
     except ConfigError as exc:
         print(f"firmware_py: {exc}", file=sys.stderr)
         return 2
-    clock = MonotonicClock()
+    clock = clock or MonotonicClock()
     stopping = {"signal": None}
 
     def on_signal(signum, _frame) -> None:

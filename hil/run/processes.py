@@ -3,8 +3,10 @@
 
 This process (the orchestrator) owns the plant, every robot's device emulators, the radio
 channel and the base-station bridge (``firmware_py.hil.run.fullstack.Fleet``). Each device is the master end
-of a pseudo-terminal; each robot is ``python -m firmware_py run --config ROBOT.toml``, the
-command the systemd unit starts, whose config names the ptys' slave ends as its serial ports.
+of a pseudo-terminal; each robot is the process the systemd unit starts (``firmware_py.onboard.service``,
+here through ``firmware_py.hil.run.robot_process``, which gives it its own clock: the host's
+CLOCK_MONOTONIC with the robot's offset and drift from ``[world]``), whose config names the
+ptys' slave ends as its serial ports.
 Nothing else passes between them: bytes on ptys, and systemd's notify protocol (each robot's
 ``$NOTIFY_SOCKET`` is a datagram socket here) for READY and the watchdog pings.
 
@@ -31,11 +33,13 @@ from typing import TYPE_CHECKING, Any
 import tomli_w
 
 from firmware_py.drivers.transport import PtyTransport
+from firmware_py.kernel.clock import MonotonicClock
 from firmware_py.onboard.loop import RealtimeSettings, apply_realtime
+from firmware_py.hil.world.clocks import clocks_report, robot_clocks
 from firmware_py.hil.world.radio import RadioNetwork
 from firmware_py.hil.run import results
 from firmware_py.hil.run.fullstack import Fleet
-from firmware_py.hil.scenario import FaultSpec, Scenario
+from firmware_py.hil.scenario import TIMING_FAULT_KINDS, FaultSpec, Scenario
 
 if TYPE_CHECKING:
     from firmware_py.hil.run.sim import Tick
@@ -52,18 +56,55 @@ PTY_BAUD = {"mnav": 38400, "encoder": 115200, "pwm": 115200, "radio": 115200, "g
 PLANT_READS = 4                 # per control period: the plant reads the pulses every 5 ms at 50 Hz
 
 
-class ProcessKills:
-    """The scenario's ``process_kill`` faults: each robot's process killed and restarted when due."""
+class ProcessFaults:
+    """The scenario's faults a real-time run injects, at the plant's ticks: ``process_kill``
+    (the target's process killed and restarted when due) and ``loop_stall`` (the target's
+    process stopped, SIGSTOP, at each stall's first tick and continued, SIGCONT, at the first
+    tick from its end: what a stalled board is; its ptys keep the devices' bytes meanwhile).
+    ``stalls``: a report row per loop_stall and target, ``applied`` the stalls and the wall
+    time the process was stopped."""
 
-    def __init__(self, stack: ProcessStack, kills: list[FaultSpec]) -> None:
+    def __init__(self, stack: ProcessStack, faults: list[FaultSpec], run_s: float) -> None:
         self._stack = stack
-        self._pending = list(kills)
+        self._pending = [f for f in faults if f.kind == "process_kill"]
+        self._windows: list[list[Any]] = []                 # [from_us, to_us, robot, row, stopped at (wall s)]
+        self.stalls: list[dict[str, Any]] = []
+        followers = [f.name for f in stack.scenario.followers]
+        for fault in faults:
+            if fault.kind != "loop_stall":
+                continue
+            for target in [fault.target] if fault.target else followers:
+                row = {"kind": "loop_stall", "target": target, "start_s": fault.start_s,
+                       "duration_s": fault.duration_s, "applied": {"stalls": 0, "stalled_s": 0.0}}
+                self.stalls.append(row)
+                self._windows += [[int(round(a * 1e6)), int(round(b * 1e6)), target, row, None]
+                                  for a, b in fault.windows_s(run_s)]
 
     def before_tick(self, t_us: int) -> None:
         for fault in self._pending[:]:
             if t_us >= fault.start_s * 1e6:
                 self._pending.remove(fault)
                 self._stack.kill_and_restart(fault.target, fault.start_s)
+        for window in self._windows:
+            begin, end, name, row, stopped = window
+            if stopped is None and begin <= t_us < end:
+                self._stack.signal(name, signal.SIGSTOP)
+                window[4] = time.perf_counter()
+                row["applied"]["stalls"] += 1
+            elif stopped is not None and t_us >= end:
+                self._continue(window)
+
+    def _continue(self, window: list[Any]) -> None:
+        self._stack.signal(window[2], signal.SIGCONT)
+        window[3]["applied"]["stalled_s"] += time.perf_counter() - window[4]
+        window[0] = window[1] = -1                          # done
+        window[4] = None
+
+    def release(self) -> None:
+        """Continue every stopped process (before it is asked to stop)."""
+        for window in self._windows:
+            if window[4] is not None:
+                self._continue(window)
 
     def after_tick(self, t_us: int) -> None:
         return None
@@ -73,16 +114,22 @@ class ProcessStack:
     """A robot process each, the orchestrator's devices between them over ptys (a
     ``firmware_py.hil.run.sim.Stack``; see the module docstring). Its configs, logs and the
     robots' summaries are in ``run_dir`` (default a fresh temporary directory); of the
-    scenario's faults it runs ``process_kill`` only."""
+    scenario's faults it runs ``process_kill`` and ``loop_stall`` (``ProcessFaults``): the
+    other timing faults are the machine's own timing here, and are refused."""
 
     plant_reads = PLANT_READS
 
     def __init__(self, scenario: Scenario, system_ids: dict[str, int], run_dir: str | Path | None = None, *,
                  signing_key: bytes | None = None, record_dir: str | Path | None = None,
                  tlog_dir: str | Path | None = None) -> None:
-        if any(f.kind != "process_kill" for f in scenario.faults):
-            raise ValueError(f"{scenario.source}: [[faults]] other than process_kill are injected in "
-                             f"one-process full-stack HIL, not with --realtime")
+        for i, f in enumerate(scenario.faults):
+            if f.kind in TIMING_FAULT_KINDS and f.kind != "loop_stall":
+                raise ValueError(f"{scenario.source} [[faults]] #{i + 1} kind: {f.kind} is refused in real time "
+                                 f"(--realtime): there the machine's own timing is the real thing; it acts in "
+                                 f"one-process full-stack runs only")
+            if f.kind not in ("process_kill", "loop_stall"):
+                raise ValueError(f"{scenario.source}: [[faults]] other than process_kill and loop_stall are "
+                                 f"injected in one-process full-stack HIL, not with --realtime")
         self.scenario = scenario
         self._system_ids = dict(system_ids)
         # $NOTIFY_SOCKET must be an absolute path
@@ -103,15 +150,19 @@ class ProcessStack:
         self.network: RadioNetwork | None = None
         self._epoch_us: int | None = None
         self.kills: list[dict[str, Any]] = []
-        kills = [f for f in scenario.faults if f.kind == "process_kill"]
-        self.faults = ProcessKills(self, kills) if kills else None
+        self.faults = ProcessFaults(self, list(scenario.faults), scenario.duration_s) if scenario.faults else None
         self._motion: dict[str, tuple[int, float, float]] = {}
         self._lever_m = scenario.plant.length_m / 2.0
+        w = scenario.world
+        # each robot's own clock over the host's (the encoder stamps its events on it)
+        self.clocks = robot_clocks(MonotonicClock(), system_ids, scenario.seed, w.clock_offset_s, w.clock_drift_ppm)
         apply_realtime(RealtimeSettings(priority=DEVICE_PRIORITY))
         try:
             self.fleet = Fleet(scenario, system_ids, self._connect, tag="rt", signing_key=signing_key,
                                record_dir=record_dir, tlog_dir=tlog_dir, key_dir=self.run_dir)
             self.network = self.fleet.network
+            for name, dev in self.fleet.devices.items():
+                dev.encoder.reader_clock = self.clocks[name]
             self._start_baseline()
             for name, raw in self.fleet.configs.items():
                 raw["params"]["file"] = str(self.run_dir / f"{name}-params.toml")
@@ -141,6 +192,12 @@ class ProcessStack:
         self.kills.append({"robot": name, "t_s": t_s, "_t_kill": time.perf_counter(), "ready_after_s": None})
         self._start(name, self.run_dir / f"{name}.toml", append_log=True)
 
+    def signal(self, name: str, signum: int) -> None:
+        """Send the robot's process ``signum`` (if it is running)."""
+        proc = self._procs.get(name)
+        if proc is not None and proc.poll() is None:
+            proc.send_signal(signum)
+
     def _start(self, name: str, config: Path, append_log: bool = False) -> None:
         sock_path = self.run_dir / f"{name}.notify"
         sock_path.unlink(missing_ok=True)
@@ -154,8 +211,10 @@ class ProcessStack:
         log = open(self.run_dir / f"{name}.log", "ab" if append_log else "wb")
         self._started[name] = time.perf_counter()
         self._procs[name] = subprocess.Popen(
-            [sys.executable, "-m", "firmware_py", "run", "--config", str(config),
-             "--summary", str(self.run_dir / f"{name}-summary.json")], stdout=log, stderr=subprocess.STDOUT, env=env)
+            [sys.executable, "-m", "firmware_py.hil.run.robot_process", "--config", str(config),
+             "--summary", str(self.run_dir / f"{name}-summary.json"),
+             "--offset-us", str(self.clocks[name].offset_us), "--drift-ppm", repr(self.clocks[name].drift_ppm)],
+            stdout=log, stderr=subprocess.STDOUT, env=env)
         log.close()
 
     def _start_baseline(self) -> None:
@@ -263,15 +322,19 @@ class ProcessStack:
 
     def report(self, run: results.SimRun) -> dict[str, Any]:
         """The bare loop's timing beside the robot processes, and the kills' outcomes."""
-        out: dict[str, Any] = {}
+        out: dict[str, Any] = {"robot_clocks": clocks_report(self.clocks)}
         if self.baseline is not None:
             out["machine_baseline"] = self.baseline
         if self.kills:
             dt_c = 1.0 / self.scenario.control_rate_hz
             out["faults"] = [results.kill_report(kill, run.followers, dt_c) for kill in self.kills]
+        if self.faults is not None and self.faults.stalls:
+            out["faults"] = out.get("faults", []) + self.faults.stalls
         return out
 
     def close(self, timeout_s: float = 15.0) -> None:
+        if self.faults is not None:
+            self.faults.release()
         for proc in self._procs.values():
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)

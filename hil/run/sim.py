@@ -278,11 +278,9 @@ def make_stack(scenario: Scenario, traj: trajectories.Trajectory, states: dict[s
     robot's runtime, in this process or (``realtime``) a process each (see ``run``). The
     robots' own clocks (``[world]`` clock keys) are refused where they do not act."""
     clock_keys = scenario.world.clock_keys()
-    if clock_keys and (realtime or scenario.sensors.mode != "emulated"):
-        where = "a real-time run (--realtime)" if scenario.sensors.mode == "emulated" else "truth mode"
+    if clock_keys and scenario.sensors.mode != "emulated":
         raise ScenarioError(f"{scenario.source} [world] {', '.join(clock_keys)}: the robots' own clocks act only "
-                            f"in one-process full-stack runs ([sensors] mode = \"emulated\", without --realtime), "
-                            f"not in {where}")
+                            f"in full-stack runs ([sensors] mode = \"emulated\"), not in truth mode")
     if scenario.sensors.mode != "emulated":
         return TruthStack(scenario, traj, states, tlog_dir=tlog_dir)
     if realtime:

@@ -68,3 +68,8 @@ def robot_clocks(world: Clock, names: Iterable[str], seed: int, offset_s: float 
     drifts = rng.uniform(-drift_ppm, drift_ppm, len(names)) if drift_ppm > 0.0 else np.zeros(len(names))
     return {name: RobotClock(world, int(round(float(off) * 1e6)), float(dr))
             for name, off, dr in zip(names, offsets, drifts)}
+
+
+def clocks_report(clocks: dict[str, RobotClock]) -> dict[str, dict[str, float]]:
+    """Each robot's clock as the world made it (for a run's result)."""
+    return {name: {"offset_us": c.offset_us, "drift_ppm": c.drift_ppm} for name, c in clocks.items()}

@@ -70,9 +70,9 @@ class EncoderDevice:
     def __init__(self, wheel_radius_m: float) -> None:
         self.counts_per_m = COUNTS_PER_REV / (2.0 * math.pi * wheel_radius_m)
         self.distance_m = 0.0
-        self.epoch_us = 0          # added to the records' stamps: the reader's CLOCK_MONOTONIC at t = 0
-        # the reader's own clock (``firmware_py.hil.world.clocks.RobotClock``): the records are
-        # stamped with its reading at each edge's world time (plus ``epoch_us``); None: world time
+        self.epoch_us = 0          # the host's CLOCK_MONOTONIC at world time 0 (real time; 0 in one process)
+        # the reader's own clock (``firmware_py.hil.world.clocks.RobotClock`` over the host's):
+        # the records are stamped with its reading at each edge's time; None: the host's clock
         self.reader_clock = None
         self.stuck = False
         self._count = 0
@@ -104,8 +104,8 @@ class EncoderDevice:
 
     def _stamp_us(self, world_us: int) -> int:
         """An edge at world time ``world_us`` as the reader's CLOCK_MONOTONIC stamps it."""
-        local = world_us if self.reader_clock is None else self.reader_clock.local_us(world_us)
-        return self.epoch_us + local
+        mono_us = self.epoch_us + world_us
+        return mono_us if self.reader_clock is None else self.reader_clock.local_us(mono_us)
 
     def device_output(self) -> bytes:
         out = bytes(self._out)
