@@ -177,3 +177,16 @@ def test_campaign_command_writes_json_and_plots(tmp_path):
     data = json.loads(out.read_text())
     assert len(data["rows"]) == 6 and data["summary"][0]["rank"] == 1
     assert (tmp_path / "p" / "separation_rms.png").exists()
+
+
+def test_every_margins_case_is_a_valid_scenario_with_its_condition():
+    from firmware_py.hil import scenario as scenario_mod
+    from firmware_py.hil.studies import margins
+    for condition, spec in margins.CONDITIONS.items():
+        sc = scenario_mod.from_dict(margins.scenario_raw("lyapunov_nn", condition, 30.0), condition)
+        assert all(f.controller == "lyapunov_nn" for f in sc.followers)
+        assert [f.kind for f in sc.faults] == [f["kind"] for f in spec.get("faults", [])]
+        assert all(f.start_s + f.duration_s <= 30.0 for f in sc.faults)
+        assert sc.controller_model() == scenario_mod.load(margins.SCENARIO).controller_model()
+        if "robot_vehicle" in spec:
+            assert sc.robot.vehicle.actuation_latency_s == spec["robot_vehicle"]["actuation_latency_s"]

@@ -1,0 +1,124 @@
+"""The thesis controllers' margins in the honest world (a study, not CI):
+
+    python -m firmware_py.hil.studies.margins [--duration 120] [--controller C ...] [--json F]
+
+Each case is ``hil/scenarios/thesis-fullstack.toml`` (one process, every robot's whole runtime
+at the bytes of its device emulators, the world as the scenario makes it: own clocks, radio
+jitter and bursty loss, own GPS epochs, actuator errors) with both followers on the controller,
+under one of these conditions:
+
+* ``honest``: the scenario as shipped;
+* ``delay 100 ms``: every PWM write reaches the Maestro 100 ms late (``actuation_delay``), and
+  the robots' config says so (``[robot.vehicle] actuation_latency_s = 0.11``: the 100 ms
+  plus the servo's 10 ms, what a commissioning step test measures);
+* ``delay 100 ms, unknown``: the same delay, the robots' config at its default;
+* ``jitter 20 ms``: each task of each follower runs late by an exponential draw of mean 20 ms
+  (``tick_jitter``, capped at a control period);
+* ``stall 300 ms / 5 s``: each follower's runtime stops for 300 ms every 5 s from 5 s
+  (``loop_stall``) while its devices stream.
+
+A case *meets* the margins when both followers' separation RMS is at most 2 cm and their
+bearing RMS at most 0.5 deg (the last quarter of the run), and no plant ran away.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tomllib
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+from firmware_py.hil import SCENARIOS_DIR
+
+SCENARIO = SCENARIOS_DIR / "thesis-fullstack.toml"
+THESIS_CONTROLLERS = ("sdre", "backstepping_nn", "sdre_nn", "lyapunov_nn")
+SEPARATION_M, BEARING_DEG = 0.02, 0.5
+CONDITIONS: dict[str, dict[str, Any]] = {
+    "honest": {},
+    "delay 100 ms": {"faults": [{"kind": "actuation_delay", "start_s": 0.0, "latency_s": 0.1}],
+                     "robot_vehicle": {"actuation_latency_s": 0.11}},
+    "delay 100 ms, unknown": {"faults": [{"kind": "actuation_delay", "start_s": 0.0, "latency_s": 0.1}]},
+    "jitter 20 ms": {"faults": [{"kind": "tick_jitter", "start_s": 0.0, "jitter_s": 0.02}]},
+    "stall 300 ms / 5 s": {"faults": [{"kind": "loop_stall", "start_s": 5.0, "duration_s": 0.3, "period_s": 5.0}]},
+}
+
+
+def scenario_raw(controller: str, condition: str, duration_s: float) -> dict[str, Any]:
+    """The case's scenario, as a TOML document."""
+    raw = tomllib.loads(SCENARIO.read_text())
+    cond = CONDITIONS[condition]
+    raw.update(name=f"margins-{controller}-{condition}", duration_s=duration_s)
+    for f in raw["followers"]:
+        f["controller"] = controller
+    faults = [dict(f) for f in cond.get("faults", [])]
+    for f in faults:
+        if f["kind"] != "loop_stall":
+            f["duration_s"] = duration_s - f["start_s"]
+    if faults:
+        raw["faults"] = faults
+    if "robot_vehicle" in cond:
+        raw.setdefault("robot", {}).setdefault("vehicle", {}).update(cond["robot_vehicle"])
+    return raw
+
+
+def case(args: tuple[str, str, float]) -> dict[str, Any]:
+    from firmware_py.hil import scenario
+    from firmware_py.hil.run import sim
+    controller, condition, duration_s = args
+    run = sim.run(scenario.from_dict(scenario_raw(controller, condition, duration_s), str(SCENARIO)))
+    followers = [{"name": f["name"], "separation_error_rms_m": f["separation_error_rms_m"],
+                  "bearing_error_rms_deg": f["bearing_error_rms_deg"], "along_track_mean_m": f["body_error_mean"][0]}
+                 for f in run.result["followers"]]
+    reacquisitions = {name: r["runtime"]["nav"]["reacquisitions"] for name, r in run.result["robots"].items()}
+    meets = run.aborted is None and all(f["separation_error_rms_m"] <= SEPARATION_M
+                                        and f["bearing_error_rms_deg"] <= BEARING_DEG for f in followers)
+    return {"controller": controller, "condition": condition, "duration_s": duration_s, "followers": followers,
+            "reacquisitions": reacquisitions, "aborted": run.aborted["reason"] if run.aborted else None,
+            "meets": meets}
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    conditions = list(dict.fromkeys(r["condition"] for r in rows))
+    lines = ["| controller | " + " | ".join(conditions) + " |", "|---|" + "---|" * len(conditions)]
+    for c in dict.fromkeys(r["controller"] for r in rows):
+        cells = []
+        for cond in conditions:
+            r = next(x for x in rows if x["controller"] == c and x["condition"] == cond)
+            if r["aborted"]:
+                cells.append("**ran away**")
+                continue
+            text = " / ".join(f"{1000 * f['separation_error_rms_m']:.1f} mm {f['bearing_error_rms_deg']:.2f}°"
+                              for f in r["followers"])
+            cells.append(text if r["meets"] else f"**{text}**")
+        lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration", type=float, default=120.0)
+    ap.add_argument("--controller", action="append", choices=THESIS_CONTROLLERS)
+    ap.add_argument("--condition", action="append", choices=list(CONDITIONS))
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--json")
+    args = ap.parse_args(argv)
+    cases = [(c, cond, args.duration) for c in (args.controller or THESIS_CONTROLLERS)
+             for cond in (args.condition or CONDITIONS)]
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+        rows = list(pool.map(case, cases))
+    print(table(rows))
+    print(f"\nf1 / f2 separation and bearing RMS over the last quarter of {args.duration:g} s, one process, "
+          f"the honest world; bold: misses {1000 * SEPARATION_M:g} mm or {BEARING_DEG:g} deg")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    from firmware_py.kernel.process import limit_blas_threads
+    limit_blas_threads()
+    sys.exit(main())
