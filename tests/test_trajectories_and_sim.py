@@ -189,3 +189,17 @@ def test_the_steering_command_is_slew_limited():
                                       "followers": [{"name": "f1", "initial_error": {"heading_rad": 0.3}}]}))
     u = run.followers[0].array("steer_cmd_rad")
     assert np.abs(np.diff(u)).max() <= 1.0 / 50.0 + 1e-12
+
+
+def test_converged_needs_a_dwell_and_the_along_track_error_is_along_the_leaders_heading():
+    from firmware_py.hil.run import results
+    from firmware_py.kernel.messages import FormationSetpoint
+    t = np.arange(0.0, 30.0, 0.02)
+    assert results.converged(t, 5.0) and not results.converged(t, 25.0) and not results.converged(t, None)
+    trace = results.FollowerTrace("f1", "sdre", "thesis", "leader", FormationSetpoint.from_degrees(4.0, 90.0))
+    for k, heading in enumerate((0.0, math.pi / 2)):
+        # 3 cm ahead of the formation point along the heading, 1 cm aside
+        c, s = math.cos(heading), math.sin(heading)
+        trace.append(k, x_m=10.0 + 0.03 * c - 0.01 * s, y_m=5.0 + 0.03 * s + 0.01 * c, x_d_m=10.0, y_d_m=5.0,
+                     heading_d_rad=heading)
+    assert results.along_track_error(trace) == pytest.approx([0.03, 0.03])

@@ -51,7 +51,7 @@ from firmware_py.hil.world import plant as plant_model
 from firmware_py.hil.world.emulators.maestro import MaestroEmulator
 from firmware_py.hil.world.emulators.mnav import Truth, ideal_imu
 from firmware_py.hil.replay.open_loop import Log, RecordedPort, ReplayError, _runtime_config
-from firmware_py.hil.run.results import settling_time
+from firmware_py.hil.run.results import converged, settling_time
 
 PLANT_STEP_S = 0.001
 MAX_STEP = 64
@@ -358,7 +358,7 @@ def _result(log, runtime, trace, commands, wall_s, aborted, controller, devices)
             "commands": len(commands), "nonfinite_commands": summary["nonfinite_commands"],
             "separation_error_rms_m": rms(sep[tail]), "bearing_error_rms_deg": rms(bear[tail]),
             "separation_error_max_m": float(np.max(np.abs(sep[tail]))) if n else None,
-            "settling_time_s": settle, "converged": settle is not None,
+            "settling_time_s": settle, "converged": converged(t, settle),
             "drive_torque_max_abs_n_m": float(np.max(np.abs(trace["tau"]))) if n else None,
             "aborted": aborted, "mnav_frames": devices["mnav"].frames,
             "estimate_error_rms_m": rms(np.hypot(trace["est_dx"], trace["est_dy"])[len(trace["est_dx"]) // 4:])

@@ -29,6 +29,7 @@ if TYPE_CHECKING:
 
 SETTLING_SEPARATION_M = 0.05
 SETTLING_BEARING_DEG = 1.0
+CONVERGED_DWELL_S = 10.0         # converged: settled at least this long before the run's end
 ESTIMATION_SETTLE_S = 10.0      # estimation errors are reported after the filters' first 10 s
 MODEM_BYTES_PER_S = 11_520      # 115200 baud, 8N1
 ESTIMATION_KEYS = ("t", "pos", "head", "speed", "steer", "rel")
@@ -127,6 +128,18 @@ def settling_time(t_s: np.ndarray, sep_err_m: np.ndarray, bearing_err_deg: np.nd
     return None if last + 1 >= t_s.size else float(t_s[last + 1])
 
 
+def converged(t_s: np.ndarray, settle_s: float | None, dwell_s: float = CONVERGED_DWELL_S) -> bool:
+    """Settled (``settling_time``) and held so for at least ``dwell_s`` to the run's end."""
+    return settle_s is not None and t_s.size > 0 and float(t_s[-1]) - settle_s >= dwell_s
+
+
+def along_track_error(trace: FollowerTrace) -> np.ndarray:
+    """How far ahead of its formation point the follower is along the leader's heading (m):
+    for an abreast follower, what its bearing error is made of."""
+    hd = trace.array("heading_d_rad")
+    return (trace.array("x_m") - trace.array("x_d_m")) * np.cos(hd) + (trace.array("y_m") - trace.array("y_d_m")) * np.sin(hd)
+
+
 def follower_errors(trace: FollowerTrace) -> tuple[np.ndarray, np.ndarray]:
     """Separation error (m) and bearing error (deg) per tick, from the true poses."""
     sep = trace.array("separation_m") - trace.setpoint.separation_m
@@ -205,6 +218,7 @@ def summarise(sim: SimRun) -> dict[str, Any]:
         sep, bearing = follower_errors(trace)
         body = [trace.array(k)[tail] for k in ("body_e1_m", "body_e2_m", "body_e3_rad")]
         settle = None if sim.aborted else settling_time(sim.t_s, sep, bearing)
+        along = along_track_error(trace)[tail]
         followers.append({
             "name": trace.name,
             "controller": trace.controller,
@@ -216,8 +230,10 @@ def summarise(sim: SimRun) -> dict[str, Any]:
             "bearing_error_max_deg": float(np.max(np.abs(bearing[tail]))),
             "body_error_rms": [_rms(b) for b in body],
             "body_error_mean": [float(np.mean(b)) for b in body],
+            "along_track_error_rms_m": _rms(along),
+            "along_track_error_mean_m": float(np.mean(along)),
             "settling_time_s": settle,
-            "converged": settle is not None,
+            "converged": converged(sim.t_s, settle),
             "drive_torque_max_abs_n_m": float(np.max(np.abs(trace.array("tau_n_m")))),
             "steer_command_max_abs_rad": float(np.max(np.abs(trace.array("steer_cmd_rad")))),
             "nonfinite_commands": sim.nonfinite.get(trace.name),   # None: the robot reported nothing
@@ -264,13 +280,14 @@ def summary_table(result: dict[str, Any]) -> str:
     """The terminal summary of a run: the formation per follower, then each runtime's loop."""
     lines = [f"{result['scenario']}: {result['duration_s']:.0f} s simulated in {result['wall_s']:.2f} s "
              f"({result['realtime_factor']:.1f}x real time)", "",
-             "| follower | controller | separation RMS (mm) | bearing RMS (deg) | settled (s) | non-finite |",
-             "|---|---|---|---|---|---|"]
+             "| follower | controller | separation RMS (mm) | bearing RMS (deg) | along-track mean (mm) | settled (s) "
+             "| non-finite |",
+             "|---|---|---|---|---|---|---|"]
     for f in result["followers"]:
         settle = f["settling_time_s"]
         lines.append(f"| {f['name']} | {f['controller']} | {1000 * f['separation_error_rms_m']:.2f} | "
-                     f"{f['bearing_error_rms_deg']:.3f} | {'never' if settle is None else f'{settle:.1f}'} | "
-                     f"{f['nonfinite_commands']} |")
+                     f"{f['bearing_error_rms_deg']:.3f} | {1000 * f['along_track_error_mean_m']:+.1f} | "
+                     f"{'never' if settle is None else f'{settle:.1f}'} | {f['nonfinite_commands']} |")
     robots = {n: r for n, r in result.get("robots", {}).items() if "runtime" in r}
     if robots:
         est = result.get("estimation", {})
