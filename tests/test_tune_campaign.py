@@ -1,5 +1,6 @@
 """The gain tuner (CMA-ES) and the robustness campaigns (process pool and Dask)."""
 
+import dataclasses
 import json
 import math
 import pickle
@@ -143,6 +144,7 @@ def test_the_shipped_campaign_on_a_local_dask_cluster_equals_the_process_pool():
     scheduler and two worker processes on loopback, started here, give the very same rows."""
     distributed = pytest.importorskip("distributed")
     camp = campaign.load(ROOT / "hil" / "campaigns" / "robustness.toml", max_samples=3)
+    camp = dataclasses.replace(camp, base=dataclasses.replace(camp.base, duration_s=5.0))   # full stack: short
     assert len(camp.jobs()) == 15
     local = campaign.run(camp, workers=2)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
@@ -166,6 +168,26 @@ def test_grid_campaign_and_errors(tmp_path):
                        (SMALL.replace("runs = 3", "runs = 3\nrun = 4"), "'run'")):
         with pytest.raises(campaign.CampaignError, match=words):
             campaign.load(small_campaign(tmp_path, bad))
+
+
+def test_timing_dimensions_act_in_the_full_stack_only(tmp_path):
+    fullstack = ROOT / "hil" / "scenarios" / "thesis-fullstack.toml"
+    timing = SMALL.replace("mass_scale = {{ uniform = [0.7, 1.3] }}",
+                           "tick_jitter_s = {{ uniform = [0.005, 0.02] }}\nactuation_delay_s = {{ uniform = [0.02, 0.06] }}")
+    with pytest.raises(campaign.CampaignError, match=r"\[vary\] tick_jitter_s: .*full-stack"):
+        campaign.load(small_campaign(tmp_path, timing))               # thesis-sec5: truth mode
+    path = tmp_path / "timing.toml"
+    path.write_text(timing.format(base=fullstack))
+    camp = campaign.load(path)
+    sc = campaign.build_scenario(camp, "sdre", camp.samples[0], 0)
+    kinds = {f.kind: f for f in sc.faults}
+    assert kinds["tick_jitter"].jitter_s == camp.samples[0]["tick_jitter_s"]
+    assert kinds["actuation_delay"].latency_s == camp.samples[0]["actuation_delay_s"]
+    assert all(f.duration_s == sc.duration_s and f.target == "" for f in kinds.values())
+    noisy = SMALL.replace("mass_scale", "noise_fraction")
+    path.write_text(noisy.format(base=fullstack))
+    with pytest.raises(campaign.CampaignError, match=r"\[vary\] noise_fraction: .*does not act"):
+        campaign.load(path)
 
 
 def test_campaign_command_writes_json_and_plots(tmp_path):

@@ -19,9 +19,13 @@ configuration (the shipped defaults or the base's ``[robot]``) and their gains.
     friction_scale = { uniform = [0.5, 3.0] }   # or { grid = [0.5, 1.0, 3.0] }
     ...
 
-Variables: ``friction_scale``, ``mass_scale``, ``steer_tau_s``, ``noise_fraction``,
-``radio_latency_s``, ``radio_loss_fraction``, ``initial_along_m``, ``initial_across_m``,
-``initial_heading_rad``.
+Variables: ``friction_scale``, ``mass_scale``, ``steer_tau_s``, ``noise_fraction`` (truth-mode
+bases: the thesis's network-input noise), ``radio_latency_s``, ``radio_loss_fraction``,
+``initial_along_m``, ``initial_across_m``, ``initial_heading_rad``, and for full-stack bases
+(``[sensors] mode = "emulated"``: every robot's whole runtime, so the radio and timing act on
+what the robots really see) ``tick_jitter_s`` (every follower's tasks late by an exponential
+draw of that mean: a ``tick_jitter`` fault for the whole run) and ``actuation_delay_s`` (every
+follower's PWM writes reach its servo and ESC that much later: ``actuation_delay``).
 
 Execution: jobs (sample x controller) run in a local process pool (all cores, progress bar),
 or, given ``--scheduler tcp://host:port``, on a Dask distributed cluster, unchanged. Every
@@ -50,7 +54,10 @@ from firmware_py.hil.run import sim
 from firmware_py.hil.world.radio import RadioSpec
 
 VARIABLES: tuple[str, ...] = ("friction_scale", "mass_scale", "steer_tau_s", "noise_fraction", "radio_latency_s",
-                              "radio_loss_fraction", "initial_along_m", "initial_across_m", "initial_heading_rad")
+                              "radio_loss_fraction", "initial_along_m", "initial_across_m", "initial_heading_rad",
+                              "tick_jitter_s", "actuation_delay_s")
+FULL_STACK_ONLY = ("tick_jitter_s", "actuation_delay_s")      # they act on the robots' runtimes
+TRUTH_ONLY = ("noise_fraction",)                              # the truth-mode networks' input noise
 
 
 class CampaignError(TableError):
@@ -139,9 +146,18 @@ def from_dict(raw: dict[str, Any], path: Path) -> Campaign:
             raise CampaignError(f"{src} [vary] {name!r}: unknown; expected one of {', '.join(VARIABLES)}")
         if not isinstance(spec, dict):
             raise CampaignError(f"{src} [vary] {name}: expected {{ uniform = [lo, hi] }} or {{ grid = [...] }}")
+        emulated = base.sensors.mode == "emulated"
+        if name in FULL_STACK_ONLY and not emulated:
+            raise CampaignError(f"{src} [vary] {name}: acts on the robots' runtimes: the base must be a full-stack "
+                                f"scenario ([sensors] mode = \"emulated\")")
+        if name in TRUTH_ONLY and emulated:
+            raise CampaignError(f"{src} [vary] {name}: the truth-mode networks' input noise: it does not act on a "
+                                f"full-stack base (its sensors' noise is the emulators')")
         v = parse(Variation, spec, f"{src} [vary] {name}")
         if (v.uniform is None) == (v.grid is None):
             raise CampaignError(f"{src} [vary] {name}: give exactly one of uniform or grid")
+        if name in FULL_STACK_ONLY and min(v.uniform or v.grid or (0.0,)) < 0.0:
+            raise CampaignError(f"{src} [vary] {name}: must not be negative")
         if v.uniform is not None and not v.uniform[0] <= v.uniform[1]:
             raise CampaignError(f"{src} [vary] {name} uniform: lo must not exceed hi")
         if v.grid is not None and not v.grid:
@@ -190,8 +206,16 @@ def build_scenario(camp: Campaign, controller: str, sample: dict[str, float], in
                                 heading_rad=sample.get("initial_heading_rad", e.heading_rad))
         followers.append(dataclasses.replace(f, initial_error=e))
     sensors = dataclasses.replace(sc.sensors, noise_fraction=sample.get("noise_fraction", sc.sensors.noise_fraction))
+    faults = list(sc.faults)
+    if sample.get("tick_jitter_s", 0.0) > 0.0:
+        faults.append(scenario_mod.FaultSpec("tick_jitter", 0.0, duration_s=sc.duration_s,
+                                             jitter_s=sample["tick_jitter_s"]))
+    if sample.get("actuation_delay_s", 0.0) > 0.0:
+        faults.append(scenario_mod.FaultSpec("actuation_delay", 0.0, duration_s=sc.duration_s,
+                                             latency_s=sample["actuation_delay_s"]))
     return dataclasses.replace(sc, name=f"{camp.name}#{index}", plant=plant, radio=radio,
-                               followers=tuple(followers), sensors=sensors, seed=camp.seed * 100003 + index)
+                               followers=tuple(followers), sensors=sensors, faults=tuple(faults),
+                               seed=camp.seed * 100003 + index)
 
 
 def run_job(camp: Campaign, job: tuple[int, int, str, dict[str, float]]) -> dict[str, Any]:

@@ -71,7 +71,7 @@ def case(args: tuple[str, str, float]) -> dict[str, Any]:
     controller, condition, duration_s = args
     run = sim.run(scenario.from_dict(scenario_raw(controller, condition, duration_s), str(SCENARIO)))
     followers = [{"name": f["name"], "separation_error_rms_m": f["separation_error_rms_m"],
-                  "bearing_error_rms_deg": f["bearing_error_rms_deg"], "along_track_mean_m": f["body_error_mean"][0]}
+                  "bearing_error_rms_deg": f["bearing_error_rms_deg"], "along_track_mean_m": f["along_track_error_mean_m"]}
                  for f in run.result["followers"]]
     reacquisitions = {name: r["runtime"]["nav"]["reacquisitions"] for name, r in run.result["robots"].items()}
     meets = run.aborted is None and all(f["separation_error_rms_m"] <= SEPARATION_M
