@@ -40,6 +40,11 @@ is 0.03 rad of direction, 0.16 m/s at 5 m/s; braking at 3 m/s^2 another 0.3 m/s)
   While the wheels stand still it becomes a zero-rate update: the gyro then reads its bias.
 * Heading (magnetometer or any absolute heading), optional.
 
+Time: every input is taken at the time it was true, in the order given; the samples carry the
+time they were taken (the MNAV driver stamps each frame with the time the device sent it), so
+a backlog read at once after the robot's loop stalled, fed in the order sent, is taken as it
+would have been on time, its fixes gated against the state then.
+
 Robustness: a sample older than the last IMU sample is dropped (``out_of_order``); a gap in
 the IMU stream is bridged at the new sample's rate for up to ``max_imu_gap_s`` (counted in
 ``imu_gaps``; a recorded F1/10 run has a 1.8 s gap that a 0.1 s cap turned into a 55 deg

@@ -5,11 +5,13 @@ import math
 import struct
 import time
 
+import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
 from firmware_py.drivers.mnav import codec
 from firmware_py.drivers.mnav.driver import MnavDriver
+from firmware_py.drivers.mnav.timing import FrameClock
 from firmware_py.drivers.transport import open_transport
 from firmware_py.kernel.messages import AttitudeSample, GpsFix, ImuSample, RcInput
 from firmware_py.hil.world.emulators.mnav import MnavEmulator, Truth
@@ -254,3 +256,180 @@ def test_driver_reads_the_emulator_through_a_real_pty_and_survives_a_replug(tmp_
     assert driver.decoder.counters.checksum_errors <= 2
     device.close()
     host.close()
+
+
+# -- each frame's time: the frame count mapped to the host's clock ----------------------------
+
+def device_reads(seconds, rate_error=0.0, offset_us=7_000_000, latency_us=15_000, jitter_us=2_000, poll_us=5_000,
+                 stalls=(), silent=(), lose=(), seed=0):
+    """The device sends a frame every 20 ms of its clock (20 ms (1 + ``rate_error``) of the
+    host's), none in ``silent`` ([from, to) s); each is complete at the host ``latency_us`` +
+    U(0, ``jitter_us``) after it was sent, the frames numbered in ``lose`` never are (lost in
+    the stream). The host polls every ``poll_us`` except in ``stalls`` ([from, to) s: its
+    loop does not run). Per poll: (time, [(frame number, sent us), ...])."""
+    rng = np.random.default_rng(seed)
+    period_us = 20_000 * (1.0 + rate_error)
+    frames, n = [], 0
+    while (sent := offset_us + n * period_us) <= offset_us + seconds * 1e6:
+        if not any(a <= (sent - offset_us) * 1e-6 < b for a, b in silent) and n not in lose:
+            frames.append((n, sent, sent + latency_us + rng.uniform(0.0, jitter_us)))
+        n += 1
+    polls, i, t = [], 0, offset_us
+    while t <= offset_us + seconds * 1e6:
+        if not any(a <= (t - offset_us) * 1e-6 < b for a, b in stalls):
+            got = []
+            while i < len(frames) and frames[i][2] <= t:
+                got.append(frames[i][:2])
+                i += 1
+            polls.append((t, got))
+        t += poll_us
+    return polls
+
+
+def clock_errors(polls, clock=None, reported=()):
+    """Run a FrameClock over the polls, the frames numbered in ``reported`` reported lost
+    before the next one (as the driver does for a corrupted frame's bytes): (frame number, sent
+    us, stamp - sent us, read us) per frame."""
+    clock = clock or FrameClock()
+    out, last = [], None
+    for t, got in polls:
+        lost = []
+        for n, _ in got:
+            lost.append(0 if last is None else sum(1 for k in range(last + 1, n) if k in reported))
+            last = n
+        out += [(n, sent, stamp - sent, t) for (n, sent), stamp in zip(got, clock.stamps(t, lost))]
+    return out, clock
+
+
+@pytest.mark.parametrize("rate_error", [0.0, 5e-5, 1e-3, -1e-3])
+def test_a_backlog_read_at_once_gets_the_times_its_frames_were_sent(rate_error):
+    """A reader polling every 5 ms that stalls 0.3 s and 0.5 s, the device's clock off the
+    host's by ``rate_error``: every frame, those of the two backlogs too, is stamped its send
+    time plus one constant (the link's latency as the earliest reads see it) to within the
+    reads' resolution, a poll period (5 ms, exactly with no rate error), and the rate is found
+    where the reads resolve it (0.1 %: the offsets move by a poll period in 5 s). Stamped with
+    the read time, a backlog's oldest frame would be 0.5 s late."""
+    polls = device_reads(150.0, rate_error, stalls=((100.0, 100.3), (125.0, 125.5)))
+    frames, clock = clock_errors(polls)
+    fitted = [e for n, sent, e, t in frames if t - 7e6 >= 5e6]
+    backlog = [(e, t - sent) for n, sent, e, t in frames if 100.3e6 <= t - 7e6 < 100.31e6 or 125.5e6 <= t - 7e6 < 125.51e6]
+    assert len(backlog) >= 38                                  # 15 + 25 frames read at the two wakes
+    assert max(read for _, read in backlog) > 0.48e6          # read up to 0.5 s after they were sent
+    median = float(np.median(fitted))
+    assert 15_000 <= median <= 15_000 + 2_000 + 5_000          # the latency, the jitter, the poll period
+    assert all(abs(e - median) <= 5_000 for e in fitted)
+    assert all(abs(e - median) <= 5_000 for e, _ in backlog)
+    if rate_error == 0.0:
+        assert max(fitted) == min(fitted)
+    if abs(rate_error) >= 1e-3:
+        assert clock.rate_error == pytest.approx(rate_error, rel=0.02)
+    assert clock.gaps == 0 and clock.restarts == 0
+    stamps = [sent + e for _, sent, e, _ in frames]
+    assert all(b - a > 10_000 for a, b in zip(stamps, stamps[1:]))     # in order, about a period apart
+
+
+def test_a_silent_device_restarts_the_map_and_a_lost_frame_is_counted_in():
+    """The device silent 1 s (unplugged): the count misses 50 frames; the first frame after
+    would be stamped before the previous poll, so the map restarts from the reads after it
+    (a gap) and those frames are timed within a poll period and the jitter of their send time
+    plus the latency -- not a second early. A frame lost in the stream (reported as lost
+    before the next) keeps the next ones' times; not counted, they are a period early (a period
+    is within the jitter allowed: no gap is seen) until the reads before the loss leave the
+    offset's 2 s window, the rate unmoved by the step. Two lost uncounted are a gap."""
+    polls = device_reads(20.0, stalls=((15.0, 15.3),), silent=((8.0, 9.0),), lose=(600,))
+    frames, clock = clock_errors(polls, reported=(600,))
+    assert clock.gaps == 1 and clock.lost == 1
+    after = [e for n, sent, e, t in frames if sent - 7e6 >= 9.0e6]
+    assert len(after) > 500 and all(15_000 - 1_000 <= e <= 15_000 + 2_000 + 5_000 + 1_000 for e in after)
+    frames, clock = clock_errors(polls)
+    assert clock.gaps == 1 and clock.lost == 0
+    early = [e for n, sent, e, t in frames if 12.0e6 <= sent - 7e6 < 13.9e6]
+    assert len(early) > 90 and max(early) < 15_000 - 10_000                 # a period early
+    assert all(15_000 - 1_000 <= e <= 15_000 + 2_000 + 5_000 + 1_000 for n, sent, e, t in frames
+               if sent - 7e6 >= 14.3e6)
+    assert clock.rate_error == 0.0
+    frames, clock = clock_errors(device_reads(20.0, lose=(600, 601)))
+    assert clock.gaps == 1
+    assert all(15_000 - 1_000 <= e <= 15_000 + 2_000 + 5_000 + 1_000 for n, sent, e, t in frames if n > 601)
+
+
+def test_the_frame_clock_refuses_what_cannot_work():
+    for kwargs in ({"period_s": 0.0}, {"period_s": math.nan}, {"window_s": 0.2}, {"rate_window_s": 1.0},
+                   {"jitter_s": -1.0}):
+        with pytest.raises(ValueError):
+            FrameClock(**kwargs)
+    with pytest.raises(ValueError):
+        MnavDriver(Pipe(), startup=(), frame_rate_hz=0.0)
+
+
+def test_split_gives_each_frame_with_the_bytes_skipped_before_it():
+    d = codec.MnavDecoder()
+    bad = bytearray(hand_frame("N"))
+    bad[40] ^= 0xFF
+    frames = d.split(b"\x01\x02\x03" + hand_frame("S") + bytes(bad) + hand_frame("N")[:50])
+    frames += d.split(hand_frame("N")[50:] + hand_frame("I"))
+    assert [(len(f), skipped) for f, skipped in frames] == [(51, 3), (86, 86), (93, 0)]
+    assert d.decode(frames[0][0], 5)[0].t_us == 5 and d.counters.frames == 1
+
+
+class Pipe:
+    """A transport holding what the device sent until the host reads it (a kernel buffer)."""
+
+    connected = True
+
+    def __init__(self) -> None:
+        self.buf = bytearray()
+
+    def read(self) -> bytes:
+        out = bytes(self.buf)
+        self.buf.clear()
+        return out
+
+    def write(self, data: bytes) -> bool:
+        return True
+
+
+def test_the_driver_stamps_a_backlog_with_each_frames_send_time():
+    """The emulator's 50 Hz 'N' frames into a buffer; the host (its clock 12 s ahead and 40 ppm
+    fast) reads each tick, but not for 0.3 s at 10 s, and one frame of that backlog is corrupted
+    on the line. Every IMU sample, the backlog's too, is stamped the host's time of its frame
+    (to 2 us once the clocks' rate is fitted); each fresh fix the time of the frame that first
+    carried it; the corrupted frame is counted in, so the frames after it keep their times; 40
+    bytes of line noise between two frames are not a frame."""
+    emu, pipe = MnavEmulator(seed=3, packet="N"), Pipe()
+    driver = MnavDriver(pipe, startup=())
+
+    def host_us(world_us):
+        return 12_000_000 + world_us + world_us * 40 // 1_000_000
+
+    expected, received, reads = [], [], {}
+    for k in range(750):                                        # 15 s
+        world_us = k * 20_000
+        frame = emu.frame(truth_at(world_us * 1e-6))
+        if k == 505:
+            frame = frame[:40] + bytes([frame[40] ^ 0xFF]) + frame[41:]
+        else:
+            expected.append(host_us(world_us))
+        pipe.buf += frame
+        if k == 200:
+            pipe.buf += bytes(range(7, 47))                   # line noise between two frames: no frame lost
+        if not 500 <= k < 515:
+            reads[k] = driver.poll(host_us(world_us))
+            received += reads[k]
+    stamps = [m.t_us for m in received if isinstance(m, ImuSample)]
+    assert len(stamps) == len(expected) == 749
+    assert driver.decoder.counters.checksum_errors >= 1 and driver.clock.lost == 1
+    assert driver.decoder.counters.garbage_bytes >= 86 + 40 and driver.clock.restarts == 1
+    errors = [a - b for a, b in zip(stamps, expected)]
+    assert max(map(abs, errors)) <= 100                         # 40 ppm over 2 s, before the rate is fitted
+    assert max(map(abs, errors[150:])) <= 2
+    assert driver.clock.rate_error == pytest.approx(40e-6, abs=1e-6)
+    backlog = [m.t_us for m in reads[515] if isinstance(m, ImuSample)]
+    assert len(backlog) == 15 and backlog[0] == pytest.approx(host_us(500 * 20_000), abs=2)
+    fixes = 0
+    for got in reads.values():
+        imu_t = [m.t_us for m in got if isinstance(m, ImuSample)]
+        fix_t = [m.t_us for m in got if isinstance(m, GpsFix) and m.fresh]
+        fixes += len(fix_t)
+        assert set(fix_t) <= set(imu_t)                          # a fix carries its frame's time
+    assert fixes >= 55                                          # 4 Hz for 15 s

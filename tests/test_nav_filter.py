@@ -21,11 +21,13 @@ def imu(t_us, w, a):
 
 
 def truth_run(seconds=60.0, rate=50.0, seed=0, steer=lambda t: 0.05 * math.sin(0.2 * t), speed=5.0,
-              gyro_bias=0.004, wheel_scale=1.02, accel_full_scale=math.inf):
+              gyro_bias=0.004, wheel_scale=1.02, accel_full_scale=math.inf, gps_pos_sigma=CFG.gps_pos_sigma_m,
+              gps_vel_sigma=CFG.gps_vel_sigma_mps):
     """A car-like robot driving with a slowly changing steering angle (and ``speed``, m/s, a
     number or a function of time); the sensors the filter expects, with the noise its
-    configuration states, the accelerometer at the reference point (it feels v' - lever w^2)
-    and saturated at ``accel_full_scale``. Yields (kind, t_us, data, truth)."""
+    configuration states (the GPS's: ``gps_pos_sigma``, ``gps_vel_sigma``), the accelerometer
+    at the reference point (it feels v' - lever w^2) and saturated at ``accel_full_scale``.
+    Yields (kind, t_us, data, truth)."""
     rng = np.random.default_rng(seed)
     speed_of = speed if callable(speed) else (lambda t, v=speed: v)
     dt = 1.0 / rate
@@ -54,8 +56,8 @@ def truth_run(seconds=60.0, rate=50.0, seed=0, steer=lambda t: 0.05 * math.sin(0
             # a 4 Hz fix describing the robot 0.1 s ago, arriving now
             t_fix = t_us - int(CFG.gps_latency_s * 1e6)
             h = min(hist, key=lambda r: abs(r[0] - t_fix))
-            out.append(("gps", t_us, (h[1] + rng.normal(0, CFG.gps_pos_sigma_m), h[2] + rng.normal(0, CFG.gps_pos_sigma_m),
-                                      h[4] + rng.normal(0, CFG.gps_vel_sigma_mps), h[5] + rng.normal(0, CFG.gps_vel_sigma_mps)),
+            out.append(("gps", t_us, (h[1] + rng.normal(0, gps_pos_sigma), h[2] + rng.normal(0, gps_pos_sigma),
+                                      h[4] + rng.normal(0, gps_vel_sigma), h[5] + rng.normal(0, gps_vel_sigma)),
                         truth))
         # integrate the truth over dt (fine steps)
         for j in range(10):
@@ -266,3 +268,102 @@ def test_a_wheel_speed_that_is_a_window_mean_is_compared_with_the_speed_then():
     # what remains is the accelerometer noise integrated over the 0.05 s (about 0.045 m/s)
     compensated, ignored = speed_rms(0.05), speed_rms(0.0)
     assert compensated < 0.07 and ignored > 1.5 * compensated
+
+
+RTK = dataclasses.replace(CFG, gps_pos_sigma_m=0.03, gps_vel_sigma_mps=0.05)
+
+
+def stalled(events, start_s, duration_s, stamps):
+    """``events`` as a robot whose loop stalls from ``start_s`` for ``duration_s`` feeds them: no
+    steering command or wheel reading in the stall (its control task does not run), its IMU
+    samples and fixes read at once at its end. ``stamps``: "sent" (each with its own time, in
+    the order sent: the MNAV's frames), "imu_first" (the IMU's first, then the fixes: a receiver
+    on its own port read after the IMU), "read" (all at the read time: the samples on one
+    instant, the fixes as received then)."""
+    t0, t1 = int(start_s * 1e6), int((start_s + duration_s) * 1e6)
+    out, held = [], []
+    for ev in events:
+        kind, t_us = ev[0], ev[1]
+        if not t0 <= t_us < t1:
+            if held and t_us >= t1:
+                if stamps == "imu_first":
+                    held.sort(key=lambda e: e[0] != "imu")
+                elif stamps == "read":
+                    held = [(k, t1 - 1, imu(t1 - 1, -d.gyro_z_radps, d.accel_x_mps2) if k == "imu" else d, tr)
+                            for k, _, d, tr in held]
+                out += held
+                held = []
+            out.append(ev)
+        elif kind in ("imu", "gps"):
+            held.append(ev)
+    return out
+
+
+@pytest.mark.parametrize("stamps, duration_s", [("sent", 0.3), ("imu_first", 0.5)])
+def test_a_backlog_read_after_a_stall_is_taken_in_time_order(stamps, duration_s):
+    """RTK fixes (3 cm), 5 m/s in 0.3 rad steering swings; the loop stalls at 20 s (the
+    steering held, no wheel speed) and reads the backlog at once. Each sample at its own time,
+    the fixes in the IMU's order or after it (0.6 s old at most: compared with the state then
+    through the predicted motion since): every fix is accepted, nothing is reacquired, and the
+    position does not jump: the error vector after the backlog is within 4 cm of the one before
+    the stall, and that change within 2 cm of the filter's own over the same span unstalled
+    (the measured 0.8 and 2.8 cm against 0.2 and 1.8 cm)."""
+    held_steer = lambda t: 0.3 * math.sin(0.5 * 20.0) if 20.0 <= t < 20.0 + duration_s else 0.3 * math.sin(0.5 * t)
+    events = truth_run(seconds=30.0, seed=11, steer=held_steer, gps_pos_sigma=0.03, gps_vel_sigma=0.05)
+    jump, nav = backlog_jump(stalled(events, 20.0, duration_s, stamps), 20.0, duration_s)
+    own, _ = backlog_jump(events, 20.0, duration_s)
+    assert jump < 0.04 and jump < own + 0.02
+    assert nav.counters.rejected.get("gps_position", 0) == 0 and nav.counters.reacquisitions == 0
+    assert nav.counters.out_of_order == 0 and nav.counters.late == 0
+
+
+def test_a_backlog_on_the_read_time_is_refused_and_jumps():
+    """The same 0.3 s backlog all on its read time (what a driver that stamps the poll's time
+    gives): the samples collapse onto one instant (out of order), the fixes are taken as 0.1 s
+    old when they are up to 0.4 s old and refused, and the position jumps (22 cm)."""
+    held_steer = lambda t: 0.3 * math.sin(0.5 * 20.0) if 20.0 <= t < 20.3 else 0.3 * math.sin(0.5 * t)
+    events = truth_run(seconds=30.0, seed=11, steer=held_steer, gps_pos_sigma=0.03, gps_vel_sigma=0.05)
+    jump, nav = backlog_jump(stalled(events, 20.0, 0.3, "read"), 20.0, 0.3)
+    assert nav.counters.out_of_order >= 10 and nav.counters.rejected.get("gps_position", 0) >= 1
+    assert jump > 0.1
+
+
+def backlog_jump(events, start_s, duration_s):
+    """Feed ``events`` (RTK); the change of the position error vector from the last IMU sample
+    before the stall to the first tick after the backlog, and the filter."""
+    nav = NavFilter(RTK)
+    errors = {}
+
+    def record(nav, truth):
+        e = nav.estimate().state
+        errors[nav.t_us] = (e.x_m - truth[0], e.y_m - truth[1])
+    for kind, t_us, data, truth in events:
+        if kind == "imu":
+            nav.imu(data)
+            nav.carlike()
+            if nav.t_us == data.t_us:
+                record(nav, truth)
+        elif kind == "steer":
+            nav.steering_command(data)
+        elif kind == "wheel":
+            nav.wheel_speed(data)
+        elif kind == "gps":
+            nav.gps(t_us, *data)
+        if t_us >= (start_s + duration_s) * 1e6 and kind == "steer":
+            break
+    before = errors[max(t for t in errors if t < start_s * 1e6)]
+    after_t = max(errors)
+    after = errors[after_t]
+    for kind, t_us, data, truth in events:      # the rest of the run, for the counters
+        if t_us <= after_t:
+            continue
+        if kind == "imu":
+            nav.imu(data)
+            nav.carlike()
+        elif kind == "steer":
+            nav.steering_command(data)
+        elif kind == "wheel":
+            nav.wheel_speed(data)
+        elif kind == "gps":
+            nav.gps(t_us, *data)
+    return math.hypot(after[0] - before[0], after[1] - before[1]), nav

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import signal
 import socket
@@ -254,7 +255,7 @@ def test_the_main_job_writes_a_report_folder(tmp_path, capsys):
     for robot in ("leader", "f1", "f2"):
         records = list(read_log(next((report / "log").glob(f"{robot}.*"))))
         commands = [r for r in records if r.name == "DriveCommand"]
-        assert len(commands) == 300                              # every control tick of 6 s at 50 Hz
+        assert abs(len(commands) - 300) <= 1       # every control tick of 6 s at 50 Hz, on its own clock
         assert {r.name for r in records} >= {"mnav", "encoder", "pwm", "radio", "ImuSample", "GpsFix"}
 
 
@@ -269,6 +270,22 @@ def test_realtime_runs_a_process_per_robot_over_ptys(tmp_path):
         assert robot["watchdog_pings"] >= 15 and 0.0 < rt["ready_after_s"] < 30.0
         assert (tmp_path / "run" / f"{name}.toml").is_file()
     assert run.result["machine_baseline"]["runs"] > 200
+    # each robot process on its own clock ([world]: 10 s of offsets, 50 ppm), the followers
+    # finding the leader's by TIMESYNC within 5 ms (five exchanges over a jittery 20 ms radio)
+    rts = {name: robot["runtime"] for name, robot in run.result["robots"].items()}
+    truth = run.result["robot_clocks"]
+    for name in ("f1", "f2"):
+        true_offset_us = truth["leader"]["offset_us"] - truth[name]["offset_us"]
+        assert abs(true_offset_us) > 5_000 or truth["leader"]["drift_ppm"] != truth[name]["drift_ppm"]
+        assert rts[name]["followed_clock_offset_us"] == pytest.approx(
+            true_offset_us + drift_part_us(truth, name, rts[name]["clock_us"]), abs=5_000)
+
+
+def drift_part_us(truth, name, local_us):
+    """The part of the leader's clock minus ``name``'s that their drifts make, near ``name``'s
+    ``local_us`` (the host's monotonic time is that less the offset, to a few ppm)."""
+    host_us = local_us - truth[name]["offset_us"]
+    return math.floor(host_us * truth["leader"]["drift_ppm"] / 1e6) - math.floor(host_us * truth[name]["drift_ppm"] / 1e6)
 
 
 @pytest.mark.parametrize("key_file", ["\x00", "fleet\x00.key"])
@@ -283,9 +300,10 @@ def test_a_key_file_path_with_a_nul_byte_is_a_config_error(tmp_path, key_file):
 @pytest.mark.parametrize("discard", [True, False])
 def test_a_runtime_restarted_while_its_robot_moves(discard):
     """kill -9 and restart, in one process: f1's runtime dead for 1 s (the devices go on, the
-    Maestro holds its last pulses), then a new one boots on the moving robot. With the stale
-    input discarded, as ``run()`` does, it takes over; reading the second-old backlog instead
-    (fixes that start its position 1 s in the past) it does not."""
+    Maestro holds its last pulses), then a new one boots on the moving robot and takes over,
+    whether it discards the stale input first (as ``run()`` does) or reads the second-old
+    backlog (each MNAV frame timed as it was sent, the backlog's fixes are where the robot
+    was then)."""
     from firmware_py.onboard.runtime import Runtime
     sc = dataclasses.replace(scenario.load(FULLSTACK), duration_s=45.0)
     st = {}
@@ -297,13 +315,10 @@ def test_a_runtime_restarted_while_its_robot_moves(discard):
             old.loop.run_due = lambda t: 0                      # nobody reads the devices now
         if t_us >= 16_000_000 and "new" not in st:
             cfg = config.from_dict(stack.fleet.configs["f1"], "<restart>")
-            st["new"] = stack.runtimes["f1"] = Runtime(cfg, stack.clock, st["old"].wall_us)
+            st["new"] = stack.runtimes["f1"] = Runtime(cfg, stack.clocks["f1"], st["old"].wall_us)   # its own clock
             if discard:
                 assert st["new"].discard_stale_input()["mnav"] > 0
     run = sim.run(sc, inject=restart)
     f1 = run.result["followers"][0]
     assert run.aborted is None and f1["nonfinite_commands"] == 0
-    if discard:
-        assert f1["separation_error_rms_m"] < 0.03 and st["new"].summary()["decision"]["action"] == "run"
-    else:
-        assert f1["separation_error_rms_m"] > 0.5
+    assert f1["separation_error_rms_m"] < 0.03 and st["new"].summary()["decision"]["action"] == "run"

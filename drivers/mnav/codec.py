@@ -91,7 +91,8 @@ class GpsFields:
 
 
 class MnavDecoder:
-    """Feed it bytes as they arrive; it returns the messages of every complete frame."""
+    """Feed it bytes as they arrive; it returns the messages of every complete frame
+    (``feed``: all stamped with one time; ``split`` then ``decode``: each frame with its own)."""
 
     def __init__(self, itow_bytes: int = 2) -> None:
         if itow_bytes not in (2, 4):
@@ -100,13 +101,23 @@ class MnavDecoder:
         self.counters = CodecCounters()
         self.gps_checksum_errors = 0
         self._buf = bytearray()
+        self._skipped = 0                  # bytes skipped since the last good frame
         self._last_gps: GpsFields | None = None
 
     def feed(self, data: bytes, t_us: int) -> list[ImuSample | GpsFix | AttitudeSample | RcInput]:
+        """The messages of every frame completed by ``data``, all stamped ``t_us``."""
+        out: list = []
+        for frame, _ in self.split(data):
+            out.extend(self.decode(frame, t_us))
+        return out
+
+    def split(self, data: bytes) -> list[tuple[bytes, int]]:
+        """The frames completed by ``data`` whose checksum passes, oldest first, each with the
+        bytes skipped since the previous one (garbage, corrupted frames): ``decode`` each."""
         self.counters.bytes_in += len(data)
         buf = self._buf
         buf += data
-        out: list = []
+        out: list[tuple[bytes, int]] = []
         pos = 0
         n = len(buf)
         while True:
@@ -136,12 +147,8 @@ class MnavDecoder:
                 self._drop(start, start + 1)
                 pos = start + 1
                 continue
-            messages = self._parse(frame, t_us)
-            if messages is None:
-                self.counters.malformed += 1
-            else:
-                self.counters.frames += 1
-                out.extend(messages)
+            out.append((frame, self._skipped))
+            self._skipped = 0
             pos = start + length
         del buf[:pos]
         if len(buf) > 4 * MAX_LENGTH:            # cannot happen with the logic above; bound anyway
@@ -149,10 +156,20 @@ class MnavDecoder:
             del buf[:len(buf) - MAX_LENGTH]
         return out
 
+    def decode(self, frame: bytes, t_us: int) -> list[ImuSample | GpsFix | AttitudeSample | RcInput]:
+        """One frame of ``split`` -> its messages stamped ``t_us`` (none if it is malformed)."""
+        messages = self._parse(frame, t_us)
+        if messages is None:
+            self.counters.malformed += 1
+            return []
+        self.counters.frames += 1
+        return messages
+
     def _drop(self, start: int, end: int) -> None:
         if end > start:
             self.counters.resyncs += 1
             self.counters.garbage_bytes += end - start
+            self._skipped += end - start
 
     def _parse(self, f: bytes, t_us: int) -> list | None:
         kind = chr(f[2]).upper()

@@ -188,6 +188,8 @@ class Runtime:
         messages = self.mnav.poll(t_us)
         t1 = time.perf_counter_ns()
         origin = self.cfg.robot.origin
+        # each message carries the time its frame was sent (a backlog read after a stall keeps
+        # its samples' times): the filter takes them in that order, a fix as received then
         for msg in messages:
             if isinstance(msg, ImuSample):
                 self.nav.imu(msg)
@@ -195,7 +197,7 @@ class Runtime:
                     self.nav.set_pose(*self._start_pose)          # a known start: no GPS here
                     self._start_pose = None
                 self.nav.carlike()
-                self.last_imu_us = t_us
+                self.last_imu_us = msg.t_us
             elif isinstance(msg, RcInput) and msg.manual_override:
                 # a human drives through the R/C: its steering is what the wheels are told
                 fraction = self.mnav.rc_steer_fraction()
@@ -203,8 +205,8 @@ class Runtime:
                     self.nav.steering_command(fraction * self.cfg.vehicle.steer_limit_rad)
             elif isinstance(msg, GpsFix) and msg.fresh:
                 e, n, _ = pymap3d.geodetic2enu(msg.lat_deg, msg.lon_deg, msg.alt_m, *origin)
-                self.nav.gps(t_us, float(e), float(n), msg.vel_e_mps, msg.vel_n_mps)
-                self.last_fix_us = t_us
+                self.nav.gps(msg.t_us, float(e), float(n), msg.vel_e_mps, msg.vel_n_mps)
+                self.last_fix_us = msg.t_us
                 self._ground_speed_mps = math.hypot(msg.vel_e_mps, msg.vel_n_mps)
             if self.recorder is not None and not isinstance(msg, RcInput):
                 self.recorder.topic(t_us, msg)
@@ -222,7 +224,10 @@ class Runtime:
         t1 = time.perf_counter_ns()
         self._wheel_readings += 1
         if self._wheel_usable(t_us):
-            self.nav.wheel_speed(wheel.speed_mps, age_s=wheel.mean_age_s)
+            # the reading's span is centred mean_age_s before now; the filter's state is as of
+            # its last IMU sample (up to a sensor period before now, or more): its age then
+            lag_s = 0.0 if self.nav.t_us is None else (t_us - self.nav.t_us) * 1e-6
+            self.nav.wheel_speed(wheel.speed_mps, age_s=wheel.mean_age_s - lag_s)
         est = self.nav.estimate()
         own = extrapolate(est.state, t_us) if est is not None and self.nav.ready else None
         t2 = time.perf_counter_ns()
@@ -342,8 +347,9 @@ class Runtime:
 
     def discard_stale_input(self) -> dict[str, int]:
         """Drop what the devices sent while no process read them: after a restart, a second
-        of MNAV packets (fixes that would start the position 1 s in the past) and of encoder
-        edges queued in the ports. Before the first tick; the bytes dropped per port."""
+        of MNAV packets (the filter would start a second in the past and work through them)
+        and of encoder edges queued in the ports. Before the first tick; the bytes dropped per
+        port."""
         stale = {name: len(t.read()) for name, t in (("mnav", self.mnav.transport), ("encoder", self.encoder.transport),
                                                       *self.robot.session.ports.items())}
         if any(stale.values()):
@@ -364,6 +370,7 @@ class Runtime:
     def summary(self) -> dict[str, Any]:
         """Loop statistics, per-phase costs, counters: for the result file and the benchmark."""
         d = self.robot.supervisor.decision
+        now_us = self.clock.now_us()
         return {"loop": self.loop.summary(), "phase_us_per_tick": self.costs.per_tick_us(),
                 "decision": {"mode": d.mode, "action": d.action, "cause": d.cause},
                 "windows": list(self.windows),
@@ -372,6 +379,8 @@ class Runtime:
                 "startup_to_first_control_s": None if self.first_control_us is None
                 else (self.first_control_us - self.started_us) * 1e-6,
                 "nonfinite_commands": self.robot.nonfinite, "out_of_range_commands": self.robot.out_of_range,
+                # the followed robot's clock minus this one's, as TIMESYNC finds it (None: not synced)
+                "clock_us": now_us, "followed_clock_offset_us": self.robot.session.peer_offset_us(now_us),
                 "overspeed_ticks": self.robot.overspeed, "unencodable_messages": dict(self.robot.session.unencodable),
                 "nav": {"rejected": dict(self.nav.counters.rejected), "reacquisitions": self.nav.counters.reacquisitions,
                         "imu_saturated": self.nav.counters.imu_saturated},
