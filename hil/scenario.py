@@ -30,6 +30,7 @@ from firmware_py.controllers.geometry import Formation
 from firmware_py.controllers.leader import LeaderGains
 from firmware_py.controllers.trajectories import TrajectorySpec
 from firmware_py.controllers.vehicle import VehicleModel
+from firmware_py.drivers.mnav import codec as mnav_codec
 from firmware_py.kernel import thesis_robot
 from firmware_py.kernel.tables import TableError, load_toml, parse, pop_table
 from firmware_py.onboard import config as robot_config_mod
@@ -409,6 +410,10 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
     for key in ("gps_profile", "gps_epochs"):
         if sensors.mode == "truth" and key in sensors_t:
             raise ScenarioError(f"{source} [sensors] {key}: applies to mode = 'emulated' only")
+    if sensors.mode == "emulated" and top.control_rate_hz != mnav_codec.FRAME_RATE_HZ:
+        raise ScenarioError(f"{source} control_rate_hz: the emulated MNAV100CA sends a frame per control tick, "
+                            f"at its {mnav_codec.FRAME_RATE_HZ:g} Hz: a full-stack scenario runs at that rate, "
+                            f"got {top.control_rate_hz:g}")
     if not 0.0 <= sensors.noise_fraction <= 1.0:
         raise ScenarioError(f"{source} [sensors] noise_fraction: must be in [0, 1]")
 

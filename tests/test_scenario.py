@@ -166,3 +166,11 @@ def test_actuation_delay_is_for_one_process_runs(mode, tmp_path):
     with pytest.raises(ValueError, match="one-process"):
         sim.run(scenario.from_dict(raw, "late.toml"), realtime=True, run_dir=tmp_path / "run")
     assert not (tmp_path / "run").exists()
+
+
+def test_a_full_stack_scenario_runs_at_the_mnavs_frame_rate():
+    raw = {"control_rate_hz": 100.0, "sensors": {"mode": "emulated"}, "followers": [{"name": "f1"}]}
+    with pytest.raises(scenario.ScenarioError, match=r"x\.toml control_rate_hz: .*50 Hz"):
+        scenario.from_dict(raw, "x.toml")
+    raw["sensors"] = {"mode": "truth"}
+    assert scenario.from_dict(raw, "x.toml").control_rate_hz == 100.0

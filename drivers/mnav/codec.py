@@ -75,6 +75,7 @@ def command(body: bytes) -> bytes:
 CMD_SCALED_MODE = command(bytes.fromhex("53460100030053"))
 CMD_CHANGE_BAUD = command(bytes.fromhex("57460100020003"))
 CMD_SAMPLE_RATE = command(bytes.fromhex("53460100010002"))
+FRAME_RATE_HZ = 50.0        # the sensor frames' rate in public use (the manual claims 100 Hz)
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ RC_CENTRE = 32768
 
 class MnavDriver:
     def __init__(self, transport: Transport, initial_baud: int = 38400, run_baud: int = 57600,
-                 startup: tuple[bytes, ...] = DEFAULT_SEQUENCE, itow_bytes: int = 2, frame_rate_hz: float = 50.0,
+                 startup: tuple[bytes, ...] = DEFAULT_SEQUENCE, itow_bytes: int = 2, frame_rate_hz: float = codec.FRAME_RATE_HZ,
                  clock_window_s: float = 2.0, arrival_jitter_s: float = 0.03) -> None:
         """``frame_rate_hz``: the device's frame rate (its clock's nominal cadence; the rate
         error is fitted); ``clock_window_s``: the reads whose earliest sets the offset of the
