@@ -396,3 +396,18 @@ def test_a_real_time_stall_stops_and_continues_the_robots_process():
     late.release()
     assert stack.sent == [(t_now, "f1", stop), (t_now, "f1", cont)]
     assert late.stalls[0]["applied"]["stalls"] == 1 and late.stalls[0]["applied"]["stalled_s"] >= 0.0
+
+
+def test_under_tick_jitter_the_encoder_counts_up_to_each_late_wake():
+    """A late wake reads the edges the wheel made up to it (a real encoder reports edges as
+    they happen): under 20 ms of mean tick jitter the followers' filters take their wheel
+    speeds (not one in ten refused) and keep their position."""
+    raw = tomllib.loads((SCENARIOS / "thesis-fullstack.toml").read_text())
+    raw.update(duration_s=12.0)
+    raw["faults"] = [{"kind": "tick_jitter", "start_s": 2.0, "duration_s": 10.0, "jitter_s": 0.02}]
+    run = sim.run(scenario.from_dict(raw, "jitter"))
+    for name in ("f1", "f2"):
+        rt = run.result["robots"][name]["runtime"]
+        runs = rt["loop"]["control"]["runs"]
+        assert rt["nav"]["rejected"].get("wheel_speed", 0) < 0.1 * runs
+        assert rt["nav"]["reacquisitions"] == 0

@@ -234,6 +234,7 @@ class FullStack(OneProcessStack):
         self.network: RadioNetwork | None = None
         self.faults: FaultInjector | None = None
         self._timed = False                         # a timing fault: the world acts between the ticks
+        self._motion: dict[str, tuple[int, float, float]] = {}   # each plant at the last tick: t, v, dv/dt
         try:
             self.fleet = Fleet(scenario, system_ids, self._register, tag=self._sims.tag, signing_key=signing_key,
                                record_dir=record_dir, tlog_dir=tlog_dir)
@@ -280,6 +281,7 @@ class FullStack(OneProcessStack):
             for name, runtime in self.runtimes.items():
                 run_due_local(runtime.loop, self.clocks[name].now_us())
             return self.fleet.plant_inputs(t_us)
+        self._motion = {n: (t_us, tick.states[n][3], tick.rates[n][3]) for n in tick.states}
         self.faults.after_sense(t_us)
         self._between_ticks(t_us, inclusive=True)
         loops = self.faults.loops
@@ -311,12 +313,23 @@ class FullStack(OneProcessStack):
                 break
             wake_us, _, name = min(due)
             faults.deliver(wake_us)
+            self._edges_until(name, wake_us)
             self.clock.set_us(wake_us)
             self.network.advance(wake_us)
             timing = faults.loops[name]
             self.runtimes[name].loop.run_due(timing.wake())
             timing.plan()
         faults.deliver(t_us)
+
+    def _edges_until(self, name: str, t_us: int) -> None:
+        """A wheel encoder reports its edges as they happen, not at the plant's ticks: before a
+        late wake, the robot's encoder counts up to the wake at the speed extrapolated from the
+        last tick (the plant's own acceleration), as the real-time stack's encoders do."""
+        if name not in self._motion:
+            return
+        t0_us, v, a = self._motion[name]
+        if t_us > t0_us:
+            self.fleet.devices[name].encoder.update(t_us, v + a * (t_us - t0_us) * 1e-6)
 
     def estimates(self) -> dict[str, Any]:
         return {name: runtime.nav.estimate() if runtime.nav.ready else None for name, runtime in self.runtimes.items()}
