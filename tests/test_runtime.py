@@ -322,3 +322,22 @@ def test_a_runtime_restarted_while_its_robot_moves(discard):
     f1 = run.result["followers"][0]
     assert run.aborted is None and f1["nonfinite_commands"] == 0
     assert f1["separation_error_rms_m"] < 0.03 and st["new"].summary()["decision"]["action"] == "run"
+
+
+def test_the_filter_takes_each_steering_command_when_it_reaches_the_wheels():
+    """[vehicle] actuation_latency_s = 0.1: the filter's steering model gets each command
+    100 ms after it was sent (at the first IMU sample from then: five or six 50 Hz ticks
+    later), not at once."""
+    raw = tomllib.loads(FULLSTACK.read_text())
+    raw["duration_s"] = 4.0
+    raw.setdefault("robot", {})["vehicle"] = {"actuation_latency_s": 0.1}
+    sent, filtered = [], []
+
+    def inject(t_us, stack):
+        runtime = stack.runtimes["f1"]
+        sent.append(runtime.robot.command.steer_cmd_rad)       # the command of the last tick
+        filtered.append(runtime.nav.steer_cmd_rad)              # what the filter's model holds
+    sim.run(scenario.from_dict(raw, "latency"), inject=inject)
+    ticks = range(60, len(sent))
+    assert sum(filtered[k] in (sent[k - 5], sent[k - 6]) for k in ticks) > 0.95 * len(ticks)
+    assert sum(filtered[k] == sent[k] for k in ticks) < 0.2 * len(ticks)

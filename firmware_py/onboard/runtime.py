@@ -19,6 +19,7 @@ for signing timestamps and logs. Nothing else reads time.
 from __future__ import annotations
 
 import gc
+import collections
 import math
 import time
 from collections import deque
@@ -162,6 +163,9 @@ class Runtime:
         self.nav = NavFilter(config.estimator)
         self.costs = PhaseCosts()
         self.last_imu_us: int | None = None
+        # steering commands on their way to the wheels ([vehicle] actuation_latency_s): the
+        # filter's steering model takes each when it acts, (t_us it acts, rad)
+        self._steer_in_flight: collections.deque[tuple[int, float]] = collections.deque()
         self.last_fix_us: int | None = None
         self._ground_speed_mps: float | None = None     # the last fix's, for the speed limit
         self.last_actuator_failure_us: int | None = None
@@ -192,6 +196,7 @@ class Runtime:
         # its samples' times): the filter takes them in that order, a fix as received then
         for msg in messages:
             if isinstance(msg, ImuSample):
+                self._steering_acting_by(msg.t_us)
                 self.nav.imu(msg)
                 if self._start_pose is not None and self.nav.t_us is not None:
                     self.nav.set_pose(*self._start_pose)          # a known start: no GPS here
@@ -202,6 +207,7 @@ class Runtime:
                 # a human drives through the R/C: its steering is what the wheels are told
                 fraction = self.mnav.rc_steer_fraction()
                 if fraction is not None:
+                    self._steer_in_flight.clear()
                     self.nav.steering_command(fraction * self.cfg.vehicle.steer_limit_rad)
             elif isinstance(msg, GpsFix) and msg.fresh:
                 e, n, _ = pymap3d.geodetic2enu(msg.lat_deg, msg.lon_deg, msg.alt_m, *origin)
@@ -245,7 +251,11 @@ class Runtime:
         if self.on_command is not None:
             self.on_command(command)
         if not devices.manual_override:         # under R/C the sensors task gives the steering
-            self.nav.steering_command(command.steer_cmd_rad)
+            latency_us = int(round(self.cfg.vehicle.actuation_latency_s * 1e6))
+            if latency_us:
+                self._steer_in_flight.append((t_us + latency_us, command.steer_cmd_rad))
+            else:
+                self.nav.steering_command(command.steer_cmd_rad)
         t4 = time.perf_counter_ns()
         robot.report(t_us, unix_us)
         t5 = time.perf_counter_ns()
@@ -262,6 +272,11 @@ class Runtime:
             self.first_control_us = t_us
             if self.notifier is not None:
                 self.notifier.ready(self.status_text())
+
+    def _steering_acting_by(self, t_us: int) -> None:
+        """Hand the filter the steering commands that have reached the wheels by ``t_us``."""
+        while self._steer_in_flight and self._steer_in_flight[0][0] <= t_us:
+            self.nav.steering_command(self._steer_in_flight.popleft()[1])
 
     def housekeeping(self, t_us: int) -> None:
         self._task_us = t_us
