@@ -48,6 +48,10 @@ def direct_counts(path, name=None) -> tuple[Counter, ReadStats]:
     return c, stats
 
 
+def header_t_us(log) -> int:
+    return json.loads(next(read_log(log, "leader")).payload)["open_t_us"]
+
+
 def test_info_agrees_with_the_run(run):
     log, rate_hz = run
     assert sorted(log_names(log)) == list(ROBOTS)
@@ -56,14 +60,16 @@ def test_info_agrees_with_the_run(run):
     assert d["segments"]["count"] == 1 and d["segments"]["files"][0]["name"] == "leader.00000.fwrec"
     assert d["segments"]["bytes"] == (log / "leader.00000.fwrec").stat().st_size
     by_name = d["records"]["by_name"]
-    assert by_name["topic"]["DriveCommand"] == round(rate_hz * DURATION_S) == 150
+    # every control tick, on the robot's own (drifting) clock
+    assert abs(by_name["topic"]["DriveCommand"] - round(rate_hz * DURATION_S)) <= 1
     assert by_name["header"] == {"header": 1}
     want, stats = direct_counts(log, "leader")
     assert {(k, n): c for k, names in by_name.items() for n, c in names.items()} == dict(want)
     assert d["records"]["by_kind"]["topic"] == sum(c for (k, _), c in want.items() if k == "topic")
     assert d["read"] == stats.as_dict()
     assert d["read"]["torn_tail"] is False and d["read"]["corrupt_records"] == 0
-    assert d["first_t_us"] == 0 and d["duration_s"] == pytest.approx(DURATION_S, abs=0.05)
+    # the header opens the log at the robot's own clock's time (not 0)
+    assert d["first_t_us"] == header_t_us(log) and d["duration_s"] == pytest.approx(DURATION_S, abs=0.05)
     header = json.loads(next(read_log(log, "leader")).payload)
     assert d["unix_us"] == header["unix_us"] > 0
     assert d["wall_clock_start"].startswith(logtool._iso_utc(header["unix_us"])[:19])
@@ -127,7 +133,7 @@ def test_csv_round_trip(run, tmp_path):
     assert list(rows[0]) == ["t_us", "msg.t_us", "tau_drive_n_m", "steer_cmd_rad"]
     got = [(int(r["t_us"]), DriveCommand(int(r["msg.t_us"]), float(r["tau_drive_n_m"]), float(r["steer_cmd_rad"])))
            for r in rows]
-    assert got == commands and len(got) == 150
+    assert got == commands and abs(len(got) - 150) <= 1
     assert any(c.tau_drive_n_m != 0.0 for _, c in got)
     with open(tmp_path / "csv/events.csv", newline="") as f:
         events = list(csv.DictReader(f))

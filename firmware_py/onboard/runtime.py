@@ -134,7 +134,8 @@ class Runtime:
             r = config.recorder
             self.recorder = Recorder(r.directory, config.robot.name, flush_interval_s=r.flush_interval_s,
                                      fsync_interval_s=r.fsync_interval_s, rotate_bytes=int(r.rotate_mb * 2 ** 20),
-                                     unix_us=self.wall_us(), metadata={"source": config.source, "config": config.raw,
+                                     unix_us=self.wall_us(), t_us=self.started_us,   # the wall and own clocks, together
+                                     metadata={"source": config.source, "config": config.raw,
                                                                       "loop_t0_us": self.started_us,
                                                                       **(recorder_metadata or {})})
         d = config.devices
