@@ -71,19 +71,26 @@ def truth_run(seconds=60.0, rate=50.0, seed=0, steer=lambda t: 0.05 * math.sin(0
     return out
 
 
+def feed_one(nav, kind, t_us, data) -> None:
+    """One event of a run into the filter."""
+    if kind == "imu":
+        nav.imu(data)
+        nav.carlike()
+    elif kind == "steer":
+        nav.steering_command(data)
+    elif kind == "wheel":
+        nav.wheel_speed(data)
+    elif kind == "gps":
+        nav.gps(t_us, *data)
+
+
 def feed(nav, events, skip_gps=lambda t_s: False, every=None):
-    for n, (kind, t_us, data, truth) in enumerate(events):
-        if kind == "imu":
-            nav.imu(data)
-            nav.carlike()
-            if every:
-                every(nav, truth)
-        elif kind == "steer":
-            nav.steering_command(data)
-        elif kind == "wheel":
-            nav.wheel_speed(data)
-        elif kind == "gps" and not skip_gps(t_us * 1e-6):
-            nav.gps(t_us, *data)
+    for kind, t_us, data, truth in events:
+        if kind == "gps" and skip_gps(t_us * 1e-6):
+            continue
+        feed_one(nav, kind, t_us, data)
+        if kind == "imu" and every:
+            every(nav, truth)
 
 
 def test_filter_is_consistent_nees_within_bounds():
@@ -338,32 +345,15 @@ def backlog_jump(events, start_s, duration_s):
         e = nav.estimate().state
         errors[nav.t_us] = (e.x_m - truth[0], e.y_m - truth[1])
     for kind, t_us, data, truth in events:
-        if kind == "imu":
-            nav.imu(data)
-            nav.carlike()
-            if nav.t_us == data.t_us:
-                record(nav, truth)
-        elif kind == "steer":
-            nav.steering_command(data)
-        elif kind == "wheel":
-            nav.wheel_speed(data)
-        elif kind == "gps":
-            nav.gps(t_us, *data)
+        feed_one(nav, kind, t_us, data)
+        if kind == "imu" and nav.t_us == data.t_us:
+            record(nav, truth)
         if t_us >= (start_s + duration_s) * 1e6 and kind == "steer":
             break
     before = errors[max(t for t in errors if t < start_s * 1e6)]
     after_t = max(errors)
     after = errors[after_t]
     for kind, t_us, data, truth in events:      # the rest of the run, for the counters
-        if t_us <= after_t:
-            continue
-        if kind == "imu":
-            nav.imu(data)
-            nav.carlike()
-        elif kind == "steer":
-            nav.steering_command(data)
-        elif kind == "wheel":
-            nav.wheel_speed(data)
-        elif kind == "gps":
-            nav.gps(t_us, *data)
+        if t_us > after_t:
+            feed_one(nav, kind, t_us, data)
     return math.hypot(after[0] - before[0], after[1] - before[1]), nav
