@@ -51,14 +51,16 @@ def steering_for_yaw_rate(yaw_rate_radps: float, speed_mps: float, model: Vehicl
 PREDICTION_STEP_S = 0.005
 
 
-def predict_state(state: VehicleState, ahead_s: float, steer_cmd_rad: float | tuple[tuple[float, float], ...],
+def predict_state(state: VehicleState, ahead_s: float,
+                  steer_cmd_rad: float | tuple[tuple[float, float] | tuple[float, float, float], ...],
                   model: VehicleModel) -> VehicleState:
-    """``state`` carried ``ahead_s`` forward on the car-like kinematics: the speed held, the
-    steering following its commands through the first-order lag (eq (23)), the yaw rate
-    v tan(phi) / L from it; stamped ``ahead_s`` later. ``steer_cmd_rad``: one command for the
-    whole interval, or the commands the wheels will see in turn as ``(duration_s, rad)``
-    (the last one held to the end). A command computed now acts on the robot as it will be
-    when the command reaches the wheels."""
+    """``state`` carried ``ahead_s`` forward on the car-like kinematics: the steering following
+    its commands through the first-order lag (eq (23)), the yaw rate v tan(phi) / L from it;
+    stamped ``ahead_s`` later. ``steer_cmd_rad``: one command for the whole interval (the speed
+    held), or what the wheels will see in turn as ``(duration_s, rad)`` or
+    ``(duration_s, rad, accel_mps2)`` (the speed changing at ``accel_mps2`` meanwhile; the last
+    entry held to the end). A command computed now acts on the robot as it will be when the
+    command reaches the wheels."""
     if not ahead_s > 0.0:
         return state
     schedule = ((ahead_s, steer_cmd_rad),) if isinstance(steer_cmd_rad, (int, float)) else tuple(steer_cmd_rad)
@@ -72,12 +74,16 @@ def predict_state(state: VehicleState, ahead_s: float, steer_cmd_rad: float | tu
         while (k + 0.5) * h > segment_end and segment + 1 < len(schedule):
             segment += 1
             segment_end += schedule[segment][0]
-        u = schedule[segment][1]
+        entry = schedule[segment]
+        u = entry[1]
+        dv = entry[2] * h if len(entry) > 2 else 0.0
         phi = u + (phi - u) * keep
+        v_mid = v + 0.5 * dv
+        v += dv
         w_next = v * math.tan(phi) / model.length_m
         mid = th + 0.25 * (w + w_next) * h
-        x += v * h * math.cos(mid)
-        y += v * h * math.sin(mid)
+        x += v_mid * h * math.cos(mid)
+        y += v_mid * h * math.sin(mid)
         th += 0.5 * (w + w_next) * h
         w = w_next
     return VehicleState(state.t_us + int(round(ahead_s * 1e6)), x, y, wrap_angle(th), v, phi, w)

@@ -208,6 +208,50 @@ def test_predict_state_follows_an_arc_and_the_steering_lag():
     assert predict_state(straight, 0.0, 0.2, MODEL) is straight
 
 
+def test_predict_state_carries_the_speed_through_a_scheduled_acceleration():
+    from firmware_py.controllers.vehicle import predict_state
+    straight = VehicleState(0, 0.0, 0.0, 0.0, 5.0, 0.0, 0.0)
+    p = predict_state(straight, 0.1, ((0.05, 0.0, 2.0), (0.05, 0.0, 0.0)), MODEL)
+    assert p.speed_mps == pytest.approx(5.1, abs=1e-9)
+    assert p.x_m == pytest.approx(5.0 * 0.1 + 0.5 * 2.0 * 0.05**2 + 0.1 * 0.05, abs=1e-9)
+    assert predict_state(straight, 0.1, ((0.1, 0.0),), MODEL).speed_mps == 5.0     # (duration, rad): speed held
+
+
+def test_the_torques_on_their_way_carry_the_speed_to_the_acting_instant_and_this_ticks_does_not():
+    """[vehicle] actuation_latency_s = 0.1: a torque step sent in the last 100 ms has not yet
+    acted; the own state is carried to the acting instant through it, as its departure from
+    the torque that held the speed before, divided by m r; after this tick's command acts
+    (at +0.1 s) nothing more, so a law's own command never feeds back into its prediction."""
+    from firmware_py.kernel.messages import DriveCommand
+    robot, _, _ = follower(actuation_latency_s=0.1)
+    robot.observe(own(0))
+    for k in range(200):                                          # 4 s of 4 N m: what holds the speed
+        robot._guard(k * 20_000, DriveCommand(k * 20_000, 4.0, 0.013))
+    for k in range(200, 205):                                     # then 5 ticks of 4.5 N m
+        robot._guard(k * 20_000, DriveCommand(k * 20_000, 4.5, 0.013))
+    t = 205 * 20_000
+    robot.observe(own(t))
+    lead = robot.lead_s()
+    schedule = robot._in_flight(t, lead)
+    assert sum(d for d, _, _ in schedule) == pytest.approx(lead)
+    hold = robot._hold_torque_n_m
+    assert 4.0 < hold < 4.1
+    per = 1.0 / (MODEL.mass_kg * MODEL.wheel_radius_m)
+    gain = sum(d * a for d, _, a in schedule)                      # what the in-flight torques add
+    # the five 4.5 N m commands, sent 100 .. 20 ms before t, act from t to t + 100 ms
+    assert gain == pytest.approx(0.1 * (4.5 - hold) * per, rel=0.01)
+    assert schedule[-1][2] == 0.0 and schedule[-1][0] == pytest.approx(lead - 0.1)
+    from firmware_py.controllers.vehicle import predict_state
+    assert predict_state(own(t), lead, schedule, MODEL).speed_mps == pytest.approx(5.0 + gain, abs=1e-9)
+    # every torque the same as the one that holds the speed: the speed held
+    steady, _, _ = follower(actuation_latency_s=0.1)
+    steady.observe(own(0))
+    for k in range(206):
+        steady._guard(k * 20_000, DriveCommand(k * 20_000, 4.0, 0.013))
+    steady.observe(own(t))
+    assert all(a == pytest.approx(0.0, abs=1e-12) for _, _, a in steady._in_flight(t, lead))
+
+
 def test_the_formation_law_is_given_both_robots_as_they_will_be_when_its_command_acts():
     lead_state = LeaderState(0, 0.0, 0.0, 0.0, 5.0, 0.013, 0.083)
     seen = {}

@@ -56,6 +56,7 @@ from firmware_py.onboard.modes import MODES, DeviceHealth, FailsafeConfig, Mode,
 from firmware_py.onboard.safety import SAFE_STOP, guard_command
 
 PERIOD_SMOOTHING = 0.02                 # the control interval's running mean: about a second of ticks
+HOLD_TORQUE_SMOOTHING = 0.01            # the torque that holds the speed: the commands' running mean, ~2 s
 ORIGIN = (37.9514, -91.7713, 300.0)      # Missouri S&T, the thesis's home: the default fleet origin
 
 
@@ -157,7 +158,8 @@ class Robot:
         self._applied_steer: float | None = None
         self._last_control_us: int | None = None
         self._period_s = 1.0 / spec.control_rate_hz   # the control ticks' mean interval, as they come
-        self._sent: collections.deque[tuple[int, float]] = collections.deque()   # (t_us, steer) still on their way
+        self._sent: collections.deque[tuple[int, float, float]] = collections.deque()   # (t_us, tau, steer) on their way
+        self._hold_torque_n_m: float | None = None     # what holds the speed against the friction it does not know
         self._reverts: list[tuple[str, float]] = []
         self.overspeed = 0                              # ticks whose drive torque the speed limit cut
         self.params.subscribe(self._on_param)
@@ -390,7 +392,7 @@ class Robot:
         if lead == 0.0 or own is None or followed is None:
             return own, followed
         m = self.spec.model
-        own = predict_state(own, lead, self._steer_schedule(t_us, lead), m)
+        own = predict_state(own, lead, self._in_flight(t_us, lead), m)
         if self._direct is not None:
             p = predict_state(followed, lead, followed.steer_rad, m)
             followed = LeaderState(p.t_us, p.x_m, p.y_m, p.heading_rad, p.speed_mps, p.steer_rad, p.yaw_rate_radps)
@@ -400,23 +402,31 @@ class Robot:
                 followed = prediction.state
         return own, followed
 
-    def _steer_schedule(self, t_us: int, lead_s: float) -> tuple[tuple[float, float], ...]:
-        """The steering commands the wheels see from now to ``lead_s`` ahead: those sent in the
-        last ``actuation_latency_s``, each acting that much after it was sent, as
-        ``(duration_s, rad)``; the newest held to the end."""
+    def _in_flight(self, t_us: int, lead_s: float) -> tuple[tuple[float, float, float], ...]:
+        """What the wheels see from now to ``lead_s`` ahead: the commands sent in the last
+        ``actuation_latency_s``, each acting that much after it was sent, as ``(duration_s,
+        steer_rad, accel_mps2)``; from when this tick's command acts, the newest steering held
+        and no acceleration (what this tick's torque does is the law's to decide). The
+        acceleration is the torque's departure from the one that holds the speed (the friction
+        is not known: that torque is the commands' running mean)."""
         latency_us = int(round(self.spec.actuation_latency_s * 1e6))
         sent = self._sent
         while len(sent) > 1 and sent[1][0] <= t_us - latency_us:
             sent.popleft()                       # acting already: the one before it is done
         if not sent:
-            return ((lead_s, self.own.steer_rad),)
+            return ((lead_s, self.own.steer_rad, 0.0),)
+        m = self.spec.model
+        hold, per_n_m = self._hold_torque_n_m or 0.0, 1.0 / (m.mass_kg * m.wheel_radius_m)
+        acts_us, end_us = t_us + latency_us, t_us + int(round(lead_s * 1e6))
         schedule, at_us = [], t_us
-        for k, (sent_us, steer) in enumerate(sent):
-            until_us = sent[k + 1][0] + latency_us if k + 1 < len(sent) else t_us + int(round(lead_s * 1e6))
+        for k, (sent_us, tau, steer) in enumerate(sent):
+            until_us = min(sent[k + 1][0] + latency_us, acts_us) if k + 1 < len(sent) else acts_us
             if until_us > at_us:
-                schedule.append(((until_us - at_us) * 1e-6, steer))
+                schedule.append(((until_us - at_us) * 1e-6, steer, (tau - hold) * per_n_m))
                 at_us = until_us
-        return tuple(schedule) or ((lead_s, sent[-1][1]),)
+        if end_us > at_us:
+            schedule.append(((end_us - at_us) * 1e-6, sent[-1][2], 0.0))
+        return tuple(schedule)
 
     def hold_formation(self, t_us: int) -> DriveCommand:
         own, followed = self._acting(t_us)
@@ -472,7 +482,9 @@ class Robot:
         self.nonfinite += not finite
         self._applied_steer = u
         if self.spec.actuation_latency_s > 0.0:
-            self._sent.append((t_us, u))
+            self._sent.append((t_us, tau, u))
+            hold = self._hold_torque_n_m
+            self._hold_torque_n_m = tau if hold is None else hold + HOLD_TORQUE_SMOOTHING * (tau - hold)
         self._last_control_us = t_us
         return DriveCommand(t_us, tau, u)
 
