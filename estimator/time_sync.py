@@ -13,7 +13,10 @@ at the round trip's midpoint
 Assumption: the latency is symmetric (the request took as long as the answer). The error of
 one sample is half the asymmetry, ``(d_out - d_back) / 2``, never more than ``rtt / 2``. The
 samples with the smallest round trip bound that error most tightly, so the estimate is fitted
-over the ``fit_samples`` lowest-RTT samples of the last ``window_samples``: a least-squares
+over the ``fit_samples`` lowest-RTT samples of the last ``window_samples``, leaving out any
+whose round trip exceeds the best one's by more than ``max_excess_rtt_s`` (a request or answer
+that waited in a buffer, as while the other robot starts up: one such sample of a second's
+round trip would move a mean of five by 0.1 s): a least-squares
 line (offset and drift) when those samples span at least ``drift_span_s``, else their mean
 offset with no drift. ``error_bound_us`` is half the largest round trip among the samples used:
 each of them is within it of the truth whatever the asymmetry, and so is their mean (the fit at
@@ -47,6 +50,7 @@ class TimeSyncConfig:
     ones the estimate is fitted over. ``min_samples``: samples needed before the first
     estimate. ``drift_span_s``: the time the fitted samples must span before a drift is fitted.
     ``max_drift_ppm``: the drift's clamp. ``max_rtt_s``: longer round trips are refused.
+    ``max_excess_rtt_s``: samples whose round trip exceeds the best one's by more are not fitted.
     ``clock_jump_s`` and ``jump_confirm_samples``: the jump band and its confirmation.
     """
 
@@ -56,6 +60,7 @@ class TimeSyncConfig:
     drift_span_s: float = 20.0
     max_drift_ppm: float = 500.0
     max_rtt_s: float = 2.0
+    max_excess_rtt_s: float = 0.1
     clock_jump_s: float = 0.5
     jump_confirm_samples: int = 3
 
@@ -64,7 +69,7 @@ class TimeSyncConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise TimeSyncConfigError(f"{name} must be an integer >= 1, got {value!r}")
-        for name in ("drift_span_s", "max_drift_ppm", "max_rtt_s", "clock_jump_s"):
+        for name in ("drift_span_s", "max_drift_ppm", "max_rtt_s", "max_excess_rtt_s", "clock_jump_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise TimeSyncConfigError(f"{name} must be finite and > 0, got {value!r}")
@@ -122,6 +127,7 @@ def fit(samples: tuple[Sample, ...], config: TimeSyncConfig) -> Estimate | None:
     if len(samples) < config.min_samples:
         return None
     best = sorted(samples, key=lambda s: s.rtt_us)[:config.fit_samples]
+    best = [s for s in best if s.rtt_us <= best[0].rtt_us + config.max_excess_rtt_s * 1e6]
     n = len(best)
     t_mean = sum(s.local_us for s in best) / n
     o_mean = sum(s.offset_us for s in best) / n

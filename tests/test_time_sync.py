@@ -59,6 +59,23 @@ def test_symmetric_latency_gives_the_offset_exactly():
     assert ts.offset_us(state, now_us) == pytest.approx(true_us, abs=1.0)
 
 
+def test_a_sample_that_waited_in_a_buffer_is_not_fitted():
+    """Five exchanges, the first answered 0.8 s late (the other robot was starting up): its
+    offset is 0.4 s off; the estimate is the four prompt ones'."""
+    state, t = ts.TimeSyncState(), 10**9
+    state = ts.update(state, t, t + 20_000_000 + 3_700_000_000, t + 820_000_000)   # answered after 800 ms
+    for k in range(1, 5):
+        s0 = t + k * 10**9
+        state = ts.update(state, s0, s0 + 20_000_000 + 3_700_000_000, s0 + 40_000_000)
+    assert state.accepted == 5 and state.estimate.samples == 4
+    assert ts.offset_us(state, 5e6) == pytest.approx(3_700_000.0, abs=1.0)
+    loose = ts.TimeSyncState(ts.TimeSyncConfig(max_excess_rtt_s=1.0))              # fitting every sample
+    for args in [(t, t + 3_720_000_000, t + 820_000_000)] + [(t + k * 10**9, t + k * 10**9 + 3_720_000_000,
+                                                             t + k * 10**9 + 40_000_000) for k in range(1, 5)]:
+        loose = ts.update(loose, *args)
+    assert abs(ts.offset_us(loose, 5e6) - 3_700_000.0) > 50_000.0
+
+
 def test_absurd_samples_are_refused_and_outliers_dropped():
     state = ts.TimeSyncState()
     for state, now_us, true_us in exchanges(state, np.random.default_rng(1), 20):
@@ -87,7 +104,7 @@ def test_a_clock_jump_is_relearnt_after_agreeing_suspects():
 
 
 def test_config_is_validated():
-    for kwargs in ({"window_samples": 0}, {"fit_samples": 100}, {"max_rtt_s": math.nan}, {"min_samples": True}):
+    for kwargs in ({"window_samples": 0}, {"fit_samples": 100}, {"max_rtt_s": math.nan}, {"max_excess_rtt_s": 0.0}, {"min_samples": True}):
         with pytest.raises(ts.TimeSyncConfigError):
             ts.TimeSyncConfig(**kwargs)
     with pytest.raises(lp.PredictorConfigError):
