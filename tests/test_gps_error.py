@@ -115,14 +115,14 @@ def test_queries_going_back_in_time_are_refused():
 
 def test_rtk_is_centimetre_level_and_two_rovers_differ_by_their_own_parts():
     """The shipped rtk profile over 20 000 fixes 1 s apart (667 own correlation times): two
-    rovers' difference has the std of both own and white parts, sqrt(2 (0.01^2 + 0.01^2)) =
-    2 cm per axis, within 5 %; neither is ever a decimetre off."""
+    rovers' difference has the std of both own and white parts, sqrt(2 (0.005^2 + 0.007^2)) =
+    1.2 cm per axis, within 5 %; neither is ever a decimetre off."""
     shared = ge.SharedGpsError(RTK, np.random.default_rng(20))
     a = ge.GpsErrorModel(RTK, shared, np.random.default_rng(21))
     b = ge.GpsErrorModel(RTK, shared, np.random.default_rng(22))
     both = np.array([(a.error_m(t), b.error_m(t)) for t in range(0, 20_000 * 1_000_000, 1_000_000)])
     ea, eb = both[:, 0], both[:, 1]
-    assert (ea - eb).std(axis=0) == pytest.approx([0.02] * 2, rel=0.05)
+    assert (ea - eb).std(axis=0) == pytest.approx([math.sqrt(2 * (0.005**2 + 0.007**2))] * 2, rel=0.05)
     assert np.abs(ea).max() < 0.12
     assert not np.allclose(ea - eb, 0.0, atol=0.005)
 
@@ -138,7 +138,7 @@ def test_velocity_noise_per_profile(name, sigma_mps):
 def test_profiles_and_their_validation():
     # as the module says: strongly correlated between robots, not identical
     assert ge.profile("standard").correlation() == pytest.approx(0.90, abs=0.01)
-    assert RTK.correlation() == pytest.approx(0.67, abs=0.005)
+    assert RTK.correlation() == pytest.approx(0.84, abs=0.005)
     # the standard receivers' slow relative error (both own parts) stays within half a metre
     assert math.sqrt(2.0) * ge.profile("standard").own_sigma_m < 0.5
     with pytest.raises(ge.GpsProfileError):

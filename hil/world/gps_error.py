@@ -31,9 +31,12 @@ Profiles (per horizontal axis, 1 sigma):
   a few metres apart); velocity 0.1 m/s. Correlation between two robots' errors: 0.90; their
   relative position error is the own and white parts of both: per axis about 1.4 m per fix
   before any filtering, 0.21 m for the slow part that no filter removes (0.3 m in the plane).
-* ``rtk`` (a carrier-phase fix against one base station, datasheets' "1 cm + 1 ppm"): 1 cm
-  white; 1 cm of its own, 30 s correlation (multipath); 2 cm shared, 600 s correlation (the
-  base station's residual, common to every rover on it); velocity 0.02 m/s. Correlation 0.67.
+* ``rtk`` (a carrier-phase fix against one base station a short baseline away): a rover's
+  error against its base is what a datasheet gives, e.g. u-blox ZED-F9P's "0.01 m + 1 ppm
+  CEP": a 1 cm CEP is 0.85 cm per axis, split as 0.5 cm white and 0.7 cm of its own with 30 s
+  correlation (multipath); on top of it 2 cm shared, 600 s correlation (the base station's
+  own position error, common to every rover on it); velocity 0.02 m/s. Correlation 0.84; two
+  rovers' relative error 1.2 cm per axis.
 
 Time is injected (``t_us`` of the simulated clock), randomness comes from generators the
 scenario seeds, so a HIL run is repeatable.
@@ -88,8 +91,8 @@ class GpsProfile:
 PROFILES: dict[str, GpsProfile] = {
     "standard": GpsProfile("standard", white_sigma_m=1.0, shared_sigma_m=3.0, shared_tau_s=60.0,
                            velocity_sigma_mps=0.1, own_sigma_m=0.15, own_tau_s=30.0),
-    "rtk": GpsProfile("rtk", white_sigma_m=0.01, shared_sigma_m=0.02, shared_tau_s=600.0,
-                      velocity_sigma_mps=0.02, own_sigma_m=0.01, own_tau_s=30.0),
+    "rtk": GpsProfile("rtk", white_sigma_m=0.005, shared_sigma_m=0.02, shared_tau_s=600.0,
+                      velocity_sigma_mps=0.02, own_sigma_m=0.007, own_tau_s=30.0),
 }
 
 
