@@ -56,7 +56,8 @@ N_NOISE_INPUTS = N_INPUTS   # the thesis adds noise to the network inputs
 
 @dataclass(frozen=True)
 class Gains:
-    k_vf: float = 0.128          # k_vF of (66), 1/s
+    k_vf: float = 0.5            # k_vF of (66), 1/s; the thesis's 0.128 (an 8 s along-track loop)
+                                 # leaves the outside follower 3-4.5 cm behind in the honest world
     k3: float = 0.01             # K3 of (61)
     k_v: float = 0.0001          # k_v of (68), m/s
     k: float = 180.0             # K = K1 = K2 of (64)

@@ -26,13 +26,13 @@ def test_shipped_scenarios_load(path):
     assert sc.followers and sc.duration_s > 0
 
 
-def test_defaults_are_the_thesis_values():
+def test_defaults_are_the_thesis_values_but_k_vf():
     sc = scenario.from_dict(minimal())
     assert sc.plant.mass_kg == 7.0 and sc.plant.steer_tau_s == 0.25
     assert (sc.plant.friction_rear_n, sc.plant.friction_front_n, sc.plant.friction_lateral_n) == (10, 20, 30)
     assert sc.followers[0].separation_m == pytest.approx(4.0774, abs=1e-4)
     assert sc.followers[0].bearing_deg == pytest.approx(78.8199, abs=1e-4)
-    assert sc.followers[0].gains.k == 180.0 and sc.followers[0].gains.k_vf == 0.128
+    assert sc.followers[0].gains.k == 180.0 and sc.followers[0].gains.k_vf == 0.5     # the thesis: 0.128
     assert sc.control_rate_hz == 50.0
 
 
