@@ -181,6 +181,86 @@ def test_the_robot_process_notifies_systemd_and_its_watchdog_stops_when_the_loop
     assert dict(maestro.pulses().pulses_us) == {0: 1500.0, 1: 1500.0}
 
 
+# the robot process with its control task made to block for 1.5 s when ``trigger`` appears,
+# and a second thread that keeps sending BEAT=1 while the loop is stuck
+_LOOP_STALL = r'''
+import os, socket, sys, threading, time
+from firmware_py.kernel.process import limit_blas_threads
+limit_blas_threads()
+from firmware_py.onboard import runtime, service
+
+config_path, trigger = sys.argv[1], sys.argv[2]
+notify = os.environ["NOTIFY_SOCKET"]
+control = runtime.Runtime.control
+loop_sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+
+
+def stalling_control(self, t_us):
+    if os.path.exists(trigger):           # the loop's thread is stuck in the control task
+        os.unlink(trigger)
+        loop_sock.sendto(b"STALL=begin", notify)
+        time.sleep(1.5)
+        loop_sock.sendto(b"STALL=end", notify)
+    control(self, t_us)
+
+
+def other_thread():
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    while True:
+        sock.sendto(b"BEAT=1", notify)
+        time.sleep(0.05)
+
+
+runtime.Runtime.control = stalling_control
+threading.Thread(target=other_thread, daemon=True).start()
+sys.exit(service.run(config_path))
+'''
+
+
+def test_the_watchdog_stops_while_only_the_control_task_is_stuck_and_other_threads_run(tmp_path):
+    cfg, ptys = _process_config(tmp_path)
+    systemd = FakeSystemd(tmp_path / "notify")
+    trigger = tmp_path / "stall"
+    env = {**os.environ, "NOTIFY_SOCKET": str(systemd.path), "WATCHDOG_USEC": "2000000"}
+    proc = subprocess.Popen([sys.executable, "-c", _LOOP_STALL, str(cfg), str(trigger)], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+    def watch(seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            systemd.poll()
+            ptys["pwm"].read()
+            time.sleep(0.01)
+
+    def index(key: str, value: str) -> int | None:
+        return next((i for i, (_, m) in enumerate(systemd.messages) if m.get(key) == value), None)
+
+    try:
+        assert systemd.wait_for("READY", 60.0), "no READY=1 (the first control tick)"
+        t0 = time.monotonic()
+        watch(1.0)
+        assert systemd.pings(t0, t0 + 1.0) >= 3                 # running: pings at 4 Hz
+        trigger.touch()
+        deadline = time.monotonic() + 10.0
+        while index("STALL", "end") is None and time.monotonic() < deadline:
+            watch(0.05)
+        begin, end = index("STALL", "begin"), index("STALL", "end")
+        assert begin is not None and end is not None, "the control task never stalled"
+        watch(1.0)
+        during = [m for _, m in systemd.messages[begin + 1:end]]   # in the order they were sent
+        assert sum("BEAT" in m for m in during) >= 10, "the other thread stopped too: not a loop-only stall"
+        assert not any("WATCHDOG" in m for m in during), "the watchdog was pinged while the control task was stuck"
+        resumed = systemd.messages[end][0]
+        assert systemd.pings(resumed, resumed + 1.0) >= 2, "the pings did not resume after the stall"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(20.0) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for p in ptys.values():
+            p.close()
+
+
 # -- full-stack HIL: the whole fleet's runtimes, failsafes --------------------------------------
 
 def fullstack(duration_s: float, gps_profile: str = "rtk") -> scenario.Scenario:
