@@ -12,14 +12,17 @@ Signing (MAVLink 2, a per-fleet 32-byte key): outgoing frames are signed; incomi
 must carry a valid signature unless their message id is in ``unsigned_ok`` (by default
 RADIO_STATUS, which a modem injects). Rejections are counted apart: ``unsigned_rejected``,
 ``bad_signature``, ``replayed`` (a signature timestamp not newer than the last one seen from
-that link/system/component, or more than a minute behind ours for a new stream).
+that link/system/component, or more than a minute behind ours for a new stream; or a frame
+from our own system and component: one of ours sent back, since a modem never hears itself).
 pymavlink's ``check_signature`` records a stream's timestamp *before* it checks the
 signature, so one forged frame with a far-future timestamp would lock the real sender out;
 ours checks the signature first. The signing timestamp (10 us units since 2015-01-01) is
 advanced from the wall clock by ``set_time`` (injected; the runtime persists it) and by one
 per signed frame.
 
-Per-source sequence gaps give the link's loss (``lost``), per (system, component).
+Per-source sequence gaps give the link's loss (``lost``), per (system, component), from the
+frames whose signature was verified (every frame on an unsigned link): a frame taken unsigned
+(``unsigned_ok``) may carry anyone's system id, and is not counted in its sequence.
 """
 
 from __future__ import annotations
@@ -75,6 +78,9 @@ class _Mavlink(mavlink2.MAVLink):
         if hashlib.sha256(key + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
             counters.bad_signature += 1
             return False
+        if src_system == self.codec.system_id and src_component == self.codec.component_id:
+            counters.replayed += 1           # our own stream is never a new one to us
+            return False
         link_id = msgbuf[-13]
         tlow, thigh = struct.unpack("<IH", bytes(msgbuf[-12:-6]))
         timestamp = tlow + (thigh << 32)
@@ -106,6 +112,7 @@ class MavCodec:
         self.system_id, self.component_id = system_id, component_id
         self.counters = MavCounters()
         self.signature_failed = False
+        self.unsigned_accepted = False       # the frame being decoded was taken unsigned
         self._mav = _Mavlink(None, srcSystem=system_id, srcComponent=component_id)
         self._mav.codec = self
         self._buf = bytearray()
@@ -123,6 +130,7 @@ class MavCodec:
 
     def _allow_unsigned(self, _mav, msg_id: int) -> bool:
         if msg_id in self.unsigned_ok and not self.signature_failed:
+            self.unsigned_accepted = True
             return True
         if not self.signature_failed:
             self.counters.unsigned_rejected += 1
@@ -239,7 +247,7 @@ class MavCodec:
     def _decode(self, frame: bytearray):
         """The message, False for a valid frame to drop (refused signature), or None when
         these bytes are not a frame (bad CRC or length, an id we cannot check)."""
-        self.signature_failed = False
+        self.signature_failed = self.unsigned_accepted = False
         try:
             msg = self._mav.decode(bytearray(frame))
         except mavlink2.MAVError as exc:
@@ -254,7 +262,8 @@ class MavCodec:
             # these bytes may be anything, so they are not taken as a frame
             self.counters.unknown_ids += 1
             return None
-        self._count_sequence(msg)
+        if not self.unsigned_accepted:
+            self._count_sequence(msg)
         self.counters.frames += 1
         return msg
 
