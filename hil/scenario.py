@@ -202,6 +202,8 @@ class Scenario:
 FAULT_KINDS = ("radio_blackout", "latency_spike", "radio_loss", "leader_spoof", "gps_loss", "imu_loss",
                "encoder_stuck", "encoder_glitch", "actuator_link_loss", "mnav_garbage", "manual_override",
                "process_kill", "loop_stall", "tick_jitter", "sensor_latency", "actuation_delay")
+# the kinds that act on the radio channel (a scenario without [radio] has none)
+RADIO_FAULT_KINDS = ("radio_blackout", "latency_spike", "radio_loss", "leader_spoof")
 # when a robot's loop runs and when its devices' bytes reach it: ``firmware_py.hil.world.faults``
 TIMING_FAULT_KINDS = ("loop_stall", "tick_jitter", "sensor_latency", "actuation_delay")
 # the keys each kind takes beside kind, start_s, duration_s and target (any other is refused)
@@ -416,6 +418,9 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
                             f"got {top.control_rate_hz:g}")
     if not 0.0 <= sensors.noise_fraction <= 1.0:
         raise ScenarioError(f"{source} [sensors] noise_fraction: must be in [0, 1]")
+    if sensors.mode == "emulated" and "noise_fraction" in sensors_t:
+        raise ScenarioError(f"{source} [sensors] noise_fraction: applies to mode = 'truth' only (the emulated "
+                            f"sensors' errors are the GPS profile's and the devices' own)")
 
     if not isinstance(followers_raw, list):
         raise ScenarioError(f"{source} followers: expected [[followers]] tables")
@@ -470,6 +475,15 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
             raise ScenarioError(f"{where} target: no robot {fault.target!r}")
         if fault.kind == "process_kill" and not fault.target:
             raise ScenarioError(f"{where} target: process_kill needs the robot whose process to kill")
+        if fault.kind == "process_kill" and "duration_s" in ft:
+            raise ScenarioError(f"{where} duration_s: does not apply to kind 'process_kill' (the process is "
+                                f"restarted at once, as systemd does)")
+        if fault.start_s >= top.duration_s:
+            raise ScenarioError(f"{where} start_s: {fault.start_s:g} s is not before the run's end "
+                                f"({top.duration_s:g} s): the fault would never act")
+        if fault.kind in RADIO_FAULT_KINDS and radio is None:
+            raise ScenarioError(f"{where} kind: {fault.kind!r} acts on the radio channel, and this scenario has "
+                                f"none (add a [radio] table)")
         faults.append(fault)
     if faults and sensors.mode != "emulated":
         raise ScenarioError(f"{source} [[faults]]: fault injection needs [sensors] mode = \"emulated\" "

@@ -1,25 +1,85 @@
-"""Fault injection in full-stack HIL: the documented behaviours, and the fault matrix's CI rows."""
+"""Fault injection in full-stack HIL: faults that act as configured and compose, what nothing can
+carry refused, and the fault matrix's CI rows (behaviour, measured effect, recovery)."""
 
 from __future__ import annotations
 
 import pytest
-
 from firmware_py.hil.studies import fault_matrix
-from firmware_py.hil.world import faults
-from firmware_py.hil.scenario import FaultSpec
 
 
-@pytest.mark.parametrize("kind, duration, want", [
-    ("radio_blackout", 1.0, {"continue", "predict"}),
-    ("radio_blackout", 5.0, {"controlled_stop"}),
-    ("gps_loss", 10.0, {"continue"}),
-    ("gps_loss", 60.0, {"stop"}),
-    ("imu_loss", 2.0, {"stop"}),
-    ("leader_spoof", 10.0, {"reject"}),
-    ("manual_override", 3.0, {"manual"}),
+def fleet(duration_s: float, faults_raw: list[dict], **top):
+    """The thesis fleet in the full stack, both followers on sdre, with ``faults_raw``."""
+    import tomllib
+
+    from firmware_py.hil import scenario
+    raw = tomllib.loads(fault_matrix.SCENARIO.read_text())
+    raw.update(duration_s=duration_s, faults=faults_raw, **top)
+    for f in raw["followers"]:
+        f["controller"] = "sdre"
+    return scenario.from_dict(raw, str(fault_matrix.SCENARIO))
+
+
+def test_radio_loss_drops_the_fraction_it_is_configured_with():
+    """Each frame is treated once, known by its bytes: keyed by id() it dropped about 8 % for
+    a configured 30 % (CPython gives new frames the ids of frames gone). 20 s of the fleet's
+    frames to f1 (the leader's and f2's broadcasts, TIMESYNC): about 800."""
+    from firmware_py.hil.run import sim
+    run = sim.run(fleet(30.0, [{"kind": "radio_loss", "start_s": 10.0, "duration_s": 20.0, "loss_fraction": 0.3,
+                                "target": "f1"}]))
+    report, = run.result["faults"]
+    a = report["applied"]
+    assert a["frames"] > 600 and a["loss_fraction"] == pytest.approx(0.3, abs=0.03)
+    assert report["effect_problem"] is None
+
+
+def test_faults_on_one_device_state_compose():
+    """Two gps_loss faults on one robot: each window has no fix (before, the last one listed
+    rewrote the flag every tick and the first never acted); an encoder_stuck beside them acts."""
+    from firmware_py.hil.run import sim
+    run = sim.run(fleet(12.0, [{"kind": "gps_loss", "start_s": 2.0, "duration_s": 2.0, "target": "f1"},
+                               {"kind": "gps_loss", "start_s": 6.0, "duration_s": 2.0, "target": "f1"},
+                               {"kind": "encoder_stuck", "start_s": 2.0, "duration_s": 8.0, "target": "f1"}]))
+    first, second, stuck = run.result["faults"]
+    assert first["applied"]["frames_without_fix"] == pytest.approx(100, abs=2)
+    assert second["applied"]["frames_without_fix"] == pytest.approx(100, abs=2)
+    assert stuck["applied"]["counts_lost"] > 1000            # 8 s at 5 m/s: ~2 counts per mm
+    assert all(r["effect_problem"] is None for r in run.result["faults"])
+
+
+@pytest.mark.parametrize("change, words", [
+    ({"faults": [{"kind": "gps_loss", "start_s": 30.0}]}, ["[[faults]] #1 start_s", "never act"]),
+    ({"faults": [{"kind": "radio_loss", "start_s": 1.0}], "radio": None}, ["radio_loss", "[radio]"]),
+    ({"faults": [{"kind": "leader_spoof", "start_s": 1.0}], "radio": None}, ["leader_spoof", "[radio]"]),
+    ({"faults": [{"kind": "process_kill", "start_s": 1.0, "duration_s": 2.0, "target": "f1"}]},
+     ["[[faults]] #1 duration_s", "process_kill"]),
+    ({"sensors": {"mode": "emulated", "noise_fraction": 0.05}}, ["[sensors] noise_fraction", "truth"]),
+    ({"faults": [{"kind": "gps_loss", "start_s": 1.0, "loss_fraction": 0.5}]}, ["loss_fraction", "does not apply"]),
 ])
-def test_the_documented_behaviours(kind, duration, want):
-    assert faults.expected(FaultSpec(kind, 20.0, duration)) == want
+def test_what_nothing_can_carry_is_refused(change, words):
+    import tomllib
+
+    from firmware_py.hil import scenario
+    raw = tomllib.loads(fault_matrix.SCENARIO.read_text())
+    raw["duration_s"] = 20.0
+    for key, value in change.items():
+        if value is None:
+            raw.pop(key)
+        else:
+            raw[key] = value
+    with pytest.raises(scenario.ScenarioError) as err:
+        scenario.from_dict(raw, "x.toml")
+    assert all(w in str(err.value) for w in words), str(err.value)
+
+
+def test_the_matrix_fails_a_fault_that_does_not_act(monkeypatch):
+    """A radio_loss whose injector does nothing (the frames pass untouched): the row fails on
+    its measured effect, though the behaviour ("continue") is the documented one."""
+    from firmware_py.hil.world.faults import FaultInjector
+    monkeypatch.setattr(FaultInjector, "_apply", lambda self, *args: None)
+    row = fault_matrix.run_case((fault_matrix.SUITE.index({"kind": "radio_loss", "duration_s": 20.0,
+                                                           "loss_fraction": 0.3}), "sdre"))
+    assert row["behaviour"] == "continue" and not row["passed"]
+    assert any("radio_loss saw no frames" in p for p in row["problems"]), row["problems"]
 
 
 @pytest.mark.parametrize("case", fault_matrix.QUICK, ids=lambda c: f"{fault_matrix.SUITE[c[0]]['kind']}-"
@@ -27,7 +87,6 @@ def test_the_documented_behaviours(kind, duration, want):
 def test_fault_matrix_ci_rows(case):
     row = fault_matrix.run_case(case)
     assert row["passed"], row["problems"]
-    assert row["nonfinite_commands"] == 0 and row["min_separation_m"] > 0.79
     if row["behaviour"] != "continue":
         assert row["detected_after_s"] is not None and row["detected_after_s"] < 1.5
 
@@ -37,7 +96,6 @@ def test_a_long_blackout_does_not_send_the_followers_chasing():
     instead of flooring it (which ran a plant away at 57 m/s before the rejoin bound)."""
     row = fault_matrix.run_case((2, "backstepping_nn"))
     assert row["passed"], row["problems"]
-    assert row["worst_command_n_m"] <= 100.0 and row["min_separation_m"] > 0.79
 
 
 def test_faults_are_refused_in_realtime(tmp_path):

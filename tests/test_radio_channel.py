@@ -106,6 +106,20 @@ def test_a_late_frame_of_one_link_does_not_hold_back_another_links_frames():
     assert got != sorted(got)                                 # the two links interleave freely
 
 
+def test_injected_bytes_arrive_now_not_behind_the_frames_on_their_way():
+    """Bytes from outside the fleet (an attacker, a fault) reach the port at once; a genuine
+    frame sent before them but still in flight comes after them, when it is due."""
+    net = radio.RadioNetwork(radio.RadioSpec(latency_s=0.1), np.random.default_rng(0))
+    a, b = net.port("a"), net.port("b")
+    net.advance(0)
+    a.write(frame(1))                                         # due at 100 ms
+    net.advance(50_000)
+    net.inject(frame(2), to="b")
+    assert frames_in(b.read()) == [2]
+    net.advance(100_000)
+    assert frames_in(b.read()) == [1]
+
+
 def test_bursty_loss_fraction_and_mean_burst_length():
     n, p, burst = 60_000, 0.1, 5.0
     got = received_per_frame(radio.RadioSpec(loss_fraction=p, loss_burst_frames=burst), n, seed=4)

@@ -1,14 +1,17 @@
 """How much actuation delay each controller takes (a study, not CI):
 
-    python -m firmware_py.hil.studies.delay_margin [--delays-ms 0,20,40,60,100] [--duration 60] [--json F]
+    python -m firmware_py.hil.studies.delay_margin [--delays-ms 0,20,40,60,100] [--duration 60] [--told] [--json F]
 
 Each case is ``hil/scenarios/thesis-fullstack.toml`` (one process, every robot's runtime at the
 bytes of its device emulators) with both followers on the controller and ``[plant]
 actuation_delay_s`` set: every command reaches the wheels that much later. The one-process
 HIL applies a command at once, the robot processes of ``--realtime`` late by their loop's
 wake lateness (p99 13-30 ms on this VM, up to 0.7 s) and a real servo after its 20 ms pulse
-frame; this asks which laws survive that. A case *holds* when both followers' separation
-RMS over the run is under 0.1 m and no plant ran away.
+frame; this asks which laws survive that. The robots are not told of the delay (their config
+at its default 10 ms of actuation latency) unless ``--told``: then ``[robot.vehicle]
+actuation_latency_s`` is the delay plus those 10 ms, as a commissioning step test would
+measure it. A case *holds* when both followers' separation RMS over the run is under 0.1 m
+and no plant ran away.
 """
 
 from __future__ import annotations
@@ -30,13 +33,17 @@ CONTROLLERS = CONTROLLER_NAMES
 HOLD_M = 0.1
 
 
-def case(args: tuple[str, float, float]) -> dict[str, Any]:
+def case(args: tuple[str, float, float] | tuple[str, float, float, bool]) -> dict[str, Any]:
     from firmware_py.hil import scenario
     from firmware_py.hil.run import sim
-    controller, delay_s, duration_s = args
+
+    from firmware_py.kernel.thesis_robot import ACTUATION_LATENCY_S
+    controller, delay_s, duration_s, told = (*args, False)[:4]
     raw = tomllib.loads(SCENARIO.read_text())
     raw.update(name=f"delay-{controller}-{1000 * delay_s:g}ms", duration_s=duration_s)
     raw.setdefault("plant", {})["actuation_delay_s"] = delay_s
+    if told:
+        raw.setdefault("robot", {}).setdefault("vehicle", {})["actuation_latency_s"] = delay_s + ACTUATION_LATENCY_S
     for f in raw["followers"]:
         f["controller"] = controller
     run = sim.run(scenario.from_dict(raw, str(SCENARIO)))
@@ -67,10 +74,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--delays-ms", default="0,20,40,60,100")
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--controller", action="append", choices=CONTROLLERS)
+    ap.add_argument("--told", action="store_true", help="the robots' config says the delay")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     delays = [float(x) / 1000.0 for x in args.delays_ms.split(",")]
-    cases = [(c, d, args.duration) for c in (args.controller or CONTROLLERS) for d in delays]
+    cases = [(c, d, args.duration, args.told) for c in (args.controller or CONTROLLERS) for d in delays]
     with ProcessPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
         rows = list(pool.map(case, cases))
     print(table(rows))

@@ -3,8 +3,22 @@ thesis fleet for every controller, one table, and a verdict.
 
 Each case is ``hil/scenarios/thesis-fullstack.toml`` with both followers on the controller and
 one ``[[faults]]`` entry at 20 s (on every follower), run for the fault, then 20 s more. A
-case fails on a non-finite command, a collision (two robots' centres closer than one vehicle
-length, at any time) or a behaviour other than the documented one (``firmware_py.hil.world.faults``); the
+case fails on
+
+* a non-finite command, or a collision (two robots' centres closer than one vehicle length,
+  at any time);
+* a behaviour other than the documented one (``firmware_py.hil.world.faults``);
+* a fault whose measured effect is not the configured one (its report's ``effect_problem``);
+* for the behaviours after which the formation should come back by itself (continue,
+  predict, reject, manual), a formation not back within ``RECOVER_WITHIN_S`` of the fault's
+  end: every follower within ``SEPARATION_BACK_M`` and ``BEARING_BACK_DEG`` of its place for
+  ``HOLD_S``. It is judged where the formation held those bounds through the 10 s before the
+  fault (a law still settling then, as ``offset_p`` on its way to its 1.7 m offset, has no
+  formation to come back to: its row says "not held before"). After a stop the robot waits
+  for its operator (or, after a blackout's controlled stop, for a leader now far ahead), so
+  the time back is reported, not required.
+
+The worst commands are taken over the fault and the 5 s after it, not the start-up. The
 command exits 1 if any case failed. ``--quick`` runs the rows CI runs.
 """
 
@@ -15,11 +29,14 @@ import tomllib
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
-from firmware_py.hil import SCENARIOS_DIR
+import numpy as np
 from firmware_py.controllers import CONTROLLER_NAMES, FORMATION_CONTROLLERS
+from firmware_py.hil import SCENARIOS_DIR
 
 SCENARIO = SCENARIOS_DIR / "thesis-fullstack.toml"
 START_S, AFTER_S = 20.0, 20.0
+SEPARATION_BACK_M, BEARING_BACK_DEG, HOLD_S, RECOVER_WITHIN_S = 0.1, 2.0, 2.0, 15.0
+RECOVERING = {"continue", "predict", "reject", "manual"}
 SUITE: list[dict[str, Any]] = [
     {"kind": "radio_blackout", "duration_s": 1.0},
     {"kind": "radio_blackout", "duration_s": 5.0},
@@ -36,7 +53,7 @@ SUITE: list[dict[str, Any]] = [
     {"kind": "mnav_garbage", "duration_s": 5.0},
     {"kind": "manual_override", "duration_s": 3.0},
 ]
-QUICK = [(0, "sdre"), (1, "sdre"), (5, "sdre"), (6, "sdre"), (9, "sdre"), (11, "sdre")]
+QUICK = [(0, "sdre"), (1, "sdre"), (4, "sdre"), (5, "sdre"), (6, "sdre"), (9, "sdre"), (11, "sdre")]
 CONTROLLERS = CONTROLLER_NAMES
 
 
@@ -53,8 +70,35 @@ def case_scenario(fault: dict[str, Any], controller: str):
     return scenario.from_dict(raw, str(SCENARIO))
 
 
+def formation_ok(run) -> np.ndarray:
+    """Per tick: every follower within ``SEPARATION_BACK_M`` and ``BEARING_BACK_DEG``."""
+    from firmware_py.hil.run.results import follower_errors
+    t = np.asarray(run.t_s)
+    ok = np.ones(t.size, dtype=bool)
+    for trace in run.followers:
+        sep, bearing = follower_errors(trace)
+        n = min(t.size, sep.size)
+        ok[:n] &= (np.abs(sep[:n]) <= SEPARATION_BACK_M) & (np.abs(bearing[:n]) <= BEARING_BACK_DEG)
+        ok[n:] = False
+    return ok
+
+
+def back_in_formation_after_s(t: np.ndarray, ok: np.ndarray, end_s: float) -> float | None:
+    """From ``end_s``, how long until ``ok`` holds for ``HOLD_S`` (None: not within the run)."""
+    since = None
+    for i in np.nonzero(t >= end_s)[0]:
+        if not ok[i]:
+            since = None
+        elif since is None:
+            since = t[i]
+        if since is not None and t[i] - since >= HOLD_S:
+            return float(since - end_s)
+    return None
+
+
 def run_case(args: tuple[int, str]) -> dict[str, Any]:
     from firmware_py.hil.run import sim
+    from firmware_py.hil.world.faults import WATCH_AFTER_S
     index, controller = args
     fault = SUITE[index]
     run = sim.run(case_scenario(fault, controller))
@@ -66,7 +110,16 @@ def run_case(args: tuple[int, str]) -> dict[str, Any]:
     behaviours = sorted({f["action"] for f in faults})
     as_expected = all(f["as_expected"] for f in faults)
     det = [f["detected_after_s"] for f in faults if f["detected_after_s"] is not None]
-    rec = [f["recovered_after_s"] for f in faults if f["recovered_after_s"] is not None]
+    end_s = START_S + fault["duration_s"]
+    t = np.asarray(run.t_s)
+    ok = formation_ok(run)
+    held_before = bool(ok[(t >= START_S - 10.0) & (t < START_S)].all())
+    back = back_in_formation_after_s(t, ok, end_s)
+    window = (np.asarray(run.t_s) >= START_S) & (np.asarray(run.t_s) <= end_s + WATCH_AFTER_S)
+    worst_tau = max(float(np.nanmax(np.abs(tr.array("tau_n_m")[window[:len(tr.array("tau_n_m"))]]), initial=0.0))
+                    for tr in run.followers)
+    worst_steer = max(float(np.nanmax(np.abs(tr.array("steer_cmd_rad")[window[:len(tr.array("steer_cmd_rad"))]]),
+                                      initial=0.0)) for tr in run.followers)
     min_sep = res["min_separation_between_robots_m"]
     problems = []
     if nonfinite:
@@ -75,15 +128,33 @@ def run_case(args: tuple[int, str]) -> dict[str, Any]:
         problems.append(f"collision: {min_sep:.2f} m between centres")
     if not as_expected:
         problems.append(f"behaviour {behaviours}, documented {faults[0]['expected'] if faults else '?'}")
+    problems += sorted({f["effect_problem"] for f in faults if f["effect_problem"]})
+    if held_before and set(behaviours) <= RECOVERING and (back is None or back > RECOVER_WITHIN_S):
+        problems.append(f"formation not back within {SEPARATION_BACK_M:g} m / {BEARING_BACK_DEG:g} deg "
+                        f"{RECOVER_WITHIN_S:g} s after the fault")
     if run.aborted:
         problems.append(run.aborted["reason"])
     return {"fault": fault["kind"], "duration_s": fault["duration_s"], "controller": controller,
             "behaviour": "/".join(behaviours), "expected": "/".join(faults[0]["expected"]) if faults else "",
-            "detected_after_s": max(det) if det else None, "recovered_after_s": max(rec) if rec else None,
-            "min_separation_m": min_sep, "worst_command_n_m": max(f["drive_torque_max_abs_n_m"] for f in followers),
-            "worst_steer_rad": max(f["steer_command_max_abs_rad"] for f in followers),
+            "effect": effect_text(faults[0]) if faults else "",
+            "detected_after_s": max(det) if det else None, "back_after_s": back, "held_before": held_before,
+            "min_separation_m": min_sep, "worst_command_n_m": worst_tau, "worst_steer_rad": worst_steer,
             "separation_error_rms_m": max(f["separation_error_rms_m"] for f in followers),
             "nonfinite_commands": nonfinite, "passed": not problems, "problems": problems}
+
+
+def effect_text(report: dict[str, Any]) -> str:
+    """A fault report's measured effect, short (the first target's)."""
+    a = report["applied"]
+    if "loss_fraction" in a:
+        share = "—" if a["loss_fraction"] is None else f"{a['loss_fraction']:.2f}"
+        return f"{a['dropped']}/{a['frames']} frames dropped ({share})"
+    parts = []
+    for key, value in a.items():
+        if key == "by_device" or value is None:
+            continue
+        parts.append(f"{key.replace('_', ' ')} {value:.3g}" if isinstance(value, float) else f"{key.replace('_', ' ')} {value}")
+    return ", ".join(parts)
 
 
 def run(controllers: tuple[str, ...] = CONTROLLERS, quick: bool = False, workers: int | None = None,
@@ -109,12 +180,14 @@ def run(controllers: tuple[str, ...] = CONTROLLERS, quick: bool = False, workers
 def table(rows: list[dict[str, Any]]) -> str:
     def s(x, fmt="{:.2f}"):
         return "—" if x is None else fmt.format(x)
-    lines = ["| fault | controller | behaviour (documented) | detected after (s) | recovered after (s) | "
-             "min separation (m) | worst torque (N m) / steering (rad) | non-finite | verdict |",
-             "|---|---|---|---:|---:|---:|---:|---:|---|"]
+    lines = ["| fault | controller | measured effect | behaviour (documented) | detected after (s) | "
+             "formation back after (s) | min separation (m) | worst torque (N m) / steering (rad) | non-finite | verdict |",
+             "|---|---|---|---|---:|---:|---:|---:|---:|---|"]
     for r in rows:
-        lines.append(f"| {r['fault']} {r['duration_s']:g} s | {r['controller']} | {r['behaviour']} ({r['expected']}) | "
-                     f"{s(r['detected_after_s'])} | {s(r['recovered_after_s'])} | {r['min_separation_m']:.2f} | "
+        lines.append(f"| {r['fault']} {r['duration_s']:g} s | {r['controller']} | {r['effect']} | "
+                     f"{r['behaviour']} ({r['expected']}) | "
+                     f"{s(r['detected_after_s'])} | {s(r['back_after_s']) if r['held_before'] else 'not held before'} | "
+                     f"{r['min_separation_m']:.2f} | "
                      f"{r['worst_command_n_m']:.1f} / {r['worst_steer_rad']:.2f} | {r['nonfinite_commands']} | "
                      f"{'pass' if r['passed'] else 'FAIL: ' + '; '.join(r['problems'])} |")
     return "\n".join(lines)

@@ -45,15 +45,20 @@ class MnavDevice:
                                      gps_phase_us=gps_phase_us)
         self._out = bytearray()
         self.silent = False
+        self.withheld_frames = 0            # frames not sent while silent
+        self.injected_bytes = 0             # bytes not the device's (``inject``)
 
     def update(self, truth: Truth) -> None:
         frame = self.emulator.frame(truth)
         if not self.silent:                 # a dead IMU/GPS unit sends nothing
             self._out += frame
+        else:
+            self.withheld_frames += 1
 
     def inject(self, data: bytes) -> None:
         """Bytes that are not the device's (line noise, a garbage burst)."""
         self._out += data
+        self.injected_bytes += len(data)
 
     def device_output(self) -> bytes:
         out = bytes(self._out)
@@ -75,6 +80,7 @@ class EncoderDevice:
         # the records are stamped with its reading at each edge's time; None: the host's clock
         self.reader_clock = None
         self.stuck = False
+        self.lost_counts = 0       # counts the wheel made while stuck, never sent
         self._count = 0
         self._last: tuple[int, float] | None = None
         self._out = bytearray()
@@ -85,6 +91,7 @@ class EncoderDevice:
             self.distance_m += 0.5 * (v0 + speed_mps) * (t_us - t0) * 1e-6
             new = math.floor(self.distance_m * self.counts_per_m)
             if self.stuck:                   # a broken line: no edges, the counts it missed are lost
+                self.lost_counts += abs(new - self._count)
                 self._count = new
                 self._last = (t_us, speed_mps)
                 return

@@ -29,7 +29,23 @@ whose frames were refused while it kept running. Detection: the first tick its s
 resyncs, the control task's skipped periods). Recovery: from the fault's end until it runs
 again. A loop_stall's end is its last stall's.
 
-What each timing fault did is in its report's ``applied``:
+What each fault did is in its report's ``applied``, counted where it acted, and checked
+(``effect_problem``: None, or why the effect is not the configured one):
+
+- ``radio_blackout``: ``dropped`` (frames to the target removed); at least 90 % of the leader's
+  broadcasts over the fault.
+- ``latency_spike``: ``delayed`` (frames made later); likewise.
+- ``radio_loss``: ``frames`` (each treated once, known by its bytes), ``dropped`` and
+  ``loss_fraction``; within 0.05 (or four binomial sigmas) of ``loss_fraction``.
+- ``leader_spoof``, ``encoder_glitch``, ``mnav_garbage``: ``bursts`` injected; 90 % of
+  ``rate_hz`` times the duration.
+- ``gps_loss``: ``frames_without_fix``; ``imu_loss``: ``frames_withheld``; ``manual_override``:
+  ``frames_on_manual`` (the MNAV's, at its 50 Hz); 90 % of the frames over the fault.
+- ``encoder_stuck``: ``counts_lost`` (the wheel's counts never sent); ``actuator_link_loss``:
+  ``writes_lost`` (the robot's PWM writes its transport refused); more than none.
+
+Faults that hold a device in a state compose: two ``gps_loss`` on one robot leave it without
+a fix while either acts. The timing faults:
 
 - ``loop_stall``: ``stalls`` (stalls that held a wake of the loop; a stall between two wakes
   holds none) and ``stalled_s`` (their total, from each held wake to the wake at the stall's end).
@@ -58,12 +74,20 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-
-from firmware_py.drivers.encoder.evdev import EV_REL, EV_SYN, REL_X, SYN_REPORT, InputEvent, encode_events
-from firmware_py.onboard.link import leader as leader_msgs
+from firmware_py.drivers.encoder.evdev import (
+    EV_REL,
+    EV_SYN,
+    REL_X,
+    SYN_REPORT,
+    InputEvent,
+    encode_events,
+)
+from firmware_py.drivers.mnav.codec import FRAME_RATE_HZ
 from firmware_py.drivers.radio.mavlink import MavCodec
-from firmware_py.kernel.messages import LeaderState
 from firmware_py.hil.scenario import TIMING_FAULT_KINDS, FaultSpec, Scenario
+
+from firmware_py.kernel.messages import LeaderState
+from firmware_py.onboard.link import leader as leader_msgs
 
 SEVERITY = {"run": 0, "predict": 1, "controlled_stop": 2, "stop": 3}
 WATCH_AFTER_S = 5.0
@@ -96,6 +120,57 @@ def _us(t_s: float) -> int:
     return int(round(t_s * 1e6))
 
 
+# the faults on a device's state: what their device counts while they act, and how to read it
+DEVICE_EFFECT: dict[str, tuple[str, Callable[[Any, Any], int]]] = {
+    "gps_loss": ("frames_without_fix", lambda dev, rt: dev.mnav.emulator.no_fix_frames),
+    "imu_loss": ("frames_withheld", lambda dev, rt: dev.mnav.withheld_frames),
+    "encoder_stuck": ("counts_lost", lambda dev, rt: dev.encoder.lost_counts),
+    "actuator_link_loss": ("writes_lost", lambda dev, rt: rt.actuators.counters.write_failures),
+    "manual_override": ("frames_on_manual", lambda dev, rt: dev.mnav.emulator.manual_frames),
+}
+EFFECT_SHARE = 0.9          # of the events a fault should have made, the share it must have made
+LOSS_TOLERANCE = 0.05       # radio_loss: |measured - configured| at most this (or 4 binomial sigmas)
+
+
+def effect_problem(fault: FaultSpec, applied: dict[str, Any], frame_rate_hz: float, radio_rate_hz: float) -> str | None:
+    """Why the fault's measured effect (``applied``) is not what it was configured to do, or None.
+    ``frame_rate_hz``: the MNAV's frames per second; ``radio_rate_hz``: the leader's broadcasts."""
+    k, d = fault.kind, fault.duration_s
+
+    def at_least(key: str, want: float) -> str | None:
+        got = applied.get(key)
+        if got is None or got < EFFECT_SHARE * want:
+            return f"{k} {key} {got} in {d:g} s, expected about {want:.0f}"
+        return None
+
+    if k == "radio_loss":
+        seen, frac = applied["frames"], applied["loss_fraction"]
+        if not seen:
+            return "radio_loss saw no frames"
+        tol = max(LOSS_TOLERANCE, 4.0 * (fault.loss_fraction * (1.0 - fault.loss_fraction) / seen) ** 0.5)
+        if abs(frac - fault.loss_fraction) > tol:
+            return f"radio_loss dropped {frac:.3f} of {seen} frames, configured {fault.loss_fraction:g}"
+        return None
+    if k == "radio_blackout":
+        return at_least("dropped", radio_rate_hz * d)
+    if k == "latency_spike":
+        return at_least("delayed", radio_rate_hz * d)
+    if k in ("leader_spoof", "encoder_glitch", "mnav_garbage"):
+        return at_least("bursts", fault.rate_hz * d)
+    if k in ("gps_loss", "imu_loss", "manual_override"):
+        return at_least(DEVICE_EFFECT[k][0], frame_rate_hz * d)
+    if k in ("encoder_stuck", "actuator_link_loss"):
+        key = DEVICE_EFFECT[k][0]
+        return None if (applied.get(key) or 0) > 0 else f"{k} {key} {applied.get(key)}"
+    if k == "loop_stall":
+        return None if applied["stalls"] > 0 else "loop_stall held no wake"
+    if k == "tick_jitter":
+        return None if applied["wakes"] > 0 else "tick_jitter made no wake late"
+    if k in ("sensor_latency", "actuation_delay"):
+        return None if applied["chunks"] > 0 else f"{k} delayed nothing"
+    return None
+
+
 @dataclass
 class Watch:
     """One fault on one robot: what its supervisor and counters did, and what a timing fault
@@ -115,10 +190,21 @@ class Watch:
     delays: list[tuple[str, Delay]] = field(default_factory=list)
     stalls: int = 0
     stalled_us: int = 0
+    counts: dict[str, int] = field(default_factory=dict)      # what the injector did (frames, bursts)
+    device0: int | None = None                                 # the device's counter at the fault's start
+    device1: int | None = None                                 # ... and at its end
 
     def applied(self) -> dict[str, Any]:
-        """What the fault did (see the module docstring); empty for the kinds that act on state."""
+        """What the fault did (see the module docstring)."""
         k = self.fault.kind
+        if k in DEVICE_EFFECT:
+            done = None if self.device0 is None or self.device1 is None else self.device1 - self.device0
+            return {DEVICE_EFFECT[k][0]: done}
+        if k == "radio_loss":
+            seen, dropped = self.counts.get("frames", 0), self.counts.get("dropped", 0)
+            return {"frames": seen, "dropped": dropped, "loss_fraction": dropped / seen if seen else None}
+        if k in ("radio_blackout", "latency_spike", "leader_spoof", "encoder_glitch", "mnav_garbage"):
+            return dict(self.counts)
         if k == "loop_stall":
             return {"stalls": self.stalls, "stalled_s": self.stalled_us / 1e6}
         if k == "tick_jitter":
@@ -320,6 +406,7 @@ class FaultInjector:
         sc = self.scenario
         followers = [f.name for f in sc.followers]
         robots = list(self.stack.runtimes)
+        self._watch: dict[tuple[int, str], Watch] = {}
         lines: dict[tuple[str, str], DelayedSensor | DelayedActuator] = {}
         now = self.stack.clock.now_us
         cap_us = _us(1.0 / sc.control_rate_hz)
@@ -329,6 +416,7 @@ class FaultInjector:
             for target in ([fault.target] if fault.target else followers):
                 watch = Watch(fault, target)
                 self.watches.append(watch)
+                self._watch[(i, target)] = watch
                 k, idx = fault.kind, robots.index(target)
                 if k in ("loop_stall", "tick_jitter"):
                     timing = self.loops.get(target)
@@ -355,8 +443,7 @@ class FaultInjector:
                                       np.random.default_rng((sc.seed, 13, i, idx, j)))
                         line.line.delays.append(delay)
                         watch.delays.append((name, delay))
-        self._delayed: set[int] = set()
-        self._seen: dict[str, int] = {}
+        self._treated: dict[tuple[int, str], set[bytes]] = {}   # per fault and port: the frames it has treated
         self._next_event_us: dict[int, int] = {}
         self._captured: list[bytes] = []         # the leader's own frames, for the replay attack
         self._spoofer = MavCodec(1)              # unsigned: the attacker has no key
@@ -395,63 +482,108 @@ class FaultInjector:
     # -- per tick -------------------------------------------------------------------------------
 
     def before_tick(self, t_us: int) -> None:
-        """Apply every fault active at ``t_us`` (before the devices sense and the robots run)."""
+        """Apply every fault active at ``t_us`` (before the devices sense and the robots run).
+        Faults that hold a device in a state (no fix, silent, stuck, unplugged, manual) compose:
+        the device is in it while any of them acts."""
+        held: dict[tuple[str, str], bool] = {}
         for i, fault in enumerate(self.scenario.faults):
             start, end = int(fault.start_s * 1e6), int((fault.start_s + fault.duration_s) * 1e6)
             active = start <= t_us < end
             targets = [fault.target] if fault.target else [f.name for f in self.scenario.followers]
             for name in targets:
-                self._apply(i, fault, name, t_us, active, start)
+                if fault.kind in DEVICE_EFFECT:
+                    held[(name, fault.kind)] = held.get((name, fault.kind), False) or active
+                    self._read_device(self._watch[(i, name)], t_us, start, end)
+                else:
+                    self._apply(i, fault, name, t_us, active)
+        for (name, kind), on in held.items():
+            dev = self.stack.fleet.devices[name]
+            if kind == "gps_loss":
+                dev.mnav.emulator.gps_available = not on
+            elif kind == "imu_loss":
+                dev.mnav.silent = on
+            elif kind == "encoder_stuck":
+                dev.encoder.stuck = on
+            elif kind == "actuator_link_loss":
+                dev.maestro.connected = not on
+            else:
+                dev.mnav.emulator.manual_override = on
+
+    def _read_device(self, w: Watch, t_us: int, start_us: int, end_us: int) -> None:
+        """A device fault's counter at its first tick and at the first tick after it."""
+        if w.device0 is None and t_us >= start_us:
+            w.device0 = self._device_count(w)
+        if w.device1 is None and t_us >= end_us:
+            w.device1 = self._device_count(w)
+
+    def _device_count(self, w: Watch) -> int:
+        return DEVICE_EFFECT[w.fault.kind][1](self.stack.fleet.devices[w.target], self.stack.runtimes[w.target])
+
+    def finish(self) -> None:
+        """At the run's end: a device fault still acting is read where the run stopped."""
+        for w in self.watches:
+            if w.fault.kind in DEVICE_EFFECT and w.device0 is not None and w.device1 is None:
+                w.device1 = self._device_count(w)
 
     def _due(self, i: int, name: str, t_us: int, rate_hz: float) -> bool:
+        """Whether an event of fault ``i`` on ``name`` is due: ``rate_hz`` on absolute deadlines
+        (at the ticks' granularity; no burst to catch up after a gap)."""
         key = hash((i, name))
         nxt = self._next_event_us.get(key, t_us)
         if t_us < nxt:
             return False
-        self._next_event_us[key] = t_us + int(1e6 / rate_hz)
+        period = int(1e6 / rate_hz)
+        self._next_event_us[key] = nxt + period if nxt + period > t_us else t_us + period
         return True
 
-    def _apply(self, i: int, fault: FaultSpec, name: str, t_us: int, active: bool, start_us: int) -> None:
+    def _apply(self, i: int, fault: FaultSpec, name: str, t_us: int, active: bool) -> None:
+        if not active:
+            return
         dev = self.stack.fleet.devices[name]
         port = self.stack.network.ports[name]
+        counts = self._watch[(i, name)].counts
         k = fault.kind
-        if k == "radio_blackout" and active:
+        if k == "radio_blackout":
+            counts["dropped"] = counts.get("dropped", 0) + len(port._inbox)
             port._inbox.clear()
-        elif k == "latency_spike" and active:
-            delay = int(fault.latency_s * 1e6)
-            for j, (arrival, frame) in enumerate(port._inbox):
-                if id(frame) not in self._delayed:
-                    self._delayed.add(id(frame))
-                    port._inbox[j] = (arrival + delay, frame)
-            port._inbox = type(port._inbox)(sorted(port._inbox, key=lambda e: e[0]))
-        elif k == "radio_loss" and active:
-            kept = [(a, f) for a, f in port._inbox if id(f) in self._delayed or self.rng.random() >= fault.loss_fraction]
-            for _, f in kept:
-                self._delayed.add(id(f))
-            port._inbox = type(port._inbox)(kept)
-        elif k == "leader_spoof" and active and self._due(i, name, t_us, fault.rate_hz):
+        elif k in ("latency_spike", "radio_loss"):
+            # each frame treated once by this fault, known by its bytes (not by id(): CPython
+            # reuses the ids of frames gone for new ones)
+            treated = self._treated.setdefault((i, name), set())
+            out = []
+            for arrival, frame in port._inbox:
+                key = bytes(frame)
+                if key in treated:
+                    out.append((arrival, frame))
+                    continue
+                treated.add(key)
+                if k == "latency_spike":
+                    counts["delayed"] = counts.get("delayed", 0) + 1
+                    out.append((arrival + int(fault.latency_s * 1e6), frame))
+                else:
+                    counts["frames"] = counts.get("frames", 0) + 1
+                    if self.rng.random() < fault.loss_fraction:
+                        counts["dropped"] = counts.get("dropped", 0) + 1
+                    else:
+                        out.append((arrival, frame))
+            self._treated[(i, name)] = {bytes(f) for _, f in out} & treated
+            port._inbox = type(port._inbox)(sorted(out, key=lambda e: e[0]))
+        elif k == "leader_spoof" and self._due(i, name, t_us, fault.rate_hz):
             fake = LeaderState(t_us, 20.0, -20.0, 0.0, 5.0, 0.0, 0.0)
             msg = leader_msgs.follow_target(fake, self.stack.fleet.configs[name]["robot"]["origin"],
                                             0.5 * self.scenario.plant.length_m)
             self.stack.network.inject(self._spoofer.encode(msg), to=name)
             if self._captured:                   # and a genuine signed frame of seconds ago, replayed
                 self.stack.network.inject(self._captured[int(self.rng.integers(len(self._captured)))], to=name)
-        elif k == "gps_loss":
-            dev.mnav.emulator.gps_available = not active
-        elif k == "imu_loss":
-            dev.mnav.silent = active
-        elif k == "encoder_stuck":
-            dev.encoder.stuck = active
-        elif k == "encoder_glitch" and active and self._due(i, name, t_us, fault.rate_hz):
+            counts["bursts"] = counts.get("bursts", 0) + 1
+        elif k == "encoder_glitch" and self._due(i, name, t_us, fault.rate_hz):
             steps = int(self.rng.integers(-64, 65)) or 1
             dev.encoder.inject(encode_events([InputEvent.at(t_us, EV_REL, REL_X, steps),
                                               InputEvent.at(t_us, EV_SYN, SYN_REPORT, 0)]))
-        elif k == "actuator_link_loss":
-            dev.maestro.connected = not active
-        elif k == "mnav_garbage" and active and self._due(i, name, t_us, fault.rate_hz):
+            counts["bursts"] = counts.get("bursts", 0) + 1
+        elif k == "mnav_garbage" and self._due(i, name, t_us, fault.rate_hz):
             dev.mnav.inject(self.rng.integers(0, 256, 40, dtype=np.uint8).tobytes())
-        elif k == "manual_override":
-            dev.mnav.emulator.manual_override = active
+            counts["bursts"] = counts.get("bursts", 0) + 1
 
     # -- what happened ----------------------------------------------------------------------------
 
@@ -496,6 +628,8 @@ class FaultInjector:
         return 0
 
     def report(self) -> list[dict[str, Any]]:
+        self.finish()
+        radio_hz = self.scenario.radio.rate_hz if self.scenario.radio is not None else 0.0
         out = []
         for w in self.watches:
             f = w.fault
@@ -511,5 +645,6 @@ class FaultInjector:
                         "detected_after_s": None if w.detected_us is None else w.detected_us * 1e-6 - f.start_s,
                         "action": behaviour, "expected": sorted(want), "as_expected": behaviour in want,
                         "recovered_after_s": None if w.recovered_us is None else (w.recovered_us - end_us) * 1e-6,
-                        "refused": w.refused, "applied": w.applied()})
+                        "refused": w.refused, "applied": (applied := w.applied()),
+                        "effect_problem": effect_problem(f, applied, FRAME_RATE_HZ, radio_hz)})
         return out

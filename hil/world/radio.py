@@ -186,10 +186,11 @@ class RadioNetwork:
             port._deliver(arrival, frame)             # may be due before another link's frame
 
     def inject(self, data: bytes, to: str | None = None) -> None:
-        """Bytes from outside the fleet (no latency, no loss), to one robot or all."""
+        """Bytes from outside the fleet (no latency, no loss), to one robot or all: they arrive
+        now, before the frames still on their way."""
         for name, port in self.ports.items():
             if to is None or name == to:
-                port._inbox.append((self.t_us, bytes(data)))
+                port._deliver(self.t_us, bytes(data))
 
     def bytes_sent(self) -> dict[str, int]:
         return {name: port.counters.bytes_out for name, port in self.ports.items()}

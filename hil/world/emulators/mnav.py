@@ -92,6 +92,8 @@ class MnavEmulator:
             raise ValueError(f"gps_phase_us must be in [0, {self.gps_period_us}), got {gps_phase_us}")
         self._next_gps_us = gps_phase_us    # this receiver's fix epochs: phase + k / gps_rate_hz
         self.gps_available = True
+        self.no_fix_frames = 0              # frames sent without a fix while the GPS was unavailable
+        self.manual_frames = 0              # frames sent with the R/C switch on manual
         # host side
         self.baud = 38400
         self.commands_seen: list[bytes] = []
@@ -129,6 +131,7 @@ class MnavEmulator:
         self._history.append(truth)
         if not self.gps_available:          # no fix (an outage, a tunnel): the receiver sends zeros
             self._gps = codec.GpsFields(0, 0, 0, 0, 0, 0, 0)
+            self.no_fix_frames += 1
         elif self.packet.upper() in ("N", "I") and truth.t_us >= self._next_gps_us:
             # the fix describes where the robot was gps_latency_s ago
             t_fix = truth.t_us - self.gps_latency_us
@@ -138,6 +141,7 @@ class MnavEmulator:
             self._next_gps_us += self.gps_period_us * max(1, (truth.t_us - self._next_gps_us) // self.gps_period_us + 1)
         elif len(self._history) > 4096:
             del self._history[:2048]
+        self.manual_frames += self.manual_override
         channels = (32768,) * 4 + ((20000,) if self.manual_override else (8000,)) + (32768,) * 3
         counts = codec.imu_counts(self.imu(truth))
         attitude = None
