@@ -54,6 +54,8 @@ ROBOT_PRIORITY = 20             # SCHED_FIFO for the robots where permitted (roo
 DEVICE_PRIORITY = 30            # and above them the orchestrator: the devices never wait for a robot
 PTY_BAUD = {"mnav": 38400, "encoder": 115200, "pwm": 115200, "radio": 115200, "gcs": 115200}
 PLANT_READS = 4                 # per control period: the plant reads the pulses every 5 ms at 50 Hz
+# the devices that send on their own (the Maestro only answers the robot's requests)
+STREAMING_KINDS = ("mnav", "encoder", "radio", "gcs")
 
 
 class ProcessFaults:
@@ -137,7 +139,8 @@ class ProcessStack:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.robots: dict[str, Any] = {}           # no robot core in this process
         self.summaries: dict[str, dict[str, Any]] = {}
-        self._pairs: list[tuple[PtyTransport, Any]] = []
+        self._pairs: list[tuple[str, str, PtyTransport, Any]] = []     # robot, kind, pty, device
+        self._closed_ports: set[str] = set()         # robots killed whose new process is not READY yet
         self._procs: dict[str, subprocess.Popen] = {}
         self._notify: dict[str, socket.socket] = {}
         self.ready: dict[str, bool] = {}
@@ -157,6 +160,7 @@ class ProcessStack:
         # each robot's own clock over the host's (the encoder stamps its events on it)
         self.clocks = robot_clocks(MonotonicClock(), system_ids, scenario.seed, w.clock_offset_s, w.clock_drift_ppm)
         apply_realtime(RealtimeSettings(priority=DEVICE_PRIORITY))
+        _children_start_unprioritised()
         try:
             self.fleet = Fleet(scenario, system_ids, self._connect, tag="rt", signing_key=signing_key,
                                record_dir=record_dir, tlog_dir=tlog_dir, key_dir=self.run_dir)
@@ -179,18 +183,34 @@ class ProcessStack:
     def _connect(self, name: str, kind: str, device) -> str:
         link = self.run_dir / f"{name}-{kind}"
         pty = PtyTransport(f"pty://?link={link}", str(link), PTY_BAUD[kind])
-        self._pairs.append((pty, device))
+        self._pairs.append((name, kind, pty, device))
         return f"serial://{link}?baud={PTY_BAUD[kind]}&reconnect_s=0.2"
 
     def kill_and_restart(self, name: str, t_s: float) -> None:
         """kill -9 the robot's process and start it again at once (as systemd's Restart= would,
-        without its delay): it boots while its plant is moving."""
+        without its delay): it boots while its plant is moving. The kill's record (``kills``,
+        ``results.kill_report``) holds what was seen: the old process's exit status
+        (``-SIGKILL`` if the signal killed it; another status if it had exited already), the
+        wall time from the kill to the new process's READY (None while it has sent none) and,
+        if the new process exited before the run's end without READY, its exit status."""
         proc = self._procs[name]
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
+        running = proc.poll() is None
+        if running:
+            proc.send_signal(signal.SIGKILL)
+        status = proc.wait()
         self._notify.pop(name).close()
-        self.kills.append({"robot": name, "t_s": t_s, "_t_kill": time.perf_counter(), "ready_after_s": None})
+        t_kill = time.perf_counter()
+        # its ports closed with it: what the devices sent and it never read is gone, and what
+        # they send until the new process runs (READY) is lost (kernel buffers that hold seconds
+        # of data and an input-event stream cut mid-record are the pty's, not a robot's)
+        for robot, _, pty, _ in self._pairs:
+            if robot == name:
+                pty.reopen()
+        self._closed_ports.add(name)
         self._start(name, self.run_dir / f"{name}.toml", append_log=True)
+        self.kills.append({"robot": name, "t_s": t_s, "_t_kill": t_kill, "_proc": self._procs[name],
+                           "was_running": running, "exit_status": status, "ready_after_s": None,
+                           "restart_exit_status": None})
 
     def signal(self, name: str, signum: int) -> None:
         """Send the robot's process ``signum`` (if it is running)."""
@@ -231,11 +251,13 @@ class ProcessStack:
     # -- the bytes between the emulators and the robots --------------------------------------
 
     def pump(self) -> None:
-        for pty, device in self._pairs:
+        for name, kind, pty, device in self._pairs:
             data = pty.read()
             if data:
                 device.device_input(data)
             out = device.device_output()
+            if name in self._closed_ports and kind in STREAMING_KINDS:
+                continue                        # lost, as on a port no process has open
             if out:
                 pty.write(out)
             elif pty.pending_bytes:
@@ -250,9 +272,10 @@ class ProcessStack:
                 if fields.get("READY") == "1" and not self.ready[name]:
                     self.ready[name] = True
                     self.ready_after_s.setdefault(name, time.perf_counter() - self._started[name])
-                    for kill in self.kills:
-                        if kill["robot"] == name and kill["ready_after_s"] is None:
-                            kill["ready_after_s"] = time.perf_counter() - kill.pop("_t_kill")
+                    kill = next((k for k in reversed(self.kills) if k["robot"] == name), None)
+                    if kill is not None and kill["ready_after_s"] is None:     # READY of the latest restart
+                        kill["ready_after_s"] = time.perf_counter() - kill["_t_kill"]
+                    self._closed_ports.discard(name)
                 if fields.get("WATCHDOG") == "1":
                     self.watchdog_pings[name] += 1
 
@@ -335,6 +358,9 @@ class ProcessStack:
     def close(self, timeout_s: float = 15.0) -> None:
         if self.faults is not None:
             self.faults.release()
+        for kill in self.kills:             # a restarted process that exited on its own without READY
+            if kill["ready_after_s"] is None:
+                kill["restart_exit_status"] = kill["_proc"].poll()
         for proc in self._procs.values():
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
@@ -359,7 +385,7 @@ class ProcessStack:
             path = self.run_dir / "baseline.json"
             self.baseline = json.loads(path.read_text()) if path.is_file() else None
             self._baseline = None
-        for pty, _ in self._pairs:
+        for _, _, pty, _ in self._pairs:
             pty.close()
         self._pairs.clear()
         for sock in self._notify.values():
@@ -367,6 +393,20 @@ class ProcessStack:
         self._notify.clear()
         if self.fleet is not None:
             self.fleet.close()
+
+
+def _children_start_unprioritised() -> None:
+    """With this process under SCHED_FIFO or SCHED_RR, its children start under the normal
+    policy (SCHED_RESET_ON_FORK). A robot process boots through a second of imports before
+    its runtime sets its own ``[loop] realtime_priority``, as under systemd; inheriting the
+    devices' priority it would, booting after a kill, run above the other robots and beside
+    this process on their shared cores (the leader's loop measured woken up to 0.8 s late)."""
+    try:
+        policy = os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK
+        if policy in (os.SCHED_FIFO, os.SCHED_RR):
+            os.sched_setscheduler(0, policy | os.SCHED_RESET_ON_FORK, os.sched_getparam(0))
+    except (AttributeError, OSError):       # no such policy here, or not permitted: nothing to reset
+        pass
 
 
 def _toml_ready(value: Any) -> Any:

@@ -13,6 +13,7 @@ closest two robots came, the loop's timing, the radio's load and the estimation 
 from __future__ import annotations
 
 import math
+import signal
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -186,25 +187,59 @@ def robot_final(robot: Robot) -> dict[str, Any]:
             "controller": robot.controller, "params_changed": robot.params.changed()}
 
 
-def kill_report(kill: dict[str, Any], traces: list[FollowerTrace], dt_c: float) -> dict[str, Any]:
-    """A killed and restarted robot process: how long it was gone, and when (a follower) it
-    was back in formation (|separation error| < 0.1 m and |bearing error| < 2 deg for 2 s)."""
-    out = {"kind": "process_kill", "target": kill["robot"], "start_s": kill["t_s"],
-           "restart_ready_after_s": kill.get("ready_after_s"), "action": "restart", "expected": ["restart"]}
+KILL_DEADLINE_S = 18.0          # a killed robot is expected back (READY and, a follower, in formation) this soon
+FORMATION_BACK_SEPARATION_M = 0.1
+FORMATION_BACK_BEARING_DEG = 2.0
+FORMATION_BACK_DWELL_S = 2.0
+
+
+def kill_report(kill: dict[str, Any], traces: list[FollowerTrace], dt_c: float,
+                deadline_s: float = KILL_DEADLINE_S) -> dict[str, Any]:
+    """A robot process killed with SIGKILL and restarted (a record of
+    ``ProcessStack.kill_and_restart``), as measured:
+
+    * ``action``: ``"restart"`` if the process was seen to die of SIGKILL (its exit status
+      ``-9``) and a new process reached READY; ``"dead"`` if no new process reached READY
+      (``restart_exit_status``: its exit status if it exited on its own, None if it was still
+      starting at the run's end); ``"not_killed"`` if the process had already exited before the
+      kill (``exit_status`` says how);
+    * ``restart_ready_after_s``: wall time from the kill to the new process's READY;
+    * ``recovered_after_s`` (a follower): time from the kill to the first tick from the new
+      process's READY on of the first 2 s in which |separation error| < 0.1 m and |bearing
+      error| < 2 deg held throughout (None: not within the run);
+    * ``as_expected``: the restart happened and the robot was back within ``deadline_s`` of
+      the kill (18 s: 8-13 s measured on a 2-core machine, with room for a busier host): a
+      follower in formation (``recovered_after_s``), the leader READY.
+    """
+    ready = kill.get("ready_after_s")
+    status = kill.get("exit_status")
+    killed = bool(kill.get("was_running", True)) and status == -signal.SIGKILL
+    if not killed:
+        action = "not_killed"
+    elif ready is None:
+        action = "dead"
+    else:
+        action = "restart"
+    out = {"kind": "process_kill", "target": kill["robot"], "start_s": kill["t_s"], "exit_status": status,
+           "killed_by": signal.Signals(-status).name if isinstance(status, int) and status < 0 else None,
+           "restart_ready_after_s": ready, "restart_exit_status": kill.get("restart_exit_status"),
+           "action": action, "expected": ["restart"], "deadline_s": deadline_s}
     trace = next((t for t in traces if t.name == kill["robot"]), None)
     recovered = None
-    if trace is not None and kill.get("ready_after_s") is not None:
+    if trace is not None and ready is not None:
         sep, bearing = follower_errors(trace)
-        good = (abs(sep) < 0.1) & (abs(bearing) < 2.0)
-        k0 = int((kill["t_s"] + kill["ready_after_s"]) / dt_c)
-        need = int(2.0 / dt_c)
-        run = 0
+        good = (abs(sep) < FORMATION_BACK_SEPARATION_M) & (abs(bearing) < FORMATION_BACK_BEARING_DEG)
+        k0 = int(math.ceil((kill["t_s"] + ready) / dt_c - 1e-9))
+        need = int(round(FORMATION_BACK_DWELL_S / dt_c))
+        streak = 0
         for k in range(k0, good.size):
-            run = run + 1 if good[k] else 0
-            if run >= need:
+            streak = streak + 1 if good[k] else 0
+            if streak >= need:
                 recovered = (k - need + 1) * dt_c - kill["t_s"]
                 break
-    out.update(recovered_after_s=recovered, as_expected=kill.get("ready_after_s") is not None)
+    back_s = recovered if trace is not None else ready
+    out.update(recovered_after_s=recovered,
+               as_expected=action == "restart" and back_s is not None and back_s <= deadline_s)
     return out
 
 

@@ -1,11 +1,13 @@
-"""Soak: real-time full-stack HIL for an hour with three followers (a script, not CI):
+"""Soak: real-time full-stack HIL for an hour with three followers (a script; a 30 s run of it
+is in CI, ``tests/test_reliability.py``):
 
     python -m firmware_py.hil.studies.soak [--duration 3600] [--out out/soak] [--no-record]
 
 The thesis fleet of ``thesis-fullstack.toml`` plus a third follower (``sdre_nn``, 8.15 m at the
 inside bearing, beyond f1), each robot its own process (``firmware_py.hil.run.processes``). Every robot's
 runtime keeps one-minute windows of its control task (run-time p50/p99, overruns, skipped
-periods, resident memory: ``Runtime.windows``); from them, after a warm-up of 2 minutes:
+periods, resident memory: ``Runtime.windows``); from them, after a warm-up of
+min(2 minutes, a quarter of the run) (``warmup_s``: 2 minutes in the hour, 7.5 s in a 30 s run):
 
 * resident-memory drift: the median of the last 5 windows against the first 5, per robot
   (target <= 5 %);
@@ -15,7 +17,13 @@ periods, resident memory: ``Runtime.windows``); from them, after a warm-up of 2 
 
 The robots record as on the robot (``OUT/log``, about 80 kB/s each; ``--no-record`` to
 leave it out), so whatever happens in the hour can be replayed (``firmware_py replay``).
-Writes ``OUT/soak.json`` and ``OUT/soak.md`` and prints the table.
+Writes ``OUT/soak.json`` (every robot's windows, trends and runtime summary, the followers'
+formation, the bare loop's timing, and ``checks``, below) and ``OUT/soak.md``, and prints the
+table. ``checks`` (``soak_checks``): every robot's process lived to the end (its summary
+written on the SIGTERM that ends the run), ran at least 90 % of the run's control ticks,
+commanded nothing non-finite, and reported at least one window per full minute of the run
+(a run shorter than the runtime's window, ``WINDOW_S``, has none). Exit status: 0 when the run
+went to its end and every check holds, 1 when a check failed, 3 when the run stopped early.
 """
 
 from __future__ import annotations
@@ -30,9 +38,17 @@ from typing import Any
 import numpy as np
 
 from firmware_py.hil import SCENARIOS_DIR
+from firmware_py.onboard.runtime import WINDOW_S
 
 SCENARIO = SCENARIOS_DIR / "thesis-fullstack.toml"
 WARMUP_S = 120.0
+MIN_TICK_FRACTION = 0.9         # of the run's control ticks each robot must have run
+
+
+def warmup_s(duration_s: float) -> float:
+    """The windows before this are left out of the trends: 2 minutes, or a quarter of a
+    shorter run (so that a short run still has windows to read)."""
+    return min(WARMUP_S, duration_s / 4.0)
 
 
 def scenario(duration_s: float):
@@ -44,8 +60,9 @@ def scenario(duration_s: float):
     return scenario_mod.from_dict(raw, "<soak>")
 
 
-def trends(windows: list[dict[str, Any]]) -> dict[str, Any]:
-    w = [x for x in windows if x["t_s"] >= WARMUP_S and x["run_us_p99"] is not None]
+def trends(windows: list[dict[str, Any]], warmup: float = WARMUP_S) -> dict[str, Any]:
+    """The trends of the windows from ``warmup`` s on (``{"windows": n}`` alone if fewer than 10)."""
+    w = [x for x in windows if x["t_s"] >= warmup and x["run_us_p99"] is not None]
     if len(w) < 10:
         return {"windows": len(w)}
     t_h = np.array([x["t_s"] for x in w]) / 3600.0
@@ -63,6 +80,41 @@ def trends(windows: list[dict[str, Any]]) -> dict[str, Any]:
             "skipped_total": int(sum(x["skipped"] for x in w))}
 
 
+def soak_checks(robots: dict[str, dict[str, Any]], expected: list[str], duration_s: float,
+                control_rate_hz: float) -> dict[str, Any]:
+    """The soak's pass/fail figures from each robot's runtime summary (``robots``: name ->
+    the run's ``result["robots"]`` entry; a robot whose process died has none): ``died``,
+    the robots without a summary or not stopped by the run's SIGTERM; ``short``, those that
+    ran fewer than ``MIN_TICK_FRACTION`` of the run's control ticks; ``nonfinite_commands``,
+    the sum over the robots (a robot that reported none counts as one); ``windows``, each
+    robot's number of windows, and ``windows_missing``, the robots with fewer than one per
+    full ``WINDOW_S`` of the run. ``ok`` when all of these are empty or zero."""
+    died, short, windows, missing = [], [], {}, []
+    nonfinite = 0
+    need_runs = MIN_TICK_FRACTION * duration_s * control_rate_hz
+    need_windows = int(duration_s // WINDOW_S)
+    for name in expected:
+        rt = robots.get(name, {}).get("runtime")
+        if rt is None:
+            died.append(name)
+            nonfinite += 1
+            missing.append(name)
+            continue
+        if rt.get("stopped_by") != "SIGTERM":
+            died.append(name)
+        if rt["loop"]["control"]["runs"] < need_runs:
+            short.append(name)
+        count = rt.get("nonfinite_commands")
+        nonfinite += 1 if count is None else int(count)
+        windows[name] = len(rt.get("windows", []))
+        if windows[name] < need_windows:
+            missing.append(name)
+    return {"robots": list(expected), "died": died, "short": short, "nonfinite_commands": nonfinite,
+            "windows": windows, "windows_expected_at_least": need_windows, "windows_missing": missing,
+            "min_control_runs": need_runs,
+            "ok": not (died or short or missing) and nonfinite == 0}
+
+
 def main(argv: list[str] | None = None) -> int:
     from firmware_py.hil.run import sim
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -72,14 +124,20 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    run = sim.run(scenario(args.duration), realtime=True, run_dir=out / "run",
-                  record_dir=None if args.no_record else out / "log")
+    sc = scenario(args.duration)
+    warmup = warmup_s(args.duration)
+    run = sim.run(sc, realtime=True, run_dir=out / "run", record_dir=None if args.no_record else out / "log")
     robots = {}
-    for name, r in run.result["robots"].items():
+    for name, r in run.result.get("robots", {}).items():
         rt = r["runtime"]
-        robots[name] = {"trends": trends(rt.get("windows", [])), "control": rt["loop"]["control"],
-                        "max_rss_kib": rt.get("max_rss_kib"), "runtime": rt}
-    report = {"duration_s": args.duration, "aborted": run.aborted, "recorded": not args.no_record, "followers": run.result["followers"],
+        robots[name] = {"trends": trends(rt.get("windows", []), warmup), "windows": rt.get("windows", []),
+                        "control": rt["loop"]["control"], "max_rss_kib": rt.get("max_rss_kib"),
+                        "stopped_by": rt.get("stopped_by"), "nonfinite_commands": rt.get("nonfinite_commands"),
+                        "runtime": rt}
+    checks = soak_checks(run.result.get("robots", {}), ["leader", *(f.name for f in sc.followers)], args.duration,
+                         sc.control_rate_hz)
+    report = {"duration_s": args.duration, "warmup_s": warmup, "window_s": WINDOW_S, "aborted": run.aborted,
+              "recorded": not args.no_record, "checks": checks, "followers": run.result["followers"],
               "machine_baseline": run.result.get("machine_baseline"), "robots": robots}
     (out / "soak.json").write_text(json.dumps(report, indent=1, default=str) + "\n")
     lines = ["| robot | windows | RSS first / last (MiB) | drift | tick p99 first / last (us) | p99 slope (us/h) | "
@@ -100,12 +158,18 @@ def main(argv: list[str] | None = None) -> int:
         events = r["runtime"].get("events", [])
         lines.append(f"\n{name}: {len(events)} events" + "".join(
             f"\n  {e['t_s']:8.1f} s  {e['text']}" for e in events[-12:]))
+    lines.append(f"\nchecks: {'ok' if checks['ok'] else 'FAILED'}; died {checks['died'] or 'none'}, "
+                 f"short {checks['short'] or 'none'}, non-finite commands {checks['nonfinite_commands']}, "
+                 f"windows {checks['windows']} (at least {checks['windows_expected_at_least']} each), "
+                 f"warm-up {warmup:g} s")
     if run.aborted:
         lines.append(f"\nstopped early: {run.aborted}")
     text = "\n".join(lines)
     (out / "soak.md").write_text(text + "\n")
     print(text)
-    return 0 if run.aborted is None else 3
+    if run.aborted is not None:
+        return 3
+    return 0 if checks["ok"] else 1
 
 
 if __name__ == "__main__":
