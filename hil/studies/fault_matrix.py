@@ -32,10 +32,15 @@ from typing import Any
 import numpy as np
 from firmware_py.controllers import CONTROLLER_NAMES, FORMATION_CONTROLLERS
 from firmware_py.hil import SCENARIOS_DIR
+from firmware_py.hil.run import results
 
 SCENARIO = SCENARIOS_DIR / "thesis-fullstack.toml"
 START_S, AFTER_S = 20.0, 20.0
-SEPARATION_BACK_M, BEARING_BACK_DEG, HOLD_S, RECOVER_WITHIN_S = 0.1, 2.0, 2.0, 15.0
+# "back in formation": the bounds the kill -9 report uses (firmware_py.hil.run.results)
+SEPARATION_BACK_M = results.FORMATION_BACK_SEPARATION_M
+BEARING_BACK_DEG = results.FORMATION_BACK_BEARING_DEG
+HOLD_S = results.FORMATION_BACK_DWELL_S
+RECOVER_WITHIN_S = 15.0
 RECOVERING = {"continue", "predict", "reject", "manual"}
 SUITE: list[dict[str, Any]] = [
     {"kind": "radio_blackout", "duration_s": 1.0},
@@ -72,11 +77,10 @@ def case_scenario(fault: dict[str, Any], controller: str):
 
 def formation_ok(run) -> np.ndarray:
     """Per tick: every follower within ``SEPARATION_BACK_M`` and ``BEARING_BACK_DEG``."""
-    from firmware_py.hil.run.results import follower_errors
     t = np.asarray(run.t_s)
     ok = np.ones(t.size, dtype=bool)
     for trace in run.followers:
-        sep, bearing = follower_errors(trace)
+        sep, bearing = results.follower_errors(trace)
         n = min(t.size, sep.size)
         ok[:n] &= (np.abs(sep[:n]) <= SEPARATION_BACK_M) & (np.abs(bearing[:n]) <= BEARING_BACK_DEG)
         ok[n:] = False
@@ -116,10 +120,8 @@ def run_case(args: tuple[int, str]) -> dict[str, Any]:
     held_before = bool(ok[(t >= START_S - 10.0) & (t < START_S)].all())
     back = back_in_formation_after_s(t, ok, end_s)
     window = (np.asarray(run.t_s) >= START_S) & (np.asarray(run.t_s) <= end_s + WATCH_AFTER_S)
-    worst_tau = max(float(np.nanmax(np.abs(tr.array("tau_n_m")[window[:len(tr.array("tau_n_m"))]]), initial=0.0))
-                    for tr in run.followers)
-    worst_steer = max(float(np.nanmax(np.abs(tr.array("steer_cmd_rad")[window[:len(tr.array("steer_cmd_rad"))]]),
-                                      initial=0.0)) for tr in run.followers)
+    worst_tau = max(_worst_in(tr.array("tau_n_m"), window) for tr in run.followers)
+    worst_steer = max(_worst_in(tr.array("steer_cmd_rad"), window) for tr in run.followers)
     min_sep = res["min_separation_between_robots_m"]
     problems = []
     if nonfinite:
@@ -141,6 +143,11 @@ def run_case(args: tuple[int, str]) -> dict[str, Any]:
             "min_separation_m": min_sep, "worst_command_n_m": worst_tau, "worst_steer_rad": worst_steer,
             "separation_error_rms_m": max(f["separation_error_rms_m"] for f in followers),
             "nonfinite_commands": nonfinite, "passed": not problems, "problems": problems}
+
+
+def _worst_in(values: np.ndarray, window: np.ndarray) -> float:
+    """The largest magnitude of ``values`` at the ticks ``window`` selects (0 if none)."""
+    return float(np.nanmax(np.abs(values[window[:values.size]]), initial=0.0))
 
 
 def effect_text(report: dict[str, Any]) -> str:
