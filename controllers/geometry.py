@@ -131,3 +131,23 @@ def front_point_velocity(
     ang = bearing_rad + th_l
     return (v_l * math.cos(th_l) - w_l * separation_m * math.sin(ang),
             v_l * math.sin(th_l) + w_l * separation_m * math.cos(ang))
+
+
+def leashed_setpoint(
+    x_l: float, y_l: float, th_l: float, x_f: float, y_f: float, th_f: float,
+    separation_m: float, bearing_rad: float, d_m: float, leash_m: float,
+) -> tuple[float, float]:
+    """The separation and bearing of the point at most ``leash_m`` from the follower's front
+    point on the way to its place (``separation_m``, ``bearing_rad``): the place itself when it
+    is within the leash. A follower far from its place (after a stop: the followed robot drove
+    on) then chases a point it can reach at the laws' gains, as a position controller's leash
+    does, instead of an error the laws were not designed for."""
+    px, py = desired_front_point(x_l, y_l, th_l, separation_m, bearing_rad, d_m)
+    ax, ay = front_point(x_f, y_f, th_f, d_m)
+    gap = math.hypot(px - ax, py - ay)
+    if gap <= leash_m:
+        return separation_m, bearing_rad
+    k = leash_m / gap
+    qx, qy = ax + k * (px - ax), ay + k * (py - ay)
+    bx, by = rear_point(x_l, y_l, th_l, d_m)
+    return math.hypot(qx - bx, qy - by), wrap_angle(math.atan2(qy - by, qx - bx) - th_l)

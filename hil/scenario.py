@@ -35,6 +35,7 @@ from firmware_py.kernel import thesis_robot
 from firmware_py.kernel.tables import TableError, load_toml, parse, pop_table
 from firmware_py.onboard import config as robot_config_mod
 from firmware_py.onboard.config import VehicleTable
+from firmware_py.onboard.robot import RobotSpec
 from firmware_py.hil.world.actuators import ActuatorSpread
 from firmware_py.hil.world.plant import PlantParams
 from firmware_py.hil.world.radio import RadioSpec, burst_transitions
@@ -72,6 +73,7 @@ class FollowerTable:
     formation: Formation = "thesis"
     extra_control: bool = True
     gains_file: str = ""        # a TOML of gains (e.g. the tuner's), relative to this file
+    leash_m: float = RobotSpec.leash_m   # FORM_LEASH_M (0: off)
 
 
 @dataclass(frozen=True)
@@ -84,6 +86,7 @@ class FollowerSpec:
     initial_error: InitialError
     formation: str
     gains: Any     # the controller module's Gains
+    leash_m: float = RobotSpec.leash_m
 
 
 @dataclass(frozen=True)
@@ -447,6 +450,8 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         if spec.follows not in names:
             raise ScenarioError(f"{where} follows: {spec.follows!r} is not the leader or an earlier follower")
         _positive(spec.separation_m, f"{where} separation_m")
+        if not spec.leash_m >= 0.0:
+            raise ScenarioError(f"{where} leash_m: expected >= 0 (0: no leash), got {spec.leash_m!r}")
         module = FORMATION_CONTROLLERS[spec.controller]
         if spec.gains_file:
             gains_t = {**_gains_file(spec.gains_file, source, where), **gains_t}
@@ -459,7 +464,7 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
             raise ScenarioError(f"{where} [followers.gains]: {exc}") from None
         names.add(spec.name)
         followers.append(FollowerSpec(spec.name, spec.controller, spec.follows, spec.separation_m,
-                                      spec.bearing_deg, spec.initial_error, spec.formation, gains))
+                                      spec.bearing_deg, spec.initial_error, spec.formation, gains, spec.leash_m))
     if not followers:
         raise ScenarioError(f"{source}: a scenario needs at least one [[followers]] table")
     if not isinstance(faults_raw, list):

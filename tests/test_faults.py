@@ -91,6 +91,16 @@ def test_fault_matrix_ci_rows(case):
         assert row["detected_after_s"] is not None and row["detected_after_s"] < 1.5
 
 
+def test_the_leash_brings_a_follower_back_after_manual_override():
+    """3 s under R/C: the leader drives ~15 m on. Asked to close that gap at once, lyapunov_nn
+    commands ten times its steering limit and is lost; on the leash it is back in formation."""
+    index = fault_matrix.SUITE.index({"kind": "manual_override", "duration_s": 3.0})
+    row = fault_matrix.run_case((index, "lyapunov_nn"))
+    assert row["passed"], row["problems"]
+    unleashed = fault_matrix.run_case((index, "lyapunov_nn", {"leash_m": 0.0}))
+    assert not unleashed["passed"] and unleashed["back_after_s"] is None
+
+
 def test_a_long_blackout_does_not_send_the_followers_chasing():
     """After 30 s without the leader it is ~150 m ahead: the followers wait (leader_far)
     instead of flooring it (which ran a plant away at 57 m/s before the rejoin bound)."""

@@ -164,3 +164,21 @@ def test_front_point_errors_vanish_at_the_desired_front_point_whatever_the_headi
 def test_unknown_formation_is_refused():
     with pytest.raises(ValueError, match="unknown formation"):
         g.formation_errors(0, 0, 0, 1, 1, 0, 4, 1, D, "wedge")
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-50, 50), st.floats(-50, 50), st.floats(-math.pi, math.pi), st.floats(-50, 50), st.floats(-50, 50),
+       st.floats(-math.pi, math.pi), st.floats(0.5, 10.0), st.floats(-math.pi, math.pi), st.floats(0.5, 10.0))
+def test_the_leashed_point_is_the_place_or_the_leash_away_on_the_way(xl, yl, thl, xf, yf, thf, sep_d, psi_d, leash):
+    d = 0.4
+    px, py = g.desired_front_point(xl, yl, thl, sep_d, psi_d, d)
+    ax, ay = g.front_point(xf, yf, thf, d)
+    sep, psi = g.leashed_setpoint(xl, yl, thl, xf, yf, thf, sep_d, psi_d, d, leash)
+    qx, qy = g.desired_front_point(xl, yl, thl, sep, psi, d)
+    gap = math.hypot(px - ax, py - ay)
+    if gap <= leash:
+        assert (sep, psi) == (sep_d, psi_d)
+    else:
+        assert math.hypot(qx - ax, qy - ay) == pytest.approx(leash, abs=1e-6)
+        # on the straight way from the follower to its place
+        assert math.hypot(px - qx, py - qy) == pytest.approx(gap - leash, abs=1e-6)

@@ -97,6 +97,7 @@ class ControllerTable:
     follows_system_id: int = 1
     separation_m: float = 4.0774
     bearing_deg: float = 78.8199
+    leash_m: float = RobotSpec.leash_m        # FORM_LEASH_M: the farthest point the laws are asked to reach; 0: off
 
 
 @dataclass(frozen=True)
@@ -175,7 +176,7 @@ class RobotConfig:
         spec = RobotSpec(
             r.name, r.system_id, r.role, self.model, self.vehicle.steer_rate_limit_radps, self.loop.control_rate_hz,
             r.origin, actuation_latency_s=self.vehicle.actuation_latency_s, controller=c.name, gains=self.gains, formation=c.formation,
-            setpoint=FormationSetpoint.from_degrees(c.separation_m, c.bearing_deg),
+            setpoint=FormationSetpoint.from_degrees(c.separation_m, c.bearing_deg), leash_m=c.leash_m,
             follows_system_id=c.follows_system_id,
             predictor=PredictorConfig(self.vehicle.length_m, latency_floor_s=self.link.latency_floor_s,
                                       timing=self.link.leader_timing),
@@ -258,6 +259,8 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
     gains_t = pop_table(ctrl_t, "gains", f"{source} [controller]")
     controller = parse(ControllerTable, ctrl_t, f"{source} [controller]")
     _positive(controller.separation_m, f"{source} [controller] separation_m")
+    if not controller.leash_m >= 0.0:
+        raise ConfigError(f"{source} [controller] leash_m: expected >= 0 (0: no leash), got {controller.leash_m!r}")
     module = FORMATION_CONTROLLERS[controller.name]
     gains = parse(module.Gains, gains_t, f"{source} [controller.gains]")
     model = VehicleModel(v.mass_kg, v.length_m, v.wheel_radius_m, v.steer_tau_s, v.steer_limit_rad,

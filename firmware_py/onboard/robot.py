@@ -38,7 +38,7 @@ import numpy as np
 
 from firmware_py.controllers import FORMATION_CONTROLLERS, leader as leader_law
 from firmware_py.controllers.api import FollowerParams
-from firmware_py.controllers.geometry import formation_errors
+from firmware_py.controllers.geometry import formation_errors, leashed_setpoint
 from firmware_py.controllers.trajectories import Trajectory
 from firmware_py.controllers.vehicle import VehicleModel, predict_state
 from firmware_py.drivers.radio.mavlink import MAV
@@ -79,6 +79,9 @@ class RobotSpec:
     gains: Any = None                            # the chosen controller's gains (None: its defaults)
     formation: str = "thesis"
     setpoint: FormationSetpoint = FormationSetpoint.from_degrees(4.0774, 78.8199)
+    # the farthest point from the follower the laws are asked to reach (0: no leash): a
+    # follower far from its place chases the point this far on the way (``FORM_LEASH_M``)
+    leash_m: float = 5.0
     follows_system_id: int = 1
     input_noise_fraction: float = 0.0            # HIL only: the thesis's network-input noise test
     memory_seed: tuple[int, ...] = (0,)
@@ -129,6 +132,7 @@ class Robot:
         # the formation controller
         self.controller = ""
         self.setpoint = robot_params.setpoint(p)
+        self.leash_m = p.get("FORM_LEASH_M")
         self._gains: dict[str, Any] = {}
         self._memory: Any = None
         self._follower_params: FollowerParams | None = None
@@ -179,6 +183,8 @@ class Robot:
             self.leader_gains = robot_params.leader_gains(self.params, self.spec)
         elif name in ("FORM_SEP_M", "FORM_BEAR_DEG"):
             self.setpoint = robot_params.setpoint(self.params)
+        elif name == "FORM_LEASH_M":
+            self.leash_m = value
         elif name == "FOLL_CTRL":
             wanted = robot_params.controller_named(value)
             if wanted != self.controller and not self._select(wanted):
@@ -437,7 +443,12 @@ class Robot:
         noise = None
         if self._noise_rng is not None and module.N_NOISE_INPUTS:
             noise = self._noise_rng.standard_normal(module.N_NOISE_INPUTS)
-        step = module.step(own, followed, self.setpoint, self._follower_params, self._memory, noise)
+        setpoint, leash = self.setpoint, self.leash_m
+        if leash > 0.0:
+            setpoint = FormationSetpoint(*leashed_setpoint(
+                followed.x_m, followed.y_m, followed.heading_rad, own.x_m, own.y_m, own.heading_rad,
+                setpoint.separation_m, setpoint.bearing_rad, self.spec.model.d_m, leash))
+        step = module.step(own, followed, setpoint, self._follower_params, self._memory, noise)
         if step.command.is_finite():
             self._memory = step.memory     # a non-finite step must not poison what was learned
         self.internals = dict(step.internals)

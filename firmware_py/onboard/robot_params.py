@@ -6,6 +6,7 @@ config; the scenario in HIL), with the parameters file's overrides on top.
 | each formation controller's prefix (``controllers.PARAM_PREFIXES``) | its gains, so any controller can be tuned before it is switched to |
 | the leader law's prefix (``LEADER_PREFIX``) | the leader law's gains |
 | ``FORM_SEP_M``, ``FORM_BEAR_DEG`` | the formation setpoint |
+| ``FORM_LEASH_M`` | how far from the follower the point it is asked to reach may be (0: no leash) |
 | ``FOLL_CTRL`` | the formation controller, its index in ``controllers.CONTROLLER_NAMES`` |
 | ``FOLL_SYSID`` | the system id of the robot followed |
 | ``BCAST_RATE_HZ`` | the own-state broadcast rate |
@@ -47,6 +48,8 @@ def build_params(spec: RobotSpec) -> ParamRegistry:
         ParamSpec("FORM_SEP_M", spec.setpoint.separation_m, 0.5, 100.0, "m", "desired separation L_LFD"),
         ParamSpec("FORM_BEAR_DEG", math.degrees(spec.setpoint.bearing_rad), -180.0, 180.0, "deg",
                   "desired bearing psi_LFD, counter-clockwise from the followed robot's heading"),
+        ParamSpec("FORM_LEASH_M", spec.leash_m, 0.0, 100.0, "m",
+                  "a follower farther than this from its place chases the point this far on the way; 0: off"),
         ParamSpec("FOLL_CTRL", controller_index(spec.controller), 0, len(CONTROLLER_NAMES) - 1, "",
                   "formation controller: " + ", ".join(f"{i}={n}" for i, n in enumerate(CONTROLLER_NAMES)),
                   integer=True),

@@ -97,7 +97,8 @@ def robot_config(scenario: Scenario, name: str, system_id: int, urls: dict[str, 
     if follower is not None:
         raw["controller"] = {"name": follower.controller, "formation": follower.formation,
                              "follows_system_id": follows_system_id, "separation_m": follower.separation_m,
-                             "bearing_deg": follower.bearing_deg, "gains": _plain(follower.gains)}
+                             "bearing_deg": follower.bearing_deg, "leash_m": follower.leash_m,
+                             "gains": _plain(follower.gains)}
     return raw
 
 

@@ -131,8 +131,8 @@ def robot_specs(scenario: Scenario, traj: trajectories.Trajectory) -> list[Robot
     for i, f in enumerate(scenario.followers):
         specs.append(RobotSpec(
             f.name, ids[f.name], "follower", controller=f.controller, gains=f.gains, formation=f.formation,
-            setpoint=FormationSetpoint.from_degrees(f.separation_m, f.bearing_deg), follows_system_id=ids[f.follows],
-            input_noise_fraction=scenario.sensors.noise_fraction, memory_seed=(scenario.seed, 1, i),
+            setpoint=FormationSetpoint.from_degrees(f.separation_m, f.bearing_deg), leash_m=f.leash_m,
+            follows_system_id=ids[f.follows], input_noise_fraction=scenario.sensors.noise_fraction, memory_seed=(scenario.seed, 1, i),
             noise_seed=(scenario.seed, 2, i) if noisy else None, leader_rate_hz=rate[f.name], **common))
     return specs
 

@@ -62,13 +62,14 @@ QUICK = [(0, "sdre"), (1, "sdre"), (4, "sdre"), (5, "sdre"), (6, "sdre"), (9, "s
 CONTROLLERS = CONTROLLER_NAMES
 
 
-def case_scenario(fault: dict[str, Any], controller: str):
+def case_scenario(fault: dict[str, Any], controller: str, **follower_keys: Any):
+    """The case's scenario; ``follower_keys``: more ``[[followers]]`` keys for every follower."""
     from firmware_py.hil import scenario
     raw = tomllib.loads(SCENARIO.read_text())
     raw["name"] = f"fault-{fault['kind']}-{fault['duration_s']:g}s-{controller}"
     raw["duration_s"] = START_S + fault["duration_s"] + AFTER_S
     for f in raw["followers"]:
-        f["controller"] = controller
+        f.update(controller=controller, **follower_keys)
     raw["faults"] = [{"start_s": START_S, **fault}]
     if fault["kind"] == "leader_spoof":
         raw["radio"]["signing"] = True          # the fleet signs; the attacker has no key
@@ -100,12 +101,13 @@ def back_in_formation_after_s(t: np.ndarray, ok: np.ndarray, end_s: float) -> fl
     return None
 
 
-def run_case(args: tuple[int, str]) -> dict[str, Any]:
+def run_case(args: tuple[int, str] | tuple[int, str, dict[str, Any]]) -> dict[str, Any]:
+    """One row: ``(index in SUITE, controller)``, or with more follower keys (``case_scenario``)."""
     from firmware_py.hil.run import sim
     from firmware_py.hil.world.faults import WATCH_AFTER_S
-    index, controller = args
+    index, controller, *keys = args
     fault = SUITE[index]
-    run = sim.run(case_scenario(fault, controller))
+    run = sim.run(case_scenario(fault, controller, **(keys[0] if keys else {})))
     res = run.result
     length = run.scenario.plant.length_m
     followers = res["followers"]
