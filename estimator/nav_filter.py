@@ -38,7 +38,13 @@ is 0.03 rad of direction, 0.16 m/s at 5 m/s; braking at 3 m/s^2 another 0.3 m/s)
 * The car-like constraint, a pseudo-measurement 0 = w - v tan(phi) / L: it is what makes
   phi observable from the yaw rate and the speed (and ties the gyro bias to the wheels).
   While the wheels stand still it becomes a zero-rate update: the gyro then reads its bias.
-* Heading (magnetometer or any absolute heading), optional.
+* Heading (any absolute heading), optional.
+* The magnetometer (in the IMU sample): only to start the heading, while the wheels read
+  slower than ``course_min_speed_mps`` (standing: the GPS gives no course). Its heading is
+  ``atan2(-m_y, m_x)`` (body x forward, y right, level ground) plus ``mag_declination_rad``,
+  taken as ``mag_heading_sigma_rad`` (the motors' and the frame's iron bend it by degrees);
+  the GPS course refines it once the robot drives. A robot powered on, or restarted, while
+  standing can then drive off.
 
 Time: every input is taken at the time it was true, in the order given; the samples carry the
 time they were taken (the MNAV driver stamps each frame with the time the device sent it), so
@@ -77,6 +83,7 @@ from firmware_py.kernel.messages import ImuSample, VehicleState
 from firmware_py.kernel import thesis_robot
 
 PX, PY, TH, V, PHI, BG, BA, KW = range(8)
+MIN_HORIZONTAL_FIELD_T = 5e-6     # the Earth's is 1e-5..4e-5 T but at the magnetic poles: below, no magnetometer
 N = 8
 CHI2_999 = {1: 10.828, 2: 13.816}
 
@@ -103,6 +110,9 @@ class NavConfig:
     stationary_hold_s: float = 0.0            # ... for this long (0: at once): the robot stands still
     stationary_rate_sigma_radps: float = 0.002
     heading_sigma_rad: float = 0.05
+    course_min_speed_mps: float = 1.0         # the GPS velocity gives the heading from this speed
+    mag_heading_sigma_rad: float = math.radians(8.0)
+    mag_declination_rad: float = 0.0          # the local declination (east positive): the robot's config
     gate: bool = True
     max_imu_gap_s: float = 2.0     # a longer gap is bridged only this far (the IMU is lost)
     imu_gap_count_s: float = 0.2   # gaps longer than this are counted
@@ -133,6 +143,7 @@ class NavCounters:
     numerical_resets: int = 0
     reacquisitions: int = 0          # position reset to a GPS fix after reacquire_s of rejections
     speed_reacquisitions: int = 0    # speed reset to the wheels after speed_reacquire_s of rejections
+    mag_alignments: int = 0          # the heading started from the magnetometer (standing)
     wheels_refused: int = 0          # ... not done: the GPS's speed disagreed with the wheels
     imu_saturated: int = 0           # IMU samples at the accelerometer's or gyro's full scale
     accepted: dict[str, int] = field(default_factory=dict)
@@ -288,6 +299,18 @@ class NavFilter:
         self.counters.imu += 1
         if self._finish(x0, p0):
             self._remember_motion(x0)
+        if not self.initialised_heading:
+            self._align_to_magnetometer(sample)
+
+    def _align_to_magnetometer(self, sample: ImuSample) -> None:
+        """Start the heading from the magnetometer while the robot stands (the module docstring)."""
+        still = self._wheel_mps is not None and abs(self._wheel_mps) < self.cfg.course_min_speed_mps
+        if not still or not (math.isfinite(sample.mag_x_t) and math.isfinite(sample.mag_y_t)) or \
+                math.hypot(sample.mag_x_t, sample.mag_y_t) < MIN_HORIZONTAL_FIELD_T:
+            return
+        north_cw = math.atan2(-sample.mag_y_t, sample.mag_x_t) + self.cfg.mag_declination_rad
+        self.heading(wrap_angle(math.pi / 2.0 - north_cw), self.cfg.mag_heading_sigma_rad)
+        self.counters.mag_alignments += 1
 
     def _remember_motion(self, x0: np.ndarray) -> None:
         """Add this prediction's increments (px, py, theta, v; no update enters them) to the
@@ -355,7 +378,7 @@ class NavFilter:
         if vel_e_mps is not None and vel_n_mps is not None and math.isfinite(vel_e_mps) and math.isfinite(vel_n_mps):
             speed = math.hypot(vel_e_mps, vel_n_mps)
             self._gps_speed = (self.t_us, speed)
-            if not self.initialised_heading and speed > 1.0:
+            if not self.initialised_heading and speed > self.cfg.course_min_speed_mps:
                 self.ekf.x[TH] = math.atan2(vel_n_mps, vel_e_mps)
                 self.ekf.P[TH, :] = self.ekf.P[:, TH] = 0.0
                 self.ekf.P[TH, TH] = (self.cfg.gps_vel_sigma_mps / speed) ** 2 * 4

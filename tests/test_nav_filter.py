@@ -357,3 +357,36 @@ def backlog_jump(events, start_s, duration_s):
         if t_us > after_t:
             feed_one(nav, kind, t_us, data)
     return math.hypot(after[0] - before[0], after[1] - before[1]), nav
+
+
+def mag_imu(t_us, heading_rad, field_n_t=2.2e-5, declination_rad=0.0):
+    """An IMU sample standing still, heading ``heading_rad`` (east, counter-clockwise), its
+    magnetometer in a field ``declination_rad`` east of true north."""
+    psi = math.pi / 2.0 - heading_rad - declination_rad      # from magnetic north, clockwise
+    return ImuSample(t_us, 0.0, 0.0, -9.81, 0.0, 0.0, 0.0, field_n_t * math.cos(psi), -field_n_t * math.sin(psi),
+                     4.5e-5, 25.0, 25.0, 25.0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize("heading_deg", [-170.0, -45.0, 0.0, 30.0, 135.0])
+def test_a_standing_robot_takes_its_heading_from_the_magnetometer(heading_deg):
+    """Powered on (or restarted) standing, the GPS gives no course: the magnetometer starts
+    the heading, off by the declination the robot was not told, and it is healthy."""
+    nav = NavFilter(CFG)
+    truth = math.radians(heading_deg)
+    nav.imu(mag_imu(0, truth, declination_rad=math.radians(-1.0)))
+    nav.wheel_speed(0.0)
+    for k in range(1, 5):
+        nav.imu(mag_imu(k * 20_000, truth, declination_rad=math.radians(-1.0)))
+    nav.gps(100_000, 0.0, 0.0, 0.0, 0.0)
+    est = nav.estimate()
+    assert est.heading_ok and nav.counters.mag_alignments == 1
+    assert abs(math.degrees(math.remainder(est.state.heading_rad - truth, 2 * math.pi)) + 1.0) < 0.1
+
+
+def test_a_moving_robot_takes_its_heading_from_the_gps_course_not_the_magnetometer():
+    nav = NavFilter(CFG)
+    nav.imu(mag_imu(0, 0.3))
+    nav.wheel_speed(5.0)
+    nav.imu(mag_imu(20_000, 0.3))
+    nav.imu(ImuSample(40_000, 0.0, 0.0, -9.81, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 25.0, 25.0, 25.0, 0.0, 0.0))
+    assert nav.counters.mag_alignments == 0 and not nav.estimate().heading_ok

@@ -16,6 +16,7 @@ import time
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 import tomli_w
 
@@ -24,7 +25,7 @@ from firmware_py.drivers.transport import PtyTransport
 from firmware_py.onboard import config
 from firmware_py.onboard.config import ConfigError
 from firmware_py.hil import scenario
-from firmware_py.hil.run import sim
+from firmware_py.hil.run import results, sim
 from firmware_py.hil.world.emulators.maestro import MaestroEmulator
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -405,6 +406,43 @@ def test_a_runtime_restarted_while_its_robot_moves(discard):
     f1 = run.result["followers"][0]
     assert run.aborted is None and f1["nonfinite_commands"] == 0
     assert f1["separation_error_rms_m"] < 0.03 and st["new"].summary()["decision"]["action"] == "run"
+
+
+def test_a_runtime_restarted_while_its_robot_stands_drives_off_and_rejoins(monkeypatch):
+    """kill -9 while f1 stands (held still for 3 s while its runtime is dead: the leader drives
+    ~15 m on), then a new runtime boots on the standing robot: the GPS gives no course, so its
+    heading comes from the magnetometer, it becomes healthy, drives off, and the leash brings
+    it back into formation."""
+    from firmware_py.onboard.runtime import Runtime
+    sc = dataclasses.replace(scenario.load(FULLSTACK), duration_s=45.0)
+    st = {}
+    initial_states = sim.initial_states
+
+    def keep(*args):
+        st["states"] = states = initial_states(*args)
+        return states
+    monkeypatch.setattr(sim, "initial_states", keep)
+
+    def restart(t_us, stack):
+        if 15_000_000 <= t_us < 18_000_000:
+            if "old" not in st:
+                st["old"] = old = stack.runtimes["f1"]
+                old.robot.close()
+                old.loop.run_due = lambda t: 0
+            x, y, th, _, phi = st["states"]["f1"]
+            st["states"]["f1"] = (x, y, th, 0.0, phi)              # held still
+        elif t_us >= 18_000_000 and "new" not in st:
+            cfg = config.from_dict(stack.fleet.configs["f1"], "<restart>")
+            st["new"] = stack.runtimes["f1"] = Runtime(cfg, stack.clocks["f1"], st["old"].wall_us)
+            st["new"].discard_stale_input()
+    run = sim.run(sc, inject=restart)
+    summary = st["new"].summary()
+    assert run.aborted is None and run.result["followers"][0]["nonfinite_commands"] == 0
+    assert summary["nav"]["mag_alignments"] == 1 and summary["decision"]["action"] == "run"
+    t = np.asarray(run.t_s)
+    sep, bearing = results.follower_errors(run.followers[0])
+    last = t[:sep.size] >= 40.0
+    assert np.abs(sep[last]).max() < 0.1 and np.abs(bearing[last]).max() < 2.0
 
 
 def test_the_filter_takes_each_steering_command_when_it_reaches_the_wheels():

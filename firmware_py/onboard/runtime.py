@@ -399,7 +399,8 @@ class Runtime:
                 "clock_us": now_us, "followed_clock_offset_us": self.robot.session.peer_offset_us(now_us),
                 "overspeed_ticks": self.robot.overspeed, "unencodable_messages": dict(self.robot.session.unencodable),
                 "nav": {"rejected": dict(self.nav.counters.rejected), "reacquisitions": self.nav.counters.reacquisitions,
-                        "imu_saturated": self.nav.counters.imu_saturated},
+                        "imu_saturated": self.nav.counters.imu_saturated,
+                        "mag_alignments": self.nav.counters.mag_alignments},
                 "mnav": self.mnav.decoder.counters.as_dict(), "encoder": self.encoder.counters.as_dict(),
                 "actuators": self.actuators.counters.as_dict(),
                 "recorder": None if self.recorder is None else self.recorder.counters.__dict__.copy()}

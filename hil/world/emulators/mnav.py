@@ -30,6 +30,9 @@ from firmware_py.drivers.mnav import codec
 from firmware_py.kernel.messages import GpsFix, ImuSample
 
 G = 9.80665
+# the local Earth field, north-east-down (T): 22 uT horizontal, 1 deg west of true north (the
+# robots are not told the declination: their config's default is 0)
+FIELD_NED_T = (2.2e-5 * math.cos(math.radians(-1.0)), 2.2e-5 * math.sin(math.radians(-1.0)), 4.5e-5)
 
 
 @dataclass(frozen=True)
@@ -71,7 +74,7 @@ class Truth:
 class MnavEmulator:
     def __init__(self, seed: int = 0, packet: str = "N", gps_rate_hz: float = 4.0, gps_latency_s: float = 0.1,
                  origin: tuple[float, float, float] = (37.9514, -91.7713, 300.0),
-                 field_ned_t: tuple[float, float, float] = (2.2e-5, 0.0, 4.5e-5),
+                 field_ned_t: tuple[float, float, float] = FIELD_NED_T,
                  noise: MnavNoise = MnavNoise(), manual_override: bool = False, itow_bytes: int = 2,
                  gps_error=None, gps_phase_us: int = 0) -> None:
         self.packet = packet
