@@ -304,7 +304,9 @@ class Runtime:
         self.windows.append(window)
         if self.recorder is not None:
             self.recorder.event(t_us, "loop_window", **window)
-        self._window_us, self._window_runs = t_us, st.runs
+        # on the grid of WINDOW_S from the start: a housekeeping tick's lateness does not add up
+        window_us = int(WINDOW_S * 1e6)
+        self._window_us, self._window_runs = t_us - (t_us - self._window_us) % window_us, st.runs
         self._window_overruns, self._window_skipped = st.overruns, st.skipped
 
     def _wheel_usable(self, t_us: int) -> bool:

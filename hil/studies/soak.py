@@ -45,6 +45,9 @@ WARMUP_S = 120.0
 MIN_TICK_FRACTION = 0.9         # of the run's control ticks each robot must have run
 
 
+MIN_TREND_WINDOWS = 6         # a 10-minute soak has 8 after its 2-minute warm-up
+
+
 def warmup_s(duration_s: float) -> float:
     """The windows before this are left out of the trends: 2 minutes, or a quarter of a
     shorter run (so that a short run still has windows to read)."""
@@ -61,15 +64,18 @@ def scenario(duration_s: float):
 
 
 def trends(windows: list[dict[str, Any]], warmup: float = WARMUP_S) -> dict[str, Any]:
-    """The trends of the windows from ``warmup`` s on (``{"windows": n}`` alone if fewer than 10)."""
+    """The trends of the windows from ``warmup`` s on (``{"windows": n}`` alone if fewer than
+    ``MIN_TREND_WINDOWS``): memory, the median of the last 5 windows against the first 5 (of
+    the last and first half, in a run of fewer than 10)."""
     w = [x for x in windows if x["t_s"] >= warmup and x["run_us_p99"] is not None]
-    if len(w) < 10:
+    if len(w) < MIN_TREND_WINDOWS:
         return {"windows": len(w)}
     t_h = np.array([x["t_s"] for x in w]) / 3600.0
     p99 = np.array([x["run_us_p99"] for x in w])
     over = np.array([x["overruns"] for x in w], float)
     rss = np.array([x["rss_kib"] or 0 for x in w], float)
-    first, last = np.median(rss[:5]), np.median(rss[-5:])
+    half = min(5, len(w) // 2)
+    first, last = np.median(rss[:half]), np.median(rss[-half:])
     k = max(1, min(10, len(w) // 3))
     return {"windows": len(w), "rss_first_mib": first / 1024, "rss_last_mib": last / 1024,
             "rss_drift_pct": 100.0 * (last - first) / first if first else None,
