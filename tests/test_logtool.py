@@ -18,6 +18,7 @@ from firmware_py.kernel.messages import DriveCommand
 from firmware_py.tools import logtool
 from firmware_py.hil import scenario
 from firmware_py.hil.run import sim
+from firmware_py.hil.run.fullstack import TRUTH_SUFFIX
 
 DURATION_S = 3.0
 ROBOTS = ("f1", "f2", "leader")
@@ -54,7 +55,8 @@ def header_t_us(log) -> int:
 
 def test_info_agrees_with_the_run(run):
     log, rate_hz = run
-    assert sorted(log_names(log)) == list(ROBOTS)
+    # every robot's log, and beside each the HIL's record of its truth
+    assert sorted(log_names(log)) == sorted([*ROBOTS, *(f"{r}{TRUTH_SUFFIX}" for r in ROBOTS)])
     d = logtool.info(log, "leader")
     assert d["robot"] == "leader"
     assert d["segments"]["count"] == 1 and d["segments"]["files"][0]["name"] == "leader.00000.fwrec"
@@ -218,7 +220,7 @@ def test_errors(run, tmp_path):
     log, _ = run
     with pytest.raises(logtool.LogToolError, match="no such file"):
         logtool.info(tmp_path / "missing")
-    with pytest.raises(logtool.LogToolError, match="f1, f2, leader"):
+    with pytest.raises(logtool.LogToolError, match="f1, f1.truth, f2, f2.truth, leader, leader.truth"):
         logtool.info(log)
     with pytest.raises(logtool.LogToolError, match="no log of robot 'f9'"):
         logtool.export_csv(log, "f9", tmp_path / "csv")

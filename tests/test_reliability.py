@@ -179,3 +179,10 @@ def test_a_short_soak_writes_its_summary(tmp_path):
     assert report["machine_baseline"]["runs"] > 1000
     assert "checks: ok" in (out / "soak.md").read_text()
     assert list((out / "log").glob("f3.*"))
+    # the real-time logs replay through the plant as they ran: each follower's separation and
+    # bearing as live (within the replay's bound), scored against the recorded truth
+    from firmware_py.hil.studies import replay_fidelity
+    rows = replay_fidelity.rows_of(out)
+    assert [r["follower"] for r in rows] == ["f1", "f2", "f3"]
+    assert all(r["reproduced"] and r["scored_against"] == "the followed robot's truth" for r in rows), \
+        replay_fidelity.table(rows)

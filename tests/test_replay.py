@@ -16,6 +16,7 @@ from firmware_py.hil.data import importers
 from firmware_py.hil.replay import open_loop as replay, through_plant as replay_plant
 from firmware_py.hil import scenario
 from firmware_py.hil.run import sim
+from firmware_py.controllers import FORMATION_CONTROLLERS
 
 ROOT = Path(__file__).resolve().parents[1]
 FULLSTACK = ROOT / "hil" / "scenarios" / "thesis-fullstack.toml"
@@ -23,24 +24,18 @@ FULLSTACK = ROOT / "hil" / "scenarios" / "thesis-fullstack.toml"
 
 @pytest.fixture(scope="module")
 def fleet_log(tmp_path_factory) -> Path:
-    """A 20 s full-stack run of the thesis fleet in its honest world, recorded."""
+    """A 20 s full-stack run of the thesis fleet in its honest world, recorded (its result
+    beside the log, ``result.json``, as a report folder has it)."""
     out = tmp_path_factory.mktemp("fleet") / "log"
     sc = dataclasses.replace(scenario.load(FULLSTACK), duration_s=20.0)
-    sim.run(sc, record_dir=out)
+    run = sim.run(sc, record_dir=out)
+    (out.parent / "result.json").write_text(json.dumps(run.result, default=str))
     return out
 
 
-@pytest.fixture(scope="module")
-def one_clock_log(tmp_path_factory) -> Path:
-    """The same fleet with one clock for every robot, GPS fixes at the same epochs and exact
-    actuators: the world the closed-loop replay rebuilds today."""
-    from firmware_py.hil.world.actuators import ActuatorSpread
-    out = tmp_path_factory.mktemp("one-clock") / "log"
-    sc = scenario.load(FULLSTACK)
-    sc = dataclasses.replace(sc, duration_s=20.0, world=scenario.WorldSpec(), actuators=ActuatorSpread(),
-                             sensors=dataclasses.replace(sc.sensors, gps_epochs="shared"))
-    sim.run(sc, record_dir=out)
-    return out
+def live(log_dir: Path, robot: str) -> dict:
+    result = json.loads((log_dir.parent / "result.json").read_text())
+    return next(f for f in result["followers"] if f["name"] == robot), result["robots"][robot]["runtime"]
 
 
 @pytest.mark.parametrize("robot", ["leader", "f1", "f2"])
@@ -116,27 +111,70 @@ def test_the_replay_command_writes_the_result_keys(fleet_log, tmp_path, capsys):
 
 # -- closed loop through a simulated plant ----------------------------------------------------
 
-@pytest.mark.parametrize("controller", [None, "lyapunov_nn"])
-def test_closed_loop_replay_converges(one_clock_log, controller):
-    result = replay_plant.run(replay.load(one_clock_log, "f1"), controller)
-    assert result["aborted"] is None and result["nonfinite_commands"] == 0
-    assert result["controller"] == (controller or "sdre")
-    assert result["separation_error_rms_m"] < 0.05
+@pytest.mark.parametrize("robot", ["f1", "f2"])
+def test_closed_loop_replay_reproduces_the_live_run(fleet_log, robot):
+    """The honest world's log (own clocks, radio jitter, own GPS epochs, actuators off their
+    calibration): the replayed plant holds the formation the live robot held, and stays
+    within centimetres of the truth it came from."""
+    result = replay_plant.run(replay.load(fleet_log, robot))
+    figures, _ = live(fleet_log, robot)
+    assert result["sensor_errors_against"] == "truth"
+    assert result["formation_scored_against"] == "the followed robot's truth"
+    assert replay_plant.reproduces(figures, result), (figures, result)
+    assert result["pose_error_vs_truth_rms_m"] < 0.03 and result["heading_error_vs_truth_rms_deg"] < 0.3
     assert result["estimate_error_rms_m"] < 0.05          # the re-encoded sensors agree with the plant
 
 
-@pytest.mark.xfail(strict=True, reason="the closed-loop replay of a log from the honest world (radio jitter, "
-                                       "each receiver's own GPS error) does not yet reproduce the bearing "
-                                       "(1.8 deg replayed)")
-def test_closed_loop_replay_reproduces_the_bearing(one_clock_log):
-    assert replay_plant.run(replay.load(one_clock_log, "f1"))["bearing_error_rms_deg"] < 1.0
-
-
-@pytest.mark.xfail(strict=True, reason="the closed-loop replay does not yet rebuild the sensor inputs of a robot "
-                                       "whose clock is offset and drifts from the world's")
-def test_closed_loop_replay_rebuilds_a_log_recorded_on_a_robots_own_clock(fleet_log):
+def test_the_replayed_robot_finds_the_followed_robots_clock_as_it_did_live(fleet_log):
+    """The runtime runs from the log's start at the recorded task times: its TIMESYNC requests
+    carry the stamps the recorded answers echo. (Started at the first estimate, on deadlines
+    of its own, none matched: the followed robot's states were timed by the one-way fallback,
+    19 ms off, and the replayed follower sat 9 cm behind, 1 deg of bearing.)"""
     result = replay_plant.run(replay.load(fleet_log, "f1"))
-    assert result["estimate_error_rms_m"] < 0.05
+    _, runtime = live(fleet_log, "f1")
+    assert result["runtime"]["followed_clock_offset_us"] == pytest.approx(runtime["followed_clock_offset_us"], abs=200)
+
+
+def test_the_replayed_encoder_reports_are_stamped_as_recorded(fleet_log):
+    """Each encoder report again with its own edge stamp and the simulated wheel's count at
+    that instant: the filter takes the wheel speeds as it did live. (Counts taken at the read
+    and stamped at the last edge made the M/T speeds wrong by v times the read's lateness over
+    the window: a real-time log's replay refused 4,940 wheel speeds, the live robot 3.)"""
+    result = replay_plant.run(replay.load(fleet_log, "f1"))
+    _, runtime = live(fleet_log, "f1")
+    rejected = result["runtime"]["nav"]["rejected"].get("wheel_speed", 0)
+    assert rejected <= max(20, 3 * runtime["nav"]["rejected"].get("wheel_speed", 0))
+
+
+def test_a_swapped_controller_replays_as_it_runs_live(fleet_log, tmp_path):
+    """f1's log (sdre) replayed with lyapunov_nn against a live run of the fleet with f1 on
+    lyapunov_nn: a user can try a new law on a field day's logs."""
+    result = replay_plant.run(replay.load(fleet_log, "f1"), "lyapunov_nn")
+    sc = scenario.load(FULLSTACK)
+    followers = [dataclasses.replace(f, controller="lyapunov_nn", gains=FORMATION_CONTROLLERS["lyapunov_nn"].Gains())
+                 if f.name == "f1" else f for f in sc.followers]
+    run = sim.run(dataclasses.replace(sc, duration_s=20.0, followers=followers))
+    figures = run.result["followers"][0]
+    assert result["controller"] == figures["controller"] == "lyapunov_nn"
+    assert replay_plant.reproduces(figures, result), (figures, result)
+
+
+def test_a_log_of_several_runs_replays_one_run(fleet_log, tmp_path):
+    """A robot's log holds every boot: the replay takes one (the last by default), not a mix."""
+    both = tmp_path / "log"
+    both.mkdir()
+    for segment in fleet_log.glob("f1.*.fwrec"):
+        (both / segment.name).write_bytes(segment.read_bytes())
+    sc = dataclasses.replace(scenario.load(FULLSTACK), duration_s=5.0)
+    sim.run(sc, record_dir=both)                          # a second run appended to f1's log
+    first, last = replay.load(both, "f1", run=0), replay.load(both, "f1")
+    assert first.runs == last.runs == 2
+    assert abs(len(first.commands) - 1000) <= 1 and abs(len(last.commands) - 250) <= 1
+    for log in (first, last):
+        out = replay.report(replay.run(log))
+        assert out["commands_identical"] == out["commands_total"] == len(log.commands)
+    with pytest.raises(replay.ReplayError, match="2 run"):
+        replay.load(both, "f1", run=2)
 
 
 def test_closed_loop_replay_needs_a_follower(fleet_log):

@@ -334,7 +334,7 @@ def test_the_main_job_writes_a_report_folder(tmp_path, capsys):
     assert list((report / "plots").glob("*.png"))
     assert sorted(p.name for p in (report / "tlogs").glob("*.tlog")) == ["f1.tlog", "f2.tlog", "leader.tlog"]
     for robot in ("leader", "f1", "f2"):
-        records = list(read_log(next((report / "log").glob(f"{robot}.*"))))
+        records = list(read_log(next((report / "log").glob(f"{robot}.[0-9]*.fwrec"))))
         commands = [r for r in records if r.name == "DriveCommand"]
         assert abs(len(commands) - 300) <= 1       # every control tick of 6 s at 50 Hz, on its own clock
         assert {r.name for r in records} >= {"mnav", "encoder", "pwm", "radio", "ImuSample", "GpsFix"}

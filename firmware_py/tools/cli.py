@@ -3,7 +3,7 @@
   sim SCENARIO.toml --result R.json [--plots DIR] [--realtime] [--tlogs DIR] [--record DIR]   run a scenario (HIL)
   sim SCENARIO.toml --report DIR                      the same, everything into one report folder
   run --config robot.toml [--duration S] [--summary J]   the robot's runtime (what systemd starts)
-  replay LOG --result R.json [--robot NAME] [--param NAME=V]...   a recorded log through the runtime
+  replay LOG --result R.json [--robot NAME] [--run N] [--param NAME=V]...   a recorded log through the runtime
   replay LOG --through-plant [--controller C] --result R.json      ... closed loop through a simulated plant
   replay LOG --lead [--controller C,C] --result R.json             ... a recorded vehicle leads two followers
   log info|export|plot LOG [--robot NAME] [--to csv|tlog] [--out P]  inspect, export, plot a log
@@ -78,7 +78,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 def _cmd_replay(args: argparse.Namespace) -> int:
     from firmware_py.hil.replay import open_loop as replay
-    log = replay.load(args.log, args.robot)
+    log = replay.load(args.log, args.robot, args.run)
     bar = None
     if not args.no_progress and sys.stderr.isatty():
         from tqdm import tqdm
@@ -114,8 +114,13 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         sep_text = "-" if sep is None else f"{1000 * sep:.2f} mm"
         settle_text = "never" if settle is None else f"at {settle:.1f} s"
         print(f"{log.robot} through a simulated plant with {result['controller']}: separation RMS {sep_text}, "
-              f"bearing RMS {result['bearing_error_rms_deg'] or 0:.3f} deg, settled {settle_text}, "
-              f"non-finite {result['nonfinite_commands']}; {result['realtime_factor'] or 0:.0f}x real time")
+              f"bearing RMS {result['bearing_error_rms_deg'] or 0:.3f} deg against {result['formation_scored_against']}, "
+              f"settled {settle_text}, non-finite {result['nonfinite_commands']}; "
+              f"{result['realtime_factor'] or 0:.0f}x real time")
+        if result["pose_error_vs_truth_rms_m"] is not None:
+            print(f"  the replayed plant against the recorded truth: position RMS "
+                  f"{1000 * result['pose_error_vs_truth_rms_m']:.1f} mm, heading RMS "
+                  f"{result['heading_error_vs_truth_rms_deg']:.3f} deg")
         if result["aborted"]:
             print(f"stopped at {result['aborted']['t_s']:.2f} s: {result['aborted']['reason']}", file=sys.stderr)
             return 3
@@ -338,6 +343,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("replay", help="replay a recorder log through the runtime and compare its commands")
     p.add_argument("log", help="a log directory (sim --record DIR) or one of its segment files")
     p.add_argument("--robot", help="whose log, when the directory holds several")
+    p.add_argument("--run", type=int, default=-1,
+                   help="which run of the robot's runtime (a log holds every boot), as a Python index (default -1: "
+                        "the last)")
     p.add_argument("--result", required=True)
     p.add_argument("--param", action="append", metavar="NAME=VALUE", help="override a parameter (repeatable)")
     p.add_argument("--key-file", help="the fleet signing key of the recorded run, if not where the log says")

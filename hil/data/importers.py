@@ -42,13 +42,18 @@ START_MARGIN_US = 100_000            # the log starts this long before the first
 
 @dataclass(frozen=True)
 class Truth:
-    """The recording's reference pose (not a measurement: what replay scores against)."""
+    """The recording's reference pose (not a measurement: what replay scores against). In
+    a real-time HIL run's ``NAME.truth`` log (``firmware_py.hil.run.processes``) also the
+    world's time of the plant tick (``world_t_us``: it relates the robots' clocks) and the
+    steering angle."""
 
     t_us: int
     x_m: float
     y_m: float
     heading_rad: float
     speed_mps: float
+    world_t_us: int | None = None
+    steer_rad: float | None = None
 
 
 def _wheel_period_s(rec: Recording) -> float:

@@ -50,15 +50,19 @@ class Log:
     topics: dict[str, list[tuple[int, dict[str, Any]]]]
     stats: ReadStats
     end_us: int = 0
+    directory: Path | None = None                     # where the log is (its robot's other logs beside it)
+    runs: int = 1                                     # the runs the robot's log holds (this is one)
 
     @property
     def duration_s(self) -> float:
         return max(self.end_us - self.loop_t0_us, 0) * 1e-6
 
 
-def load(path: str | Path, robot: str | None = None) -> Log:
+def load(path: str | Path, robot: str | None = None, run: int = -1) -> Log:
     """A robot's log: a segment file (the robot's other segments beside it are read too) or a
-    directory (``robot`` names whose, when it holds several)."""
+    directory (``robot`` names whose, when it holds several). A robot's log holds every run of
+    its runtime (each boot, each restart after a kill): ``run`` picks one, as a Python index
+    (default the last)."""
     path = Path(path)
     if path.is_file():
         name = segment_name(path)
@@ -78,23 +82,62 @@ def load(path: str | Path, robot: str | None = None) -> Log:
         raise ReplayError(f"{path}: no such log")
     stats = ReadStats()
     header: dict[str, Any] | None = None
-    params: dict[str, float] = {}
-    loop_t0 = None
-    raw_in: dict[str, list[tuple[int, bytes]]] = {}
-    commands: list[DriveCommand] = []
-    topics: dict[str, list[tuple[int, dict[str, Any]]]] = {}
-    times: list[int] = []
-    end = 0
+    runs: list[_Run] = [_Run()]          # the records before the first runtime_start: a run without one
+    last_header: dict[str, Any] | None = None
     for rec in read_log(directory, robot, stats):
         if rec.kind == HEADER:
-            if header is None:
-                header = json.loads(rec.payload)
+            last_header = json.loads(rec.payload)
+            header = header or last_header
             continue
-        end = max(end, rec.t_us)
         if rec.kind == EVENT and rec.name == "runtime_start":
             fields = json.loads(rec.payload)
-            loop_t0, params = int(fields["loop_t0_us"]), dict(fields.get("params", {}))
+            if runs[-1].started or runs[-1].times:
+                runs.append(_Run())
+            runs[-1].started, runs[-1].header = True, last_header
+            runs[-1].loop_t0, runs[-1].params = int(fields["loop_t0_us"]), dict(fields.get("params", {}))
+            runs[-1].end = max(runs[-1].end, rec.t_us)
             continue
+        runs[-1].add(rec)
+    if header is None:
+        raise ReplayError(f"{directory}: no readable header for robot {robot!r}")
+    runs = [r for r in runs if r.started or r.times]
+    if not isinstance((header.get("metadata") or {}).get("config"), dict):
+        raise ReplayError(f"{directory}: the log of {robot!r} holds no configuration (recorded before replay "
+                          f"existed?); it cannot be replayed")
+    try:
+        chosen = runs[run]
+    except IndexError:
+        raise ReplayError(f"{directory}: the log of {robot!r} holds {len(runs)} run(s); there is no run {run}") from None
+    header = chosen.header or header              # the run's own (its boot's configuration)
+    meta = header.get("metadata") or {}
+    if not isinstance(meta.get("config"), dict):
+        raise ReplayError(f"{directory}: run {run} of the log of {robot!r} holds no configuration; it cannot be "
+                          f"replayed")
+    loop_t0 = chosen.loop_t0
+    if loop_t0 is None:
+        loop_t0 = int(meta.get("loop_t0_us", header.get("open_t_us", 0)))
+    chosen.times.sort()
+    return Log(robot, header, meta["config"], loop_t0, chosen.params, chosen.raw_in, chosen.commands, chosen.times,
+               chosen.topics, stats, chosen.end, directory, len(runs))
+
+
+@dataclass
+class _Run:
+    """One run's records of a robot's log (``load``)."""
+
+    started: bool = False
+    header: dict[str, Any] | None = None
+    loop_t0: int | None = None
+    params: dict[str, float] = field(default_factory=dict)
+    raw_in: dict[str, list[tuple[int, bytes]]] = field(default_factory=dict)
+    commands: list[DriveCommand] = field(default_factory=list)
+    topics: dict[str, list[tuple[int, dict[str, Any]]]] = field(default_factory=dict)
+    times: list[int] = field(default_factory=list)
+    end: int = 0
+
+    def add(self, rec) -> None:
+        self.end = max(self.end, rec.t_us)
+        raw_in, commands, topics, times = self.raw_in, self.commands, self.topics, self.times
         if rec.kind == RAW_IN:
             raw_in.setdefault(rec.name, []).append((rec.t_us, rec.payload))
         elif rec.kind == TOPIC:
@@ -106,16 +149,6 @@ def load(path: str | Path, robot: str | None = None) -> Log:
                 topics.setdefault(rec.name.rsplit(".", 1)[-1], []).append((rec.t_us, fields))
         if rec.kind != EVENT and (not times or times[-1] != rec.t_us):
             times.append(rec.t_us)
-    if header is None:
-        raise ReplayError(f"{directory}: no readable header for robot {robot!r}")
-    meta = header.get("metadata") or {}
-    if not isinstance(meta.get("config"), dict):
-        raise ReplayError(f"{directory}: the log of {robot!r} holds no configuration (recorded before replay "
-                          f"existed?); it cannot be replayed")
-    if loop_t0 is None:
-        loop_t0 = int(meta.get("loop_t0_us", header.get("open_t_us", 0)))
-    times.sort()
-    return Log(robot, header, meta["config"], loop_t0, params, raw_in, commands, times, topics, stats, end)
 
 
 class RecordedPort:

@@ -37,7 +37,9 @@ from firmware_py.drivers.pwm.actuator import ActuatorMap
 from firmware_py.drivers.transport import SimDevices
 from firmware_py.onboard import config as robot_config_mod
 from firmware_py.kernel.clock import SimClock
+from firmware_py.onboard.recorder.writer import Recorder
 from firmware_py.onboard.robot import Robot
+from firmware_py.hil.data.importers import Truth
 from firmware_py.onboard.runtime import Runtime
 from firmware_py.hil.world.clocks import RobotClock, clocks_report, robot_clocks
 from firmware_py.hil.world.devices import GPS_PERIOD_US, RobotDevices
@@ -102,6 +104,9 @@ def robot_config(scenario: Scenario, name: str, system_id: int, urls: dict[str, 
     return raw
 
 
+TRUTH_SUFFIX = ".truth"        # NAME.truth: the HIL's log of robot NAME's truth (``Fleet.record_truth``)
+
+
 class Fleet:
     """The robots' devices, radio channel, base-station bridge and configurations, whoever
     runs the runtimes: ``connect(name, kind, device)`` makes a device reachable and returns
@@ -153,6 +158,30 @@ class Fleet:
                                               signing_key_file=key_file, record_dir=record_dir, tlog_dir=tlog_dir)
             self.configs[name]["robot"]["origin"] = list(origin)
 
+        self._record_dir = record_dir
+        self._truth: dict[str, Recorder] = {}
+
+    def record_truth(self, t_us: int, states: dict[str, tuple], local_us: dict[str, int]) -> None:
+        """With a record directory: each robot's truth at the plant tick ``t_us``, a ``Truth``
+        topic (pose, speed, steering and ``t_us`` as the world's time) stamped ``local_us``,
+        the tick's instant on that robot's clock (the clock its log is on), into
+        ``NAME.truth`` beside its log. Its metadata: the world's plant and this robot's ESC
+        and servo as they are. A replay of the robot's log is scored against it and rebuilds
+        that world (``firmware_py.hil.replay.through_plant``)."""
+        if self._record_dir is None:
+            return
+        for name, (x, y, heading, speed, steer) in ((n, states[n]) for n in self.devices):
+            t = local_us[name]
+            rec = self._truth.get(name)
+            if rec is None:
+                world = {"plant": dataclasses.asdict(self.scenario.plant),
+                         "actuator_errors": dataclasses.asdict(self.devices[name].actuators.errors)}
+                rec = self._truth[name] = Recorder(self._record_dir, f"{name}{TRUTH_SUFFIX}", flush_interval_s=1.0,
+                                                   fsync_interval_s=None, t_us=t,
+                                                   metadata={"truth_of": name, "world": world})
+            rec.topic(t, Truth(t, x, y, heading, speed, t_us, steer))
+            rec.poll(t)
+
     def sense(self, t_us: int, states: dict[str, tuple], rates: dict[str, tuple], lever_m: float) -> None:
         self.network.advance(t_us)
         length = self.scenario.plant.length_m
@@ -169,6 +198,9 @@ class Fleet:
     def close(self) -> None:
         if self.bridge is not None:
             self.bridge.close()
+        for rec in self._truth.values():
+            rec.close()
+        self._truth.clear()
 
 
 class OneProcessStack:
@@ -278,6 +310,7 @@ class FullStack(OneProcessStack):
             self._between_ticks(t_us, inclusive=False)
         self.clock.set_us(t_us)
         self.fleet.sense(t_us, tick.states, tick.rates, self._lever_m)
+        self.fleet.record_truth(t_us, tick.states, {n: c.local_us(t_us) for n, c in self.clocks.items()})
         if not self._timed:
             for name, runtime in self.runtimes.items():
                 run_due_local(runtime.loop, self.clocks[name].now_us())

@@ -15,6 +15,10 @@ The plant starts when every robot has reported READY (its first control tick). B
 reach its Maestro emulator and its radio frames the channel as soon as they are written.
 On close each robot gets SIGTERM, leaves its actuators at neutral, writes its summary (loop
 statistics: overruns, p50/p99 tick time, wake lateness) and exits.
+
+With a record directory the orchestrator records each robot's truth beside its log
+(``Fleet.record_truth``), each plant tick stamped with the tick's instant on the robot's clock:
+the plant's time on the monotonic clock, as the encoders stamp their edges.
 """
 
 from __future__ import annotations
@@ -325,6 +329,7 @@ class ProcessStack:
                 dev.encoder.epoch_us = self._epoch_us
         self.fleet.sense(t_us, states, rates, self._lever_m)
         self._motion = {n: (t_us, states[n][3], rates[n][3]) for n in states}
+        self.fleet.record_truth(t_us, states, {n: c.local_us(self._epoch_us + t_us) for n, c in self.clocks.items()})
         self.pump()
         return self.fleet.plant_inputs(t_us)
 
