@@ -5,7 +5,10 @@ errors naming the key and the file.
 
 Additions to the contract (allowed by it): top-level ``control_rate_hz`` (50) and
 ``plant_step_s`` (0.001); ``[leader]`` ``stop_decel_mps2`` (waypoints) and ``[leader.gains]``;
-``[plant]`` ``friction_speed_eps_mps``, ``steer_rate_limit_radps``, ``actuation_delay_s``; ``[robot]`` (what every
+``[plant]`` ``friction_speed_eps_mps``, ``steer_rate_limit_radps``, ``actuation_delay_s``, and ``model``
+("thesis", the design model; "single_track", the CommonRoad model with tire slip, with its
+``yaw_inertia_kg_m2``, ``cg_height_m``, ``friction_coefficient``, ``cornering_stiffness_per_rad``:
+``firmware_py.hil.world.plant``; "single_track_drift" is refused until derived); ``[robot]`` (what every
 robot's configuration says, see ``RobotTables``); per follower ``[followers.gains]`` by the controller's own
 gain names and ``gains_file``; ``[radio] signing``, ``jitter_s``, ``loss_burst_frames``. Without a ``[radio]`` table the link is
 ideal (the followed robot's state every tick); with one, each robot's runtime broadcasts its
@@ -37,6 +40,7 @@ from firmware_py.onboard import config as robot_config_mod
 from firmware_py.onboard.config import VehicleTable
 from firmware_py.onboard.robot import RobotSpec
 from firmware_py.hil.world.actuators import ActuatorSpread
+from firmware_py.hil.world import plant as plant_model
 from firmware_py.hil.world.plant import PlantParams
 from firmware_py.hil.world.radio import RadioSpec, burst_transitions
 
@@ -361,7 +365,12 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
                             f"number of plant steps of {top.plant_step_s} s")
 
     plant = parse(PlantParams, plant_t, f"{source} [plant]")
+    if plant.model not in plant_model.SUPPORTED_MODELS:
+        raise ScenarioError(f"{source} [plant] model: {plant.model!r} is not supported yet (its tire and wheel "
+                            f"parameters are not derived for the thesis robot); one of {plant_model.SUPPORTED_MODELS}")
     for f in dataclasses.fields(PlantParams):
+        if f.name == "model":
+            continue
         if f.name == "actuation_delay_s":
             periods = plant.actuation_delay_s * top.control_rate_hz
             if not (plant.actuation_delay_s >= 0.0 and abs(periods - round(periods)) < 1e-6):

@@ -1,6 +1,7 @@
 """The plant: steady circle with the exact feed-forward, RK4 order, limits, friction."""
 
 import math
+import pathlib
 
 import pytest
 
@@ -108,3 +109,79 @@ def test_the_thesis_drive_model_gains_d_w_squared_in_turns():
     w = V_FD * math.tan(PHI_FD) / L
     assert pl.derivative(s, 0.0, PHI_FD, frictionless)[3] == pytest.approx(D * w * w, rel=1e-12)
     assert D * w * w == pytest.approx(0.0027, abs=1e-4)
+
+
+# -- the single-track plant with tire slip (CommonRoad st) -------------------------------------
+
+ST = pl.PlantParams(model="single_track")
+
+
+def test_the_single_track_plant_is_the_librarys_model_driven_through_the_lag_and_the_torque():
+    """Our RK4 of the wrapped model against scipy's adaptive integration of the library's own
+    vehicle_dynamics_st, its inputs (steering velocity, acceleration) made of ours the same way."""
+    import numpy as np
+    from scipy.integrate import solve_ivp
+    from vehiclemodels.vehicle_dynamics_st import vehicle_dynamics_st
+    lib = pl.library_parameters(ST)
+    tau, u = 12.0, 0.3
+    s0 = pl.start_state(0.0, 0.0, 0.2, 4.0, 0.05, ST)
+
+    def f(_, z):           # the library's state order: x, y, delta, v, psi, psi', beta
+        sv = min(1.0, max(-1.0, z[3] / ST.friction_speed_eps_mps))
+        inputs = ((u - z[2]) / ST.steer_tau_s,
+                  (tau / ST.wheel_radius_m - sv * (ST.friction_rear_n + ST.friction_front_n)) / ST.mass_kg)
+        return vehicle_dynamics_st(list(z), inputs, lib)
+    z0 = [s0[0], s0[1], s0[4], s0[3], s0[2], s0[5], s0[6]]
+    ref = solve_ivp(f, (0.0, 2.0), z0, rtol=1e-10, atol=1e-10).y[:, -1]
+    ours = pl.integrate(s0, tau, u, ST, 0.001, 2000)
+    assert np.allclose(ours, [ref[0], ref[1], ref[4], ref[3], ref[2], ref[5], ref[6]], atol=1e-7)
+
+
+def test_the_single_track_plant_slips_where_the_thesis_plant_does_not():
+    """Slow, it rolls at the kinematic yaw rate and slip angle (its CG's velocity at
+    atan(tan(phi) / 2) from the heading); fast on the same steering the rear tires need a slip
+    angle of their own and the body slides: at 8 m/s (1.6 g on the linear tires) its slip
+    angle is 0.3 rad away from the kinematic one."""
+    def settle(v: float) -> tuple:
+        s = pl.start_state(0.0, 0.0, 0.0, v, 0.2, ST)
+        hold = ST.wheel_radius_m * (ST.friction_rear_n + ST.friction_front_n)      # holds the speed
+        return pl.integrate(s, hold, 0.2, ST, 0.001, 3000)
+    slow, fast = settle(1.0), settle(8.0)
+    kinematic = lambda s: s[3] * math.tan(s[4]) / ST.length_m
+    kinematic_slip = math.atan(0.5 * math.tan(0.2))
+    assert pl.yaw_rate(slow, ST) == pytest.approx(kinematic(slow), rel=0.02)
+    assert pl.slip_angle(slow) == pytest.approx(kinematic_slip, abs=0.01)
+    assert kinematic_slip - pl.slip_angle(fast) > 0.25
+    assert pl.slip_angle(pl.start_state(0.0, 0.0, 0.0, 8.0, 0.2, pl.PlantParams())) == 0.0
+
+
+def test_a_plant_model_that_is_not_built_is_refused(tmp_path):
+    from firmware_py.hil import scenario
+    path = tmp_path / "drift.toml"
+    text = (pathlib.Path(__file__).parents[1] / "hil/scenarios/thesis-sec7.toml").read_text()
+    path.write_text(text.replace("[plant]\n", '[plant]\nmodel = "single_track_drift"\n', 1))
+    with pytest.raises(scenario.ScenarioError, match=r"\[plant\] model: 'single_track_drift' is not supported"):
+        scenario.load(path)
+    path.write_text(path.read_text().replace("single_track_drift", "bicycle"))
+    with pytest.raises(scenario.ScenarioError, match=r"\[plant\] model"):
+        scenario.load(path)
+
+
+def test_compare_runs_each_scenario_on_each_plant_asked_for(tmp_path, capsys):
+    """``compare --plant``: the same scenario on the design model and on the single-track
+    model with slip, one row each; the two differ (the plants do), both converge to mm."""
+    import json
+
+    from firmware_py.tools.cli import main
+    text = (pathlib.Path(__file__).parents[1] / "hil/scenarios/lane-change.toml").read_text()
+    path = tmp_path / "lane.toml"
+    path.write_text(text.replace("duration_s = ", "duration_s = 10.0\n# was ", 1))
+    out = tmp_path / "rows.json"
+    assert main(["compare", str(path), "--plant", "thesis", "--plant", "single_track", "--controller", "sdre",
+                 "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())
+    assert [r["scenario"].rsplit(" ", 1)[1] for r in rows] == ["(thesis)", "(single_track)"]
+    sep = [r["separation_error_rms_m"] for r in rows]
+    assert sep[0] != sep[1] and max(sep) < 0.02
+    assert "(single_track)" in capsys.readouterr().out
+    assert main(["compare", str(path), "--plant", "bicycle"]) == 2

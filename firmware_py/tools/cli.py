@@ -10,7 +10,7 @@
   import comma2k19|f1tenth OUT_DIR [--dataset DS1]   a real recording as a log (MNAV, encoder bytes)
   faults [--controller C]... [--quick] [--json F]    the fault matrix (exit 1 on any failed case)
   gcs --url udpin:0.0.0.0:14550 [...]                 the base-station tool (python -m firmware_py gcs -h)
-  compare SCENARIO.toml... [--controller NAME]...    a markdown table of controllers per scenario
+  compare SCENARIO.toml... [--controller NAME]... [--plant MODEL]...   a markdown table of controllers per scenario
   tune SCENARIO.toml... --controller NAME            search gains (CMA-ES), write a gains TOML
   campaign CAMPAIGN.toml [--scheduler ADDR]          robustness campaign, locally or on Dask
   estimate DATASET --format comma2k19|f1tenth --result R.json   the filter on a real recording
@@ -196,11 +196,20 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_compare(args: argparse.Namespace) -> int:
     from firmware_py.hil import scenario
     from firmware_py.hil.run import results, sim
+    import dataclasses
+
+    from firmware_py.hil.world import plant as plant_model
     controllers = args.controller or ["backstepping_nn", "offset_p"]
+    for model in args.plant or []:
+        if model not in plant_model.SUPPORTED_MODELS:
+            raise scenario.ScenarioError(f"--plant {model!r}: one of {plant_model.SUPPORTED_MODELS}")
     rows: dict[tuple[str, str], dict[str, Any]] = {}
     records = []
-    for path in args.scenarios:
-        base = scenario.load(path)
+    loaded = [scenario.load(path) for path in args.scenarios]
+    if args.plant:                               # each scenario on each plant, named by it
+        loaded = [dataclasses.replace(sc, name=f"{sc.name} ({model})", plant=dataclasses.replace(sc.plant, model=model))
+                  for sc in loaded for model in args.plant]
+    for base in loaded:
         for ctrl in controllers:
             sc = base if all(f.controller == ctrl for f in base.followers) else base.with_controller(ctrl)
             try:
@@ -386,6 +395,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("compare", help="compare controllers on scenarios (markdown table)")
     p.add_argument("scenarios", nargs="+")
     p.add_argument("--controller", action="append", help="controller to run every follower with (repeatable)")
+    p.add_argument("--plant", action="append", help="run every scenario on this plant model instead of its own "
+                                                    "([plant] model: thesis, single_track; repeatable)")
     p.add_argument("--json", help="also write the rows as JSON")
     p.set_defaults(func=_cmd_compare)
 

@@ -86,7 +86,7 @@ def run(log: Log, controller: str = "sdre", separation_m: float = 4.0774, bearin
         for f in sc.followers:
             xd, yd, thd = desired_pose(truth["x_m"][0], truth["y_m"][0], truth["heading_rad"][0], f.separation_m,
                                        math.radians(f.bearing_deg), d)
-            states[f.name] = (xd, yd, thd, float(truth["speed_mps"][0]), 0.0)
+            states[f.name] = plant_model.start_state(xd, yd, thd, float(truth["speed_mps"][0]), 0.0, p)
         dt_us = int(round(1e6 / sc.control_rate_hz))
         substeps = int(round(dt_us * 1e-6 / sc.plant_step_s))
         schedule = sorted(set(t for t in log.times if t >= log.loop_t0_us))

@@ -380,7 +380,7 @@ def run(log: Log, controller: str | None = None, overrides: dict[str, float] | N
     x0, y0, th0 = ref.pose_at(t_plant)
     steer0 = float(np.interp(t_plant, ref.t, ref.phi)) if np.isfinite(ref.phi).all() else float(est.phi[0])
     plant.history_t.append(min(t_begin, t_plant))
-    plant.history.append((x0, y0, th0, float(np.interp(t_plant, ref.t, ref.v)), steer0))
+    plant.history.append(plant_model.start_state(x0, y0, th0, float(np.interp(t_plant, ref.t, ref.v)), steer0, params))
     plant.history_d.append(0.0)
     clock = SimClock(t_begin)
     last_cmd = [(0.0, steer0)]

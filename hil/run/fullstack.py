@@ -170,7 +170,7 @@ class Fleet:
         that world (``firmware_py.hil.replay.through_plant``)."""
         if self._record_dir is None:
             return
-        for name, (x, y, heading, speed, steer) in ((n, states[n]) for n in self.devices):
+        for name, (x, y, heading, speed, steer) in ((n, states[n][:5]) for n in self.devices):
             t = local_us[name]
             rec = self._truth.get(name)
             if rec is None:

@@ -74,9 +74,10 @@ def initial_states(scenario: Scenario, traj: trajectories.Trajectory) -> dict[st
     ref = traj.reference(0.0)
     th0 = ref.heading_rad
     phi0 = max(-p.steer_limit_rad, min(p.steer_limit_rad, math.atan(length * ref.curvature_1pm)))
-    states = {"leader": (ref.x_m + d * math.cos(th0), ref.y_m + d * math.sin(th0), th0, ref.speed_mps, phi0)}
+    states = {"leader": plant_model.start_state(ref.x_m + d * math.cos(th0), ref.y_m + d * math.sin(th0), th0,
+                                                ref.speed_mps, phi0, p)}
     for f in scenario.followers:
-        xl, yl, thl, vl, phil = states[f.follows]
+        xl, yl, thl, vl, phil = states[f.follows][:5]
         wl = vl * math.tan(phil) / length
         xd, yd, thd = desired_pose(xl, yl, thl, f.separation_m, math.radians(f.bearing_deg), d)
         e = f.initial_error
@@ -90,7 +91,7 @@ def initial_states(scenario: Scenario, traj: trajectories.Trajectory) -> dict[st
         vy = vl * math.sin(thl) + wl * (rx - bx)
         v = vx * math.cos(th) + vy * math.sin(th)
         phi = math.atan(length * wl / v) if abs(v) > 0.1 else 0.0
-        states[f.name] = (x, y, th, v, max(-p.steer_limit_rad, min(p.steer_limit_rad, phi)))
+        states[f.name] = plant_model.start_state(x, y, th, v, max(-p.steer_limit_rad, min(p.steer_limit_rad, phi)), p)
     return states
 
 

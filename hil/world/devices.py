@@ -138,17 +138,22 @@ class RobotDevices:
         self.maestro = MaestroEmulator(actuator_map)
         self.actuators = Actuators(actuator_map, actuator_errors)     # the ESC and servo on its outputs
 
-    def sense(self, t_us: int, state: tuple[float, float, float, float, float],
-              rate: tuple[float, float, float, float, float], lever_m: float, length_m: float) -> None:
+    def sense(self, t_us: int, state: tuple[float, ...], rate: tuple[float, ...], lever_m: float,
+              length_m: float) -> None:
         """Emit what the devices send at ``t_us``: ``state`` is the plant's (x, y, heading, v,
-        phi) of the CG and ``rate`` its time derivative."""
-        x, y, th, v, phi = state
+        phi) of the CG (the single-track plant's also its yaw rate and slip angle: the CG's
+        velocity along heading + slip) and ``rate`` its time derivative."""
+        x, y, th, v, phi = state[:5]
         w, accel = rate[2], rate[3]
-        yaw_accel = (accel * math.tan(phi) + v * rate[4] / math.cos(phi) ** 2) / length_m
-        vel_e = v * math.cos(th) - lever_m * w * math.sin(th)
-        vel_n = v * math.sin(th) + lever_m * w * math.cos(th)
+        if len(state) > 6:                                   # single track: yaw rate and slip are states
+            yaw_accel, slip = rate[5], state[6]
+        else:
+            yaw_accel, slip = (accel * math.tan(phi) + v * rate[4] / math.cos(phi) ** 2) / length_m, 0.0
+        course = th + slip
+        vel_e = v * math.cos(course) - lever_m * w * math.sin(th)
+        vel_n = v * math.sin(course) + lever_m * w * math.cos(th)
         self.mnav.update(Truth(t_us, x, y, th, v, accel, w, vel_e, vel_n, lever_m, yaw_accel))
-        self.encoder.update(t_us, v)
+        self.encoder.update(t_us, v * math.cos(slip))      # the wheels roll at the body's longitudinal speed
 
     def plant_inputs(self, t_us: int) -> DriveCommand:
         """What the ESC and servo make of the Maestro's pulses at ``t_us``."""

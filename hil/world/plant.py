@@ -27,19 +27,48 @@ to +-``steer_limit_rad`` before it enters the lag, so phi never leaves the mecha
 
 Integration: classic fixed-step RK4, step <= 1 ms, with the input held over each control
 period (sample and hold), so the plant is integrated independently of the control rate.
+
+A second plant, structurally different from the design model (``[plant] model =
+"single_track"``): the CommonRoad single-track model with tire slip (``st``, Althoff and
+Wuersching, "CommonRoad: Vehicle Models", the ``commonroad-vehicle-models`` library's
+``vehicle_dynamics_st``), with yaw inertia, linear tire forces proportional to the axle loads
+(with load transfer) and a side-slip state. It is driven as the thesis plant is: the steering
+through the lag (23), its rate ``(u - phi) / tau_s`` the model's steering-velocity input; the
+drive torque as the model's longitudinal-acceleration input, ``(tau / r - s(v) (F_uR +
+F_uF)) / m`` (the thesis's rolling friction; its lateral friction F_w is the tires' now). The
+state is (x, y, theta, v, phi, w, beta): the CG, the heading, the CG's speed, the steering
+angle, the yaw rate and the slip angle at the CG; the CG's velocity points along theta + beta.
+Below 0.1 m/s the library switches to its kinematic model. The thesis robot's parameters for
+it (``PlantParams``' defaults): mass, wheelbase and CG (at L/2) are the thesis's; the rest
+are not in the thesis and come from the F1/10 car's parameter set of the F1TENTH gym (a
+1/10 car on the same library's model: 3.74 kg, wheelbase 0.3302 m, I_z 0.04712 kg m^2, CG
+height 0.074 m, friction coefficient 1.0489, cornering stiffness 4.718 / 5.4562 per rad
+front / rear): the yaw inertia scaled by m L^2 (0.506 kg m^2), the CG height by L (0.177 m),
+the friction coefficient as it is, and the cornering stiffness -- normalised by the axle
+load, so scale-free -- the mean of front and rear (5.09 per rad: the library's model takes
+one for both axles). ``single_track_drift`` (``std``, with wheel dynamics) is named in the
+format and refused until its tire parameters are derived.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
+from typing import Literal, get_args
 
 from firmware_py.controllers.vehicle import VehicleModel
 from firmware_py.kernel import thesis_robot
 
+PlantModel = Literal["thesis", "single_track", "single_track_drift"]
+PLANT_MODELS: tuple[str, ...] = get_args(PlantModel)
+SUPPORTED_MODELS = ("thesis", "single_track")
+KINEMATIC_BELOW_MPS = 0.1          # the library's st switches to its kinematic model below this speed
+
 
 @dataclass(frozen=True, slots=True)
 class PlantParams:
+    model: PlantModel = "thesis"
     mass_kg: float = thesis_robot.MASS_KG
     length_m: float = thesis_robot.LENGTH_M
     wheel_radius_m: float = thesis_robot.WHEEL_RADIUS_M
@@ -54,6 +83,11 @@ class PlantParams:
     # from a command to the wheels acting on it (servo frame, ESC, a late loop): whole control
     # periods, one-process runs only (robot processes have their own)
     actuation_delay_s: float = 0.0
+    # the single-track model's (see the module docstring for where each comes from)
+    yaw_inertia_kg_m2: float = 0.506
+    cg_height_m: float = 0.177
+    friction_coefficient: float = 1.0489
+    cornering_stiffness_per_rad: float = 5.09
 
     def nominal_model(self) -> VehicleModel:
         """What the controllers are designed with: this body and its limits, not its friction."""
@@ -69,7 +103,19 @@ def clip_inputs(tau_n_m: float, steer_cmd_rad: float, p: PlantParams) -> tuple[f
     return min(max(tau_n_m, -tl), tl), min(max(steer_cmd_rad, -sl), sl)
 
 
-State = tuple[float, float, float, float, float]   # x_m, y_m, heading_rad, speed_mps, steer_rad
+# x_m, y_m, heading_rad, speed_mps, steer_rad (single_track: then yaw_rate_radps, slip_rad)
+State = tuple[float, ...]
+
+
+def start_state(x_m: float, y_m: float, heading_rad: float, speed_mps: float, steer_rad: float,
+                p: PlantParams) -> State:
+    """The plant's state for a pose, speed and steering angle: for the single-track model
+    rolling without slip at them (the kinematic yaw rate and slip angle)."""
+    if p.model == "thesis":
+        return (x_m, y_m, heading_rad, speed_mps, steer_rad)
+    tan = math.tan(steer_rad)
+    return (x_m, y_m, heading_rad, speed_mps, steer_rad, speed_mps * tan / p.length_m,
+            math.atan(0.5 * tan))
 
 
 def _rhs(tau_n_m: float, steer_cmd_rad: float, p: PlantParams):
@@ -102,12 +148,16 @@ def _rhs(tau_n_m: float, steer_cmd_rad: float, p: PlantParams):
 
 def derivative(state: State, tau_n_m: float, steer_cmd_rad: float, p: PlantParams) -> State:
     """State derivative for inputs already inside the limits (see ``clip_inputs``)."""
+    if p.model != "thesis":
+        return _single_track_rhs(tau_n_m, steer_cmd_rad, p)(state)
     return _rhs(tau_n_m, steer_cmd_rad, p)(state[2], state[3], state[4])
 
 
 def integrate(state: State, tau_n_m: float, steer_cmd_rad: float, p: PlantParams, step_s: float,
               steps: int) -> State:
     """``steps`` RK4 steps of ``step_s`` with the (clipped) input held constant."""
+    if p.model != "thesis":
+        return _integrate_single_track(state, *clip_inputs(tau_n_m, steer_cmd_rad, p), p, step_s, steps)
     f = _rhs(*clip_inputs(tau_n_m, steer_cmd_rad, p), p)
     h = step_s
     h2 = 0.5 * h
@@ -127,4 +177,62 @@ def integrate(state: State, tau_n_m: float, steer_cmd_rad: float, p: PlantParams
 
 
 def yaw_rate(state: State, p: PlantParams) -> float:
+    if p.model != "thesis":
+        return state[5]
     return state[3] * math.tan(state[4]) / p.length_m
+
+
+def slip_angle(state: State) -> float:
+    """The slip angle at the CG (0 for the thesis plant, which does not slip)."""
+    return state[6] if len(state) > 6 else 0.0
+
+
+@lru_cache(maxsize=16)
+def library_parameters(p: PlantParams):
+    """The ``commonroad-vehicle-models`` parameter set of ``p`` (its body, tires and our limits;
+    its own longitudinal and steering constraints opened wide: ours are the plant's)."""
+    if p.model not in SUPPORTED_MODELS:
+        raise ValueError(f"[plant] model {p.model!r} is not supported yet (one of {SUPPORTED_MODELS})")
+    from vehiclemodels.vehicle_parameters import VehicleParameters
+    lib = VehicleParameters()
+    lib.m, lib.I_z, lib.h_s = p.mass_kg, p.yaw_inertia_kg_m2, p.cg_height_m
+    lib.a = lib.b = 0.5 * p.length_m
+    lib.l = p.length_m
+    lib.tire.p_dy1 = p.friction_coefficient
+    lib.tire.p_ky1 = -p.cornering_stiffness_per_rad * p.friction_coefficient   # C_S = -p_ky1 / p_dy1
+    lib.steering.min, lib.steering.max = -p.steer_limit_rad, p.steer_limit_rad
+    lib.steering.v_min, lib.steering.v_max = -1e6, 1e6
+    lib.longitudinal.a_max, lib.longitudinal.v_switch = 1e6, 1e6
+    lib.longitudinal.v_min, lib.longitudinal.v_max = -1e6, 1e6
+    return lib
+
+
+def _single_track_rhs(tau_n_m: float, steer_cmd_rad: float, p: PlantParams):
+    """The single-track model's right-hand side in our state order (module docstring)."""
+    from vehiclemodels.vehicle_dynamics_st import vehicle_dynamics_st
+    lib = library_parameters(p)
+    drive, rolling = tau_n_m / p.wheel_radius_m, p.friction_rear_n + p.friction_front_n
+    inv_m, inv_eps, inv_tau_s = 1.0 / p.mass_kg, 1.0 / p.friction_speed_eps_mps, 1.0 / p.steer_tau_s
+
+    def f(s: State) -> State:
+        x, y, th, v, phi, w, beta = s
+        sv = min(1.0, max(-1.0, v * inv_eps))
+        u = ((steer_cmd_rad - phi) * inv_tau_s, (drive - sv * rolling) * inv_m)
+        d = vehicle_dynamics_st([x, y, phi, v, th, w, beta], u, lib)    # (x, y, delta, v, psi, psi', beta)'
+        return (d[0], d[1], d[4], d[3], d[2], d[5], d[6])
+
+    return f
+
+
+def _integrate_single_track(state: State, tau_n_m: float, steer_cmd_rad: float, p: PlantParams, step_s: float,
+                            steps: int) -> State:
+    f = _single_track_rhs(tau_n_m, steer_cmd_rad, p)
+    h = step_s
+    s = tuple(state)
+    for _ in range(steps):
+        k1 = f(s)
+        k2 = f(tuple(a + 0.5 * h * b for a, b in zip(s, k1)))
+        k3 = f(tuple(a + 0.5 * h * b for a, b in zip(s, k2)))
+        k4 = f(tuple(a + h * b for a, b in zip(s, k3)))
+        s = tuple(a + h / 6.0 * (b1 + 2.0 * (b2 + b3) + b4) for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4))
+    return s
