@@ -29,7 +29,7 @@ from typing import Any, Literal
 
 from firmware_py.controllers import FORMATION_CONTROLLERS
 from firmware_py.controllers.api import FollowerParams
-from firmware_py.controllers.geometry import Formation
+from firmware_py.controllers.geometry import Formation, law_formation
 from firmware_py.controllers.leader import LeaderGains
 from firmware_py.controllers.trajectories import TrajectorySpec
 from firmware_py.controllers.vehicle import VehicleModel
@@ -468,7 +468,7 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         if spec.controller == "sdre_nn":
             gains = dataclasses.replace(gains, extra_control=spec.extra_control)
         try:
-            module.check(FollowerParams(robot.model(), gains, spec.formation))
+            module.check(FollowerParams(robot.model(), gains, law_formation(spec.formation)))
         except ValueError as exc:
             raise ScenarioError(f"{where} [followers.gains]: {exc}") from None
         names.add(spec.name)
@@ -512,7 +512,7 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         raise ScenarioError(f"{source} [world] {', '.join(world.clock_keys())}: the robots' own clocks act only in "
                             f"full-stack runs ([sensors] mode = \"emulated\")")
     actuators = parse(ActuatorSpread, actuators_t, f"{source} [actuators]")
-    for key in ("steer_trim_rad", "steer_gain_error", "drive_gain_error", "drive_deadband", "servo_frame_s"):
+    for key in (f.name for f in dataclasses.fields(ActuatorSpread)):
         value = getattr(actuators, key)
         if not 0.0 <= value < (1.0 if key.endswith(("error", "deadband")) else math.inf):
             raise ScenarioError(f"{source} [actuators] {key}: must be >= 0"

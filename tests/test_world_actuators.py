@@ -53,6 +53,18 @@ def test_the_servo_reads_its_pulse_once_per_frame():
     assert got == pytest.approx([0.1, 0.1, 0.3, 0.3, 0.5, 0.5], abs=1e-6)
 
 
+def test_a_pulse_change_inside_the_servos_dead_band_does_not_move_it():
+    """4 us of dead band on a 400 us / 0.6 rad servo: 0.006 rad. Steps smaller than that stay
+    where the servo last moved; a larger one moves it to the new pulse."""
+    dev = Actuators(robot_map(), ActuatorErrors(servo_deadband_us=4.0))
+    band = 4.0 * 0.6 / 400.0
+    got = [dev.inputs(pulses_for(0.0, steer)).steer_cmd_rad for steer in (0.1, 0.1 + 0.6 * band, 0.1 - 0.6 * band,
+                                                                            0.1 + 1.5 * band, 0.1 + 1.2 * band)]
+    assert got == pytest.approx([0.1, 0.1, 0.1, 0.1 + 1.5 * band, 0.1 + 1.5 * band], abs=2e-5)
+    assert Actuators(robot_map()).inputs(pulses_for(0.0, 0.1 + 0.6 * band)).steer_cmd_rad == \
+        pytest.approx(0.1 + 0.6 * band, abs=2e-5)
+
+
 def test_each_robot_draws_its_own_errors_and_no_spread_draws_nothing():
     spread = ActuatorSpread(steer_trim_rad=0.01, steer_gain_error=0.05, drive_gain_error=0.1, drive_deadband=0.03)
     a, b = (spread.draw(np.random.default_rng(seed)) for seed in (1, 2))
@@ -123,6 +135,7 @@ def test_each_robot_in_the_fleet_draws_its_own_errors():
                                               "world": {"clock_offset_s": None, "clock_drift_ppm": None},
                                               "actuators": {"steer_trim_rad": 0.01}}, "ESC and servo"),
                                             ({"actuators": {"drive_deadband": 1.5}}, "drive_deadband"),
+                                            ({"actuators": {"servo_deadband_us": -2.0}}, "servo_deadband_us"),
                                             ({"actuators": {"steer_trim": 0.01}}, "steer_trim")])
 def test_the_actuators_table_is_checked(table, message, tmp_path):
     import tomllib

@@ -9,7 +9,10 @@ world differ from that belief, as real ones do after any calibration:
   R/C servo), so a pulse that changes within a frame acts at the next frame's start;
 * drive: ``tau = drive_gain * t`` outside the ESC's neutral dead band, 0 inside it
   (``|t| <= drive_deadband * limit``), ``t`` the torque the robot's map gives the pulse; the
-  dead band is taken off (the ESC's output starts from 0 at its edge).
+  dead band is taken off (the ESC's output starts from 0 at its edge);
+* the servo's dead band (``servo_deadband_us``, a servo datasheet's figure, 1-8 us): a pulse
+  that differs from the one the servo last moved to by no more than the band does not move
+  it (the angle the band is worth: the robot's map's steering scale).
 
 With ``ActuatorErrors()`` (no error, no frame) the devices are the exact inverse of the
 robot's map, bit for bit. ``draw`` gives each robot its own errors from a scenario's spreads
@@ -37,9 +40,11 @@ class ActuatorErrors:
     drive_gain: float = 1.0
     drive_deadband: float = 0.0        # fraction of the torque limit around neutral with no output
     servo_frame_s: float = 0.0         # the servo reads a new pulse every frame (0: at once)
+    servo_deadband_us: float = 0.0     # a pulse change this small does not move the servo
 
     def __post_init__(self) -> None:
-        for name in ("steer_trim_rad", "steer_gain", "drive_gain", "drive_deadband", "servo_frame_s"):
+        for name in ("steer_trim_rad", "steer_gain", "drive_gain", "drive_deadband", "servo_frame_s",
+                     "servo_deadband_us"):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"actuator error {name} must be finite, got {getattr(self, name)!r}")
         if not (self.steer_gain > 0.0 and self.drive_gain > 0.0):
@@ -48,13 +53,15 @@ class ActuatorErrors:
             raise ValueError(f"drive_deadband must be in [0, 1), got {self.drive_deadband!r}")
         if self.servo_frame_s < 0.0:
             raise ValueError(f"servo_frame_s must be >= 0, got {self.servo_frame_s!r}")
+        if self.servo_deadband_us < 0.0:
+            raise ValueError(f"servo_deadband_us must be >= 0, got {self.servo_deadband_us!r}")
 
 
 @dataclass(frozen=True)
 class ActuatorSpread:
     """A scenario's ``[actuators]``: how far each robot's devices are from its calibration.
     Each robot draws its trim uniformly in +-``steer_trim_rad``, its gains uniformly in
-    1 +- ``steer_gain_error`` / ``drive_gain_error``; the dead band and the servo frame are
+    1 +- ``steer_gain_error`` / ``drive_gain_error``; the dead bands and the servo frame are
     the devices' (every robot's the same)."""
 
     steer_trim_rad: float = 0.0
@@ -62,13 +69,15 @@ class ActuatorSpread:
     drive_gain_error: float = 0.0
     drive_deadband: float = 0.0
     servo_frame_s: float = 0.0
+    servo_deadband_us: float = 0.0
 
     def draw(self, rng: np.random.Generator) -> ActuatorErrors:
         """One robot's errors; draws nothing when there is no spread (the defaults)."""
         def spread(half_width: float) -> float:
             return float(rng.uniform(-half_width, half_width)) if half_width > 0.0 else 0.0
         return ActuatorErrors(spread(self.steer_trim_rad), 1.0 + spread(self.steer_gain_error),
-                              1.0 + spread(self.drive_gain_error), self.drive_deadband, self.servo_frame_s)
+                              1.0 + spread(self.drive_gain_error), self.drive_deadband, self.servo_frame_s,
+                              self.servo_deadband_us)
 
 
 class Actuators:
@@ -81,6 +90,9 @@ class Actuators:
         self._frame_us = int(round(errors.servo_frame_s * 1e6))
         self._next_frame_us: int | None = None
         self._held_steer_rad = 0.0
+        st = actuator_map.steering
+        self._band_rad = errors.servo_deadband_us * actuator_map.steer_limit_rad / (st.max_us - st.centre_us)
+        self._servo_rad: float | None = None          # where the servo last moved to (its dead band)
 
     def inputs(self, pulses: PulseTargets) -> DriveCommand:
         believed = self.map.to_command(pulses)
@@ -88,6 +100,10 @@ class Actuators:
             return believed
         e, t_us = self.errors, pulses.t_us
         steer = e.steer_gain * believed.steer_cmd_rad + e.steer_trim_rad
+        if self._band_rad > 0.0:
+            if self._servo_rad is None or abs(steer - self._servo_rad) > self._band_rad:
+                self._servo_rad = steer
+            steer = self._servo_rad
         if self._frame_us > 0:
             if self._next_frame_us is None or t_us >= self._next_frame_us:    # a frame starts: read the pulse
                 self._held_steer_rad = steer
