@@ -16,6 +16,11 @@ Two definitions of the desired follower pose are offered:
   while the followed robot's curvature changes (the notes' centimetre error floor).
 * ``front_point``: only the follower's front point is placed; its heading is free. The
   body-frame errors are the front-point position error in the follower's frame.
+* ``virtual_leader`` (every controller): the follower follows a *virtual car* whose front
+  point is the desired front point P and whose rear axle drags behind it as a car's does;
+  each law then runs its own thesis design against that car with the setpoint (L, 0), which
+  places the follower's front point on the virtual car's, that is on P. See
+  ``virtual_leader``.
 """
 
 from __future__ import annotations
@@ -26,8 +31,14 @@ from typing import Literal, get_args
 
 from firmware_py.kernel.angles import wrap_angle
 
-Formation = Literal["thesis", "front_point"]
+Formation = Literal["thesis", "front_point", "virtual_leader"]
 FORMATIONS: tuple[str, ...] = get_args(Formation)
+
+
+def law_formation(formation: Formation) -> Formation:
+    """The definition a law itself runs with: ``virtual_leader`` hands it a virtual car to
+    follow with the thesis's definition (``virtual_leader``)."""
+    return "thesis" if formation == "virtual_leader" else formation
 
 
 def rear_point(x_m: float, y_m: float, heading_rad: float, d_m: float) -> tuple[float, float]:
@@ -108,7 +119,7 @@ def formation_errors(
     e3 = wrap_angle(th_l - th_f)
     if formation == "thesis":
         e1, e2 = body_errors(sep, bearing, desired_separation_m, desired_bearing_rad, e3, d_m)
-    elif formation == "front_point":
+    elif formation in ("front_point", "virtual_leader"):
         px, py = desired_front_point(x_l, y_l, th_l, desired_separation_m, desired_bearing_rad, d_m)
         ax, ay = front_point(x_f, y_f, th_f, d_m)
         ex, ey = px - ax, py - ay
@@ -151,3 +162,67 @@ def leashed_setpoint(
     qx, qy = ax + k * (px - ax), ay + k * (py - ay)
     bx, by = rear_point(x_l, y_l, th_l, d_m)
     return math.hypot(qx - bx, qy - by), wrap_angle(math.atan2(qy - by, qx - bx) - th_l)
+
+
+def virtual_heading_at_rest(
+    x_l: float, y_l: float, th_l: float, v_l: float, w_l: float,
+    separation_m: float, bearing_rad: float, d_m: float,
+) -> float:
+    """The virtual car's heading in a steady manoeuvre at the followed robot's v_L, w_L: the
+    one at which its rear axle turns at w_L about the same centre, sin(beta - theta) =
+    L w_L / |P'| (beta the direction of P'). The followed robot's heading when that has no
+    solution (standing, or P' too slow for the turn). Abreast it is theta_L exactly."""
+    vx, vy = front_point_velocity(x_l, y_l, th_l, v_l, w_l, separation_m, bearing_rad, d_m)
+    speed = math.hypot(vx, vy)
+    ratio = 2.0 * d_m * w_l / speed if speed > 1e-6 else math.inf
+    if not abs(ratio) < 1.0 or vx * math.cos(th_l) + vy * math.sin(th_l) <= 0.0:
+        return th_l
+    return wrap_angle(math.atan2(vy, vx) - math.asin(ratio))
+
+
+def virtual_heading_step(
+    heading_rad: float, last_beta_rad: float, x_l: float, y_l: float, th_l: float, v_l: float, w_l: float,
+    separation_m: float, bearing_rad: float, d_m: float, dt_s: float,
+) -> tuple[float, float]:
+    """The virtual car's heading ``dt_s`` later, and the direction beta of P' now (the next
+    step's ``last_beta_rad``). Its front point moves with P' and its rear axle only along its
+    heading, so theta' = (P' . n(theta)) / L = |P'| sin(beta - theta) / L. Over the step beta
+    is held at its midpoint (between the last tick's and this one's) and the solution is
+    exact: tan((beta - theta)/2) decays as exp(-|P'| dt / L), stable for any step; the
+    midpoint keeps a steady turn's lag of the heading behind P' the continuous one (holding
+    beta at either end would make it w dt / 2 too small or too large)."""
+    vx, vy = front_point_velocity(x_l, y_l, th_l, v_l, w_l, separation_m, bearing_rad, d_m)
+    speed = math.hypot(vx, vy)
+    beta = math.atan2(vy, vx)
+    if speed <= 1e-9 or dt_s <= 0.0:
+        return heading_rad, beta
+    mid = last_beta_rad + 0.5 * wrap_angle(beta - last_beta_rad)
+    delta = wrap_angle(mid - heading_rad)
+    delta = 2.0 * math.atan(math.tan(0.5 * delta) * math.exp(-speed * dt_s / (2.0 * d_m)))
+    return wrap_angle(mid - delta), beta
+
+
+def p_direction(x_l: float, y_l: float, th_l: float, v_l: float, w_l: float,
+                separation_m: float, bearing_rad: float, d_m: float) -> float:
+    """beta: the direction the desired front point P moves in."""
+    vx, vy = front_point_velocity(x_l, y_l, th_l, v_l, w_l, separation_m, bearing_rad, d_m)
+    return math.atan2(vy, vx)
+
+
+def virtual_leader(
+    heading_rad: float, x_l: float, y_l: float, th_l: float, v_l: float, w_l: float,
+    separation_m: float, bearing_rad: float, d_m: float,
+) -> tuple[float, float, float, float, float, float]:
+    """The virtual car with heading ``heading_rad`` whose front point is the desired front
+    point P: its CG pose (x, y, theta), speed, steering and yaw rate. Its rear axle
+    B_V = P - L (cos, sin) theta moves at P' - L theta' n = (P' . t) t, along its heading,
+    so it is a car's motion for any formation and manoeuvre (P' rigid with the followed
+    robot); following it with the setpoint (L, 0) puts the follower's front point on P."""
+    px, py = desired_front_point(x_l, y_l, th_l, separation_m, bearing_rad, d_m)
+    vx, vy = front_point_velocity(x_l, y_l, th_l, v_l, w_l, separation_m, bearing_rad, d_m)
+    c, s = math.cos(heading_rad), math.sin(heading_rad)
+    length = 2.0 * d_m
+    speed = vx * c + vy * s
+    yaw_rate = (-vx * s + vy * c) / length
+    steer = math.atan2(length * yaw_rate, speed) if speed > 0.0 else 0.0
+    return px - d_m * c, py - d_m * s, heading_rad, speed, steer, yaw_rate

@@ -154,10 +154,17 @@ def test_other_manoeuvres_converge(name):
     assert res["min_separation_between_robots_m"] > MODEL.length_m
 
 
-def test_front_point_removes_the_error_floor_of_a_follower_behind():
-    res = run("figure8-behind.toml")
-    by_name = {f["name"]: f for f in res["followers"]}
-    thesis, front = by_name["thesis_left"], by_name["front_point_right"]
+def test_front_point_and_virtual_leader_remove_the_error_floor_of_a_follower_behind():
+    """figure8-behind with its left follower on the thesis's definition shows the floor; the
+    virtual car and the front point do not have it."""
+    raw = tomllib.loads((SCENARIOS / "figure8-behind.toml").read_text())
+    res = {}
+    for formation in ("thesis", "virtual_leader"):
+        raw["followers"][0]["formation"] = formation
+        res[formation] = {f["name"]: f for f in sim.run(scenario.from_dict(raw)).result["followers"]}
+    thesis, virtual = res["thesis"]["virtual_left"], res["virtual_leader"]["virtual_left"]
+    front = res["virtual_leader"]["front_point_right"]
     assert thesis["separation_error_rms_m"] > 0.005             # the thesis definition's floor
-    assert front["separation_error_rms_m"] < 0.3 * thesis["separation_error_rms_m"]
-    assert front["bearing_error_rms_deg"] < 0.1
+    for f in (virtual, front):
+        assert f["separation_error_rms_m"] < 0.3 * thesis["separation_error_rms_m"], f
+        assert f["bearing_error_rms_deg"] < 0.1, f

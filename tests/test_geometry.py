@@ -182,3 +182,92 @@ def test_the_leashed_point_is_the_place_or_the_leash_away_on_the_way(xl, yl, thl
         assert math.hypot(qx - ax, qy - ay) == pytest.approx(leash, abs=1e-6)
         # on the straight way from the follower to its place
         assert math.hypot(px - qx, py - qy) == pytest.approx(gap - leash, abs=1e-6)
+
+
+def leader_path(duration_s: float, h: float):
+    """A car leading through changing speed and steering (rear axle at v along its heading,
+    theta' = v tan(phi) / L), sampled every ``h``: (t, x_CG, y_CG, theta, v, w) rows."""
+    bx = by = th = 0.0
+    rows = []
+    for k in range(int(round(duration_s / h)) + 1):
+        t = k * h
+        v, phi = 3.0 + math.sin(0.7 * t), 0.25 * math.sin(1.3 * t)
+        w = v * math.tan(phi) / L
+        rows.append((t, bx + D * math.cos(th), by + D * math.sin(th), th, v, w))
+        bx, by, th = bx + h * v * math.cos(th + 0.5 * h * w), by + h * v * math.sin(th + 0.5 * h * w), th + h * w
+    return rows
+
+
+def virtual_cars(rows, sep_d, psi_d, h):
+    """The virtual car along ``rows``, its heading carried by ``virtual_heading_step``."""
+    out, heading, beta = [], None, None
+    for t, x, y, th, v, w in rows:
+        args = (x, y, th, v, w, sep_d, psi_d, D)
+        if heading is None:
+            heading, beta = g.virtual_heading_at_rest(*args), g.p_direction(*args)
+        else:
+            heading, beta = g.virtual_heading_step(heading, beta, *args, h)
+        out.append(g.virtual_leader(heading, *args))
+    return out
+
+
+@pytest.mark.parametrize("sep_d, psi_deg", [(3.6056, 146.31), (3.6056, -33.69), (6.0, 180.0), (2.0, 90.0)])
+def test_the_virtual_leader_is_a_cars_motion_with_its_front_point_on_the_desired_place(sep_d, psi_deg):
+    """Behind, ahead, in line and abreast, along a manoeuvre of changing speed and curvature:
+    central differences of the virtual car's rear axle are its speed along its heading (no
+    side slip), of its heading its yaw rate, and its front point is the desired one."""
+    h, psi = 2e-4, math.radians(psi_deg)
+    rows = leader_path(8.0, h)
+    cars = virtual_cars(rows, sep_d, psi, h)
+    worst_v = worst_w = worst_p = 0.0
+    for k in range(2, len(rows) - 1):
+        x, y, th, v, _, w = cars[k]
+        (xm, ym, thm), (xp, yp, thp) = cars[k - 1][:3], cars[k + 1][:3]
+        bxp, byp = g.rear_point(xp, yp, thp, D)
+        bxm, bym = g.rear_point(xm, ym, thm, D)
+        vx, vy = (bxp - bxm) / (2 * h), (byp - bym) / (2 * h)
+        worst_v = max(worst_v, math.hypot(vx - v * math.cos(th), vy - v * math.sin(th)))
+        worst_w = max(worst_w, abs(wrap_angle(thp - thm) / (2 * h) - w))
+        px, py = g.desired_front_point(*rows[k][1:4], sep_d, psi, D)
+        ax, ay = g.front_point(x, y, th, D)
+        worst_p = max(worst_p, math.hypot(px - ax, py - ay))
+    assert worst_p < 1e-9
+    assert worst_v < 2e-3 and worst_w < 5e-3
+
+
+def test_abreast_the_virtual_leader_is_the_thesis_desired_pose():
+    """A follower whose rear axle is on the leader's rear-axle normal: the virtual car's
+    heading stays the leader's through the whole manoeuvre, so the definitions agree (to the
+    heading integration's error at a 0.2 ms step)."""
+    h = 2e-4
+    psi = math.atan2(2.0, L)                      # front point L ahead of B_L, 2 m to the left
+    rows = leader_path(8.0, h)
+    sep = math.hypot(2.0, L)
+    cars = virtual_cars(rows, sep, psi, h)
+    for row, car in zip(rows[::500], cars[::500]):
+        xd, yd, thd = g.desired_pose(*row[1:4], sep, psi, D)
+        assert car[0] == pytest.approx(xd, abs=2e-5) and car[1] == pytest.approx(yd, abs=2e-5)
+        assert wrap_angle(car[2] - thd) == pytest.approx(0.0, abs=1e-4)
+
+
+def test_in_a_steady_turn_the_stepped_heading_keeps_the_steady_one():
+    """On a circle at the control rate (20 ms), the heading carried from tick to tick stays
+    the steady turn's: holding P's direction at either end of the step would lag or lead it
+    by w dt / 2 (1.7 mrad here)."""
+    v, w, dt, sep_d, psi = 5.0, 5.0 / 30.0, 0.02, 3.6056, math.radians(146.31)
+    bx = by = th = 0.0
+    heading = beta = None
+    for _ in range(500):
+        x, y = bx + D * math.cos(th), by + D * math.sin(th)
+        args = (x, y, th, v, w, sep_d, psi, D)
+        if heading is None:
+            heading, beta = g.virtual_heading_at_rest(*args), g.p_direction(*args)
+        else:
+            heading, beta = g.virtual_heading_step(heading, beta, *args, dt)
+        steady = g.virtual_heading_at_rest(*args)
+        assert abs(wrap_angle(heading - steady)) < 1e-4
+        # the exact circle: the rear axle rotates about the centre at w
+        r = v / w
+        cx, cy = bx - r * math.sin(th), by + r * math.cos(th)
+        th += w * dt
+        bx, by = cx + r * math.sin(th), cy - r * math.cos(th)

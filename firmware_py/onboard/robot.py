@@ -38,7 +38,8 @@ import numpy as np
 
 from firmware_py.controllers import FORMATION_CONTROLLERS, leader as leader_law
 from firmware_py.controllers.api import FollowerParams
-from firmware_py.controllers.geometry import formation_errors, leashed_setpoint
+from firmware_py.controllers import geometry
+from firmware_py.controllers.geometry import formation_errors, law_formation, leashed_setpoint
 from firmware_py.controllers.trajectories import Trajectory
 from firmware_py.controllers.vehicle import VehicleModel, predict_state
 from firmware_py.drivers.radio.mavlink import MAV
@@ -58,6 +59,9 @@ from firmware_py.onboard.safety import SAFE_STOP, guard_command
 PERIOD_SMOOTHING = 0.02                 # the control interval's running mean: about a second of ticks
 HOLD_TORQUE_SMOOTHING = 0.01            # the torque that holds the speed: the commands' running mean, ~2 s
 ORIGIN = (37.9514, -91.7713, 300.0)      # Missouri S&T, the thesis's home: the default fleet origin
+
+
+VIRTUAL_RESTART_S = 1.0     # a virtual_leader heading older than this starts afresh
 
 
 @dataclass(frozen=True)
@@ -200,7 +204,7 @@ class Robot:
         if controller not in self._gains:
             self._gains[controller] = robot_params.controller_gains(self.params, self.spec, controller)
         s = self.spec
-        params = FollowerParams(s.model, self._gains[controller], s.formation, s.input_noise_fraction,
+        params = FollowerParams(s.model, self._gains[controller], law_formation(s.formation), s.input_noise_fraction,
                                 nominal_dt_s=1.0 / s.control_rate_hz)
         try:
             memory = module.init(params, s.memory_seed)
@@ -210,6 +214,7 @@ class Robot:
             self.event(f"{controller} refused: {exc}", MAV.MAV_SEVERITY_WARNING)
             return False
         self._follower_params, self._memory = params, memory
+        self._virtual: tuple[int, float, float] | None = None  # virtual_leader: t_us, its heading, P's direction
         if self.controller:
             self.event(f"controller {controller}")
         self.controller = controller
@@ -448,11 +453,30 @@ class Robot:
             setpoint = FormationSetpoint(*leashed_setpoint(
                 followed.x_m, followed.y_m, followed.heading_rad, own.x_m, own.y_m, own.heading_rad,
                 setpoint.separation_m, setpoint.bearing_rad, self.spec.model.d_m, leash))
+        if self.spec.formation == "virtual_leader":
+            followed, setpoint = self._virtual_leader(t_us, followed, setpoint)
         step = module.step(own, followed, setpoint, self._follower_params, self._memory, noise)
         if step.command.is_finite():
             self._memory = step.memory     # a non-finite step must not poison what was learned
         self.internals = dict(step.internals)
         return step.command
+
+    def _virtual_leader(self, t_us: int, followed: LeaderState,
+                        setpoint: FormationSetpoint) -> tuple[LeaderState, FormationSetpoint]:
+        """The virtual car at this follower's place (``geometry.virtual_leader``) and the
+        setpoint that follows it. Its heading is carried from tick to tick; it starts, and
+        restarts after a tick more than ``VIRTUAL_RESTART_S`` late, at the steady heading."""
+        m = self.spec.model
+        args = (followed.x_m, followed.y_m, followed.heading_rad, followed.speed_mps, followed.yaw_rate_radps,
+                setpoint.separation_m, setpoint.bearing_rad, m.d_m)
+        last = self._virtual
+        if last is None or not 0 <= t_us - last[0] <= VIRTUAL_RESTART_S * 1e6:
+            heading, beta = geometry.virtual_heading_at_rest(*args), geometry.p_direction(*args)
+        else:
+            heading, beta = geometry.virtual_heading_step(last[1], last[2], *args, (t_us - last[0]) * 1e-6)
+        self._virtual = (t_us, heading, beta)
+        x, y, th, v, steer, w = geometry.virtual_leader(heading, *args)
+        return LeaderState(followed.t_us, x, y, th, v, steer, w), FormationSetpoint(m.length_m, 0.0)
 
     def _controlled_stop(self, t_us: int) -> DriveCommand:
         """Brake at ``stop_decel_mps2`` (proportionally below 0.5 m/s), wheels straight."""
