@@ -26,6 +26,18 @@ with f_hat = W^T phi(x_new) from the functional-link network, x_new = [e1, e2, e
 phi_FD, v_FD, L_LF, gamma_F], trained online by (98) (see ``nn``). f (81) holds the friction
 and the derivatives of Z_FD that the controller cannot compute; the network learns it.
 
+Integral action (the thesis has none): w_FD's lateral term is K_wF (e2 + k_I \int e2 dt) / d,
+the integral clipped to ``i_limit_m_s``, held while the robot stands, and in the thesis
+formation only. On the design model e2 goes to zero and the integral with it; on a plant with
+tire slip the body slides outward in every turn and the kinematic law alone leaves e2 standing
+(the single-track plant: 19.8 mm on the thesis circle without it, 0.45 mm with k_I = 0.5/s).
+
+Scheduled on speed (the thesis has one speed, 5 m/s): above ``sched_mps`` (6 m/s) K_wF grows
+as v_L / sched_mps. The lateral loop's yaw-rate demand K_wF e2 / d turns the heading, and the
+heading moves the follower sideways at v_L; a fixed K_wF tuned at 5 m/s leaves the follower
+lagging its place across a car's lane changes at 17 m/s (comma2k19: 57 mm against 40 mm
+scheduled, against the broadcast estimate).
+
 Choices the thesis leaves open: K_wF = 0.25, k1 = 10, k4 = 20 (k4 > 1/tau_s), the network's
 input scaling and random functional link (thesis-notes). phi_FD is clipped to the steering
 limit and v_FD kept at least ``min_speed_mps`` from zero inside (74), so a standing leader
@@ -72,14 +84,17 @@ class Gains:
     nn_input_scale: tuple[float, ...] = (1.0, 1.0, 0.1, 0.05, 5.0, 4.0, 1.5)
     nn_discretisation: Literal["normalised", "euler"] = "normalised"
     min_speed_mps: float = 0.1   # |v_FD| floor inside (74)
+    sched_mps: float = 6.0       # above this leader speed K_wF grows as v_L / sched (see above)
+    ki_per_s: float = 0.5        # integral of e2 in (68), 1/s (see above; 0: none)
+    i_limit_m_s: float = 0.5     # the integral's clip, m s
 
     def validate(self) -> None:
         if self.angular_law not in ("corrected", "printed"):
             raise ValueError(f"angular_law must be 'corrected' or 'printed', got {self.angular_law!r}")
         if len(self.nn_input_scale) != N_INPUTS:
             raise ValueError(f"nn_input_scale needs {N_INPUTS} values, got {len(self.nn_input_scale)}")
-        check_signs(self, ("k_vf", "k", "k_wf", "k1", "k4", "k_fp", "nn_gain", "min_speed_mps"),
-                    ("k3", "k_v", "nn_k"))
+        check_signs(self, ("k_vf", "k", "k_wf", "k1", "k4", "k_fp", "nn_gain", "min_speed_mps", "sched_mps"),
+                    ("k3", "k_v", "nn_k", "ki_per_s", "i_limit_m_s"))
 
 
 @dataclass(frozen=True)
@@ -87,6 +102,7 @@ class Memory:
     basis: nn.FunctionalLinkBasis
     w: np.ndarray                 # (nn_neurons, 2), read-only
     t_us: int | None = None
+    integral_m_s: float = 0.0     # the integral of e2 (thesis formation)
 
 
 def check(params: FollowerParams[Gains]) -> None:
@@ -107,7 +123,7 @@ def init(params: FollowerParams[Gains], seed: int | tuple[int, ...]) -> Memory:
 
 
 def velocity_law(follower: VehicleState, leader: LeaderState, setpoint: FormationSetpoint,
-                 params: FollowerParams[Gains]) -> tuple[float, float, FormationErrors]:
+                 params: FollowerParams[Gains], integral_m_s: float = 0.0) -> tuple[float, float, FormationErrors]:
     """(v_FD, w_FD, formation errors) from the kinematic level."""
     g = params.gains
     d = params.model.d_m
@@ -118,11 +134,12 @@ def velocity_law(follower: VehicleState, leader: LeaderState, setpoint: Formatio
     if params.formation == "thesis":
         sin_g, cos_g = math.sin(err.gamma_rad), math.cos(err.gamma_rad)
         v_fd = g.k_vf * err.e1_m + v_l * math.cos(err.e3_rad) - w_l * err.separation_m * sin_g
+        k_wf = g.k_wf * max(1.0, abs(v_l) / g.sched_mps)          # scheduled on speed
         w_fd = (-w_l + (g.k_v + v_l) * math.sin(err.e3_rad) / d + w_l * err.separation_m * cos_g / d
-                + g.k_wf * err.e2_m / d)
+                + k_wf * (err.e2_m + g.ki_per_s * integral_m_s) / d)
         if g.angular_law == "printed":
             abs_e2 = abs(err.e2_m)
-            w_fd += ((2.0 * g.k3 * w_l + g.k3 * w_l * err.separation_m / d + g.k3 * g.k_wf * abs_e2 / d
+            w_fd += ((2.0 * g.k3 * w_l + g.k3 * w_l * err.separation_m / d + g.k3 * k_wf * abs_e2 / d
                       + g.k * g.k_v * abs_e2) / (g.k * d * abs_e2 + g.k3))
     else:
         vx, vy = front_point_velocity(leader.x_m, leader.y_m, leader.heading_rad, v_l, w_l,
@@ -140,7 +157,7 @@ def step(follower: VehicleState, leader: LeaderState, setpoint: FormationSetpoin
     g = params.gains
     model = params.model
     dt = tick_timing(follower.t_us, memory.t_us, params.nominal_dt_s).dt_s   # bounded after a gap
-    v_fd, w_fd, err = velocity_law(follower, leader, setpoint, params)
+    v_fd, w_fd, err = velocity_law(follower, leader, setpoint, params, memory.integral_m_s)
     phi_fd = steering_for_yaw_rate(w_fd, v_fd, model, g.min_speed_mps)
     v_f, phi_f = follower.speed_mps, follower.steer_rad
     e_fd = np.array((v_fd - v_f, phi_fd - phi_f))
@@ -167,4 +184,9 @@ def step(follower: VehicleState, leader: LeaderState, setpoint: FormationSetpoin
         "f_hat_1": float(f_hat[0]), "f_hat_2": float(f_hat[1]),
         "w_norm": float(np.linalg.norm(w_new)),
     }
-    return StepResult(DriveCommand(follower.t_us, tau, u), Memory(memory.basis, w_new, follower.t_us), internals)
+    integral = memory.integral_m_s
+    if params.formation == "thesis" and abs(follower.speed_mps) >= g.min_speed_mps:
+        integral = min(max(integral + err.e2_m * dt, -g.i_limit_m_s), g.i_limit_m_s)
+    internals["integral_m_s"] = integral
+    return StepResult(DriveCommand(follower.t_us, tau, u), Memory(memory.basis, w_new, follower.t_us, integral),
+                      internals)

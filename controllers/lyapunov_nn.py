@@ -32,6 +32,14 @@ K4 e_v alone: at rest e_v -> 0 (e1' = e_v there), so a network learning from e_v
 the (K/K4) e1 term balances the unlearnt friction -- the trap of section 8's law -- whereas
 s1 = 0 with e_v = 0 forces e1 = 0 and F1_tilde = 0. The steering network keeps (337).
 Both use the normalised discretisation of ``nn``.
+
+Scheduled on speed (the tuner's gains are for the 5 m/s circle): above ``sched_mps`` (6 m/s)
+K and K3 fall as sched_mps / v_FD, in V and so in both laws. The steering's lateral term is
+(tau_s / K5) v_FD (K d e2 + K3 sin e3) / L, so its gain from e2 and e3 to the steering
+command then stays what it is at 6 m/s instead of growing with v_FD, while the heading's
+response to the steering grows with v_FD by itself: unscheduled, the loop asks for 6-31 rad
+of steering at 8-20 m/s and the follower is lost; scheduled, it holds the comma2k19-led
+formation (the README's table).
 """
 
 from __future__ import annotations
@@ -81,13 +89,14 @@ class Gains:
     nn_input_scale: tuple[float, ...] = (1.0, 1.0, 0.1, 0.05, 5.0, 4.0, 1.5)
     rate_filter_s: float = 0.2
     min_speed_mps: float = 0.1
+    sched_mps: float = 6.0      # above this desired speed K and K3 fall as sched / v_FD (see above)
 
     def validate(self) -> None:
         if self.variant not in ("corrected", "thesis"):
             raise ValueError(f"variant must be 'corrected' or 'thesis', got {self.variant!r}")
         if len(self.nn_input_scale) != N_INPUTS:
             raise ValueError(f"nn_input_scale needs {N_INPUTS} values, got {len(self.nn_input_scale)}")
-        check_signs(self, ("k", "k3", "k4", "k5", "k1", "k5_small", "nn_gain1", "nn_gain2"),
+        check_signs(self, ("k", "k3", "k4", "k5", "k1", "k5_small", "nn_gain1", "nn_gain2", "sched_mps"),
                     ("k2", "k3_small", "k4_small", "composite", "nn_k_new1", "nn_k_new2", "rate_filter_s"))
 
 
@@ -133,13 +142,15 @@ def step(follower: VehicleState, leader: LeaderState, setpoint: FormationSetpoin
         x = x + params.input_noise_fraction * np.abs(x) * noise
     phi = memory.nets.features(x)
     f1_hat, f2_hat = memory.nets.outputs(phi)
-    lateral = g.k * d * e2 + g.k3 * sin3                # K d e2 + K3 sin e3
+    sched = min(1.0, g.sched_mps / max(abs(v_fd), g.min_speed_mps))
+    k, k3 = sched * g.k, sched * g.k3                   # K and K3 scheduled on speed
+    lateral = k * d * e2 + k3 * sin3                    # K d e2 + K3 sin e3
 
     if g.variant == "corrected":
-        tau = rm * (f1_hat + drift + g.k1 * e_v + (g.k / g.k4) * e1 + tan_f * lateral / (g.k4 * length))
+        tau = rm * (f1_hat + drift + g.k1 * e_v + (k / g.k4) * e1 + tan_f * lateral / (g.k4 * length))
         u = (tau_s * f2_hat + phi_fd - e_phi + tau_s * g.k5_small * sin_phi
              + (tau_s / g.k5) * v_fd * lateral / (length * cos_phi * den))
-        s1 = g.k4 * e_v + g.composite * g.k * e1
+        s1 = g.k4 * e_v + g.composite * k * e1
     else:
         w_l, llf, psi = leader.yaw_rate_radps, err.separation_m, err.bearing_rad
         t2 = math.tan(e_phi) / den
