@@ -212,3 +212,25 @@ def test_every_margins_case_is_a_valid_scenario_with_its_condition():
         assert sc.controller_model() == scenario_mod.load(margins.SCENARIO).controller_model()
         if "robot_vehicle" in spec:
             assert sc.robot.vehicle.actuation_latency_s == spec["robot_vehicle"]["actuation_latency_s"]
+
+
+def test_the_plant_model_is_a_varied_dimension_that_acts(tmp_path):
+    text = SMALL.replace("runs = 3", "runs = 8") + 'plant_model = {{ choice = ["thesis", "single_track"] }}\n'
+    camp = campaign.load(small_campaign(tmp_path, text))
+    drawn = [s["plant_model"] for s in camp.samples]
+    assert set(drawn) == {"thesis", "single_track"}
+    i = drawn.index("single_track")
+    sc = campaign.build_scenario(camp, "backstepping_nn", camp.samples[i], i)
+    assert sc.plant.model == "single_track" and sc.controller_model().mass_kg == 7.0
+    same_world = dict(camp.samples[i], plant_model="thesis")
+    on = sim.run(sc).result["followers"][0]
+    off = sim.run(campaign.build_scenario(camp, "backstepping_nn", same_world, i)).result["followers"][0]
+    assert on["separation_error_rms_m"] != off["separation_error_rms_m"]     # the plant acted
+    rows = [campaign.run_job(camp, job) for job in camp.jobs()[:4]]
+    by_plant = campaign.summarise(camp, rows)[0]["success_by_plant"]
+    assert set(by_plant) == {s["plant_model"] for s in camp.samples[:2]}
+    for bad, words in (('plant_model = {{ choice = ["thesis", "bicycle"] }}', "bicycle"),
+                       ('plant_model = {{ uniform = [0.0, 1.0] }}', "unknown key 'uniform'"),
+                       ('friction_scale = {{ choice = ["thesis"] }}', "choice is for plant_model")):
+        with pytest.raises(campaign.CampaignError, match=words):
+            campaign.load(small_campaign(tmp_path, SMALL.replace("friction_scale = {{ uniform = [0.5, 3.0] }}", bad)))

@@ -19,7 +19,8 @@ configuration (the shipped defaults or the base's ``[robot]``) and their gains.
     friction_scale = { uniform = [0.5, 3.0] }   # or { grid = [0.5, 1.0, 3.0] }
     ...
 
-Variables: ``friction_scale``, ``mass_scale``, ``steer_tau_s``, ``noise_fraction`` (truth-mode
+Variables: ``plant_model`` (the plant's structure, ``[plant] model``: ``{ choice = ["thesis",
+"single_track"] }`` draws one per sample, ``{ grid = [...] }`` takes each), ``friction_scale``, ``mass_scale``, ``steer_tau_s``, ``noise_fraction`` (truth-mode
 bases: the thesis's network-input noise), ``radio_latency_s``, ``radio_loss_fraction``,
 ``initial_along_m``, ``initial_across_m``, ``initial_heading_rad``, and for full-stack bases
 (``[sensors] mode = "emulated"``: every robot's whole runtime, so the radio and timing act on
@@ -51,13 +52,15 @@ from firmware_py.controllers import FORMATION_CONTROLLERS
 from firmware_py.kernel.tables import TableError, parse, pop_table
 from firmware_py.hil import scenario as scenario_mod
 from firmware_py.hil.run import sim
+from firmware_py.hil.world import plant as plant_model
 from firmware_py.hil.world.radio import RadioSpec
 
-VARIABLES: tuple[str, ...] = ("friction_scale", "mass_scale", "steer_tau_s", "noise_fraction", "radio_latency_s",
+VARIABLES: tuple[str, ...] = ("plant_model", "friction_scale", "mass_scale", "steer_tau_s", "noise_fraction", "radio_latency_s",
                               "radio_loss_fraction", "initial_along_m", "initial_across_m", "initial_heading_rad",
                               "tick_jitter_s", "actuation_delay_s")
 FULL_STACK_ONLY = ("tick_jitter_s", "actuation_delay_s")      # they act on the robots' runtimes
 TRUTH_ONLY = ("noise_fraction",)                              # the truth-mode networks' input noise
+CATEGORICAL = ("plant_model",)                                # named choices, not numbers
 
 
 class CampaignError(TableError):
@@ -68,6 +71,13 @@ class CampaignError(TableError):
 class Variation:
     uniform: tuple[float, float] | None = None
     grid: tuple[float, ...] | None = None
+    choice: tuple[str, ...] | None = None      # a categorical variable's Monte Carlo draw
+
+
+@dataclass(frozen=True)
+class _Categorical:
+    grid: tuple[str, ...] | None = None
+    choice: tuple[str, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -93,11 +103,11 @@ class Campaign:
     controllers: tuple[str, ...]
     seed: int
     mode: Literal["monte_carlo", "grid"]
-    samples: tuple[dict[str, float], ...]
+    samples: tuple[dict[str, Any], ...]
     success: Success
     source: str
 
-    def jobs(self) -> list[tuple[int, int, str, dict[str, float]]]:
+    def jobs(self) -> list[tuple[int, int, str, dict[str, Any]]]:
         """(job index, sample index, controller, sample) in a fixed order."""
         out = []
         for i, sample in enumerate(self.samples):
@@ -153,7 +163,20 @@ def from_dict(raw: dict[str, Any], path: Path) -> Campaign:
         if name in TRUTH_ONLY and emulated:
             raise CampaignError(f"{src} [vary] {name}: the truth-mode networks' input noise: it does not act on a "
                                 f"full-stack base (its sensors' noise is the emulators')")
+        if name in CATEGORICAL:
+            c = parse(_Categorical, spec, f"{src} [vary] {name}")
+            if (c.grid is None) == (c.choice is None):
+                raise CampaignError(f"{src} [vary] {name}: give exactly one of choice or grid")
+            values = c.grid or c.choice or ()
+            bad = [m for m in values if m not in plant_model.SUPPORTED_MODELS]
+            if not values or bad:
+                raise CampaignError(f"{src} [vary] {name}: {bad or 'nothing'} given; list models among "
+                                    f"{', '.join(plant_model.SUPPORTED_MODELS)}")
+            variations[name] = Variation(grid=c.grid, choice=c.choice)  # type: ignore[arg-type]
+            continue
         v = parse(Variation, spec, f"{src} [vary] {name}")
+        if v.choice is not None:
+            raise CampaignError(f"{src} [vary] {name}: choice is for {', '.join(CATEGORICAL)}; use uniform or grid")
         if (v.uniform is None) == (v.grid is None):
             raise CampaignError(f"{src} [vary] {name}: give exactly one of uniform or grid")
         if name in FULL_STACK_ONLY and min(v.uniform or v.grid or (0.0,)) < 0.0:
@@ -165,7 +188,8 @@ def from_dict(raw: dict[str, Any], path: Path) -> Campaign:
         variations[name] = v
     kinds = {v.grid is not None for v in variations.values()}
     if kinds == {True, False}:
-        raise CampaignError(f"{src} [vary]: use either uniform (Monte Carlo) or grid for every variable, not both")
+        raise CampaignError(f"{src} [vary]: use either uniform or choice (Monte Carlo) or grid for every variable, "
+                            f"not both")
     if kinds == {True}:
         names = list(variations)
         samples = tuple(dict(zip(names, values))
@@ -175,7 +199,11 @@ def from_dict(raw: dict[str, Any], path: Path) -> Campaign:
         if top.runs < 1:
             raise CampaignError(f"{src} runs: must be at least 1")
         rng = np.random.default_rng(top.seed)
-        samples = tuple({n: float(rng.uniform(*v.uniform)) for n, v in variations.items()} for _ in range(top.runs))
+        def draw(v: Variation) -> float | str:
+            if v.choice is not None:
+                return v.choice[int(rng.integers(len(v.choice)))]
+            return float(rng.uniform(*v.uniform))   # type: ignore[misc]
+        samples = tuple({n: draw(v) for n, v in variations.items()} for _ in range(top.runs))
         mode = "monte_carlo"
     camp = Campaign(top.name, base, tuple(top.controllers), top.seed, mode, samples, success, src)
     for _, _, ctrl, sample in camp.jobs()[:len(camp.controllers)]:
@@ -183,14 +211,14 @@ def from_dict(raw: dict[str, Any], path: Path) -> Campaign:
     return camp
 
 
-def build_scenario(camp: Campaign, controller: str, sample: dict[str, float], index: int) -> scenario_mod.Scenario:
+def build_scenario(camp: Campaign, controller: str, sample: dict[str, Any], index: int) -> scenario_mod.Scenario:
     """The base scenario with this sample applied to the simulated world and ``controller`` on
     every follower; the robots keep their configuration."""
     base = camp.base
     sc = base if all(f.controller == controller for f in base.followers) else base.with_controller(controller)
     p = sc.plant
     fs = sample.get("friction_scale", 1.0)
-    plant = dataclasses.replace(p, friction_rear_n=p.friction_rear_n * fs, friction_front_n=p.friction_front_n * fs,
+    plant = dataclasses.replace(p, model=sample.get("plant_model", p.model), friction_rear_n=p.friction_rear_n * fs, friction_front_n=p.friction_front_n * fs,
                                 friction_lateral_n=p.friction_lateral_n * fs,
                                 mass_kg=p.mass_kg * sample.get("mass_scale", 1.0),
                                 steer_tau_s=sample.get("steer_tau_s", p.steer_tau_s))
@@ -218,7 +246,7 @@ def build_scenario(camp: Campaign, controller: str, sample: dict[str, float], in
                                seed=camp.seed * 100003 + index)
 
 
-def run_job(camp: Campaign, job: tuple[int, int, str, dict[str, float]]) -> dict[str, Any]:
+def run_job(camp: Campaign, job: tuple[int, int, str, dict[str, Any]]) -> dict[str, Any]:
     """One row of the campaign (also what a Dask worker runs)."""
     index, sample_index, controller, sample = job
     sc = build_scenario(camp, controller, sample, sample_index)
@@ -279,9 +307,12 @@ def summarise(camp: Campaign, rows: list[dict[str, Any]]) -> list[dict[str, Any]
         mine = [r for r in rows if r["controller"] == ctrl]
         seps = np.array([r["separation_rms_m"] if r["separation_rms_m"] is not None else math.inf for r in mine])
         worst = mine[int(np.argmax(seps))]
+        plants = sorted({r["plant_model"] for r in mine if "plant_model" in r})
         table.append({
             "controller": ctrl, "runs": len(mine),
             "success_rate": sum(r["success"] for r in mine) / len(mine),
+            "success_by_plant": {m: sum(r["success"] for r in mine if r["plant_model"] == m)
+                                 / sum(1 for r in mine if r["plant_model"] == m) for m in plants},
             "separation_rms_m_p50": float(np.percentile(seps, 50)),
             "separation_rms_m_p90": float(np.percentile(seps, 90)),
             "separation_rms_m_max": float(seps.max()),
@@ -303,8 +334,10 @@ def markdown(camp: Campaign, summary: list[dict[str, Any]], wall_s: float, n_row
              "", "| rank | controller | success | separation RMS p50 (mm) | p90 (mm) | worst (mm) | runaways | worst case |",
              "|---:|---|---:|---:|---:|---:|---:|---|"]
     for t in summary:
-        worst = ", ".join(f"{k} {v:.3g}" for k, v in t["worst"].items())
-        lines.append(f"| {t['rank']} | {t['controller']} | {100 * t['success_rate']:.0f} % | "
+        worst = ", ".join(f"{k} {v}" if isinstance(v, str) else f"{k} {v:.3g}" for k, v in t["worst"].items())
+        by_plant = ", ".join(f"{m} {100 * r:.0f} %" for m, r in t["success_by_plant"].items())
+        lines.append(f"| {t['rank']} | {t['controller']} | {100 * t['success_rate']:.0f} %"
+                     f"{f' ({by_plant})' if by_plant else ''} | "
                      f"{mm(t['separation_rms_m_p50'])} | {mm(t['separation_rms_m_p90'])} | "
                      f"{mm(t['separation_rms_m_max'])} | {t['aborted']} | {worst} |")
     return "\n".join(lines)
