@@ -376,7 +376,7 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
             if not (plant.actuation_delay_s >= 0.0 and abs(periods - round(periods)) < 1e-6):
                 raise ScenarioError(f"{source} [plant] actuation_delay_s: must be a whole number of control "
                                     f"periods ({1.0 / top.control_rate_hz:g} s), got {plant.actuation_delay_s!r}")
-        elif f.name.startswith("friction_") and f.name != "friction_speed_eps_mps":
+        elif (f.name.startswith("friction_") and f.name != "friction_speed_eps_mps") or f.name == "wheel_slip_stiffness":
             if getattr(plant, f.name) < 0.0:
                 raise ScenarioError(f"{source} [plant] {f.name}: must not be negative")
         else:
@@ -433,6 +433,9 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
     if sensors.mode == "emulated" and "noise_fraction" in sensors_t:
         raise ScenarioError(f"{source} [sensors] noise_fraction: applies to mode = 'truth' only (the emulated "
                             f"sensors' errors are the GPS profile's and the devices' own)")
+    if sensors.mode != "emulated" and plant.wheel_slip_stiffness > 0.0:
+        raise ScenarioError(f"{source} [plant] wheel_slip_stiffness: what the encoder sees; it acts in full-stack runs "
+                            f"only ([sensors] mode = \"emulated\")")
 
     if not isinstance(followers_raw, list):
         raise ScenarioError(f"{source} followers: expected [[followers]] tables")

@@ -1,6 +1,7 @@
 """HIL with emulated sensors: plant truth -> MNAV and encoder bytes -> drivers -> navigation
 filter -> controllers, on the thesis scenario, for both GPS profiles."""
 
+import dataclasses
 import tomllib
 from pathlib import Path
 
@@ -57,3 +58,22 @@ def test_emulated_runs_are_deterministic_for_a_seed():
 def test_gps_profile_without_emulated_sensors_is_an_error():
     with pytest.raises(scenario.ScenarioError, match="gps_profile"):
         scenario.from_dict({"sensors": {"gps_profile": "rtk"}, "followers": [{"name": "f1"}]}, "x.toml")
+
+
+def test_wheel_slip_reaches_the_encoder_and_is_refused_where_there_is_none():
+    """A slippery surface (slip stiffness 5 per unit load; kappa = tau / (r C F_z)): the drive
+    wheels turn faster than the ground goes, the encoder counts it and the robots' speed
+    estimates are off by far more than on grip. In truth mode there is no encoder: refused."""
+    def speed_errors(stiffness: float) -> list[float]:
+        sc = thesis("rtk", 20.0)
+        sc = dataclasses.replace(sc, plant=dataclasses.replace(sc.plant, wheel_slip_stiffness=stiffness))
+        est = sim.run(sc).result["estimation"]
+        return [est[name]["speed_error_rms_mps"] for name in ("leader", "f1")]
+    grip, slip = speed_errors(0.0), speed_errors(5.0)
+    assert all(s > 10.0 * g for g, s in zip(grip, slip)), (grip, slip)
+    with pytest.raises(scenario.ScenarioError, match=r"\[plant\] wheel_slip_stiffness: .*full-stack"):
+        scenario.from_dict({"plant": {"wheel_slip_stiffness": 5.0}, "followers": [{"name": "f1"}]}, "x.toml")
+    with pytest.raises(scenario.ScenarioError, match=r"\[plant\] wheel_slip_stiffness: must not be negative"):
+        raw = tomllib.loads(THESIS.read_text())
+        raw.update(sensors={"mode": "emulated"}, plant={"wheel_slip_stiffness": -1.0})
+        scenario.from_dict(raw, "x.toml")

@@ -146,7 +146,8 @@ class Fleet:
                                                     ActuatorMap.for_vehicle(body, cal.drive, cal.steering),
                                                     gps_phase_us=phase_us,
                                                     actuator_errors=scenario.actuators.draw(
-                                                        np.random.default_rng((scenario.seed, 10, idx))))
+                                                        np.random.default_rng((scenario.seed, 10, idx))),
+                                                    wheel_slip_per_n_m=scenario.plant.wheel_slip_per_n_m())
             urls = {kind: connect(name, kind, device)
                     for kind, device in (("mnav", dev.mnav), ("encoder", dev.encoder), ("pwm", dev.maestro),
                                          ("radio", self.network.port(name)))}

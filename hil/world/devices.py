@@ -69,6 +69,9 @@ class MnavDevice:
         self.emulator.receive(data)
 
 
+MAX_WHEEL_SLIP = 0.5        # |kappa| beyond the linear tire's range is held here
+
+
 class EncoderDevice:
     """The rotary encoder's input device: the counts since the last update as evdev records."""
 
@@ -132,8 +135,11 @@ class RobotDevices:
 
     def __init__(self, seed: tuple[int, ...], profile: GpsProfile, shared: SharedGpsError,
                  origin: tuple[float, float, float], wheel_radius_m: float, actuator_map: ActuatorMap,
-                 gps_phase_us: int = 0, actuator_errors: ActuatorErrors = ActuatorErrors()) -> None:
+                 gps_phase_us: int = 0, actuator_errors: ActuatorErrors = ActuatorErrors(),
+                 wheel_slip_per_n_m: float = 0.0) -> None:
         self.mnav = MnavDevice(seed, profile, shared, origin, gps_phase_us)
+        self.wheel_slip_per_n_m = wheel_slip_per_n_m     # the drive wheels' slip per N m (PlantParams)
+        self._drive_n_m = 0.0                            # the torque the ESC gives the wheels now
         self.encoder = EncoderDevice(wheel_radius_m)
         self.maestro = MaestroEmulator(actuator_map)
         self.actuators = Actuators(actuator_map, actuator_errors)     # the ESC and servo on its outputs
@@ -153,9 +159,12 @@ class RobotDevices:
         vel_e = v * math.cos(course) - lever_m * w * math.sin(th)
         vel_n = v * math.sin(course) + lever_m * w * math.cos(th)
         self.mnav.update(Truth(t_us, x, y, th, v, accel, w, vel_e, vel_n, lever_m, yaw_accel))
-        self.encoder.update(t_us, v * math.cos(slip))      # the wheels roll at the body's longitudinal speed
+        kappa = min(max(self._drive_n_m * self.wheel_slip_per_n_m, -MAX_WHEEL_SLIP), MAX_WHEEL_SLIP)
+        self.encoder.update(t_us, v * math.cos(slip) * (1.0 + kappa))   # the body's longitudinal speed, slipping
 
     def plant_inputs(self, t_us: int) -> DriveCommand:
         """What the ESC and servo make of the Maestro's pulses at ``t_us``."""
         self.maestro.advance_to(t_us)
-        return self.actuators.inputs(self.maestro.pulses())
+        cmd = self.actuators.inputs(self.maestro.pulses())
+        self._drive_n_m = cmd.tau_drive_n_m
+        return cmd

@@ -63,6 +63,7 @@ from firmware_py.kernel import thesis_robot
 PlantModel = Literal["thesis", "single_track", "single_track_drift"]
 PLANT_MODELS: tuple[str, ...] = get_args(PlantModel)
 SUPPORTED_MODELS = ("thesis", "single_track")
+GRAVITY_MPS2 = 9.81
 KINEMATIC_BELOW_MPS = 0.1          # the library's st switches to its kinematic model below this speed
 
 
@@ -88,6 +89,15 @@ class PlantParams:
     cg_height_m: float = 0.177
     friction_coefficient: float = 1.0489
     cornering_stiffness_per_rad: float = 5.09
+    # the drive wheels' longitudinal slip stiffness per unit load (F_x = C kappa F_z): what the
+    # encoder sees (the wheel turns at v (1 + kappa)); 0: the wheels roll at the body's speed
+    wheel_slip_stiffness: float = 0.0
+
+    def wheel_slip_per_n_m(self) -> float:
+        """kappa per newton-metre of drive torque: 1 / (r C F_z), F_z the rear axle's load
+        (the CG at L/2: half the weight); 0 without slip."""
+        c = self.wheel_slip_stiffness
+        return 0.0 if c == 0.0 else 1.0 / (self.wheel_radius_m * c * 0.5 * self.mass_kg * GRAVITY_MPS2)
 
     def nominal_model(self) -> VehicleModel:
         """What the controllers are designed with: this body and its limits, not its friction."""
