@@ -33,6 +33,11 @@ the (K/K4) e1 term balances the unlearnt friction -- the trap of section 8's law
 s1 = 0 with e_v = 0 forces e1 = 0 and F1_tilde = 0. The steering network keeps (337).
 Both use the normalised discretisation of ``nn``.
 
+``rate_ff`` (default true): F2 = phi_FD' is the rate of the law's own steering feed-forward, which
+it computes (a filtered backward difference, as the SDRE designs do); the steering takes it
+directly and the network learns only what is left. A follower behind or ahead of a leader whose
+curvature jumps must turn with it at once; on figure8-tight the network alone lagged the turn.
+
 Scheduled on speed (the tuner's gains are for the 5 m/s circle): above ``sched_mps`` (6 m/s)
 K and K3 fall as sched_mps / v_FD, in V and so in both laws. The steering's lateral term is
 (tau_s / K5) v_FD (K d e2 + K3 sin e3) / L, so its gain from e2 and e3 to the steering
@@ -90,6 +95,7 @@ class Gains:
     rate_filter_s: float = 0.2
     min_speed_mps: float = 0.1
     sched_mps: float = 6.0      # above this desired speed K and K3 fall as sched / v_FD (see above)
+    rate_ff: bool = True        # corrected: the law's own phi_FD' beside the steering network (see above)
 
     def validate(self) -> None:
         if self.variant not in ("corrected", "thesis"):
@@ -148,7 +154,8 @@ def step(follower: VehicleState, leader: LeaderState, setpoint: FormationSetpoin
 
     if g.variant == "corrected":
         tau = rm * (f1_hat + drift + g.k1 * e_v + (k / g.k4) * e1 + tan_f * lateral / (g.k4 * length))
-        u = (tau_s * f2_hat + phi_fd - e_phi + tau_s * g.k5_small * sin_phi
+        f2_known = ff.phi_fd_rate if g.rate_ff else 0.0
+        u = (tau_s * (f2_hat + f2_known) + phi_fd - e_phi + tau_s * g.k5_small * sin_phi
              + (tau_s / g.k5) * v_fd * lateral / (length * cos_phi * den))
         s1 = g.k4 * e_v + g.composite * k * e1
     else:

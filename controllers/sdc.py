@@ -84,8 +84,13 @@ def b_matrix(p: SdcParams) -> np.ndarray:
     return b
 
 
-def a_matrix(e: np.ndarray | tuple[float, ...], op: Operating, p: SdcParams, friction: bool = True) -> np.ndarray:
-    """A(E) of (156)-(196) (``friction=True``, section 7) or (226)-(266) (section 8 nominal)."""
+def a_matrix(e: np.ndarray | tuple[float, ...], op: Operating, p: SdcParams, friction: bool = True,
+             steer_rate: bool | None = None) -> np.ndarray:
+    """A(E) of (156)-(196) (``friction=True``, section 7) or (226)-(266) (section 8 nominal).
+    ``steer_rate`` (default: as ``friction``) keeps phi_FD' in a56: section 8's nominal system
+    leaves it to the network with the friction, though the law computes it itself."""
+    if steer_rate is None:
+        steer_rate = friction
     e1, e2, e3, ev, ephi = (float(x) for x in e[:5])
     z = p.z0
     length, d = p.length_m, 0.5 * p.length_m
@@ -146,17 +151,20 @@ def a_matrix(e: np.ndarray | tuple[float, ...], op: Operating, p: SdcParams, fri
         a[3, 5] += (p.friction_rear_n / m + f_w * sfd / m + f_uf_term / m + op.v_fd_rate) / z
     # row 5: (185)-(190); row 6: (191)-(196)
     a[4, 4] = -1.0 / p.steer_tau_s
-    a[4, 5] = ((op.phi_fd_rate if friction else 0.0) + phi_fd / p.steer_tau_s) / z
+    a[4, 5] = ((op.phi_fd_rate if steer_rate else 0.0) + phi_fd / p.steer_tau_s) / z
     a[5, 5] = -p.lambda_per_s
     return a
 
 
 def error_rates(e: np.ndarray | tuple[float, ...], u: np.ndarray | tuple[float, float], op: Operating,
-                p: SdcParams, friction: bool = True) -> np.ndarray:
+                p: SdcParams, friction: bool = True, steer_rate: bool | None = None) -> np.ndarray:
     """The combined error system (113) (with z' = -lambda z), from the kinematics and (75).
 
-    ``friction=False`` drops F_1 and F_2 (the section 8 nominal system (222)-(223)).
+    ``friction=False`` drops F_1 and F_2 (the section 8 nominal system (222)-(223));
+    ``steer_rate=True`` keeps F_2 = phi_FD' (default: as ``friction``).
     """
+    if steer_rate is None:
+        steer_rate = friction
     e1, e2, e3, ev, ephi, z = (float(x) for x in e)
     tau, steer = float(u[0]), float(u[1])
     length, d = p.length_m, 0.5 * p.length_m
@@ -167,11 +175,11 @@ def error_rates(e: np.ndarray | tuple[float, ...], u: np.ndarray | tuple[float, 
     de2 = (op.v_l * math.sin(e3) + op.w_l * (e1 - d) + op.w_l * op.separation_m * math.cos(gamma)
            - w_f * (e1 + d))
     de3 = op.w_l - w_f
-    f1 = f2 = 0.0
+    f1 = 0.0
+    f2 = op.phi_fd_rate if steer_rate else 0.0
     if friction:
         f_w = p.friction_lateral_n if op.phi_fd >= 0.0 else -p.friction_lateral_n
         f1 = (p.friction_rear_n + p.friction_front_n * math.cos(phi_f) + f_w * math.sin(phi_f)) / p.mass_kg + op.v_fd_rate
-        f2 = op.phi_fd_rate
     dev = f1 - d * (v_f * math.tan(phi_f) / length) ** 2 - tau / (p.wheel_radius_m * p.mass_kg)
     dephi = f2 + op.phi_fd / p.steer_tau_s - ephi / p.steer_tau_s - steer / p.steer_tau_s
     return np.array([de1, de2, de3, dev, dephi, -p.lambda_per_s * z])

@@ -242,7 +242,8 @@ class Tick:
 
 
 def solve_tick(follower: VehicleState, leader: LeaderState, setpoint: FormationSetpoint,
-               params: FollowerParams, p: sdc.SdcParams, friction: bool, memory: Memory) -> tuple[Tick, Memory]:
+               params: FollowerParams, p: sdc.SdcParams, friction: bool, memory: Memory,
+               steer_rate: bool | None = None) -> tuple[Tick, Memory]:
     """Feed-forward, E, A(E) (section 7 with ``friction``, section 8's nominal without) and K(E)
     with the fallback; shared by ``sdre`` and ``sdre_nn`` (whose gains carry the same names)."""
     g = params.gains
@@ -250,7 +251,7 @@ def solve_tick(follower: VehicleState, leader: LeaderState, setpoint: FormationS
     timing = tick_timing(follower.t_us, memory.ff.t_us, params.nominal_dt_s)
     ff = feedforward(leader, setpoint, model, memory.ff, follower.t_us, timing, g.rate_filter_s, g.min_speed_mps)
     e, op, err = error_state(follower, leader, setpoint, ff, model, g.z0)
-    out = riccati_gain(problem_for(p, g.q_diag, g.r_diag), sdc.a_matrix(e, op, p, friction), follower.t_us,
+    out = riccati_gain(problem_for(p, g.q_diag, g.r_diag), sdc.a_matrix(e, op, p, friction, steer_rate), follower.t_us,
                        g.riccati_tol, g.fallback_hold_s, memory.s, memory.k_good, memory.t_good_us,
                        memory.riccati_failures)
     tick = Tick(timing.dt_s, ff, e, err, out.k, out.s, out.failures, out.newton_steps)

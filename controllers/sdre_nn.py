@@ -22,6 +22,13 @@ Learning laws (``learning_law``):
   exceeds |F1|, s = 0 is the only rest point, and s = 0 forces D_tilde = 0 and then E = 0.
   Both laws use the normalised discretisation of ``nn`` (the thesis law too).
 
+``rate_ff`` (default true; the thesis has it false): a56 keeps phi_FD', the rate of
+the law's own steering feed-forward (a filtered backward difference, as in ``sdre``), so F2
+is left to the network only for what the law cannot compute. A follower behind or ahead of a
+leader whose curvature jumps must turn with it: on figure8-tight the network alone lagged the
+turn by 0.12 deg RMS of bearing, the feed-forward 0.094 deg. On a circle phi_FD' is zero and
+nothing changes.
+
 ``extra_control = false`` (the scenario's key) keeps U_EX = 0 and the networks out of the
 loop: the thesis's ablation.
 """
@@ -55,6 +62,7 @@ class Gains:
     lambda_per_s: float = 0.01
     z0: float = 1.0
     extra_control: bool = True
+    rate_ff: bool = True    # phi_FD' in a56 (see above); False: the thesis's nominal system
     learning_law: Literal["riccati", "thesis"] = "riccati"
     # thesis law (290)-(291)
     thesis_l1: float = 0.044
@@ -106,7 +114,8 @@ def step(follower: VehicleState, leader: LeaderState, setpoint: FormationSetpoin
     model = params.model
     p = sdc.SdcParams(model.length_m, model.mass_kg, model.wheel_radius_m, model.steer_tau_s,
                       alpha=g.alpha, alpha1=g.alpha1, lambda_per_s=g.lambda_per_s, z0=g.z0)
-    tick, core = sdre_core.solve_tick(follower, leader, setpoint, params, p, False, memory.core)
+    tick, core = sdre_core.solve_tick(follower, leader, setpoint, params, p, False, memory.core,
+                                      g.rate_ff)
     e, err, ff = tick.e, tick.err, tick.ff
 
     x = np.array((err.e1_m, err.e2_m, err.e3_rad, ff.phi_fd, ff.v_fd, err.separation_m, err.gamma_rad))
