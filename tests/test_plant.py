@@ -1,10 +1,13 @@
 """The plant: steady circle with the exact feed-forward, RK4 order, limits, friction."""
 
+import dataclasses
 import math
 import pathlib
 
 import pytest
 
+from firmware_py.hil import scenario
+from firmware_py.hil.run import sim
 from firmware_py.hil.world import plant as pl
 
 
@@ -185,3 +188,32 @@ def test_compare_runs_each_scenario_on_each_plant_asked_for(tmp_path, capsys):
     assert sep[0] != sep[1] and max(sep) < 0.02
     assert "(single_track)" in capsys.readouterr().out
     assert main(["compare", str(path), "--plant", "bicycle"]) == 2
+
+
+def test_compare_marks_only_the_followers_a_controller_has_no_law_for(tmp_path, capsys):
+    """figure8-behind with sdre: its front_point follower is n/a (backstepping_nn's own
+    definition), its virtual_leader follower runs and is scored."""
+    import json
+
+    from firmware_py.tools.cli import main
+    text = (pathlib.Path(__file__).parents[1] / "hil/scenarios/figure8-behind.toml").read_text()
+    path = tmp_path / "behind.toml"
+    path.write_text(text.replace("duration_s = ", "duration_s = 10.0\n# was ", 1))
+    out = tmp_path / "rows.json"
+    assert main(["compare", str(path), "--controller", "sdre", "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())
+    assert [r["name"] for r in rows] == ["virtual_left"] and rows[0]["controller"] == "sdre"
+    table = capsys.readouterr()
+    assert "| front_point_right | front_point | n/a |" in table.out and "front_point_right, sdre: n/a" in table.err
+
+
+def test_a_plant_that_spins_out_stops_the_run_and_says_why():
+    """On the single-track plant lyapunov_nn's start-up command spins three-followers' f3 out
+    (its tires saturate at 11 m/s and 0.3 rad): the run stops at the spin, naming the robot,
+    instead of integrating a plant whose yaw rate no robot can have."""
+    sc = scenario.load(pathlib.Path(__file__).parents[1] / "hil/scenarios/three-followers.toml")
+    sc = dataclasses.replace(sc.with_controller("lyapunov_nn"), duration_s=5.0,
+                             plant=dataclasses.replace(sc.plant, model="single_track"))
+    out = sim.run(sc)
+    assert out.aborted is not None and out.aborted["robot"] == "f3"
+    assert "yaw rate" in out.aborted["reason"] and out.aborted["t_s"] < 1.0

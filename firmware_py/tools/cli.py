@@ -193,6 +193,28 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return service.run(args.config, args.duration, args.summary)
 
 
+def _refused_followers(sc) -> dict[str, str]:
+    """The followers whose controller refuses their formation (name -> why), with every
+    follower that follows one of them."""
+    from firmware_py.controllers import FORMATION_CONTROLLERS
+    from firmware_py.controllers.api import FollowerParams
+    from firmware_py.controllers.geometry import law_formation
+    refused: dict[str, str] = {}
+    for f in sc.followers:
+        try:
+            FORMATION_CONTROLLERS[f.controller].check(FollowerParams(sc.controller_model(), f.gains,
+                                                                     law_formation(f.formation)))
+        except ValueError as exc:
+            refused[f.name] = str(exc)
+    grew = True
+    while grew:
+        grew = False
+        for f in sc.followers:
+            if f.name not in refused and f.follows in refused:
+                refused[f.name], grew = f"it follows {f.follows}, which is n/a", True
+    return refused
+
+
 def _cmd_compare(args: argparse.Namespace) -> int:
     from firmware_py.hil import scenario
     from firmware_py.hil.run import results, sim
@@ -212,13 +234,15 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     for base in loaded:
         for ctrl in controllers:
             sc = base if all(f.controller == ctrl for f in base.followers) else base.with_controller(ctrl)
-            try:
-                res = sim.run(sc).result
-            except ValueError as exc:          # the controller refuses a follower's formation
-                print(f"{base.name}, {ctrl}: n/a: {exc}", file=sys.stderr)
-                for f in base.followers:
+            refused = _refused_followers(sc)      # a formation the controller has no law for
+            for f in sc.followers:
+                if f.name in refused:
+                    print(f"{base.name}, {f.name}, {ctrl}: n/a: {refused[f.name]}", file=sys.stderr)
                     rows.setdefault((base.name, f.name), {"formation": f.formation})[ctrl] = "n/a"
+            kept = tuple(f for f in sc.followers if f.name not in refused)
+            if not kept:
                 continue
+            res = sim.run(dataclasses.replace(sc, followers=kept)).result
             for f in res["followers"]:
                 rows.setdefault((base.name, f["name"]), {"formation": f["formation"]})[ctrl] = results.compare_cell(f)
                 records.append({"scenario": base.name, **f})

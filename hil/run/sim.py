@@ -58,6 +58,7 @@ from firmware_py.hil.run.results import FollowerTrace, SimRun
 from firmware_py.hil.scenario import Scenario, ScenarioError
 
 RUNAWAY_SPEED_MPS = 50.0   # a 7 kg robot this fast means the simulated plant has run away
+RUNAWAY_YAW_RATE_RADPS = 20.0   # ... or spinning this fast (the single-track plant's yaw rate state)
 
 Commands = dict[str, tuple[float, float]]     # robot -> plant inputs (drive torque N m, steering command rad)
 
@@ -396,9 +397,11 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
                     nxt = plant_model.integrate(states[n], tau, u, p, scenario.plant_step_s, substeps // reads)
                 except (ValueError, OverflowError):
                     nxt = (math.nan,) * 5
-                if not (math.isfinite(nxt[0]) and math.isfinite(nxt[1]) and abs(nxt[3]) < RUNAWAY_SPEED_MPS):
-                    aborted = {"reason": f"the simulated plant of {n!r} ran away (speed {nxt[3]:.3g} m/s); "
-                                         f"its controller lost it", "robot": n, "t_s": t_s + dt_c}
+                spin = abs(nxt[5]) if len(nxt) > 5 else 0.0
+                if not (all(map(math.isfinite, nxt)) and abs(nxt[3]) < RUNAWAY_SPEED_MPS
+                        and spin < RUNAWAY_YAW_RATE_RADPS):
+                    aborted = {"reason": f"the simulated plant of {n!r} ran away (speed {nxt[3]:.3g} m/s, yaw rate "
+                                         f"{spin:.3g} rad/s); its controller lost it", "robot": n, "t_s": t_s + dt_c}
                     break
                 states[n] = nxt
             if aborted:
