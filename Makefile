@@ -31,11 +31,14 @@ bench: $(STAMP)
 	$(PY) -m firmware_py bench runtime --json out/bench-runtime.json
 
 S := hil/scenarios
+# every shipped truth-mode scenario once (thesis-sec7, -sec8 and -sec9 are thesis-sec5's circle
+# with another controller: the table runs every controller on it anyway)
+TABLE_SCENARIOS := thesis-sec5 thesis-sec8-double-friction figure8 figure8-behind figure8-tight lane-change \
+  three-followers
 table: $(STAMP)
-	$(PY) -m firmware_py compare $(S)/thesis-sec5.toml $(S)/figure8.toml $(S)/figure8-behind.toml \
-	  $(S)/lane-change.toml $(S)/three-followers.toml $(S)/thesis-sec8-double-friction.toml \
+	$(PY) -m firmware_py compare $(patsubst %,$(S)/%.toml,$(TABLE_SCENARIOS)) \
 	  --controller backstepping_nn --controller sdre --controller sdre_nn --controller lyapunov_nn \
-	  --controller offset_p
+	  --controller offset_p --plant thesis --plant single_track
 	$(PY) -m firmware_py compare $(S)/thesis-sec5-printed.toml --controller backstepping_nn
 	$(PY) -m firmware_py compare $(S)/thesis-sec9-printed.toml --controller lyapunov_nn
 	$(PY) -m firmware_py compare $(S)/thesis-sec8-thesis-law.toml $(S)/thesis-sec8-double-friction-no-extra.toml \

@@ -217,3 +217,5 @@ def test_a_plant_that_spins_out_stops_the_run_and_says_why():
     out = sim.run(sc)
     assert out.aborted is not None and out.aborted["robot"] == "f3"
     assert "yaw rate" in out.aborted["reason"] and out.aborted["t_s"] < 1.0
+    from firmware_py.hil.run import results
+    assert results.compare_cell(out.result["followers"][0], out.result.get("aborted")).startswith("lost (f3 ran away")

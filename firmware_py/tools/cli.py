@@ -244,7 +244,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
                 continue
             res = sim.run(dataclasses.replace(sc, followers=kept)).result
             for f in res["followers"]:
-                rows.setdefault((base.name, f["name"]), {"formation": f["formation"]})[ctrl] = results.compare_cell(f)
+                rows.setdefault((base.name, f["name"]), {"formation": f["formation"]})[ctrl] = \
+                    results.compare_cell(f, res.get("aborted"))
                 records.append({"scenario": base.name, **f})
     print(results.compare_table(rows, controllers))
     if args.json:

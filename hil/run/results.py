@@ -338,8 +338,11 @@ def summary_table(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def compare_cell(follower: dict[str, Any]) -> str:
-    """One follower's cell of ``compare_table``, from its entry in a run's result."""
+def compare_cell(follower: dict[str, Any], aborted: dict[str, Any] | None = None) -> str:
+    """One follower's cell of ``compare_table``, from its entry in a run's result; a run the
+    runner stopped (a plant that ran away: ``aborted``) is "lost", with who and when."""
+    if aborted:
+        return f"lost ({aborted.get('robot', '?')} ran away at {aborted.get('t_s', math.nan):.1f} s)"
     return (f"{1000 * follower['separation_error_rms_m']:.3f} / {follower['bearing_error_rms_deg']:.4f} / "
             f"{follower['drive_torque_max_abs_n_m']:.1f}" + ("" if follower["converged"] else " (not settled)"))
 
