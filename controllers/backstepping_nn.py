@@ -26,7 +26,7 @@ with f_hat = W^T phi(x_new) from the functional-link network, x_new = [e1, e2, e
 phi_FD, v_FD, L_LF, gamma_F], trained online by (98) (see ``nn``). f (81) holds the friction
 and the derivatives of Z_FD that the controller cannot compute; the network learns it.
 
-Integral action (the thesis has none): w_FD's lateral term is K_wF (e2 + k_I \int e2 dt) / d,
+Integral action (the thesis has none): w_FD's lateral term is K_wF (e2 + k_I * integral of e2 dt) / d,
 the integral clipped to ``i_limit_m_s``, held while the robot stands, and in the thesis
 formation only. On the design model e2 goes to zero and the integral with it; on a plant with
 tire slip the body slides outward in every turn and the kinematic law alone leaves e2 standing
