@@ -37,7 +37,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Generic, Mapping, TypeVar
 
-from firmware_py.controllers.geometry import Formation
+from firmware_py.controllers.geometry import Formation, law_formation
 from firmware_py.controllers.vehicle import VehicleModel
 from firmware_py.kernel.messages import DriveCommand
 
@@ -51,6 +51,14 @@ class FollowerParams(Generic[G]):
     formation: Formation = "thesis"
     input_noise_fraction: float = 0.0
     nominal_dt_s: float = 0.02   # the control period: the first tick's dt and the gap bound's unit
+
+    @classmethod
+    def configured(cls, model: VehicleModel, gains: G, formation: Formation, input_noise_fraction: float = 0.0,
+                   nominal_dt_s: float = 0.02) -> "FollowerParams[G]":
+        """What a law runs with for a follower configured with ``formation``: the law's own
+        definition (``geometry.law_formation``: ``virtual_leader`` hands it a virtual car to
+        follow with the thesis's)."""
+        return cls(model, gains, law_formation(formation), input_noise_fraction, nominal_dt_s)
 
     @property
     def max_dt_s(self) -> float:

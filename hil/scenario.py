@@ -29,7 +29,7 @@ from typing import Any, Literal
 
 from firmware_py.controllers import FORMATION_CONTROLLERS
 from firmware_py.controllers.api import FollowerParams
-from firmware_py.controllers.geometry import Formation, law_formation
+from firmware_py.controllers.geometry import Formation
 from firmware_py.controllers.leader import LeaderGains
 from firmware_py.controllers.trajectories import TrajectorySpec
 from firmware_py.controllers.vehicle import VehicleModel
@@ -471,7 +471,7 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         if spec.controller == "sdre_nn":
             gains = dataclasses.replace(gains, extra_control=spec.extra_control)
         try:
-            module.check(FollowerParams(robot.model(), gains, law_formation(spec.formation)))
+            module.check(FollowerParams.configured(robot.model(), gains, spec.formation))
         except ValueError as exc:
             raise ScenarioError(f"{where} [followers.gains]: {exc}") from None
         names.add(spec.name)

@@ -25,7 +25,7 @@ from urllib.parse import urlparse
 
 from firmware_py.controllers import CONTROLLER_NAMES, FORMATION_CONTROLLERS, trajectories
 from firmware_py.controllers.api import FollowerParams
-from firmware_py.controllers.geometry import FORMATIONS, law_formation
+from firmware_py.controllers.geometry import FORMATIONS
 from firmware_py.controllers.leader import LeaderGains
 from firmware_py.controllers.vehicle import VehicleModel
 from firmware_py.drivers.pwm.actuator import CalibrationError, ChannelCalibration
@@ -266,7 +266,7 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
     model = VehicleModel(v.mass_kg, v.length_m, v.wheel_radius_m, v.steer_tau_s, v.steer_limit_rad,
                          v.drive_torque_limit_n_m)
     try:
-        module.check(FollowerParams(model, gains, law_formation(controller.formation)))
+        module.check(FollowerParams.configured(model, gains, controller.formation))
     except ValueError as exc:
         raise ConfigError(f"{source} [controller]: {exc}") from None
     if robot.role == "follower" and controller.follows_system_id == robot.system_id:

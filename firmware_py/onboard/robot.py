@@ -39,7 +39,7 @@ import numpy as np
 from firmware_py.controllers import FORMATION_CONTROLLERS, leader as leader_law
 from firmware_py.controllers.api import FollowerParams
 from firmware_py.controllers import geometry
-from firmware_py.controllers.geometry import formation_errors, law_formation, leashed_setpoint
+from firmware_py.controllers.geometry import formation_errors, leashed_setpoint
 from firmware_py.controllers.trajectories import Trajectory
 from firmware_py.controllers.vehicle import VehicleModel, predict_state
 from firmware_py.drivers.radio.mavlink import MAV
@@ -204,8 +204,8 @@ class Robot:
         if controller not in self._gains:
             self._gains[controller] = robot_params.controller_gains(self.params, self.spec, controller)
         s = self.spec
-        params = FollowerParams(s.model, self._gains[controller], law_formation(s.formation), s.input_noise_fraction,
-                                nominal_dt_s=1.0 / s.control_rate_hz)
+        params = FollowerParams.configured(s.model, self._gains[controller], s.formation, s.input_noise_fraction,
+                                           nominal_dt_s=1.0 / s.control_rate_hz)
         try:
             memory = module.init(params, s.memory_seed)
         except ValueError as exc:             # e.g. the SDRE designs and the front_point formation

@@ -198,12 +198,11 @@ def _refused_followers(sc) -> dict[str, str]:
     follower that follows one of them."""
     from firmware_py.controllers import FORMATION_CONTROLLERS
     from firmware_py.controllers.api import FollowerParams
-    from firmware_py.controllers.geometry import law_formation
     refused: dict[str, str] = {}
     for f in sc.followers:
         try:
-            FORMATION_CONTROLLERS[f.controller].check(FollowerParams(sc.controller_model(), f.gains,
-                                                                     law_formation(f.formation)))
+            FORMATION_CONTROLLERS[f.controller].check(FollowerParams.configured(sc.controller_model(), f.gains,
+                                                                                f.formation))
         except ValueError as exc:
             refused[f.name] = str(exc)
     grew = True

@@ -43,7 +43,7 @@ import numpy as np
 
 from firmware_py.controllers import trajectories
 from firmware_py.controllers.api import FollowerParams
-from firmware_py.controllers.geometry import desired_pose, formation_errors, law_formation, rear_point
+from firmware_py.controllers.geometry import desired_pose, formation_errors, rear_point
 from firmware_py.kernel.angles import wrap_angle
 from firmware_py.estimator import leader_predictor
 from firmware_py.drivers.radio.tlog import TlogWriter
@@ -102,8 +102,8 @@ def build_trajectory(scenario: Scenario) -> trajectories.Trajectory:
 
 def follower_params(scenario: Scenario, follower) -> FollowerParams:
     """What a follower's controller is given: the nominal model, its gains and formation."""
-    return FollowerParams(scenario.controller_model(), follower.gains, law_formation(follower.formation),
-                          scenario.sensors.noise_fraction, nominal_dt_s=1.0 / scenario.control_rate_hz)
+    return FollowerParams.configured(scenario.controller_model(), follower.gains, follower.formation,
+                                     scenario.sensors.noise_fraction, nominal_dt_s=1.0 / scenario.control_rate_hz)
 
 
 def system_ids(scenario: Scenario) -> dict[str, int]:
