@@ -167,17 +167,18 @@ def leashed_setpoint(
 def virtual_heading_at_rest(
     x_l: float, y_l: float, th_l: float, v_l: float, w_l: float,
     separation_m: float, bearing_rad: float, d_m: float,
-) -> float:
-    """The virtual car's heading in a steady manoeuvre at the followed robot's v_L, w_L: the
-    one at which its rear axle turns at w_L about the same centre, sin(beta - theta) =
-    L w_L / |P'| (beta the direction of P'). The followed robot's heading when that has no
-    solution (standing, or P' too slow for the turn). Abreast it is theta_L exactly."""
+) -> tuple[float, float]:
+    """The virtual car's heading in a steady manoeuvre at the followed robot's v_L, w_L, and
+    the direction beta of P' (``virtual_heading_step``'s ``last_beta_rad``). The heading is
+    the one at which its rear axle turns at w_L about the same centre, sin(beta - theta) =
+    L w_L / |P'|; the followed robot's heading when that has no solution (standing, or P' too
+    slow for the turn). Abreast it is theta_L exactly."""
     vx, vy = front_point_velocity(x_l, y_l, th_l, v_l, w_l, separation_m, bearing_rad, d_m)
-    speed = math.hypot(vx, vy)
+    speed, beta = math.hypot(vx, vy), math.atan2(vy, vx)
     ratio = 2.0 * d_m * w_l / speed if speed > 1e-6 else math.inf
     if not abs(ratio) < 1.0 or vx * math.cos(th_l) + vy * math.sin(th_l) <= 0.0:
-        return th_l
-    return wrap_angle(math.atan2(vy, vx) - math.asin(ratio))
+        return th_l, beta
+    return wrap_angle(beta - math.asin(ratio)), beta
 
 
 def virtual_heading_step(
@@ -200,13 +201,6 @@ def virtual_heading_step(
     delta = wrap_angle(mid - heading_rad)
     delta = 2.0 * math.atan(math.tan(0.5 * delta) * math.exp(-speed * dt_s / (2.0 * d_m)))
     return wrap_angle(mid - delta), beta
-
-
-def p_direction(x_l: float, y_l: float, th_l: float, v_l: float, w_l: float,
-                separation_m: float, bearing_rad: float, d_m: float) -> float:
-    """beta: the direction the desired front point P moves in."""
-    vx, vy = front_point_velocity(x_l, y_l, th_l, v_l, w_l, separation_m, bearing_rad, d_m)
-    return math.atan2(vy, vx)
 
 
 def virtual_leader(

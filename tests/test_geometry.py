@@ -204,7 +204,7 @@ def virtual_cars(rows, sep_d, psi_d, h):
     for t, x, y, th, v, w in rows:
         args = (x, y, th, v, w, sep_d, psi_d, D)
         if heading is None:
-            heading, beta = g.virtual_heading_at_rest(*args), g.p_direction(*args)
+            heading, beta = g.virtual_heading_at_rest(*args)
         else:
             heading, beta = g.virtual_heading_step(heading, beta, *args, h)
         out.append(g.virtual_leader(heading, *args))
@@ -261,10 +261,10 @@ def test_in_a_steady_turn_the_stepped_heading_keeps_the_steady_one():
         x, y = bx + D * math.cos(th), by + D * math.sin(th)
         args = (x, y, th, v, w, sep_d, psi, D)
         if heading is None:
-            heading, beta = g.virtual_heading_at_rest(*args), g.p_direction(*args)
+            heading, beta = g.virtual_heading_at_rest(*args)
         else:
             heading, beta = g.virtual_heading_step(heading, beta, *args, dt)
-        steady = g.virtual_heading_at_rest(*args)
+        steady = g.virtual_heading_at_rest(*args)[0]
         assert abs(wrap_angle(heading - steady)) < 1e-4
         # the exact circle: the rear axle rotates about the centre at w
         r = v / w

@@ -471,7 +471,7 @@ class Robot:
                 setpoint.separation_m, setpoint.bearing_rad, m.d_m)
         last = self._virtual
         if last is None or not 0 <= t_us - last[0] <= VIRTUAL_RESTART_S * 1e6:
-            heading, beta = geometry.virtual_heading_at_rest(*args), geometry.p_direction(*args)
+            heading, beta = geometry.virtual_heading_at_rest(*args)
         else:
             heading, beta = geometry.virtual_heading_step(last[1], last[2], *args, (t_us - last[0]) * 1e-6)
         self._virtual = (t_us, heading, beta)

@@ -22,6 +22,7 @@ plant's (``[plant] steer_tau_s``, ``steer_rate_limit_radps``).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -43,10 +44,9 @@ class ActuatorErrors:
     servo_deadband_us: float = 0.0     # a pulse change this small does not move the servo
 
     def __post_init__(self) -> None:
-        for name in ("steer_trim_rad", "steer_gain", "drive_gain", "drive_deadband", "servo_frame_s",
-                     "servo_deadband_us"):
-            if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"actuator error {name} must be finite, got {getattr(self, name)!r}")
+        for f in dataclasses.fields(self):
+            if not math.isfinite(getattr(self, f.name)):
+                raise ValueError(f"actuator error {f.name} must be finite, got {getattr(self, f.name)!r}")
         if not (self.steer_gain > 0.0 and self.drive_gain > 0.0):
             raise ValueError("actuator gains must be positive")
         if not 0.0 <= self.drive_deadband < 1.0:
