@@ -24,7 +24,7 @@ from firmware_py.controllers.api import StepResult, tick_timing
 from firmware_py.controllers.geometry import rear_point
 from firmware_py.kernel.angles import wrap_angle
 from firmware_py.controllers.trajectories import ReferenceState
-from firmware_py.controllers.vehicle import VehicleModel, steering_for_yaw_rate
+from firmware_py.controllers.vehicle import VehicleModel, clip, steering_for_yaw_rate
 from firmware_py.kernel.messages import DriveCommand, VehicleState
 
 
@@ -38,6 +38,7 @@ class LeaderGains:
     k_y_per_m2: float = 0.04
     k_th_per_m: float = 0.28
     min_speed_mps: float = 0.1
+    catchup_mps: float = 1.0        # at most this much faster or slower than the reference to close e_x
     tracker: speed_steer.SpeedSteerGains = field(default_factory=speed_steer.SpeedSteerGains)
 
 
@@ -56,7 +57,7 @@ def step(state: VehicleState, ref: ReferenceState, model: VehicleModel, gains: L
     e_x, e_y = c * dx + s * dy, -s * dx + c * dy
     e_th = wrap_angle(ref.heading_rad - state.heading_rad)
     v_r = ref.speed_mps
-    v_d = v_r * math.cos(e_th) + gains.k_x_per_s * e_x
+    v_d = v_r * math.cos(e_th) + clip(gains.k_x_per_s * e_x, gains.catchup_mps)
     w_d = v_r * ref.curvature_ahead_1pm + v_r * (gains.k_y_per_m2 * e_y + gains.k_th_per_m * math.sin(e_th))
     tracker = memory.tracker
     if v_r == 0.0 and abs(v_d) < gains.min_speed_mps:

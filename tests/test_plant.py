@@ -140,6 +140,28 @@ def test_the_single_track_plant_is_the_librarys_model_driven_through_the_lag_and
     assert np.allclose(ours, [ref[0], ref[1], ref[4], ref[3], ref[2], ref[5], ref[6]], atol=1e-7)
 
 
+def test_reversing_takes_the_librarys_own_kinematic_branch_and_stays_bounded():
+    """Below 0.1 m/s ours is the library's kinematic branch, value for value; rolling back at
+    0.5 m/s with the wheels turned, the library's dynamic equations alone spin the body up
+    without bound, ours reverse along the kinematic yaw rate."""
+    from vehiclemodels.vehicle_dynamics_st import vehicle_dynamics_st
+    lib = pl.library_parameters(ST)
+    x, u = [1.0, 2.0, 0.2, 0.05, 0.3, 0.02, 0.09], (0.4, -1.5)
+    assert pl._kinematic_st(x, u, lib) == pytest.approx(vehicle_dynamics_st(x, u, lib), rel=1e-14, abs=1e-15)
+    s = pl.start_state(0.0, 0.0, 0.0, -0.5, 0.3, ST)
+    hold_back = -ST.wheel_radius_m * (ST.friction_rear_n + ST.friction_front_n)
+    back = pl.integrate(s, hold_back, 0.3, ST, 0.001, 3000)
+    assert back[3] == pytest.approx(-0.5, abs=0.01)
+    assert pl.yaw_rate(back, ST) == pytest.approx(back[3] * math.tan(0.3) / ST.length_m, rel=0.02)
+    with pytest.raises((OverflowError, ValueError)):     # the library's dynamic branch in reverse
+        z = [0.0, 0.0, 0.3, -0.5, 0.0, s[5], s[6]]
+        for _ in range(3000):
+            d = vehicle_dynamics_st(z, (0.0, 0.0), lib)
+            z = [a + 0.001 * b for a, b in zip(z, d)]
+            if not all(math.isfinite(v) for v in z) or abs(z[5]) > 1e6:
+                raise OverflowError(f"yaw rate {z[5]:.3g} rad/s")
+
+
 def test_the_single_track_plant_slips_where_the_thesis_plant_does_not():
     """Slow, it rolls at the kinematic yaw rate and slip angle (its CG's velocity at
     atan(tan(phi) / 2) from the heading); fast on the same steering the rear tires need a slip

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +39,7 @@ import numpy as np
 
 from firmware_py.controllers import FORMATION_CONTROLLERS, leader as leader_law
 from firmware_py.controllers.api import FollowerParams
+from firmware_py.kernel import thesis_robot
 from firmware_py.controllers import geometry
 from firmware_py.controllers.geometry import formation_errors, leashed_setpoint
 from firmware_py.controllers.trajectories import Trajectory
@@ -103,6 +105,19 @@ class RobotSpec:
     start_mode: str | None = None                # None: the role's mode
     start_armed: bool = True
     failsafe: FailsafeConfig = FailsafeConfig()
+
+    @functools.cached_property
+    def law_model(self) -> VehicleModel:
+        """The body the laws work with: the vehicle, its drive torque limited to what the
+        command guard lets through, so that the laws' anti-windup and saturation see the
+        robot's real limit. The guard caps the acceleration at ``[failsafe] max_accel_mps2``:
+        the torque that gives it against the robot's nominal rolling resistance, which
+        always opposes the motion (a robot on a draggier floor keeps its speed; on a
+        slicker one it can reach at most that resistance / mass more)."""
+        m, a_max = self.model, self.failsafe.max_accel_mps2
+        rolling_n = thesis_robot.FRICTION_REAR_N + thesis_robot.FRICTION_FRONT_N
+        cap = m.wheel_radius_m * (m.mass_kg * a_max + rolling_n)
+        return dataclasses.replace(m, drive_torque_limit_n_m=cap) if cap < m.drive_torque_limit_n_m else m
 
 
 @dataclass(frozen=True, slots=True)
@@ -204,7 +219,7 @@ class Robot:
         if controller not in self._gains:
             self._gains[controller] = robot_params.controller_gains(self.params, self.spec, controller)
         s = self.spec
-        params = FollowerParams.configured(s.model, self._gains[controller], s.formation, s.input_noise_fraction,
+        params = FollowerParams.configured(s.law_model, self._gains[controller], s.formation, s.input_noise_fraction,
                                            nominal_dt_s=1.0 / s.control_rate_hz)
         try:
             memory = module.init(params, s.memory_seed)
@@ -382,7 +397,7 @@ class Robot:
         self._trajectory_us += t_us - self._trajectory_last_us
         self._trajectory_last_us = t_us
         ref = self.spec.trajectory.reference(self._trajectory_us * 1e-6, self.spec.model.steer_tau_s)
-        out = leader_law.step(self.own, ref, self.spec.model, self.leader_gains, self._leader_memory,
+        out = leader_law.step(self.own, ref, self.spec.law_model, self.leader_gains, self._leader_memory,
                               nominal_dt_s=1.0 / self.spec.control_rate_hz)
         self._leader_memory = out.memory
         return out.command
@@ -496,12 +511,8 @@ class Robot:
             if self.out_of_range == 1 or self.out_of_range % 100 == 0:
                 self.event(f"command out of range ({tau:.3g} N m, {u:.3g} rad): safe stop", MAV.MAV_SEVERITY_WARNING)
             tau, u = SAFE_STOP
-        tau, u, finite = guard_command(tau, u, m.drive_torque_limit_n_m, m.steer_limit_rad, self._applied_steer, dt,
-                                       self.spec.steer_rate_limit_radps)
-        a_max = self.spec.failsafe.max_accel_mps2
-        if math.isfinite(a_max):
-            cap = m.mass_kg * m.wheel_radius_m * a_max
-            tau = min(max(tau, -cap), cap)
+        tau, u, finite = guard_command(tau, u, self.spec.law_model.drive_torque_limit_n_m, m.steer_limit_rad,
+                                       self._applied_steer, dt, self.spec.steer_rate_limit_radps)
         vmax = self.spec.failsafe.max_speed_mps
         v = None if self.own is None else self.own.speed_mps
         ground = self.ground_speed_mps

@@ -38,7 +38,9 @@ drive torque as the model's longitudinal-acceleration input, ``(tau / r - s(v) (
 F_uF)) / m`` (the thesis's rolling friction; its lateral friction F_w is the tires' now). The
 state is (x, y, theta, v, phi, w, beta): the CG, the heading, the CG's speed, the steering
 angle, the yaw rate and the slip angle at the CG; the CG's velocity points along theta + beta.
-Below 0.1 m/s the library switches to its kinematic model. The thesis robot's parameters for
+Below 0.1 m/s the library switches to its kinematic model;
+reversing takes that branch too (its tire equations assume forward motion and in reverse
+spin the body up without bound: ``_kinematic_st``, the library's branch written out for it). The thesis robot's parameters for
 it (``PlantParams``' defaults): mass, wheelbase and CG (at L/2) are the thesis's; the rest
 are not in the thesis and come from the F1/10 car's parameter set of the F1TENTH gym (a
 1/10 car on the same library's model: 3.74 kg, wheelbase 0.3302 m, I_z 0.04712 kg m^2, CG
@@ -217,6 +219,26 @@ def library_parameters(p: PlantParams):
     return lib
 
 
+LIBRARY_KINEMATIC_BELOW_MPS = 0.1     # vehicle_dynamics_st's own switch to its kinematic model
+
+
+def _kinematic_st(x: list[float], u: tuple[float, float], lib) -> list[float]:
+    """The library's low-speed branch of ``vehicle_dynamics_st`` (its kinematic model at the
+    CG, with the yaw rate and slip angle carried along by their kinematic derivatives), for
+    any speed. The library takes it only for |v| < 0.1 m/s; its tire equations assume
+    forward motion, and for v <= -0.1 m/s (a robot rolling back as it stops) their 1/v
+    terms make the yaw rate grow without bound, so reversing takes this branch too."""
+    from vehiclemodels.utils.vehicle_dynamics_ks_cog import vehicle_dynamics_ks_cog
+    lwb = lib.a + lib.b
+    steer_rate, accel = u
+    f = list(vehicle_dynamics_ks_cog(x[:5], u, lib))
+    tan, cos = math.tan(x[2]), math.cos(x[2])
+    d_beta = lib.b * steer_rate / (lwb * cos ** 2 * (1.0 + (tan ** 2 * lib.b / lwb) ** 2))
+    dd_psi = (accel * math.cos(x[6]) * tan - x[3] * math.sin(x[6]) * d_beta * tan
+              + x[3] * math.cos(x[6]) * steer_rate / cos ** 2) / lwb
+    return f + [dd_psi, d_beta]
+
+
 def _single_track_rhs(tau_n_m: float, steer_cmd_rad: float, p: PlantParams):
     """The single-track model's right-hand side in our state order (module docstring)."""
     from vehiclemodels.vehicle_dynamics_st import vehicle_dynamics_st
@@ -228,7 +250,9 @@ def _single_track_rhs(tau_n_m: float, steer_cmd_rad: float, p: PlantParams):
         x, y, th, v, phi, w, beta = s
         sv = min(1.0, max(-1.0, v * inv_eps))
         u = ((steer_cmd_rad - phi) * inv_tau_s, (drive - sv * rolling) * inv_m)
-        d = vehicle_dynamics_st([x, y, phi, v, th, w, beta], u, lib)    # (x, y, delta, v, psi, psi', beta)'
+        state = [x, y, phi, v, th, w, beta]                              # the library's order
+        d = (vehicle_dynamics_st(state, u, lib) if v > -LIBRARY_KINEMATIC_BELOW_MPS
+             else _kinematic_st(state, u, lib))                           # (x, y, delta, v, psi, psi', beta)'
         return (d[0], d[1], d[4], d[3], d[2], d[5], d[6])
 
     return f
