@@ -3,14 +3,17 @@ robot of ``trajectories`` (thesis section 5.3 assumes such a law exists).
 
 Kinematic level, on the rear axle (Kanayama et al. 1990):
 
-    v_d = v_r cos(e_th) + k_x e_x
+    v_d = v_r cos(e_th) + clip(k_x e_x, catchup)
     w_d = v_r kappa_r(t + tau_s) + v_r (k_y e_y + k_th sin(e_th))
 
 with (e_x, e_y) the reference's rear axle in the leader's frame and e_th the heading error.
 Linearised about the path the lateral error behaves like a second-order system with
 omega = v_r sqrt(k_y) and damping k_th / (2 sqrt(k_y)); the defaults give 1 rad/s and 0.7 at
 5 m/s. The curvature feed-forward is read one steering time constant ahead (preview), so
-the steering lag does not turn every change of curvature into a tracking error. Dynamic level: ``speed_steer`` (speed PI with the reference's acceleration as
+the steering lag does not turn every change of curvature into a tracking error. The
+catch-up term is clipped at ``catchup_mps``: a leader that fell behind (a slow start against a
+friction its speed integral has not yet learnt) closes the gap at that much over the
+reference's speed instead of racing at k_x e_x. Dynamic level: ``speed_steer`` (speed PI with the reference's acceleration as
 feed-forward; the integral takes up the unknown friction).
 """
 

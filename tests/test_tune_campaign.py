@@ -94,6 +94,24 @@ def test_the_shipped_lyapunov_defaults_are_the_tuner_output():
         assert getattr(defaults, name) == pytest.approx(value, rel=1e-5), name
 
 
+
+def test_every_shipped_tuning_file_is_a_scenario_or_a_gains_file_of_its_controller():
+    """hil/tuning holds the tuner's scenarios (they load, every follower on the controller the
+    file is named for) and its outputs (gains files a follower includes with gains_file)."""
+    import tomllib
+    from firmware_py.controllers import FORMATION_CONTROLLERS
+    files = sorted((ROOT / "hil" / "tuning").glob("*.toml"))
+    assert len(files) >= 5
+    for path in files:
+        controller = path.stem.split("-")[0]
+        raw = tomllib.loads(path.read_text())
+        if "followers" in raw:
+            sc = scenario.load(path)
+            assert {f.controller for f in sc.followers} == {controller}, path.name
+        else:
+            fields = {f.name for f in dataclasses.fields(FORMATION_CONTROLLERS[controller].Gains)}
+            assert raw and set(raw) <= fields, path.name
+
 SMALL = """
 name = "small"
 seed = 3

@@ -163,7 +163,7 @@ class FailsafeConfig:
     command_sanity_factor: float = 10.0     # a command beyond this times its limit is a fault, not saturation
     max_speed_mps: float = 15.0             # no drive torque beyond it (3x the thesis's 5 m/s)
     rejoin_distance_m: float = 25.0         # a followed robot farther than this: wait, do not chase it
-    max_accel_mps2: float = math.inf        # drive torque capped at m r a_max: no faster than the IMU can see
+    max_accel_mps2: float = math.inf        # drive torque capped at r (m a_max + rolling resistance): no faster than the IMU can see
 
 
 @dataclass(frozen=True)
