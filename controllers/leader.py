@@ -13,8 +13,9 @@ omega = v_r sqrt(k_y) and damping k_th / (2 sqrt(k_y)); the defaults give 1 rad/
 the steering lag does not turn every change of curvature into a tracking error. The
 catch-up term is clipped at ``catchup_mps``: a leader that fell behind (a slow start against a
 friction its speed integral has not yet learnt) closes the gap at that much over the
-reference's speed instead of racing at k_x e_x. Dynamic level: ``speed_steer`` (speed PI with the reference's acceleration as
-feed-forward; the integral takes up the unknown friction).
+reference's speed instead of racing at k_x e_x. Dynamic level: ``speed_steer`` (speed PI
+with the reference's acceleration as feed-forward; the integral takes up the unknown
+friction).
 """
 
 from __future__ import annotations

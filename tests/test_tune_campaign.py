@@ -94,7 +94,6 @@ def test_the_shipped_lyapunov_defaults_are_the_tuner_output():
         assert getattr(defaults, name) == pytest.approx(value, rel=1e-5), name
 
 
-
 def test_every_shipped_tuning_file_is_a_scenario_or_a_gains_file_of_its_controller():
     """hil/tuning holds the tuner's scenarios (they load, every follower on the controller the
     file is named for) and its outputs (gains files a follower includes with gains_file)."""
@@ -111,6 +110,7 @@ def test_every_shipped_tuning_file_is_a_scenario_or_a_gains_file_of_its_controll
         else:
             fields = {f.name for f in dataclasses.fields(FORMATION_CONTROLLERS[controller].Gains)}
             assert raw and set(raw) <= fields, path.name
+
 
 SMALL = """
 name = "small"

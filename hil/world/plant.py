@@ -38,10 +38,10 @@ drive torque as the model's longitudinal-acceleration input, ``(tau / r - s(v) (
 F_uF)) / m`` (the thesis's rolling friction; its lateral friction F_w is the tires' now). The
 state is (x, y, theta, v, phi, w, beta): the CG, the heading, the CG's speed, the steering
 angle, the yaw rate and the slip angle at the CG; the CG's velocity points along theta + beta.
-Below 0.1 m/s the library switches to its kinematic model;
-reversing takes that branch too (its tire equations assume forward motion and in reverse
-spin the body up without bound: ``_kinematic_st``, the library's branch written out for it). The thesis robot's parameters for
-it (``PlantParams``' defaults): mass, wheelbase and CG (at L/2) are the thesis's; the rest
+Below 0.1 m/s the library switches to its kinematic model; reversing takes that branch too
+(its tire equations assume forward motion and in reverse spin the body up without bound:
+``_kinematic_st``, the library's branch written out for it). The thesis robot's parameters
+for it (``PlantParams``' defaults): mass, wheelbase and CG (at L/2) are the thesis's; the rest
 are not in the thesis and come from the F1/10 car's parameter set of the F1TENTH gym (a
 1/10 car on the same library's model: 3.74 kg, wheelbase 0.3302 m, I_z 0.04712 kg m^2, CG
 height 0.074 m, friction coefficient 1.0489, cornering stiffness 4.718 / 5.4562 per rad
