@@ -1,9 +1,9 @@
-"""Scenario files (TOML), as ``../shared/design/scenario-format.md`` specifies.
+"""Scenario files (TOML).
 
 Every key is declared once below with its default (the thesis's values). Unknown keys are
 errors naming the key and the file.
 
-Additions to the contract (allowed by it): top-level ``control_rate_hz`` (50) and
+Beyond the basic format: top-level ``control_rate_hz`` (50) and
 ``plant_step_s`` (0.001); ``[leader]`` ``stop_decel_mps2`` (waypoints) and ``[leader.gains]``;
 ``[plant]`` ``friction_speed_eps_mps``, ``steer_rate_limit_radps``, ``actuation_delay_s``, and ``model``
 ("thesis", the design model; "single_track", the CommonRoad model with tire slip, with its

@@ -187,7 +187,7 @@ def test_closed_loop_replay_needs_a_follower(fleet_log):
 from firmware_py.hil.data.datasets import DATA
 
 needs_data = pytest.mark.skipif(not (DATA / "comma2k19-example").is_dir(),
-                                reason=f"the real recordings are not at {DATA} (../shared/data beside the checkout)")
+                                reason=f"the real recordings are not at {DATA}")
 
 
 @needs_data

@@ -1,4 +1,4 @@
-"""Crossbow MNAV100CA codec: pure bytes <-> messages, no I/O (``../shared/design/protocols.md``).
+"""Crossbow MNAV100CA codec: pure bytes <-> messages, no I/O.
 
 Device -> host frames: ``0x55 0x55``, a type byte, the payload, and a big-endian uint16
 checksum = sum of bytes [2 .. len-3].

@@ -1,6 +1,6 @@
 """The MNAV100CA driver: a transport, the codec, and the start-up command sequence.
 
-Start-up (``../shared/design/protocols.md``): the device talks at 38400 baud; the host sends
+Start-up: the device talks at 38400 baud; the host sends
 the scaled-mode and sample-rate commands, then the change-baud command, each at least
 ``COMMAND_SPACING_S`` after the previous one (the device drops commands that arrive back to
 back), and then reopens its side at 57600 baud. Both rates are configurable. Time is

@@ -1,7 +1,7 @@
 """When each MNAV100CA frame was sent, on the host's clock, however late it was read.
 
 The device's frames carry no time stamp: the IMU block, the GPS sub-packet and the R/C block
-of ``../shared/design/protocols.md`` account for every byte; the GPS ITOW is the receiver's
+(``codec``) account for every byte; the GPS ITOW is the receiver's
 fix epoch (4 Hz, only in 'N'/'I' frames), not the time of the frame's IMU sample. What the
 device does have is its own clock's cadence: it samples and sends a frame every period (50 Hz
 as configured). The frame count is the device's timer: frame n was sent at device time

@@ -413,7 +413,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("kind", choices=["comma2k19", "f1tenth"])
     p.add_argument("out", help="directory for the log")
     p.add_argument("--dataset", help="f1tenth: DS1..DS5 (default DS1)")
-    p.add_argument("--path", help="the recording's directory (default: ../shared/data/...)")
+    p.add_argument("--path", help="the recording's directory (default: the recording shipped in hil/data/recordings)")
     p.set_defaults(func=_cmd_import)
 
     p = sub.add_parser("compare", help="compare controllers on scenarios (markdown table)")

@@ -1,4 +1,4 @@
-"""Real vehicle recordings (``../shared/data``) as time-ordered streams of the drivers' messages
+"""Real vehicle recordings (``hil/data/recordings``, their sources and licences in its README) as time-ordered streams of the drivers' messages
 plus their own reference trajectory, so the navigation filter meets the world.
 
 * ``comma2k19``: a Toyota RAV4 on a highway, 60 s. IMU [forward, right, down] at ~104 Hz (the
@@ -29,7 +29,7 @@ import pymap3d
 
 from firmware_py.kernel.messages import GpsFix, ImuSample
 
-DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
+DATA = Path(__file__).resolve().parent / "recordings"
 G = 9.80665
 
 

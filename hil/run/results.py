@@ -3,7 +3,7 @@
 The runner (``firmware_py.hil.run.sim``) records per control tick each follower's formation
 (``FollowerTrace``) and, with emulated sensors, each robot's navigation errors against the
 truth (``record_navigation``); ``SimRun`` holds the run. ``summarise`` is
-its result, following the contract of ``../shared/design/scenario-format.md``: errors over the
+its result: errors over the
 last 25 % of the run from the true poses, the settling time, the non-finite commands, the
 closest two robots came, the loop's timing, the radio's load and the estimation errors.
 ``summary_table`` and ``compare_table`` are the terminal tables of the ``sim`` and
