@@ -14,9 +14,11 @@ Assumption: the latency is symmetric (the request took as long as the answer). T
 one sample is half the asymmetry, ``(d_out - d_back) / 2``, never more than ``rtt / 2``. The
 samples with the smallest round trip bound that error most tightly, so the estimate is fitted
 over the ``fit_samples`` lowest-RTT samples of the last ``window_samples``, leaving out any
-whose round trip exceeds the best one's by more than ``max_excess_rtt_s`` (a request or answer
-that waited in a buffer, as while the other robot starts up: one such sample of a second's
-round trip would move a mean of five by 0.1 s): a least-squares
+whose round trip exceeds the best one's by more than ``max_excess_rtt_s`` (25 ms, about one
+50 Hz tick: the spread that stamping each end at its receive tick gives; a request or answer
+that waited longer did so on one leg, in a buffer while the other robot started or behind a
+busy machine's other processes, and its offset errs by half the wait: one sample of a second's
+round trip would move a mean of five by 0.1 s, two of 50 ms a mean of five by 10 ms): a least-squares
 line (offset and drift) when those samples span at least ``drift_span_s``, else their mean
 offset with no drift. ``error_bound_us`` is half the largest round trip among the samples used:
 each of them is within it of the truth whatever the asymmetry, and so is their mean (the fit at
@@ -60,7 +62,7 @@ class TimeSyncConfig:
     drift_span_s: float = 20.0
     max_drift_ppm: float = 500.0
     max_rtt_s: float = 2.0
-    max_excess_rtt_s: float = 0.1
+    max_excess_rtt_s: float = 0.025
     clock_jump_s: float = 0.5
     jump_confirm_samples: int = 3
 
@@ -171,3 +173,14 @@ def update(state: TimeSyncState, ts1_ns: float, tc1_ns: float, now_ns: float) ->
 def offset_us(state: TimeSyncState, local_now_us: float) -> float | None:
     """The other's clock minus ours at our ``local_now_us`` (None before ``min_samples``)."""
     return None if state.estimate is None else state.estimate.at(local_now_us)
+
+
+def report(state: TimeSyncState) -> dict:
+    """The estimator's record for a summary: its counters, the estimate, and the samples in the
+    window (our clock's time, offset and round trip, us) with which were fitted."""
+    e = state.estimate
+    return {"accepted": state.accepted, "refused": state.refused, "outliers": state.outliers,
+            "clock_resets": state.clock_resets,
+            "estimate": None if e is None else {"offset_us": e.offset_us, "drift_ppm": e.drift_ppm,
+                                                "error_bound_us": e.error_bound_us, "samples": e.samples},
+            "samples": [[s.local_us, s.offset_us, s.rtt_us] for s in state.samples]}

@@ -76,6 +76,20 @@ def test_a_sample_that_waited_in_a_buffer_is_not_fitted():
     assert abs(ts.offset_us(loose, 5e6) - 3_700_000.0) > 50_000.0
 
 
+def test_answers_that_waited_a_tick_or_two_on_a_busy_machine_are_not_fitted():
+    """Five exchanges, 20 ms each way; two answers waited 50 ms more (the answering robot's
+    tick late behind other processes), so their offsets read 25 ms low. The estimate is the
+    three prompt ones'; a margin of 0.1 s would have fitted all five and erred by 10 ms."""
+    def run(config):
+        state, t = ts.TimeSyncState(config), 10**9
+        for k, wait in enumerate((0, 50_000_000, 0, 50_000_000, 0)):
+            s0 = t + k * 10**9
+            state = ts.update(state, s0, s0 + 20_000_000 + 3_700_000_000, s0 + 40_000_000 + wait)
+        return ts.offset_us(state, 5e6) - 3_700_000.0
+    assert run(ts.TimeSyncConfig()) == pytest.approx(0.0, abs=1.0)
+    assert run(ts.TimeSyncConfig(max_excess_rtt_s=0.1)) == pytest.approx(-10_000.0, abs=1.0)
+
+
 def test_absurd_samples_are_refused_and_outliers_dropped():
     state = ts.TimeSyncState()
     for state, now_us, true_us in exchanges(state, np.random.default_rng(1), 20):
