@@ -8,24 +8,41 @@ export OPENBLAS_NUM_THREADS := 1
 
 .PHONY: demo demo-realtime test bench table campaign tune-lyapunov clean
 
-$(STAMP): pyproject.toml
+HIL    := $(VENV)/.installed-hil
+# the project's bytecode, as pip compiles it into a robot's install: the HIL's robot processes
+# run from this tree and start as fast as a robot's only with it (PYTHONDONTWRITEBYTECODE
+# environments never write it); recompiles what changed only
+COMPILE := $(PY) -m compileall -q -j0 firmware_py drivers estimator controllers hil >/dev/null
+
+$(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
-	touch $(STAMP)
 
-demo: $(STAMP)
+# the demo needs the HIL extra only; the tests need everything
+$(HIL): pyproject.toml | $(VENV)/bin/python
+	$(PY) -m pip install --quiet -e '.[hil]'
+	touch $(HIL)
+
+$(STAMP): pyproject.toml | $(VENV)/bin/python
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $(STAMP) $(HIL)
+
+demo: $(HIL)
+	$(COMPILE)
 	$(PY) -m firmware_py sim hil/scenarios/thesis-fullstack.toml --report out/thesis-fullstack
 
 # the same fleet in real time, one OS process per robot over pseudo-terminals (2 minutes)
-demo-realtime: $(STAMP)
+demo-realtime: $(HIL)
+	$(COMPILE)
 	$(PY) -m firmware_py sim hil/scenarios/thesis-fullstack.toml --realtime --report out/thesis-realtime \
 	  --run-dir out/thesis-realtime/run
 
 test: $(STAMP)
+	$(COMPILE)
 	$(PY) -m pytest
 
 bench: $(STAMP)
+	$(COMPILE)
 	$(PY) -m firmware_py bench sim --json out/bench-sim.json
 	$(PY) -m firmware_py bench riccati --json out/bench-riccati.json
 	$(PY) -m firmware_py bench runtime --json out/bench-runtime.json

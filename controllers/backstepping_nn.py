@@ -32,6 +32,13 @@ formation only. On the design model e2 goes to zero and the integral with it; on
 tire slip the body slides outward in every turn and the kinematic law alone leaves e2 standing
 (the single-track plant: 19.8 mm on the thesis circle without it, 0.45 mm with k_I = 0.5/s).
 
+An integral of the speed error in the torque law (``ki_v_per_s``; 0, none, by default):
+T += r m clip(k_Iv * integral of e_v dt, +-``iv_max_mps2``), the integral held while the torque
+is at its limit in the direction it would grow. The network's e-modification leaks its
+weights towards zero, so against a friction far above the nominal one it settles short of
+the force needed and k11 e_v carries the rest with a standing speed error; the integral
+removes it. The robust gains (``hil/tuning/backstepping_nn-robust.toml``) use it.
+
 Scheduled on speed (the thesis has one speed, 5 m/s): above ``sched_mps`` (6 m/s) K_wF grows
 as v_L / sched_mps. The lateral loop's yaw-rate demand K_wF e2 / d turns the heading, and the
 heading moves the follower sideways at v_L; a fixed K_wF tuned at 5 m/s leaves the follower
@@ -87,6 +94,8 @@ class Gains:
     sched_mps: float = 6.0       # above this leader speed K_wF grows as v_L / sched (see above)
     ki_per_s: float = 0.5        # integral of e2 in (68), 1/s (see above; 0: none)
     i_limit_m_s: float = 0.5     # the integral's clip, m s
+    ki_v_per_s: float = 0.0      # integral of e_v in the torque channel, 1/s (0: none; see above)
+    iv_max_mps2: float = 15.0    # that integral's clip, m/s^2
 
     def validate(self) -> None:
         if self.angular_law not in ("corrected", "printed"):
@@ -94,7 +103,7 @@ class Gains:
         if len(self.nn_input_scale) != N_INPUTS:
             raise ValueError(f"nn_input_scale needs {N_INPUTS} values, got {len(self.nn_input_scale)}")
         check_signs(self, ("k_vf", "k", "k_wf", "k1", "k4", "k_fp", "nn_gain", "min_speed_mps", "sched_mps"),
-                    ("k3", "k_v", "nn_k", "ki_per_s", "i_limit_m_s"))
+                    ("k3", "k_v", "nn_k", "ki_per_s", "i_limit_m_s", "ki_v_per_s", "iv_max_mps2"))
 
 
 @dataclass(frozen=True)
@@ -103,6 +112,7 @@ class Memory:
     w: np.ndarray                 # (nn_neurons, 2), read-only
     t_us: int | None = None
     integral_m_s: float = 0.0     # the integral of e2 (thesis formation)
+    integral_v_mps2: float = 0.0  # ki_v times the integral of e_v, m/s^2
 
 
 def check(params: FollowerParams[Gains]) -> None:
@@ -172,7 +182,7 @@ def step(follower: VehicleState, leader: LeaderState, setpoint: FormationSetpoin
     tan_phi = math.tan(phi_f)
     k11 = g.k1 + model.d_m * v_f * tan_phi * tan_phi / (length * length)
     k22 = g.k4 - 1.0 / model.steer_tau_s
-    tau = model.wheel_radius_m * model.mass_kg * (k11 * e_fd[0] + f_hat[0])
+    tau = model.wheel_radius_m * model.mass_kg * (k11 * e_fd[0] + f_hat[0] + memory.integral_v_mps2)
     u = model.steer_tau_s * (k22 * e_fd[1] + f_hat[1])
 
     w_new = nn.update(memory.w, phi, e_fd, g.nn_gain, g.nn_k, dt, g.nn_discretisation)
@@ -187,6 +197,12 @@ def step(follower: VehicleState, leader: LeaderState, setpoint: FormationSetpoin
     integral = memory.integral_m_s
     if params.formation == "thesis" and abs(follower.speed_mps) >= g.min_speed_mps:
         integral = min(max(integral + err.e2_m * dt, -g.i_limit_m_s), g.i_limit_m_s)
+    # conditional integration: the speed integral stops growing while the torque is at its limit
+    integral_v = memory.integral_v_mps2
+    limit = model.drive_torque_limit_n_m
+    if g.ki_v_per_s > 0.0 and math.isfinite(e_fd[0]) and not (abs(tau) >= limit and tau * e_fd[0] > 0.0):
+        integral_v = min(max(integral_v + g.ki_v_per_s * float(e_fd[0]) * dt, -g.iv_max_mps2), g.iv_max_mps2)
     internals["integral_m_s"] = integral
-    return StepResult(DriveCommand(follower.t_us, tau, u), Memory(memory.basis, w_new, follower.t_us, integral),
-                      internals)
+    internals["integral_v_mps2"] = integral_v
+    return StepResult(DriveCommand(follower.t_us, tau, u),
+                      Memory(memory.basis, w_new, follower.t_us, integral, integral_v), internals)

@@ -2,24 +2,27 @@
 
     A^T S + S A + Q - S B R^-1 B^T S = 0,   K = R^-1 B^T S
 
-Two methods, both on LAPACK, measured on this problem (5x5, two inputs; see the README):
+Two methods, both on numpy's LAPACK (``numpy.linalg``: no scipy on the robot), measured on
+this problem (5x5, two inputs; see the README):
 
 * **Warm start** (the control loop's case): Newton-Kleinman steps from the previous tick's
   solution, each a Lyapunov equation (A - BK)^T S + S (A - BK) = -(Q + K^T R K) solved in
-  Kronecker form by one ``dgesv`` in the 15 unknowns of the symmetric S (the operator comes
+  Kronecker form by one ``solve`` (LAPACK dgesv) in the 15 unknowns of the symmetric S (the operator comes
   from a linear map of A built once). A step's result must be positive definite
   (Cholesky), which holds exactly when the previous gain still stabilises A; then the
   iteration converges quadratically to the stabilising solution, usually in 1-2 steps.
 * **Cold start and fallback**: the stable invariant subspace of the Hamiltonian
-  H = [[A, -G], [-Q, -A^T]], G = B R^-1 B^T, from one ``dgeev`` call (MacFarlane-Potter). For a
-  complex pair dgeev returns the real and imaginary parts of the eigenvector as two real
-  columns, which span the same subspace, so S = X2 X1^-1 needs no complex arithmetic.
+  H = [[A, -G], [-Q, -A^T]], G = B R^-1 B^T, from one ``eig`` call (LAPACK dgeev;
+  MacFarlane-Potter). Of a complex pair of stable eigenvalues the real and imaginary parts
+  of one eigenvector are taken as two real columns, which span the same subspace, so
+  S = X2 X1^-1 needs no complex arithmetic.
 
 For comparison, ``scipy.linalg.solve_continuous_are`` (balancing + QZ) costs about 470 us here.
 Every solution is checked: a Newton step's result must be positive definite and its CARE
 residual bound (below) under ``tol``; H must have exactly n stable eigenvalues and none near
 the imaginary axis, and the Hamiltonian solution's residual must be under ``tol`` (else up
-to two Newton steps polish it). Residuals are max-abs, relative to max |Q|. Anything else
+to two Newton steps polish it). Residuals are max-abs, relative to the larger of max |Q| and
+max |S G S| (the equation's terms: a large S carries a larger rounding floor). Anything else
 raises ``RiccatiError``.
 
 ``gain_with_bias`` handles the SDRE's augmented bias state: z is stable and uncontrollable
@@ -32,10 +35,45 @@ Single-threaded BLAS is set on import of ``firmware_py``; at these sizes threads
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import lapack
+
+_LinAlgError = np.linalg.LinAlgError
+MAX_NEWTON = 3          # Newton-Kleinman steps from a warm start before the Hamiltonian method
+try:
+    # numpy's LAPACK gufuncs themselves, without numpy.linalg's checking wrappers: a 15x15
+    # solve costs 3.1 us through them and 9.7 us through np.linalg.solve here, a 5x5 Cholesky
+    # 1.4 against 5.0. The solver checks every result itself (finite; its residual). Should a
+    # numpy no longer have them, the public functions serve (slower; a test runs both).
+    from numpy.linalg import _umath_linalg as _gufunc
+    if not (hasattr(_gufunc, "solve") and hasattr(_gufunc, "cholesky_lo")):
+        _gufunc = None
+except ImportError:
+    _gufunc = None
+
+
+def _lin_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """a^-1 b, or None when a is singular (inside ``np.errstate(all="ignore")``)."""
+    if _gufunc is None:
+        try:
+            return np.linalg.solve(a, b)
+        except _LinAlgError:
+            return None
+    x = _gufunc.solve(a, b, signature="dd->d")
+    return x if math.isfinite(x.sum()) else None
+
+
+def _positive_definite(s: np.ndarray) -> bool:
+    """Whether the symmetric s has a Cholesky factor (inside ``np.errstate(all="ignore")``)."""
+    if _gufunc is None:
+        try:
+            np.linalg.cholesky(s)
+            return True
+        except _LinAlgError:
+            return False
+    return math.isfinite(_gufunc.cholesky_lo(s, signature="d->d").sum())
 
 
 class RiccatiError(ArithmeticError):
@@ -104,37 +142,46 @@ class CareProblem:
                    float(np.abs(q).max()), _readonly(np.array(cols).T), _readonly(upper), _readonly(full.ravel()))
 
 
-def _newton_step(p: CareProblem, a: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, float] | None:
+def _newton_step(p: CareProblem, a: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, float, float] | None:
     """One Newton-Kleinman step from S: solve (A - G S)^T S+ + S+ (A - G S) = -(Q + S G S) in the
-    n(n+1)/2 unknowns of the symmetric S+. Returns (S+, max error of that linear solve), or
-    None when S+ is not positive definite (then the gain of S does not stabilise A)."""
+    n(n+1)/2 unknowns of the symmetric S+. Returns (S+, max error of that linear solve, the
+    residuals' scale max(max |Q|, max |S G S|)), or None when S+ is not positive definite (then
+    the gain of S does not stabilise A)."""
     n = a.shape[0]
     k = p.upper.size
     sg = s @ p.g
-    rhs = -(p.q + sg @ s).take(p.upper).reshape(k, 1)
+    sgs = sg @ s
+    scale = max(p.q_max, float(np.abs(sgs).max()))
+    rhs = -(p.q + sgs).take(p.upper).reshape(k, 1)
     m = (p.lyap @ (a - sg.T).ravel()).reshape(k, k)
-    _, _, x, info = lapack.dgesv(m, rhs)
-    if info != 0:
+    x = _lin_solve(m, rhs)
+    if x is None:
         return None
-    solve_error = float(np.abs(m @ x - rhs).max())
     s_new = x.take(p.full).reshape(n, n)
-    _, info = lapack.dpotrf(s_new)
-    return (s_new, solve_error) if info == 0 else None
+    if not _positive_definite(s_new):
+        return None
+    return s_new, float(np.abs(m @ x - rhs).max()), scale
 
 
 def _residual(p: CareProblem, a: np.ndarray, s: np.ndarray) -> float:
-    """max |A^T S + S A + Q - S G S| relative to max |Q|."""
+    """max |A^T S + S A + Q - S G S| relative to max(max |Q|, max |S G S|)."""
     ats = a.T @ s
+    sgs = s @ p.g @ s
     res = ats + ats.T
     res += p.q
-    res -= s @ p.g @ s
-    return float(np.abs(res).max()) / p.q_max
+    res -= sgs
+    return float(np.abs(res).max()) / max(p.q_max, float(np.abs(sgs).max()))
 
 
 def solve(p: CareProblem, a: np.ndarray, warm: np.ndarray | None = None, tol: float = 1e-9,
-          max_newton: int = 3) -> CareSolution:
+          max_newton: int = MAX_NEWTON) -> CareSolution:
     """The stabilising solution for this A, or ``RiccatiError``; ``warm``: a nearby solution
     (the previous tick's) to start Newton-Kleinman from."""
+    with np.errstate(all="ignore"):       # a failed solve is a NaN, checked
+        return _solve(p, a, warm, tol, max_newton)
+
+
+def _solve(p: CareProblem, a: np.ndarray, warm: np.ndarray | None, tol: float, max_newton: int) -> CareSolution:
     n = a.shape[0]
     if warm is not None and warm.shape == (n, n):
         # After a Newton-Kleinman step S+ from S, exactly A^T S+ + S+ A + Q - S+ G S+ =
@@ -146,10 +193,10 @@ def solve(p: CareProblem, a: np.ndarray, warm: np.ndarray | None = None, tol: fl
             result = _newton_step(p, a, s)
             if result is None:
                 break
-            s_new, solve_error = result
+            s_new, solve_error, scale = result
             ds = s_new - s
             s = s_new
-            residual = (float(np.abs(ds @ p.g @ ds).max()) + solve_error) / p.q_max
+            residual = (float(np.abs(ds @ p.g @ ds).max()) + solve_error) / scale
             if residual <= tol:
                 return CareSolution(s, p.r_inv_bt @ s, residual, "newton", step)
             if not residual <= 1e-4:       # also NaN: hand over to the checked method
@@ -161,17 +208,24 @@ def solve(p: CareProblem, a: np.ndarray, warm: np.ndarray | None = None, tol: fl
     h[:n, n:] = -p.g
     h[n:, :n] = -p.q
     h[n:, n:] = -a.T
-    wr, _, _, vr, info = lapack.dgeev(h, compute_vl=0)
-    if info != 0:
-        raise RiccatiError(f"eigenvalue solver failed (dgeev info {info})")
+    try:
+        w, v = np.linalg.eig(h)
+    except _LinAlgError as e:
+        raise RiccatiError(f"eigenvalue solver failed ({e})") from None
+    wr = w.real
     stable = wr < 0.0
     abs_wr = np.abs(wr)
     if int(stable.sum()) != n or abs_wr.min() <= 1e-9 * max(1.0, float(abs_wr.max())):
         raise RiccatiError("no stabilising solution: the Hamiltonian has eigenvalues on or near "
                            "the imaginary axis (A, B not stabilisable or Q not detectable here)")
-    x = vr[:, stable]
-    _, _, s_t, info = lapack.dgesv(x[:n].T, x[n:].T)
-    if info != 0:
+    if np.iscomplexobj(v):
+        # one column per real eigenvalue, two (Re, Im) per complex pair (its upper member)
+        wi = w.imag
+        x = np.concatenate((v.real[:, stable & (wi >= 0.0)], v.imag[:, stable & (wi > 0.0)]), axis=1)
+    else:
+        x = v[:, stable]
+    s_t = _lin_solve(x[:n].T, x[n:].T)
+    if s_t is None:
         raise RiccatiError("no stabilising solution: the stable subspace is not a graph (X1 singular)")
     s = 0.5 * (s_t + s_t.T)
     residual = _residual(p, a, s)
@@ -218,12 +272,14 @@ def gain_with_bias(p: BiasedProblem, a: np.ndarray, warm: np.ndarray | None = No
         if not np.isfinite(a[n]).all():
             raise RiccatiError("A is not finite")
         raise ValueError("the last state must be a stable, uncontrollable bias state")
-    sol = solve(p.errors, a[:n, :n], warm, tol)
-    m = a[:n, :n].T - sol.s @ p.errors.g          # A_cl^T, A_cl = A - G S11
-    m.flat[::n + 1] += a[n, n]
-    _, _, x, info = lapack.dgesv(m, sol.s @ a[:n, n])
-    if info != 0:
+    with np.errstate(all="ignore"):       # a failed solve is a NaN, checked
+        sol = _solve(p.errors, a[:n, :n], warm, tol, MAX_NEWTON)
+        m = a[:n, :n].T - sol.s @ p.errors.g          # A_cl^T, A_cl = A - G S11
+        m.flat[::n + 1] += a[n, n]
+        x = _lin_solve(m, (sol.s @ a[:n, n]).reshape(n, 1))
+    if x is None:
         raise RiccatiError("feed-forward solve failed")
+    x = x[:, 0]
     k = np.empty((p.r_inv_bt.shape[0], n + 1))
     k[:, :n] = sol.k
     k[:, n] = -(p.r_inv_bt @ x)                    # S12 = -x

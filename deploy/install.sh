@@ -10,11 +10,15 @@
 #   CONFIG=/etc/firmware_py/robot.toml
 #   SRC=<this checkout>            the project root (holds pyproject.toml)
 #   ROBOT_TOML=SRC/deploy/robot.toml   the example config installed when CONFIG does not exist
+#                                  (a follower; deploy/leader.toml for the leader)
+#   FLEET_PASSPHRASE_FILE=         the fleet's signing passphrase (its first line), for every
+#                                  robot after the first; without it a missing key is made
+#                                  from a new passphrase (step 6)
 #   DESTDIR=                       a root prefix for every path written (packaging, tests). With
 #                                  DESTDIR set, the system steps below are skipped unless their
 #                                  command is given explicitly (e.g. SYSTEMCTL=true).
 #   PYTHON=python3 PIP=PREFIX/venv/bin/pip USERADD=useradd USERMOD=usermod GROUPADD=groupadd
-#   UDEVADM=udevadm SYSTEMCTL=systemctl   the commands run (override to stub them out)
+#   UDEVADM=udevadm SYSTEMCTL=systemctl CHOWN=chown   the commands run (override to stub them out)
 set -eu
 
 usage() { sed -n '2,18s/^# \{0,1\}//p' "$0"; }
@@ -52,6 +56,7 @@ USERMOD=$(cmd "${USERMOD:-}" usermod)
 GROUPADD=$(cmd "${GROUPADD:-}" groupadd)
 UDEVADM=$(cmd "${UDEVADM:-}" udevadm)
 SYSTEMCTL=$(cmd "${SYSTEMCTL:-}" systemctl)
+CHOWN=$(cmd "${CHOWN:-}" chown)
 
 say() { echo "install.sh: $*"; }
 die() { echo "install.sh: error: $*" >&2; exit 1; }
@@ -112,7 +117,42 @@ else
     run install -D -m 0644 "$ROBOT_TOML" "$DESTDIR$CONFIG"
 fi
 
-# 6. systemd: load the unit; enable and start it (restart it if it runs: the new code and unit)
+# 6. the fleet's signing key, if the config names one ([link] signing_key_file): made once,
+#    never overwritten. It is the SHA-256 of a passphrase, as MAVProxy's `signing key
+#    PASSPHRASE` makes its key, so one passphrase gives every robot and base station of the
+#    fleet the same key. The passphrase: FLEET_PASSPHRASE_FILE's first line (the fleet's, from
+#    the first robot installed), else a new one, kept root-only in KEY.passphrase.
+KEY_FILE=$(sed -n 's/^[[:space:]]*signing_key_file[[:space:]]*=[[:space:]]*"\([^"]*\)".*/\1/p' "$DESTDIR$CONFIG" | head -n 1)
+if [ -z "$KEY_FILE" ]; then
+    say "no [link] signing_key_file in $CONFIG: this robot's link is not signed"
+elif [ -e "$DESTDIR$KEY_FILE" ]; then
+    say "keep the existing signing key $DESTDIR$KEY_FILE"
+else
+    case "$KEY_FILE" in /*) ;; *) die "[link] signing_key_file must be an absolute path: $KEY_FILE" ;; esac
+    run install -d -m 0755 "$(dirname "$DESTDIR$KEY_FILE")"
+    if [ -n "${FLEET_PASSPHRASE_FILE:-}" ]; then
+        [ -f "$FLEET_PASSPHRASE_FILE" ] || die "FLEET_PASSPHRASE_FILE=$FLEET_PASSPHRASE_FILE: no such file"
+        PASSPHRASE=$(head -n 1 "$FLEET_PASSPHRASE_FILE")
+        NEW_PASSPHRASE=0
+    else
+        PASSPHRASE=$(head -c 18 /dev/urandom | base64 | tr '+/' '-_')
+        NEW_PASSPHRASE=1
+    fi
+    # MAVProxy takes the passphrase as one word of ASCII
+    case "$PASSPHRASE" in ''|*[!!-~]*) die "the fleet passphrase must be printable ASCII without spaces" ;; esac
+    (umask 077 && printf '%s' "$PASSPHRASE" | sha256sum | cut -c1-64 > "$DESTDIR$KEY_FILE.tmp")
+    chmod 0640 "$DESTDIR$KEY_FILE.tmp"
+    sys chown "$CHOWN" "root:$SERVICE_USER" "$DESTDIR$KEY_FILE.tmp"
+    mv -f "$DESTDIR$KEY_FILE.tmp" "$DESTDIR$KEY_FILE"
+    say "made the signing key $DESTDIR$KEY_FILE (0640, root:$SERVICE_USER)"
+    if [ "$NEW_PASSPHRASE" -eq 1 ]; then
+        (umask 077 && printf '%s\n' "$PASSPHRASE" > "$DESTDIR$KEY_FILE.passphrase")
+        say "the fleet passphrase is in $DESTDIR$KEY_FILE.passphrase (root only): install the other robots"
+        say "  with FLEET_PASSPHRASE_FILE=<a copy of it>; base stations: README, 'The fleet key'"
+    fi
+fi
+
+# 7. systemd: load the unit; enable and start it (restart it if it runs: the new code and unit)
 sys systemctl "$SYSTEMCTL" daemon-reload
 if [ "$START" -eq 0 ]; then
     say "--no-start: not enabled; later: systemctl enable --now $UNIT"

@@ -1,10 +1,18 @@
-"""The navigation filter: an extended Kalman filter (filterpy) over the car-like model.
+"""The navigation filter: an extended Kalman filter over the car-like model.
 
-State x (filterpy's vocabulary: x, P, F, Q, H, R, y, S):
+The filter's two steps are filterpy's ``ExtendedKalmanFilter`` equations written out in numpy
+(``Ekf`` below; the prediction P = F P F^T + Q with the nonlinear x = f(x, u), the update
+in Joseph form), in filterpy's vocabulary: x, P, F, Q, H, R, y, S, K. Written by hand
+because filterpy's EKF module imports ``scipy.linalg`` and its package import pulls in
+``scipy.stats``: 60 MiB of a robot process whose whole budget is 48. A test steps both on
+the same inputs and requires the same x and P (``tests/test_nav_filter.py``), so a change of
+filterpy's equations shows.
+
+State x:
 
     0 px, 1 py      position of the reference point (the IMU / GPS antenna) in the local
                     tangent plane, east and north, metres (origin: the first good fix or
-                    the configured one; geodesy by pymap3d)
+                    the configured one; geodesy by ``kernel.geodesy``)
     2 theta         heading, counter-clockwise from east
     3 v             longitudinal speed of the rear axle
     4 phi           steering angle (the robot has no sensor for it)
@@ -76,7 +84,6 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
 
 from firmware_py.kernel.angles import wrap_angle
 from firmware_py.kernel.messages import ImuSample, VehicleState
@@ -165,21 +172,42 @@ class NavEstimate:
     heading_ok: bool
 
 
-class _EKF(ExtendedKalmanFilter):
-    """filterpy's EKF with the nonlinear state transition of the car-like model."""
+class Ekf:
+    """An extended Kalman filter's state and its two steps, as filterpy's
+    ``ExtendedKalmanFilter`` computes them (``predict`` with ``predict_x`` = ``fx``, and
+    ``update`` with a Jacobian and a measurement function), without its bookkeeping. The
+    process noise ``Q`` is diagonal here and kept as its diagonal, ``q``."""
 
-    fx = None
+    def __init__(self, dim_x: int, fx) -> None:
+        self.x = np.zeros(dim_x)
+        self.P = np.eye(dim_x)
+        self.F = np.eye(dim_x)
+        self.q = np.ones(dim_x)
+        self.fx = fx
+        self._I = np.eye(dim_x)
 
-    def predict_x(self, u=0):
+    def predict(self, u) -> None:
+        """x = fx(x, u), P = F P F' + diag(q): new arrays (the old ones stay as they were)."""
         self.x = self.fx(self.x, u)
+        p = self.F @ self.P @ self.F.T
+        p.flat[::p.shape[0] + 1] += self.q
+        self.P = p
+
+    def update(self, y: np.ndarray, h: np.ndarray, r: np.ndarray) -> None:
+        """y: the innovation z - h(x); h: the measurement's Jacobian at x; r: its covariance."""
+        pht = self.P @ h.T
+        s = h @ pht + r
+        k = pht @ np.linalg.inv(s)
+        self.x = self.x + k @ y
+        i_kh = self._I - k @ h
+        self.P = i_kh @ self.P @ i_kh.T + k @ r @ k.T
 
 
 class NavFilter:
     def __init__(self, config: NavConfig = NavConfig()) -> None:
         self.cfg = config
-        self.ekf = _EKF(dim_x=N, dim_z=2)
-        self.ekf.fx = self._fx
-        self.ekf.x = np.zeros(N)
+        self.ekf = Ekf(N, self._fx)
+        self._f = np.eye(N)                   # the transition's Jacobian, its entries set by _F
         self.ekf.x[KW] = 1.0
         c = config
         self.ekf.P = np.diag([c.initial_position_sigma_m ** 2] * 2 + [c.initial_heading_sigma_rad ** 2,
@@ -227,7 +255,7 @@ class NavFilter:
     def _F(self, x: np.ndarray, dt: float, w: float) -> np.ndarray:
         c, s = math.cos(x[TH]), math.sin(x[TH])
         lever = self.cfg.lever_m
-        f = np.eye(N)
+        f = self._f                # the identity but for these entries, every one set each call
         f[PX, TH] = (-x[V] * s - lever * w * c) * dt
         f[PX, V] = c * dt
         f[PX, BG] = lever * s * dt
@@ -237,24 +265,24 @@ class NavFilter:
         f[TH, BG] = -dt
         f[V, BA] = -dt
         f[V, BG] = -2.0 * lever * w * dt
-        if self.steer_cmd_rad is not None:
-            f[PHI, PHI] = 1.0 - dt / self.cfg.steer_tau_s
+        f[PHI, PHI] = 1.0 - dt / self.cfg.steer_tau_s if self.steer_cmd_rad is not None else 1.0
         return f
 
     def _Q(self, dt: float) -> np.ndarray:
+        """The process noise's diagonal (the position's is 0: it integrates the speed)."""
         c = self.cfg
-        q = np.zeros((N, N))
-        q[TH, TH] = c.gyro_sigma_radps ** 2 * dt
-        q[V, V] = c.accel_sigma_mps2 ** 2 * dt
-        q[PHI, PHI] = c.steer_model_sigma_radps ** 2 * dt if self.steer_cmd_rad is not None else 0.1 ** 2 * dt
-        q[BG, BG] = c.gyro_bias_walk_radps2 ** 2 * dt
-        q[BA, BA] = c.accel_bias_walk_mps3 ** 2 * dt
-        q[KW, KW] = c.wheel_scale_walk_per_s ** 2 * dt
+        q_th = c.gyro_sigma_radps ** 2 * dt
+        q_v = c.accel_sigma_mps2 ** 2 * dt
         if self._accel_saturated:
-            q[V, V] += (c.saturated_accel_sigma_mps2 * dt) ** 2
+            q_v += (c.saturated_accel_sigma_mps2 * dt) ** 2
         if self._gyro_saturated:
-            q[TH, TH] += (c.saturated_gyro_sigma_radps * dt) ** 2
-        return q
+            q_th += (c.saturated_gyro_sigma_radps * dt) ** 2
+        q_phi = c.steer_model_sigma_radps ** 2 * dt if self.steer_cmd_rad is not None else 0.1 ** 2 * dt
+        q = [0.0] * N
+        q[TH], q[V], q[PHI] = q_th, q_v, q_phi
+        q[BG], q[BA], q[KW] = c.gyro_bias_walk_radps2 ** 2 * dt, c.accel_bias_walk_mps3 ** 2 * dt, \
+            c.wheel_scale_walk_per_s ** 2 * dt
+        return np.array(q)
 
     # -- inputs -------------------------------------------------------------------------
 
@@ -276,7 +304,7 @@ class NavFilter:
         if dt > self.cfg.imu_gap_count_s:
             self.counters.imu_gaps += 1      # bridged at this sample's rate, the noise growing with dt
         dt = min(dt, self.cfg.max_imu_gap_s)
-        x0, p0 = self.ekf.x.copy(), self.ekf.P.copy()
+        x0, p0 = self.ekf.x, self.ekf.P      # predict makes new arrays: these stay as they were
         w = w_meas - self.ekf.x[BG]
         c = self.cfg
         self._accel_saturated = abs(a_meas) >= 0.999 * c.accel_full_scale_mps2
@@ -291,7 +319,7 @@ class NavFilter:
             w_meas = math.copysign(max(c.gyro_full_scale_radps, w_model), w_meas) + x[BG]
             w = w_meas - x[BG]
         self.ekf.F = self._F(self.ekf.x, dt, w)
-        self.ekf.Q = self._Q(dt)
+        self.ekf.q = self._Q(dt)
         self.ekf.predict(u=(dt, w_meas, a_meas))
         self._w = w_meas - self.ekf.x[BG]
         self._a_meas = a_meas
@@ -412,14 +440,8 @@ class NavFilter:
             self._set_speed(speed_mps, dv, r)
             self._speed_initialised = True    # the first reading starts the speed
             return
-
-        def h(x):
-            return np.array((x[KW] * (x[V] - dv),))
-
-        def jac(x):
-            return self._row({V: x[KW], KW: x[V] - dv})
-
-        if self._update("wheel_speed", np.array((speed_mps,)), h, jac, np.array(((r,),))):
+        x = self.ekf.x
+        if self._update_scalar("wheel_speed", speed_mps - x[KW] * (x[V] - dv), self._row({V: x[KW], KW: x[V] - dv}), r):
             self._wheel_rejecting_since_us = None
         elif self.cfg.gate and math.isfinite(speed_mps):
             if self._wheel_rejecting_since_us is None:
@@ -454,20 +476,16 @@ class NavFilter:
         if self._still_since_us is not None and \
                 (self.t_us - self._still_since_us) * 1e-6 >= self.cfg.stationary_hold_s:
             # standing still: the true yaw rate is zero, so the gyro reads its bias
-            self._update("stationary", np.array((w_meas,)), lambda x: np.array((x[BG],)),
-                         lambda x: self._row({BG: 1.0}), np.array(((self.cfg.stationary_rate_sigma_radps ** 2,),)))
+            self._update_scalar("stationary", w_meas - x[BG], self._row({BG: 1.0}),
+                                self.cfg.stationary_rate_sigma_radps ** 2)
             return
         if abs(x[V]) < self.cfg.carlike_min_speed_mps:
             return
         length = self.cfg.wheelbase_m
-
-        def h(x):
-            return np.array((w_meas - x[BG] - x[V] * math.tan(x[PHI]) / length,))
-
-        def jac(x):
-            t = math.tan(x[PHI])
-            return self._row({BG: -1.0, V: -t / length, PHI: -x[V] * (1.0 + t * t) / length})
-        self._update("carlike", np.zeros(1), h, jac, np.array(((self.cfg.carlike_sigma_radps ** 2,),)))
+        t = math.tan(x[PHI])
+        self._update_scalar("carlike", -(w_meas - x[BG] - x[V] * t / length),
+                            self._row({BG: -1.0, V: -t / length, PHI: -x[V] * (1.0 + t * t) / length}),
+                            self.cfg.carlike_sigma_radps ** 2)
 
     def heading(self, heading_rad: float, sigma_rad: float | None = None) -> None:
         if self.t_us is None or not math.isfinite(heading_rad):
@@ -477,9 +495,8 @@ class NavFilter:
             self.ekf.P[TH, TH] = (sigma_rad or self.cfg.heading_sigma_rad) ** 2
             self.initialised_heading = True
             return
-        z = np.array((self.ekf.x[TH] + wrap_angle(heading_rad - self.ekf.x[TH]),))   # no 2 pi jumps
-        self._update("heading", z, lambda x: np.array((x[TH],)), lambda x: self._row({TH: 1.0}),
-                     np.array((((sigma_rad or self.cfg.heading_sigma_rad) ** 2,),)))
+        self._update_scalar("heading", wrap_angle(heading_rad - self.ekf.x[TH]), self._row({TH: 1.0}),   # no 2 pi jumps
+                            (sigma_rad or self.cfg.heading_sigma_rad) ** 2)
 
     def set_pose(self, east_m: float, north_m: float, heading_rad: float, sigma_m: float = 0.05,
                  sigma_rad: float = 0.01) -> None:
@@ -495,9 +512,10 @@ class NavFilter:
 
     @staticmethod
     def _row(entries: dict[int, float]) -> np.ndarray:
-        h = np.zeros((1, N))
+        """A one-row measurement's Jacobian (N,) from its non-zero entries."""
+        h = np.zeros(N)
         for i, v in entries.items():
-            h[0, i] = v
+            h[i] = v
         return h
 
     def _velocity_then(self, x: np.ndarray, t_us: float) -> tuple[np.ndarray, np.ndarray]:
@@ -532,8 +550,6 @@ class NavFilter:
         ekf = self.ekf
         h = hjac(ekf.x)
         y = z - hx(ekf.x)
-        if len(z) == 1:
-            return self._update_scalar(name, float(y[0]), h[0], float(r[0, 0]))
         s = h @ ekf.P @ h.T + r
         try:
             d2 = float(y @ np.linalg.solve(s, y))
@@ -542,16 +558,20 @@ class NavFilter:
         if self.cfg.gate and not d2 <= CHI2_999[len(z)]:
             self.counters.rejected[name] = self.counters.rejected.get(name, 0) + 1
             return False
-        x0, p0 = ekf.x.copy(), ekf.P.copy()
-        ekf.update(z, HJacobian=lambda _x: h, Hx=hx, R=r)
+        x0, p0 = ekf.x, ekf.P                # update makes new arrays: these stay as they were
+        ekf.update(y, h, r)
         self.counters.accepted[name] = self.counters.accepted.get(name, 0) + 1
         return self._finish(x0, p0)
 
     def _update_scalar(self, name: str, y: float, h: np.ndarray, r: float) -> bool:
-        """A one-row measurement: the same Kalman update as filterpy's (the optimal gain,
-        for which its Joseph form equals P - K h P), without its general matrix path: these
-        run several times per tick (wheel speed, the car-like constraint), the vector GPS
-        update stays filterpy's."""
+        """A one-row measurement, its innovation ``y`` (z - h(x)), Jacobian ``h`` (N,) and
+        variance ``r``: the same Kalman update as ``Ekf.update`` (the optimal gain, for which
+        its Joseph form equals P - P h' h P / s), without the general matrix path: these run
+        several times per tick (wheel speed, the car-like constraint). A non-finite ``y`` (the
+        measurement) is rejected."""
+        if not math.isfinite(y):
+            self.counters.rejected[name] = self.counters.rejected.get(name, 0) + 1
+            return False
         ekf = self.ekf
         ph = ekf.P @ h
         s = float(h @ ph) + r
@@ -561,14 +581,11 @@ class NavFilter:
         if self.cfg.gate and not y * y / s <= CHI2_999[1]:
             self.counters.rejected[name] = self.counters.rejected.get(name, 0) + 1
             return False
-        k = ph / s
-        x = ekf.x + k * y
-        p = ekf.P - np.outer(k, ph)
-        p += p.T
-        p *= 0.5
+        x = ekf.x + ph * (y / s)
+        p = ekf.P - ph[:, None] * (ph / s)      # P - ph ph' / s
         # the new state and covariance are built aside: taken only when finite and with a
         # positive diagonal (the old ones stay otherwise, nothing to undo)
-        if not (math.isfinite(y) and math.isfinite(x.sum()) and math.isfinite(p.sum())) or p.diagonal().min() <= 0.0:
+        if not math.isfinite(x.sum() + p.sum()) or p.diagonal().min() <= 0.0:
             self.counters.numerical_resets += 1
             return False
         x[TH] = wrap_angle(x[TH])

@@ -14,3 +14,4 @@ import-linter, see ``.importlinter``):
 """
 
 __version__ = "0.1.0"
+ERROR_PREFIX = "firmware_py: error:"     # what every command line error begins with

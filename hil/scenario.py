@@ -35,10 +35,12 @@ from firmware_py.controllers.trajectories import TrajectorySpec
 from firmware_py.controllers.vehicle import VehicleModel
 from firmware_py.drivers.mnav import codec as mnav_codec
 from firmware_py.kernel import thesis_robot
+from firmware_py.kernel.messages import FormationSetpoint
 from firmware_py.kernel.tables import TableError, load_toml, parse, pop_table
 from firmware_py.onboard import config as robot_config_mod
 from firmware_py.onboard.config import VehicleTable
 from firmware_py.onboard.robot import RobotSpec
+from firmware_py.hil import SCENARIOS_DIR
 from firmware_py.hil.world.actuators import ActuatorSpread
 from firmware_py.hil.world import plant as plant_model
 from firmware_py.hil.world.plant import PlantParams
@@ -151,7 +153,7 @@ class RobotTables:
                             v.drive_torque_limit_n_m)
 
 
-def _robot_spec(robot_t: dict[str, Any], source: str) -> RobotTables:
+def robot_tables(robot_t: dict[str, Any], source: str) -> RobotTables:
     where = f"{source} [robot]"
     for key, value in robot_t.items():
         if key not in ROBOT_TABLES:
@@ -342,6 +344,17 @@ def from_dict(raw: dict[str, Any], source: str = "<memory>") -> Scenario:
         raise ScenarioError(str(exc)) from None
 
 
+# A scenario's tables and what each is parsed into: the one list (from_dict and the generated
+# reference, docs/scenario-format.md, read it). "top": the keys outside any table;
+# "followers" and "faults": each [[followers]] / [[faults]] entry; [followers.gains]: the
+# follower's controller's Gains (docs/parameters.md); [robot.TABLE]: the robot config's own
+# tables of ROBOT_TABLES (docs/robot-config.md).
+TABLES: dict[str, type] = {
+    "top": _Top, "plant": PlantParams, "leader": LeaderSpec, "followers": FollowerTable, "sensors": SensorsSpec,
+    "radio": RadioSpec, "gcs": GcsSpec, "world": WorldSpec, "actuators": ActuatorSpread, "faults": FaultSpec,
+}
+
+
 def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
     table = dict(raw)
     plant_t = pop_table(table, "plant", source)
@@ -354,7 +367,7 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
     sensors_t = pop_table(table, "sensors", source)
     followers_raw = table.pop("followers", [])
     faults_raw = table.pop("faults", [])
-    top = parse(_Top, table, source)
+    top = parse(TABLES["top"], table, source)
     _positive(top.duration_s, f"{source} duration_s")
     _positive(top.control_rate_hz, f"{source} control_rate_hz")
     if not 0.0 < top.plant_step_s <= 0.001:
@@ -364,7 +377,7 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         raise ScenarioError(f"{source}: the control period 1/{top.control_rate_hz} s must be a whole "
                             f"number of plant steps of {top.plant_step_s} s")
 
-    plant = parse(PlantParams, plant_t, f"{source} [plant]")
+    plant = parse(TABLES["plant"], plant_t, f"{source} [plant]")
     if plant.model not in plant_model.SUPPORTED_MODELS:
         raise ScenarioError(f"{source} [plant] model: {plant.model!r} is not supported yet (its tire and wheel "
                             f"parameters are not derived for the thesis robot); one of {plant_model.SUPPORTED_MODELS}")
@@ -382,7 +395,7 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         else:
             _positive(getattr(plant, f.name), f"{source} [plant] {f.name}")
 
-    leader = parse(LeaderSpec, leader_t, f"{source} [leader]")
+    leader = parse(TABLES["leader"], leader_t, f"{source} [leader]")
     _positive(leader.speed_mps, f"{source} [leader] speed_mps")
     if leader.trajectory == "waypoints" and not leader.waypoints:
         raise ScenarioError(f"{source} [leader] waypoints: trajectory 'waypoints' needs [[x_m, y_m], ...]")
@@ -391,12 +404,12 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         raise ScenarioError(f"{source} [leader] radius_m: {leader.radius_m} m is tighter than the robot can "
                             f"turn ({min_radius:.2f} m at the steering limit)")
 
-    robot = _robot_spec(robot_t, source)
+    robot = robot_tables(robot_t, source)
     radio = None
     if radio_t is not None:
         if not isinstance(radio_t, dict):
             raise ScenarioError(f"{source} radio: expected a table")
-        radio = parse(RadioSpec, radio_t, f"{source} [radio]")
+        radio = parse(TABLES["radio"], radio_t, f"{source} [radio]")
         _positive(radio.rate_hz, f"{source} [radio] rate_hz")
         if radio.latency_s < 0.0:
             raise ScenarioError(f"{source} [radio] latency_s: must not be negative")
@@ -416,11 +429,11 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
     if gcs_t is not None:
         if not isinstance(gcs_t, dict):
             raise ScenarioError(f"{source} gcs: expected a table")
-        gcs = parse(GcsSpec, gcs_t, f"{source} [gcs]")
+        gcs = parse(TABLES["gcs"], gcs_t, f"{source} [gcs]")
         if not gcs.url:
             raise ScenarioError(f"{source} [gcs] url: required (e.g. \"udpout:127.0.0.1:14550\")")
 
-    sensors = parse(SensorsSpec, sensors_t, f"{source} [sensors]")
+    sensors = parse(TABLES["sensors"], sensors_t, f"{source} [sensors]")
     for key in ("gps_profile", "gps_epochs"):
         if sensors.mode == "truth" and key in sensors_t:
             raise ScenarioError(f"{source} [sensors] {key}: applies to mode = 'emulated' only")
@@ -447,7 +460,7 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
             raise ScenarioError(f"{where}: expected a table")
         ft = dict(ft)
         gains_t = pop_table(ft, "gains", where)
-        spec = parse(FollowerTable, ft, where)
+        spec = parse(TABLES["followers"], ft, where)
         where = f"{source} [[followers]] {spec.name!r}"
         if spec.name in names:
             raise ScenarioError(f"{where} name: {spec.name!r} is used twice (or is 'leader')")
@@ -461,7 +474,9 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
                                 f"extra_control = {str(gains_t['extra_control']).lower()}")
         if spec.follows not in names:
             raise ScenarioError(f"{where} follows: {spec.follows!r} is not the leader or an earlier follower")
-        _positive(spec.separation_m, f"{where} separation_m")
+        bad = FormationSetpoint.range_error(spec.separation_m, spec.bearing_deg)
+        if bad:
+            raise ScenarioError(f"{where} {bad}")
         if not spec.leash_m >= 0.0:
             raise ScenarioError(f"{where} leash_m: expected >= 0 (0: no leash), got {spec.leash_m!r}")
         module = FORMATION_CONTROLLERS[spec.controller]
@@ -486,7 +501,7 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         where = f"{source} [[faults]] #{i + 1}"
         if not isinstance(ft, dict):
             raise ScenarioError(f"{where}: expected a table")
-        fault = parse(FaultSpec, dict(ft), where)
+        fault = parse(TABLES["faults"], dict(ft), where)
         _check_fault(fault, ft, where)
         if fault.target and fault.target not in names:
             raise ScenarioError(f"{where} target: no robot {fault.target!r}")
@@ -505,7 +520,7 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
     if faults and sensors.mode != "emulated":
         raise ScenarioError(f"{source} [[faults]]: fault injection needs [sensors] mode = \"emulated\" "
                             f"(the faults act on the devices and the radio of the full stack)")
-    world = parse(WorldSpec, world_t, f"{source} [world]")
+    world = parse(TABLES["world"], world_t, f"{source} [world]")
     if not (math.isfinite(world.clock_offset_s) and world.clock_offset_s >= 0.0):
         raise ScenarioError(f"{source} [world] clock_offset_s: must be a finite number of seconds >= 0, "
                             f"got {world.clock_offset_s!r}")
@@ -514,7 +529,7 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
     if sensors.mode != "emulated" and world.clock_keys():
         raise ScenarioError(f"{source} [world] {', '.join(world.clock_keys())}: the robots' own clocks act only in "
                             f"full-stack runs ([sensors] mode = \"emulated\")")
-    actuators = parse(ActuatorSpread, actuators_t, f"{source} [actuators]")
+    actuators = parse(TABLES["actuators"], actuators_t, f"{source} [actuators]")
     for key in (f.name for f in dataclasses.fields(ActuatorSpread)):
         value = getattr(actuators, key)
         if not 0.0 <= value < (1.0 if key.endswith(("error", "deadband")) else math.inf):
@@ -527,5 +542,24 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
                     leader, tuple(followers), sensors, radio, robot, source, gcs, tuple(faults), world, actuators)
 
 
+def shipped() -> list[str]:
+    """The names of the scenarios shipped in ``hil/scenarios``."""
+    return sorted(p.stem for p in SCENARIOS_DIR.glob("*.toml"))
+
+
+def resolve(path: str | Path) -> Path:
+    """A scenario file: ``path`` if it exists, else a bare name (``thesis-sec5`` or
+    ``thesis-sec5.toml``) of a shipped scenario; a missing file lists the shipped names."""
+    p = Path(path)
+    if p.exists() or p.parent != Path("."):
+        return p
+    candidate = SCENARIOS_DIR / (p.name if p.suffix == ".toml" else f"{p.name}.toml")
+    if candidate.is_file():
+        return candidate
+    raise ScenarioError(f"{path}: no such scenario file, nor a shipped scenario (shipped: {', '.join(shipped())})")
+
+
 def load(path: str | Path) -> Scenario:
+    """The scenario in the file ``path`` (or shipped under that name: ``resolve``)."""
+    path = resolve(path)
     return from_dict(load_toml(path, ScenarioError, "scenario"), str(path))

@@ -75,6 +75,29 @@ def test_torque_law_with_the_exact_f_is_the_steady_torque():
     assert out.command.steer_cmd_rad == pytest.approx(0.0, abs=1e-9)
 
 
+def test_speed_integral_grows_with_a_standing_speed_error_and_holds_at_the_torque_limit():
+    """ki_v > 0: a follower 0.5 m/s slower than its v_FD gets k_Iv e_v dt more of it each tick
+    (in m/s^2) in its torque; while the torque is at its limit the integral does not grow."""
+    leader, follower = on_circle()
+    slow = dataclasses.replace(follower, speed_mps=follower.speed_mps - 0.5)
+    p = params(ki_v_per_s=2.0, nn_gain=1e-9)
+    mem = bnn.init(p, 0)
+    taus = []
+    for k in range(5):
+        out = bnn.step(dataclasses.replace(slow, t_us=20_000 * k), leader, SETPOINT, p, mem)
+        mem = out.memory
+        taus.append(out.command.tau_drive_n_m)
+    e_v = out.internals["e_v_mps"]
+    assert e_v == pytest.approx(0.5, abs=0.02)
+    assert mem.integral_v_mps2 == pytest.approx(5 * 2.0 * e_v * 0.02, rel=0.05)
+    assert np.all(np.diff(taus) > 0.0)                     # each tick adds r m k_Iv e_v dt
+    none = bnn.step(slow, leader, SETPOINT, params(nn_gain=1e-9), bnn.init(params(), 0))
+    assert none.memory.integral_v_mps2 == 0.0
+    tight = FollowerParams(dataclasses.replace(MODEL, drive_torque_limit_n_m=1.0), p.gains)
+    held = bnn.step(slow, leader, SETPOINT, tight, bnn.Memory(mem.basis, mem.w, None, 0.0, 3.0))
+    assert held.command.tau_drive_n_m > 1.0 and held.memory.integral_v_mps2 == 3.0   # at the limit: held
+
+
 def test_step_is_pure_and_deterministic():
     leader, follower = on_circle()
     follower = dataclasses.replace(follower, x_m=follower.x_m + 0.3, speed_mps=4.0)

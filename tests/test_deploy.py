@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from firmware_py.kernel.files import read_key
+
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
 UNIT = DEPLOY / "firmware-py.service"
@@ -135,6 +137,7 @@ def test_unit_settings():
     assert one(u, "Service", "WatchdogSec") == "2s"
     assert one(u, "Service", "Restart") == "on-failure"
     assert one(u, "Service", "RestartSec") == "1s"
+    assert "2" in one(u, "Service", "RestartPreventExitStatus").split()     # a config error: no restart loop
     assert int(one(u, "Unit", "StartLimitBurst")) > 0 and one(u, "Unit", "StartLimitIntervalSec")
     assert one(u, "Service", "ExecStart") == "@PREFIX@/venv/bin/python -m firmware_py run --config @CONFIG@"
     assert one(u, "Service", "User") == "@USER@" and one(u, "Service", "Group") == "@USER@"
@@ -316,6 +319,7 @@ def test_install_lands_files_and_never_overwrites_the_config(installed, tmp_path
     assert not list(unit.parent.glob("*.tmp"))
 
     # a robot's own edits survive a second run; everything else is the same
+    key_before = (root / "etc/firmware_py/fleet.key").read_bytes()
     config.write_text("# this robot's own settings\n")
     unit_before = unit.read_bytes()
     second = run_install(tmp_path, **env)
@@ -323,9 +327,15 @@ def test_install_lands_files_and_never_overwrites_the_config(installed, tmp_path
     assert config.read_text() == "# this robot's own settings\n"
     assert "keep the existing config" in second.stdout
     assert unit.read_bytes() == unit_before
+    assert (root / "etc/firmware_py/fleet.key").read_bytes() == key_before
+    assert "no [link] signing_key_file" in second.stdout        # its own config names none
+    third = run_install(tmp_path, **{**env, "CONFIG": "/etc/firmware_py/other.toml"})
+    assert "keep the existing signing key" in third.stdout      # a config naming the key: kept
+    (root / "etc/firmware_py/other.toml").unlink()
     files = sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
     assert files == sorted(["etc/firmware_py/robot.toml", "etc/systemd/system/firmware-py.service",
-                            "etc/udev/rules.d/99-firmware-py.rules"])
+                            "etc/udev/rules.d/99-firmware-py.rules", "etc/firmware_py/fleet.key",
+                            "etc/firmware_py/fleet.key.passphrase"])
 
 
 def test_install_no_start_and_destdir_skips(tmp_path):
@@ -345,3 +355,65 @@ def test_install_refuses_without_an_example_config(tmp_path):
            "ROBOT_TOML": str(tmp_path / "missing.toml")}
     proc = run_install(tmp_path, **env)
     assert proc.returncode != 0 and "no example" in proc.stderr
+
+
+# --- the fleet key and a first start --------------------------------------------------------
+
+
+def mavproxy_key(passphrase: str) -> bytes:
+    """The key MAVProxy's ``signing key PASSPHRASE`` sets (its own function)."""
+    from MAVProxy.modules.mavproxy_signing import SigningModule
+    return SigningModule.passphrase_to_key(None, passphrase)
+
+
+def test_install_makes_the_fleet_key_from_a_new_passphrase_the_way_mavproxy_does(installed):
+    root, _, _, proc = installed
+    key, phrase = root / "etc/firmware_py/fleet.key", root / "etc/firmware_py/fleet.key.passphrase"
+    assert key.stat().st_mode & 0o777 == 0o640 and phrase.stat().st_mode & 0o777 == 0o600
+    passphrase = phrase.read_text().strip()
+    assert len(passphrase) >= 20 and " " not in passphrase
+    assert read_key(key) == mavproxy_key(passphrase)
+    assert "FLEET_PASSPHRASE_FILE" in proc.stdout
+
+
+def test_install_with_the_fleets_passphrase_gives_every_robot_the_same_key(tmp_path):
+    keys = []
+    for robot, toml in (("leader", DEPLOY / "leader.toml"), ("f1", DEPLOY / "robot.toml")):
+        (tmp_path / robot).mkdir()
+        (tmp_path / "fleet.passphrase").write_text("correct-horse-battery-staple\n")
+        env = {"DESTDIR": str(tmp_path / robot / "root"), "PREFIX": str(_prefix_with_python(tmp_path / robot)),
+               **STUBBED, "ROBOT_TOML": str(toml), "FLEET_PASSPHRASE_FILE": str(tmp_path / "fleet.passphrase")}
+        proc = run_install(tmp_path / robot, **env)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        assert not (tmp_path / robot / "root/etc/firmware_py/fleet.key.passphrase").exists()
+        keys.append(read_key(tmp_path / robot / "root/etc/firmware_py/fleet.key"))
+    assert keys[0] == keys[1] == mavproxy_key("correct-horse-battery-staple")
+
+
+def test_install_refuses_a_passphrase_mavproxy_cannot_take(tmp_path):
+    (tmp_path / "p").write_text("two words\n")
+    env = {"DESTDIR": str(tmp_path / "root"), "PREFIX": str(_prefix_with_python(tmp_path)), **STUBBED,
+           "FLEET_PASSPHRASE_FILE": str(tmp_path / "p")}
+    proc = run_install(tmp_path, **env)
+    assert proc.returncode != 0 and "printable ASCII without spaces" in proc.stderr
+    assert not (tmp_path / "root/etc/firmware_py/fleet.key").exists()
+
+
+@pytest.mark.parametrize("toml", ["robot.toml", "leader.toml"])
+def test_the_installed_config_starts_and_without_its_key_is_a_config_error(tmp_path, toml):
+    """A first deployment: install.sh into a root, then the installed config (its key path
+    moved into that root) starts the runtime; with the key gone it exits 2, naming the file,
+    which the unit does not restart (RestartPreventExitStatus=2)."""
+    root = tmp_path / "root"
+    env = {"DESTDIR": str(root), "PREFIX": str(_prefix_with_python(tmp_path)), **STUBBED, "ROBOT_TOML": str(DEPLOY / toml)}
+    assert run_install(tmp_path, **env).returncode == 0
+    config = root / "etc/firmware_py/robot.toml"
+    config.write_text(config.read_text().replace('"/etc/firmware_py/fleet.key"', f'"{root}/etc/firmware_py/fleet.key"'))
+    run = [sys.executable, "-m", "firmware_py", "run", "--config", str(config), "--duration", "1.5"]
+    started = subprocess.run(run, capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert started.returncode == 0, started.stderr
+    assert "stopped (duration)" in started.stderr       # its devices absent, the loop ran and stopped cleanly
+    (root / "etc/firmware_py/fleet.key").unlink()
+    refused = subprocess.run(run, capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert refused.returncode == 2 and f"{root}/etc/firmware_py/fleet.key" in refused.stderr, refused.stderr
+    assert "Traceback" not in refused.stderr

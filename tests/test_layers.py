@@ -44,3 +44,29 @@ def test_layers_refuse_an_on_board_module_that_imports_the_simulator(tmp_path, m
     run = subprocess.run([str(lint), "--no-cache", str(ROOT / ".importlinter")], cwd=tmp_path,
                          env={"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"}, capture_output=True, text=True)
     assert run.returncode != 0 and "firmware_py.onboard.bad -> firmware_py.hil.run.sim" in run.stdout
+
+
+def test_the_cli_names_the_extra_of_every_optional_package():
+    """``cli.EXTRA_OF`` (a command that needs a package a robot's install leaves out names the
+    extra to install) agrees with pyproject's extras, both ways."""
+    import importlib.metadata as md
+    import re
+
+    from firmware_py.tools.cli import EXTRA_OF
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    extra_of_dist = {}
+    for extra in ("hil", "tools"):
+        for req in project["optional-dependencies"][extra]:
+            name = re.split(r"[<>=\[; ]", req, maxsplit=1)[0].lower().replace("_", "-")
+            if name != "firmware-py":
+                extra_of_dist.setdefault(name, extra)
+    dists_of = md.packages_distributions()
+    named = {}
+    for module, extra in EXTRA_OF.items():
+        for dist in dists_of[module]:
+            named[dist.lower().replace("_", "-")] = extra
+    assert {d: e for d, e in named.items() if d in extra_of_dist} == named, "a module of no extra"
+    assert named == extra_of_dist
+    robot = {re.split(r"[<>=\[; ]", r, maxsplit=1)[0] for r in project["dependencies"]}
+    assert robot == {"numpy", "pyserial", "pymavlink"}

@@ -198,7 +198,7 @@ def test_tlog_is_readable_by_pymavlink(run, tmp_path):
 def test_plots_are_written(run, tmp_path):
     log, _ = run
     paths = logtool.plot(log, "f1", tmp_path / "plots")
-    assert [p.name for p in paths] == ["f1_track.png", "f1_commands.png", "f1_speed.png"]
+    assert [p.name for p in paths] == ["f1_track.png", "f1_commands.png", "f1_speed.png", "f1_formation.png"]
     for p in paths:
         data = p.read_bytes()
         assert data.startswith(b"\x89PNG\r\n\x1a\n") and len(data) > 5000
@@ -207,7 +207,9 @@ def test_plots_are_written(run, tmp_path):
 def test_a_log_without_data_skips_plots_and_exports_empty(tmp_path):
     with Recorder(tmp_path / "log", "bare") as rec:
         rec.event(5, "event", severity=6, text="hello")
-    assert logtool.plot(tmp_path / "log", None, tmp_path / "plots") == []
+    with pytest.raises(logtool.NothingToPlot, match="'bare' has nothing to plot"):
+        logtool.plot(tmp_path / "log", None, tmp_path / "plots")
+    assert not (tmp_path / "plots").exists() or not list((tmp_path / "plots").iterdir())
     paths = logtool.export_csv(tmp_path / "log", None, tmp_path / "csv")
     assert [p.name for p in paths] == ["events.csv", "raw.csv"]
     counts = logtool.export_tlog(tmp_path / "log", None, tmp_path / "bare.tlog")
@@ -246,6 +248,56 @@ def test_garbage_and_empty_segments_are_counted_not_raised(tmp_path):
     assert i["read"]["skipped_bytes"] == 400 and i["segments"]["count"] == 2
     assert i["first_t_us"] is None and i["duration_s"] is None
     assert "no records" in logtool.format_info(i)
-    assert logtool.plot(d, None, tmp_path / "plots") == []
+    with pytest.raises(logtool.NothingToPlot):                  # garbage: counted, and nothing to draw
+        logtool.plot(d, None, tmp_path / "plots")
     assert len(logtool.export_csv(d, None, tmp_path / "csv")) == 2
     assert logtool.export_tlog(d, None, tmp_path / "j.tlog")["frames_in"] == 0
+
+
+def test_a_fleet_folder_is_every_robot(run, tmp_path, capsys):
+    """``log info|export|plot`` on a fleet's log folder (no --robot): each robot in turn."""
+    from firmware_py.tools.cli import main
+    log, _ = run
+    assert main(["log", "info", str(log), "--json", str(tmp_path / "info.json")]) == 0
+    out = capsys.readouterr().out
+    names = log_names(log)
+    assert all(f"== {name} ==" in out for name in names)
+    assert sorted(json.loads((tmp_path / "info.json").read_text())) == names
+    assert main(["log", "export", str(log), "--to", "tlog", "--out", str(tmp_path / "tlogs")]) == 0
+    assert sorted(p.name for p in (tmp_path / "tlogs").iterdir()) == sorted(f"{n}.tlog" for n in names)
+    assert main(["log", "plot", str(log), "--out", str(tmp_path / "plots")]) == 0
+    plots = {p.name for p in (tmp_path / "plots").iterdir()}
+    assert {"f1_formation.png", "f2_formation.png", "leader_track.png", "f1.truth_track.png"} <= plots
+    assert "leader_formation.png" not in plots                  # a leader follows nobody
+    capsys.readouterr()
+    assert main(["log", "info", str(log), "--robot", "f1"]) == 0   # one robot of it, as before
+    assert "== " not in capsys.readouterr().out
+
+
+def test_every_follower_records_its_formation_error_from_its_own_estimate(run):
+    log, rate = run
+    for robot in ROBOTS:
+        errors = [json.loads(r.payload) for r in read_log(log / f"{robot}.00000.fwrec")
+                  if r.kind == TOPIC and r.name == "FormationError"]
+        if robot == "leader":
+            assert errors == []
+            continue
+        assert len(errors) > 0.8 * DURATION_S * rate           # every tick the law ran
+        assert set(errors[0]) == {"t_us", "separation_error_m", "bearing_error_deg", "e1_m", "e2_m", "e3_rad"}
+        assert all(abs(e["bearing_error_deg"]) <= 180.0 for e in errors)
+        assert abs(errors[-1]["separation_error_m"]) < abs(errors[0]["separation_error_m"])   # it converges
+
+
+def test_export_raw_gives_one_ports_bytes_for_dump(run, tmp_path, capsys):
+    from firmware_py.tools.cli import main
+    log, _ = run
+    sent = b"".join(r.payload for r in read_log(log / "f1.00000.fwrec") if r.kind == RAW_IN and r.name == "mnav")
+    assert main(["log", "export", str(log), "--robot", "f1", "--raw", "mnav", "--out", str(tmp_path / "m.bin")]) == 0
+    assert (tmp_path / "m.bin").read_bytes() == sent and len(sent) > 1000
+    capsys.readouterr()
+    assert main(["dump", str(tmp_path / "m.bin"), "--device", "mnav"]) == 0
+    counters = json.loads(capsys.readouterr().out.splitlines()[-1])
+    assert counters["frames"] > 100 and counters["checksum_errors"] == counters["garbage_bytes"] == 0
+    assert main(["log", "export", str(log), "--robot", "f1", "--raw", "can0", "--out", str(tmp_path / "c.bin")]) == 2
+    assert "no port 'can0' (its ports: encoder, mnav, pwm, radio)" in capsys.readouterr().err
+    assert not (tmp_path / "c.bin").exists()

@@ -19,6 +19,8 @@ from firmware_py.onboard.robot_params import build_params
 from firmware_py.controllers.vehicle import VehicleModel
 
 BIN = Path(sys.executable).parent
+PARM = Path(__file__).resolve().parents[1] / "deploy" / "robot.parm"
+
 DURATION_S = 30.0
 
 
@@ -68,7 +70,12 @@ url = "udpout:127.0.0.1:{port}"
 name = "f1"
 controller = "sdre"
 """)
-    n_params = len(build_params(RobotSpec("f1", 2, "follower", VehicleModel(), controller="sdre")))
+    registry = build_params(RobotSpec("f1", 2, "follower", VehicleModel(), controller="sdre"))
+    n_params = len(registry)
+    # the shipped defaults file (deploy/robot.toml's): every name one this robot has
+    shipped = dict(line.split(",") for line in PARM.read_text().splitlines() if line and not line.startswith("#"))
+    shipped = {name: float(value) for name, value in shipped.items()}
+    assert set(shipped) == set(registry.names())
     result = tmp_path / "result.json"
     runtime = subprocess.Popen([sys.executable, "-m", "firmware_py", "sim", str(scenario_file), "--result", str(result),
                                 "--realtime", "--tlogs", str(tmp_path / "tlogs"), "--no-progress"],
@@ -87,6 +94,10 @@ controller = "sdre"
         gcs.stdin.write("param show SDRE_ALPHA\n")
         gcs.stdin.flush()
         out.wait_for(r"SDRE_ALPHA\s+2\.5\b", 10)
+        gcs.stdin.write(f"param load {PARM}\n")
+        gcs.stdin.flush()
+        loaded = out.wait_for(r"Loaded (\d+) parameters from .*robot\.parm \(changed (\d+)\)", 10)
+        time.sleep(1.0)
         gcs.stdin.write("mode HOLD\n")
         gcs.stdin.flush()
         out.wait_for(r"DO_SET_MODE: ACCEPTED", 10)
@@ -102,7 +113,20 @@ controller = "sdre"
 
     final = json.loads(result.read_text())["robots"]["f1"]
     assert final["mode"] == "stop"
-    assert final["params_changed"] == {"SDRE_ALPHA": 2.5}
+    # param load read every line of the shipped file, knew every name, and set what differed on
+    # this robot (the scenario's robot differs from the shipped config in a few values) to the
+    # file's value, SDRE_ALPHA back from 2.5 among them
+    assert int(loaded.group(1)) == n_params
+    assert not [ln for ln in out.seen if "Unknown parameter" in ln or "Invalid line" in ln]
+    sets = {m.group(1): float(m.group(2))
+            for m in (re.search(r"changed (\w+) from \S+ to (\S+)$", ln) for ln in out.seen) if m}
+    assert len(sets) == int(loaded.group(2)) and "SDRE_ALPHA" in sets
+    for name, value in sets.items():
+        assert abs(value - shipped[name]) <= 1e-6 * max(1.0, abs(shipped[name])), name
+    changed = final["params_changed"]                     # the robot took them (as float32)
+    assert set(changed) <= set(sets)
+    for name, value in changed.items():
+        assert abs(value - shipped[name]) <= 1e-6 * max(1.0, abs(shipped[name])), name
     dump = subprocess.run([str(BIN / "mavlogdump.py"), "--types", "PARAM_SET,PARAM_VALUE,COMMAND_LONG,COMMAND_ACK,"
                            "FILE_TRANSFER_PROTOCOL,HEARTBEAT", str(tmp_path / "tlogs" / "f1.tlog")],
                           capture_output=True, text=True, timeout=60)
@@ -110,6 +134,7 @@ controller = "sdre"
     text = dump.stdout
     assert "PARAM_SET" in text and "SDRE_ALPHA" in text
     assert re.search(r"PARAM_VALUE \{param_id : SDRE_ALPHA, param_value : 2\.5", text)
+    assert len(re.findall(r"PARAM_SET \{", text)) == 1 + len(sets)     # the set, then the load's
     assert re.search(r"COMMAND_ACK \{command : 176, result : 0", text)
     assert "FILE_TRANSFER_PROTOCOL" in text and "HEARTBEAT" in text
 

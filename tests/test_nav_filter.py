@@ -390,3 +390,41 @@ def test_a_moving_robot_takes_its_heading_from_the_gps_course_not_the_magnetomet
     nav.imu(mag_imu(20_000, 0.3))
     nav.imu(ImuSample(40_000, 0.0, 0.0, -9.81, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 25.0, 25.0, 25.0, 0.0, 0.0))
     assert nav.counters.mag_alignments == 0 and not nav.estimate().heading_ok
+
+
+def test_the_filters_steps_are_filterpys_extended_kalman_filter():
+    """``Ekf`` is filterpy's ExtendedKalmanFilter written out in numpy (the robot does not import
+    filterpy, whose package import pulls in scipy.stats): over random predictions and 2-row
+    updates both give the same x and P, so a change of filterpy's equations shows here."""
+    from filterpy.kalman import ExtendedKalmanFilter
+
+    from firmware_py.estimator.nav_filter import Ekf
+
+    rng = np.random.default_rng(3)
+    n = 8
+
+    def fx(x, u):
+        return x + u * np.sin(x)                 # any nonlinear transition
+
+    class Reference(ExtendedKalmanFilter):
+        def predict_x(self, u=0):
+            self.x = fx(self.x, u)
+
+    ours, ref = Ekf(n, fx), Reference(dim_x=n, dim_z=2)
+    a = rng.normal(size=(n, n))
+    ours.x, ours.P = rng.normal(size=n), a @ a.T + np.eye(n)
+    ref.x, ref.P = ours.x.copy(), ours.P.copy()
+    for _ in range(50):
+        f = np.eye(n) + 0.05 * rng.normal(size=(n, n))
+        q = np.diag(rng.uniform(1e-4, 1e-2, n))
+        ours.F, ours.q, ref.F, ref.Q = f, np.diag(q).copy(), f, q      # ours keeps a diagonal Q as its diagonal
+        u = rng.uniform(0.01, 0.05)
+        ours.predict(u)
+        ref.predict(u=u)
+        h = rng.normal(size=(2, n))
+        r = np.diag(rng.uniform(0.1, 1.0, 2))
+        z = h @ ref.x + rng.normal(size=2)
+        ours.update(z - h @ ours.x, h, r)
+        ref.update(z, HJacobian=lambda _x: h, Hx=lambda x: h @ x, R=r)
+        np.testing.assert_allclose(ours.x, ref.x, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(ours.P, ref.P, rtol=1e-10, atol=1e-12)

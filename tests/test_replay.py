@@ -214,6 +214,24 @@ def test_the_f1tenth_recording_replays_from_its_start_pose(tmp_path):
     assert result["estimation"]["position_error_rms_m"] < 2.5            # estimate: 1.8 m, odometry 8.1 m
 
 
+def test_a_second_import_into_the_same_folder_is_refused_unless_replaced(tmp_path, capsys):
+    from firmware_py.tools.cli import main
+    first = importers.import_dataset("f1tenth", tmp_path, "DS1")
+    size = first.stat().st_size
+    with pytest.raises(ValueError, match="holds a log of 'f1tenth-DS1' already"):
+        importers.import_dataset("f1tenth", tmp_path, "DS1")
+    assert [p.name for p in tmp_path.iterdir()] == [first.name] and first.stat().st_size == size
+    assert main(["import", "f1tenth", str(tmp_path), "--replace"]) == 0
+    assert [p.name for p in tmp_path.iterdir()] == [first.name] and first.stat().st_size == size
+    capsys.readouterr()
+    # its replay has no commands to compare, and says so; its plot is the recording's true pose
+    assert main(["replay", str(tmp_path), "--result", str(tmp_path.parent / "r.json"), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "no drive commands to compare (an imported recording)" in out and "0 of 0" not in out
+    assert main(["log", "plot", str(tmp_path), "--out", str(tmp_path.parent / "plots")]) == 0
+    assert {p.name for p in (tmp_path.parent / "plots").iterdir()} == {"f1tenth-DS1_track.png", "f1tenth-DS1_speed.png"}
+
+
 def test_import_refuses_an_unknown_kind(tmp_path):
     with pytest.raises(ValueError, match="unknown dataset"):
         importers.import_dataset("kitti", tmp_path)

@@ -340,6 +340,14 @@ def test_the_main_job_writes_a_report_folder(tmp_path, capsys):
         assert {r.name for r in records} >= {"mnav", "encoder", "pwm", "radio", "ImuSample", "GpsFix"}
 
 
+# what a robot's process may import outside the standard library: its dependencies and theirs
+# (pymavlink's fastcrc)
+ROBOT_PACKAGES = {"firmware_py", "numpy", "serial", "pymavlink", "fastcrc"}
+# and of the project, beside the robot's own subpackages, only HIL's wrapper giving it its clock
+HIL_WRAPPER = {"firmware_py.hil", "firmware_py.hil.run", "firmware_py.hil.run.robot_process",
+               "firmware_py.hil.world", "firmware_py.hil.world.clocks"}
+
+
 def test_realtime_runs_a_process_per_robot_over_ptys(tmp_path):
     run = sim.run(scenario.load(_short_fullstack_file(tmp_path, 5.0)), realtime=True, run_dir=tmp_path / "run")
     assert run.aborted is None
@@ -350,12 +358,18 @@ def test_realtime_runs_a_process_per_robot_over_ptys(tmp_path):
         assert rt["mnav"]["frames"] > 200 and rt["encoder"]["frames"] > 200 and rt["nonfinite_commands"] == 0
         assert robot["watchdog_pings"] >= 15 and 0.0 < rt["ready_after_s"] < 30.0
         assert (tmp_path / "run" / f"{name}.toml").is_file()
+        # the robot's process runs on the robot's dependencies alone: no simulator, plots,
+        # progress bars, tools, scipy or filterpy (pyproject's [project] dependencies)
+        assert set(rt["imported"]["packages"]) <= ROBOT_PACKAGES, rt["imported"]["packages"]
+        assert set(rt["imported"]["other_firmware_py"]) <= HIL_WRAPPER, rt["imported"]["other_firmware_py"]
     assert run.result["machine_baseline"]["runs"] > 200
     # each robot process on its own clock ([world]: 10 s of offsets, 50 ppm), the followers
     # finding the leader's by TIMESYNC within 15 ms: four or five exchanges over a jittery 20 ms
     # radio, each end stamped at its 50 Hz receive tick (up to 20 ms after the bytes came, so
     # one sample errs by up to 10 ms, more while the robots boot on a busy machine); a sample
-    # that waited while the leader started is not fitted (such samples moved it by 43-98 ms)
+    # that waited (the leader starting, a busy machine) more than a tick longer than the best
+    # is not fitted (such samples moved it by 13-98 ms; with them left out, 4.5 ms at most
+    # over four runs with both cores busy)
     rts = {name: robot["runtime"] for name, robot in run.result["robots"].items()}
     truth = run.result["robot_clocks"]
     for name in ("f1", "f2"):

@@ -75,6 +75,8 @@ def test_defaults_are_the_thesis_values_but_k_vf():
     (minimal(gcs={"uri": "udpout:127.0.0.1:14550"}), ["[gcs]", "'uri'"]),
     (minimal(sensors={"mode": "emulated", "gps_profile": "good"}), ["gps_profile", "'good'"]),
     ({"followers": [{"name": "f1", "gains_file": "nope.toml"}]}, ["gains_file", "no such file"]),
+    ({"followers": [{"name": "f1", "bearing_deg": 400.0}]}, ["'f1' bearing_deg", "[-180, 180]"]),
+    ({"followers": [{"name": "f1", "separation_m": 0.2}]}, ["'f1' separation_m", "[0.5, 100]"]),
 ])
 def test_mistakes_are_errors_that_name_the_key_and_file(raw, words):
     with pytest.raises(scenario.ScenarioError) as exc:

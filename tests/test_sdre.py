@@ -376,3 +376,21 @@ def test_the_steering_integral_holds_while_standing():
 def test_integral_gains_are_validated(change, match):
     with pytest.raises(ValueError, match=match):
         sdre.Gains(**change).validate()
+
+
+def test_the_solver_gives_the_same_solution_through_numpys_public_linalg(monkeypatch):
+    """The solver calls numpy's LAPACK gufuncs directly (``riccati._gufunc``); a numpy without
+    them gets ``numpy.linalg``'s public functions, and the same answers and failures."""
+    assert riccati._gufunc is not None                 # the fast path is the one this numpy takes
+    rng = np.random.default_rng(11)
+    cases = []
+    for _ in range(20):
+        a = rng.normal(0, 1, (5, 5))
+        b, q, r = rng.normal(0, 1, (5, 2)), np.eye(5), np.eye(2)
+        cases.append((a, b, q, r, solve_care(a, b, q, r), solve_care(a, b, q, r, warm=np.zeros((5, 5)))))
+    monkeypatch.setattr(riccati, "_gufunc", None)
+    for a, b, q, r, cold, warm in cases:
+        np.testing.assert_allclose(solve_care(a, b, q, r).s, cold.s, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(solve_care(a, b, q, r, warm=np.zeros((5, 5))).s, warm.s, rtol=1e-10, atol=1e-10)
+    with pytest.raises(riccati.RiccatiError, match="stabilis"):
+        solve_care(np.diag([1.0, -1.0]), np.array([[0.0], [1.0]]), np.eye(2), np.eye(1))

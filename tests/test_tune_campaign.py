@@ -252,3 +252,22 @@ def test_the_plant_model_is_a_varied_dimension_that_acts(tmp_path):
                        ('friction_scale = {{ choice = ["thesis"] }}', "choice is for plant_model")):
         with pytest.raises(campaign.CampaignError, match=words):
             campaign.load(small_campaign(tmp_path, SMALL.replace("friction_scale = {{ uniform = [0.5, 3.0] }}", bad)))
+
+
+def test_a_campaign_sets_every_robots_config_from_the_command_line():
+    """``campaign FILE --robot vehicle.identify_actuation=true``: every robot of every run gets
+    it (the base's [robot] tables and the key); a key the robot's config has not, or a value
+    of the wrong type, is refused naming it."""
+    path = Path(__file__).resolve().parents[1] / "hil" / "campaigns" / "robustness.toml"
+    camp = campaign.load(path, 1, ["vehicle.identify_actuation=true"])
+    assert camp.base.robot.vehicle.identify_actuation is True
+    assert campaign.load(path, 1).base.robot.vehicle.identify_actuation is False
+    sc = campaign.build_scenario(camp, "sdre", camp.samples[0], 0)
+    assert sc.robot.tables["vehicle"]["identify_actuation"] is True
+    assert sc.robot.tables["estimator"] == campaign.load(path, 1).base.robot.tables["estimator"]
+    with pytest.raises(campaign.CampaignError, match="identify_actuation"):
+        campaign.load(path, 1, ["vehicle.identify_actuation=3"])
+    with pytest.raises(campaign.CampaignError, match="no_such_key"):
+        campaign.load(path, 1, ["vehicle.no_such_key=1.0"])
+    with pytest.raises(campaign.CampaignError, match="TABLE.KEY=VALUE"):
+        campaign.load(path, 1, ["identify"])

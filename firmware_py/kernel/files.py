@@ -44,13 +44,30 @@ def read_key(path: str | os.PathLike[str]) -> bytes:
     return bytes.fromhex(text)
 
 
-def write_atomic(path: str | os.PathLike[str], data: str | bytes) -> None:
+def _umask() -> int:
+    """The process's umask, read without changing it (``os.umask`` can only set it, which
+    another thread creating a file at that moment would see)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    return 0o022
+
+
+def write_atomic(path: str | os.PathLike[str], data: str | bytes, mode: int = 0o666) -> None:
+    """``data`` at ``path`` as a new file (see the module docstring), with the permissions an
+    ``open`` would give it (``mode`` less the umask: a report readable by the group under the
+    unit's UMask=0027), not mkstemp's owner-only 0600."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     raw = data.encode("utf-8") if isinstance(data, str) else bytes(data)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
+            os.fchmod(f.fileno(), mode & ~_umask())
             f.write(raw)
             f.flush()
             os.fsync(f.fileno())

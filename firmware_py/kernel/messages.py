@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 
 @dataclass(frozen=True, slots=True)
@@ -48,9 +49,22 @@ class FormationSetpoint:
     separation_m: float
     bearing_rad: float
 
+    # what a robot accepts (its FORM_SEP_M and FORM_BEAR_DEG parameters' ranges)
+    SEPARATION_RANGE_M: ClassVar[tuple[float, float]] = (0.5, 100.0)
+    BEARING_RANGE_DEG: ClassVar[tuple[float, float]] = (-180.0, 180.0)
+
     @classmethod
     def from_degrees(cls, separation_m: float, bearing_deg: float) -> "FormationSetpoint":
         return cls(separation_m, math.radians(bearing_deg))
+
+    @classmethod
+    def range_error(cls, separation_m: float, bearing_deg: float) -> str | None:
+        """What is out of range in a setpoint as a configuration writes it (None: nothing)."""
+        for key, value, (lo, hi), unit in (("separation_m", separation_m, cls.SEPARATION_RANGE_M, "m"),
+                                           ("bearing_deg", bearing_deg, cls.BEARING_RANGE_DEG, "deg")):
+            if not lo <= value <= hi:
+                return f"{key}: must be in [{lo:g}, {hi:g}] {unit}, got {value!r}"
+        return None
 
 
 @dataclass(frozen=True, slots=True)
@@ -63,6 +77,20 @@ class DriveCommand:
 
     def is_finite(self) -> bool:
         return math.isfinite(self.tau_drive_n_m) and math.isfinite(self.steer_cmd_rad)
+
+
+@dataclass(frozen=True, slots=True)
+class FormationError:
+    """A follower's formation error as the robot itself sees it (its estimate, the followed
+    robot's state its law used this tick): separation and bearing off the setpoint, and the
+    body-frame errors (e1, e2, e3) of its formation definition."""
+
+    t_us: int
+    separation_error_m: float
+    bearing_error_deg: float
+    e1_m: float
+    e2_m: float
+    e3_rad: float
 
 
 # --- device topics (drivers -> estimator / runtime) -------------------------------------

@@ -109,6 +109,10 @@ def load_toml(path: str | os.PathLike[str], error: type[TableError], what: str) 
         raise error(f"{path}: is a directory, not a {what} file") from None
     except tomllib.TOMLDecodeError as exc:
         raise error(f"{path}: not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:              # a binary file: TOML is UTF-8 text
+        raise error(f"{path}: not a {what} file (not UTF-8 text: byte {exc.start})") from None
+    except OSError as exc:
+        raise error(f"{path}: cannot read the {what} file: {exc.strerror or exc}") from None
 
 
 def pop_table(table: dict[str, Any], key: str, where: str) -> dict[str, Any]:

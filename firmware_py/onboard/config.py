@@ -77,12 +77,21 @@ class VehicleTable:
     steer_limit_rad: float = thesis_robot.STEER_LIMIT_RAD
     drive_torque_limit_n_m: float = thesis_robot.DRIVE_TORQUE_LIMIT_N_M
     steer_rate_limit_radps: float = thesis_robot.STEER_RATE_LIMIT_RADPS
-    actuation_latency_s: float = thesis_robot.ACTUATION_LATENCY_S   # a command to the wheels: commands act then
+    actuation_latency_s: float = thesis_robot.ACTUATION_LATENCY_S   # a command to the wheels, as a commissioning step test measures it
+    # true: measure the steering's latency and servo time constant while driving and use them in
+    # place of actuation_latency_s and steer_tau_s (``estimator.actuator_id``); off by default: it
+    # holds the neural laws where an unmeasured latency loses them, and costs the SDRE laws
+    # accuracy on a plant with tire slip, whose yaw lag it takes for latency (README, "The
+    # steering actuator")
+    identify_actuation: bool = False
 
 
 @dataclass(frozen=True)
 class CalibrationTable:
-    # the steering's slew is the command guard's ([vehicle] steer_rate_limit_radps), not the map's
+    """The PWM channels' pulse widths (measure neutral and end points on the robot) and the
+    wheel encoder. The steering's slew is the command guard's ([vehicle]
+    steer_rate_limit_radps), not the map's."""
+
     drive: ChannelCalibration = ChannelCalibration(0, 1500.0, 1000.0, 2000.0, 1, 25.0)
     steering: ChannelCalibration = ChannelCalibration(1, 1500.0, 1100.0, 1900.0, 1, 0.0)
     encoder_counts_per_rev: int = 2000
@@ -219,6 +228,17 @@ def from_dict(raw: dict[str, Any], source: str = "<memory>") -> RobotConfig:
         raise ConfigError(str(exc)) from None
 
 
+# The config's tables and what each is parsed into: the one list (from_dict and the generated
+# reference, docs/robot-config.md, both read it). [controller.gains] is the chosen controller's
+# Gains (docs/parameters.md lists every controller's).
+TABLES: dict[str, type] = {
+    "robot": RobotTable, "devices": DevicesTable, "vehicle": VehicleTable, "calibration": CalibrationTable,
+    "estimator": NavConfig, "controller": ControllerTable, "leader": trajectories.TrajectorySpec,
+    "leader.gains": LeaderGains, "link": LinkTable, "failsafe": FailsafeConfig, "loop": LoopTable,
+    "recorder": RecorderTable, "params": ParamsTable,
+}
+
+
 def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
     robot_t, devices_t = pop_table(table, "robot", source), pop_table(table, "devices", source)
     vehicle_t, cal_t = pop_table(table, "vehicle", source), pop_table(table, "calibration", source)
@@ -228,24 +248,24 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
     rec_t, params_t = pop_table(table, "recorder", source), pop_table(table, "params", source)
     if table:
         raise ConfigError(f"{source}: unknown table or key {sorted(table)[0]!r}")
-    robot = parse(RobotTable, robot_t, f"{source} [robot]")
+    robot = parse(TABLES["robot"], robot_t, f"{source} [robot]")
     if robot.start_pose and len(robot.start_pose) != 3:
         raise ConfigError(f"{source} [robot] start_pose: [x_m, y_m, heading_rad], got {list(robot.start_pose)}")
     if not 1 <= robot.system_id <= 254:
         raise ConfigError(f"{source} [robot] system_id: must be 1..254, got {robot.system_id}")
-    devices = parse(DevicesTable, devices_t, f"{source} [devices]")
+    devices = parse(TABLES["devices"], devices_t, f"{source} [devices]")
     for key in ("mnav", "encoder", "pwm", "radio"):
         _url(getattr(devices, key), f"{source} [devices] {key}")
     _url(devices.gcs, f"{source} [devices] gcs", required=False)
-    vehicle = parse(VehicleTable, vehicle_t, f"{source} [vehicle]")
+    vehicle = parse(TABLES["vehicle"], vehicle_t, f"{source} [vehicle]")
     for field in dataclasses.fields(VehicleTable):
-        if field.name != "actuation_latency_s":
+        if field.name not in ("actuation_latency_s", "identify_actuation"):
             _positive(getattr(vehicle, field.name), f"{source} [vehicle] {field.name}")
     if not (math.isfinite(vehicle.actuation_latency_s) and 0.0 <= vehicle.actuation_latency_s <= 0.5):
         raise ConfigError(f"{source} [vehicle] actuation_latency_s: must be in [0, 0.5] s, "
                           f"got {vehicle.actuation_latency_s!r}")
     try:
-        calibration = parse(CalibrationTable, cal_t, f"{source} [calibration]")
+        calibration = parse(TABLES["calibration"], cal_t, f"{source} [calibration]")
     except CalibrationError as exc:
         raise ConfigError(f"{source} [calibration]: {exc}") from None
     if calibration.drive.channel == calibration.steering.channel:
@@ -254,11 +274,13 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
         if key in est_t:
             raise ConfigError(f"{source} [estimator] {key}: set by [vehicle] (the filter uses the body's own figures)")
     v = vehicle
-    estimator = parse(NavConfig, {"wheelbase_m": v.length_m, "lever_m": 0.5 * v.length_m, "steer_tau_s": v.steer_tau_s,
+    estimator = parse(TABLES["estimator"], {"wheelbase_m": v.length_m, "lever_m": 0.5 * v.length_m, "steer_tau_s": v.steer_tau_s,
                                   "steer_limit_rad": v.steer_limit_rad, **est_t}, f"{source} [estimator]")
     gains_t = pop_table(ctrl_t, "gains", f"{source} [controller]")
-    controller = parse(ControllerTable, ctrl_t, f"{source} [controller]")
-    _positive(controller.separation_m, f"{source} [controller] separation_m")
+    controller = parse(TABLES["controller"], ctrl_t, f"{source} [controller]")
+    bad = FormationSetpoint.range_error(controller.separation_m, controller.bearing_deg)
+    if bad:
+        raise ConfigError(f"{source} [controller] {bad}")
     if not controller.leash_m >= 0.0:
         raise ConfigError(f"{source} [controller] leash_m: expected >= 0 (0: no leash), got {controller.leash_m!r}")
     module = FORMATION_CONTROLLERS[controller.name]
@@ -272,27 +294,27 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
     if robot.role == "follower" and controller.follows_system_id == robot.system_id:
         raise ConfigError(f"{source} [controller] follows_system_id: a robot cannot follow itself")
     lgains_t = pop_table(leader_t, "gains", f"{source} [leader]")
-    leader = parse(trajectories.TrajectorySpec, leader_t, f"{source} [leader]")
+    leader = parse(TABLES["leader"], leader_t, f"{source} [leader]")
     if leader.trajectory == "waypoints" and not leader.waypoints:
         raise ConfigError(f"{source} [leader] waypoints: needed by trajectory = 'waypoints'")
-    leader_gains = parse(LeaderGains, lgains_t, f"{source} [leader.gains]")
-    link = parse(LinkTable, link_t, f"{source} [link]")
+    leader_gains = parse(TABLES["leader.gains"], lgains_t, f"{source} [leader.gains]")
+    link = parse(TABLES["link"], link_t, f"{source} [link]")
     if not 0.0 <= link.broadcast_rate_hz <= 50.0:
         raise ConfigError(f"{source} [link] broadcast_rate_hz: must be in [0, 50], got {link.broadcast_rate_hz}")
     if not 0.0 <= link.timesync_rate_hz <= 10.0:
         raise ConfigError(f"{source} [link] timesync_rate_hz: must be in [0, 10], got {link.timesync_rate_hz}")
-    failsafe = parse(FailsafeConfig, fs_t, f"{source} [failsafe]")
+    failsafe = parse(TABLES["failsafe"], fs_t, f"{source} [failsafe]")
     for name in ("imu_timeout_s", "gps_timeout_s", "leader_stale_s", "leader_timeout_s", "stop_decel_mps2"):
         _positive(getattr(failsafe, name), f"{source} [failsafe] {name}")
     if failsafe.leader_timeout_s < failsafe.leader_stale_s:
         raise ConfigError(f"{source} [failsafe] leader_timeout_s: shorter than leader_stale_s")
-    loop = parse(LoopTable, loop_t, f"{source} [loop]")
+    loop = parse(TABLES["loop"], loop_t, f"{source} [loop]")
     _positive(loop.control_rate_hz, f"{source} [loop] control_rate_hz")
     _positive(loop.sensor_rate_hz, f"{source} [loop] sensor_rate_hz")
     if not 0 <= loop.realtime_priority <= 99:
         raise ConfigError(f"{source} [loop] realtime_priority: must be 0..99, got {loop.realtime_priority}")
-    recorder = parse(RecorderTable, rec_t, f"{source} [recorder]")
-    params = parse(ParamsTable, params_t, f"{source} [params]")
+    recorder = parse(TABLES["recorder"], rec_t, f"{source} [recorder]")
+    params = parse(TABLES["params"], params_t, f"{source} [params]")
     cfg = RobotConfig(robot, devices, vehicle, calibration, estimator, controller, gains, leader, leader_gains, link,
                       failsafe, loop, recorder, params, source)
     if link.signing_key_file:

@@ -50,7 +50,7 @@ from firmware_py.drivers.radio.tlog import TlogWriter
 from firmware_py.drivers.transport import Transport
 from firmware_py.estimator import leader_predictor
 from firmware_py.kernel.angles import wrap_angle
-from firmware_py.kernel.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
+from firmware_py.kernel.messages import DriveCommand, FormationError, FormationSetpoint, LeaderState, VehicleState
 from firmware_py.onboard import robot_params
 from firmware_py.onboard.link import commands as cmd
 from firmware_py.onboard.link import telemetry as tm
@@ -534,23 +534,50 @@ class Robot:
         self._last_control_us = t_us
         return DriveCommand(t_us, tau, u)
 
+    def actuators_identified(self, latency_s: float, steer_tau_s: float, note: str = "") -> bool:
+        """The steering's latency and servo time constant as measured (``estimator.actuator_id``)
+        in place of the configured ones: the laws, the prediction to when a command acts and
+        the guard's record of commands in flight use them from the next tick. False (nothing
+        changed, an event says why) when the controller cannot run with that servo."""
+        spec = dataclasses.replace(self.spec, model=dataclasses.replace(self.spec.model, steer_tau_s=steer_tau_s),
+                                   actuation_latency_s=latency_s)
+        params = None
+        if self.controller:
+            params = dataclasses.replace(self._follower_params, model=spec.law_model)
+            try:
+                FORMATION_CONTROLLERS[self.controller].check(params)
+            except ValueError as exc:
+                self.event(f"identified servo not used: {exc}", MAV.MAV_SEVERITY_WARNING)
+                return False
+        self.spec = spec
+        if params is not None:
+            self._follower_params = params
+        self.event(f"actuators identified: latency {1000 * latency_s:.0f} ms, servo tau {steer_tau_s:.3f} s{note}")
+        return True
+
     def start_steer(self, steer_rad: float) -> None:
         """Where the steering servo is at start (the guard's slew limit starts from it)."""
         self._applied_steer = steer_rad
 
     # -- to the base station ------------------------------------------------------------------
 
-    def status(self, t_us: int) -> tm.Status:
+    def formation_error(self, t_us: int) -> FormationError | None:
+        """This tick's formation error from the own estimate and the followed robot's state the
+        law used (None when it did not run: no follower mode driving, or a state missing)."""
         own, followed = self.own, self.followed
-        formation = None
-        if own is not None and followed is not None:
-            sp = self.setpoint
-            err = formation_errors(followed.x_m, followed.y_m, followed.heading_rad, own.x_m, own.y_m,
-                                   own.heading_rad, sp.separation_m, sp.bearing_rad, self.spec.model.d_m,
-                                   self.spec.formation)
-            formation = (err.separation_m - sp.separation_m,
-                         math.degrees(wrap_angle(err.bearing_rad - sp.bearing_rad)),
-                         err.e1_m, err.e2_m, err.e3_rad)
+        if own is None or followed is None:
+            return None
+        sp = self.setpoint
+        err = formation_errors(followed.x_m, followed.y_m, followed.heading_rad, own.x_m, own.y_m,
+                               own.heading_rad, sp.separation_m, sp.bearing_rad, self.spec.model.d_m,
+                               self.spec.formation)
+        return FormationError(t_us, err.separation_m - sp.separation_m,
+                              math.degrees(wrap_angle(err.bearing_rad - sp.bearing_rad)), err.e1_m, err.e2_m, err.e3_rad)
+
+    def status(self, t_us: int) -> tm.Status:
+        own = self.own
+        e = self.formation_error(t_us)
+        formation = None if e is None else (e.separation_error_m, e.bearing_error_deg, e.e1_m, e.e2_m, e.e3_rad)
         link = None
         if self.spec.role == "follower" and self._direct is None:
             stats = self.session.stream("radio", self.follows)

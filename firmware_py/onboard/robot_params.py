@@ -45,8 +45,9 @@ def build_params(spec: RobotSpec) -> ParamRegistry:
         specs += gains_params(PARAM_PREFIXES[name], gains_template(spec, name))
     specs += gains_params(LEADER_PREFIX, spec.leader_gains)
     specs += [
-        ParamSpec("FORM_SEP_M", spec.setpoint.separation_m, 0.5, 100.0, "m", "desired separation L_LFD"),
-        ParamSpec("FORM_BEAR_DEG", math.degrees(spec.setpoint.bearing_rad), -180.0, 180.0, "deg",
+        ParamSpec("FORM_SEP_M", spec.setpoint.separation_m, *FormationSetpoint.SEPARATION_RANGE_M, "m",
+                  "desired separation L_LFD"),
+        ParamSpec("FORM_BEAR_DEG", math.degrees(spec.setpoint.bearing_rad), *FormationSetpoint.BEARING_RANGE_DEG, "deg",
                   "desired bearing psi_LFD, counter-clockwise from the followed robot's heading"),
         ParamSpec("FORM_LEASH_M", spec.leash_m, 0.0, 100.0, "m",
                   "a follower farther than this from its place chases the point this far on the way; 0: off"),

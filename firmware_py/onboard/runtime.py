@@ -18,8 +18,9 @@ for signing timestamps and logs. Nothing else reads time.
 
 from __future__ import annotations
 
-import gc
 import collections
+import dataclasses
+import gc
 import math
 import time
 from collections import deque
@@ -28,15 +29,17 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
-import pymap3d
 
+from firmware_py.kernel import geodesy
 from firmware_py.drivers.encoder.sources import EvdevSource
 from firmware_py.drivers.encoder.speed import SpeedEstimator
 from firmware_py.drivers.mnav.driver import DEFAULT_SEQUENCE, MnavDriver
 from firmware_py.drivers.pwm.actuator import ActuatorMap, ActuatorOutput
 from firmware_py.drivers.radio.tlog import TlogWriter
 from firmware_py.drivers.transport import Transport, open_transport
+from firmware_py.estimator.actuator_id import ActuatorEstimate, ActuatorIdConfig, ActuatorIdentifier
 from firmware_py.estimator.nav_filter import NavFilter, extrapolate
+from firmware_py.estimator import time_sync
 from firmware_py.kernel.clock import Clock
 from firmware_py.onboard.config import RobotConfig
 from firmware_py.onboard.loop import Loop, Task, apply_realtime
@@ -47,6 +50,8 @@ from firmware_py.onboard.robot import Robot
 EVENTS_KEPT = 200               # the last transitions and notes, for the summary
 WINDOW_S = 60.0                 # the loop's statistics are also kept per window of this length
 ACTUATOR_TIMEOUT_S = 0.5        # writes failing for this long: the PWM link is lost
+ACTUATOR_LATENCY_CHANGE_S = 0.005   # an identified latency this far from the one in use replaces it
+ACTUATOR_TAU_CHANGE = 0.1           # an identified servo time constant this far (log ratio) replaces it
 PHASES = ("drivers", "estimator", "controller", "actuators", "telemetry", "recorder")
 
 
@@ -162,6 +167,9 @@ class Runtime:
             self.recorder.event(self.started_us, "runtime_start", loop_t0_us=self.started_us,
                                 params=self.robot.params.changed())
         self.nav = NavFilter(config.estimator)
+        # the steering's latency and servo as measured while driving ([vehicle] identify_actuation)
+        self.actuator_id = (ActuatorIdentifier(ActuatorIdConfig(), config.vehicle.length_m)
+                            if config.vehicle.identify_actuation else None)
         self.costs = PhaseCosts()
         self.last_imu_us: int | None = None
         # steering commands on their way to the wheels ([vehicle] actuation_latency_s): the
@@ -211,7 +219,7 @@ class Runtime:
                     self._steer_in_flight.clear()
                     self.nav.steering_command(fraction * self.cfg.vehicle.steer_limit_rad)
             elif isinstance(msg, GpsFix) and msg.fresh:
-                e, n, _ = pymap3d.geodetic2enu(msg.lat_deg, msg.lon_deg, msg.alt_m, *origin)
+                e, n, _ = geodesy.geodetic2enu(msg.lat_deg, msg.lon_deg, msg.alt_m, *origin)
                 self.nav.gps(msg.t_us, float(e), float(n), msg.vel_e_mps, msg.vel_n_mps)
                 self.last_fix_us = msg.t_us
                 self._ground_speed_mps = math.hypot(msg.vel_e_mps, msg.vel_n_mps)
@@ -252,11 +260,21 @@ class Runtime:
         if self.on_command is not None:
             self.on_command(command)
         if not devices.manual_override:         # under R/C the sensors task gives the steering
-            latency_us = int(round(self.cfg.vehicle.actuation_latency_s * 1e6))
+            latency_us = int(round(robot.spec.actuation_latency_s * 1e6))   # configured, or measured
             if latency_us:
                 self._steer_in_flight.append((t_us + latency_us, command.steer_cmd_rad))
             else:
                 self.nav.steering_command(command.steer_cmd_rad)
+        if self.actuator_id is not None:
+            # the yaw rate as of the filter's last IMU sample, at that sample's time (a 50 Hz
+            # MNAV packet is up to a period old at the tick: read as the tick's, it is latency)
+            if devices.manual_override or own is None:
+                fitted = self.actuator_id.tick(t_us, command.steer_cmd_rad, None, None)
+            else:
+                s = est.state
+                fitted = self.actuator_id.tick(t_us, command.steer_cmd_rad, s.speed_mps, s.yaw_rate_radps, s.t_us)
+            if fitted:
+                self._actuators_identified(self.actuator_id.estimate)
         t4 = time.perf_counter_ns()
         robot.report(t_us, unix_us)
         t5 = time.perf_counter_ns()
@@ -264,6 +282,9 @@ class Runtime:
             if own is not None:
                 self.recorder.topic(t_us, own)
             self.recorder.topic(t_us, command)
+            formation = robot.formation_error(t_us)
+            if formation is not None:
+                self.recorder.topic(t_us, formation)
             self.recorder.poll(t_us)
         t6 = time.perf_counter_ns()
         for phase, dt in zip(PHASES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5)):
@@ -273,6 +294,16 @@ class Runtime:
             self.first_control_us = t_us
             if self.notifier is not None:
                 self.notifier.ready(self.status_text())
+
+    def _actuators_identified(self, est: ActuatorEstimate) -> None:
+        """A new measurement of the steering: taken by the robot (its laws, its prediction) and
+        the filter (its steering model) when it moved by a step of the identifier's grid."""
+        robot_spec = self.robot.spec
+        if (abs(est.latency_s - robot_spec.actuation_latency_s) < ACTUATOR_LATENCY_CHANGE_S
+                and abs(math.log(est.steer_tau_s / robot_spec.model.steer_tau_s)) < ACTUATOR_TAU_CHANGE):
+            return
+        if self.robot.actuators_identified(est.latency_s, est.steer_tau_s, f" (fit R2 {est.r2:.3f})"):
+            self.nav.cfg = dataclasses.replace(self.nav.cfg, steer_tau_s=est.steer_tau_s)
 
     def _steering_acting_by(self, t_us: int) -> None:
         """Hand the filter the steering commands that have reached the wheels by ``t_us``."""
@@ -399,6 +430,7 @@ class Runtime:
                 "nonfinite_commands": self.robot.nonfinite, "out_of_range_commands": self.robot.out_of_range,
                 # the followed robot's clock minus this one's, as TIMESYNC finds it (None: not synced)
                 "clock_us": now_us, "followed_clock_offset_us": self.robot.session.peer_offset_us(now_us),
+                "followed_clock": time_sync.report(self.robot.session.time_sync),
                 "overspeed_ticks": self.robot.overspeed, "unencodable_messages": dict(self.robot.session.unencodable),
                 "nav": {"rejected": dict(self.nav.counters.rejected), "reacquisitions": self.nav.counters.reacquisitions,
                         "imu_saturated": self.nav.counters.imu_saturated,

@@ -17,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+from firmware_py import ERROR_PREFIX
 from firmware_py.kernel.clock import Clock, MonotonicClock
 from firmware_py.onboard.config import ConfigError, load
 from firmware_py.kernel.files import write_atomic
@@ -39,7 +40,7 @@ def run(config_path: str | Path, duration_s: float | None = None, summary_path: 
     try:
         cfg = load(config_path)
     except ConfigError as exc:
-        print(f"firmware_py: {exc}", file=sys.stderr)
+        print(f"{ERROR_PREFIX} {exc}", file=sys.stderr)
         return 2
     clock = clock or MonotonicClock()
     stopping = {"signal": None}
@@ -68,11 +69,28 @@ def run(config_path: str | Path, duration_s: float | None = None, summary_path: 
         summary = runtime.summary()
         summary.update(robot=cfg.robot.name, stopped_by=stopping["signal"] or "duration",
                        process_s=time.perf_counter() - t_start, final_mode=runtime.robot.supervisor.decision.mode,
-                       notes=runtime.notes, max_rss_kib=_max_rss_kib())
+                       notes=runtime.notes, max_rss_kib=_max_rss_kib(), imported=_imported())
         if summary_path:
             write_atomic(summary_path, json.dumps(summary, indent=2, default=str) + "\n")
         print(f"firmware_py: {cfg.robot.name} stopped ({summary['stopped_by']}); {_line(summary)}", file=sys.stderr)
     return 0
+
+
+ROBOT_SUBPACKAGES = ("kernel", "onboard", "controllers", "drivers", "estimator")
+
+
+def _imported() -> dict[str, list[str]]:
+    """What this process has imported: the packages outside the standard library, and the
+    project's modules outside the robot's own subpackages (``ROBOT_SUBPACKAGES``; under HIL
+    the wrapper that gives the process its clock, else none)."""
+    names = list(sys.modules)
+    tops = {name.partition(".")[0] for name in names}
+    robot = tuple(f"firmware_py.{p}" for p in ROBOT_SUBPACKAGES)
+    other = [n for n in names if n.startswith("firmware_py.") and not n.startswith(robot)]
+    installed = (t for t in tops - set(sys.stdlib_module_names)
+                 if getattr(sys.modules.get(t), "__file__", None) and not t.startswith("_"))   # not Cython's built-ins
+    return {"packages": sorted(installed),
+            "other_firmware_py": sorted(other)}
 
 
 def _max_rss_kib() -> int:

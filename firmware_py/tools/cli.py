@@ -1,7 +1,8 @@
-"""Command line: ``python -m firmware_py <command> ...``.
+"""Command line: python -m firmware_py COMMAND ... (each command: python -m firmware_py COMMAND -h).
 
-  sim SCENARIO.toml --result R.json [--plots DIR] [--realtime] [--tlogs DIR] [--record DIR]   run a scenario (HIL)
-  sim SCENARIO.toml --report DIR                      the same, everything into one report folder
+  sim SCENARIO [--result R.json] [--plots DIR] [--realtime] [--tlogs DIR] [--record DIR]   run a scenario (HIL), print its summary
+  sim SCENARIO --report DIR                           the same, everything into one report folder
+                                                      (SCENARIO: a file, or a shipped one's name: sim thesis-sec5)
   run --config robot.toml [--duration S] [--summary J]   the robot's runtime (what systemd starts)
   replay LOG --result R.json [--robot NAME] [--run N] [--param NAME=V]...   a recorded log through the runtime
   replay LOG --through-plant [--controller C] --result R.json      ... closed loop through a simulated plant
@@ -12,9 +13,11 @@
   gcs --url udpin:0.0.0.0:14550 [...]                 the base-station tool (python -m firmware_py gcs -h)
   compare SCENARIO.toml... [--controller NAME]... [--plant MODEL]...   a markdown table of controllers per scenario
   tune SCENARIO.toml... --controller NAME            search gains (CMA-ES), write a gains TOML
-  campaign CAMPAIGN.toml [--scheduler ADDR]          robustness campaign, locally or on Dask
+  campaign CAMPAIGN.toml [--scheduler ADDR] [--robot T.K=V]   robustness campaign, locally or on Dask
   estimate DATASET --format comma2k19|f1tenth --result R.json   the filter on a real recording
   dump FILE --device mnav|maestro|encoder            decode a raw byte capture, one JSON per frame
+  params [--config robot.toml] [--markdown OUT] [--parm OUT]   the parameter reference and a defaults .parm
+  reference [--out docs]                             the robot config and scenario format references
   bench sim [--scenario S] [--json OUT]              speed of the runner against the plant alone
   bench riccati [--scenario S] [--json OUT]          our CARE solver against scipy's, tick by tick
   bench codecs [--json OUT]                          decode throughput of every device codec
@@ -32,6 +35,8 @@ import os
 import sys
 from pathlib import Path
 from typing import Any, Sequence
+
+from firmware_py import ERROR_PREFIX, __version__
 
 
 def _write_json(path: str | Path, data: Any) -> None:
@@ -53,14 +58,13 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         report = Path(args.report)
         result, plots, tlogs = result or report / "result.json", plots or report / "plots", tlogs or report / "tlogs"
         record = record or (report / "log" if sc.sensors.mode == "emulated" else None)
-    if not result:
-        raise scenario.ScenarioError("sim: give --result R.json or --report DIR")
     if record and sc.sensors.mode != "emulated":
         raise scenario.ScenarioError(f"{args.scenario}: --record needs [sensors] mode = \"emulated\" (the recorder "
                                      f"is the runtime's, which only full-stack HIL runs)")
     out = sim.run(sc, progress=not args.no_progress and sys.stderr.isatty(), realtime=args.realtime,
                   tlog_dir=tlogs, record_dir=record, run_dir=args.run_dir)
-    _write_json(result, out.result)
+    if result:                          # else the summary alone
+        _write_json(result, out.result)
     if plots:
         from firmware_py.hil.run.plots import write_plots
         write_plots(out, plots)
@@ -134,9 +138,13 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     _write_json(args.result, result)
     first = result.get("first_divergence")
     where = "none" if first is None else f"at {first['t_s']:.3f} s (tick {first['tick']})"
-    print(f"{log.robot}: {result['commands_identical']} of {result['commands_total']} commands bit-identical; "
-          f"first divergence {where}; {log.duration_s:.1f} s replayed in {out.wall_s:.2f} s "
-          f"({result['realtime_factor'] or 0:.0f}x real time)")
+    speed = f"{log.duration_s:.1f} s replayed in {out.wall_s:.2f} s ({result['realtime_factor'] or 0:.0f}x real time)"
+    if result["commands_total"]:
+        print(f"{log.robot}: {result['commands_identical']} of {result['commands_total']} commands bit-identical; "
+              f"first divergence {where}; {speed}")
+    else:                               # an imported recording: nobody drove it with our runtime
+        print(f"{log.robot}: the log records no drive commands to compare (an imported recording); "
+              f"the runtime ran on its device bytes: {speed}")
     if "estimation" in result and result["estimation"]:
         e = result["estimation"]
         print(f"estimate against the recording's truth: position RMS {e['position_error_rms_m']:.3f} m, "
@@ -145,27 +153,56 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 
 def _cmd_log(args: argparse.Namespace) -> int:
+    """One robot's log, or each robot's of a fleet's folder (``--out`` then a folder for all)."""
     from firmware_py.tools import logtool
-    if args.action == "info":
-        info = logtool.info(args.log, args.robot)
-        if args.json:
-            _write_json(args.json, info)
-        print(logtool.format_info(info))
-    elif args.action == "export":
-        directory, robot = logtool.resolve(args.log, args.robot)
-        if args.to == "tlog":
-            out = Path(args.out or f"{robot}.tlog")
-            counts = logtool.export_tlog(args.log, robot, out)
+    logs = logtool.robots(args.log, args.robot)
+    fleet = len(logs) > 1
+    if args.raw and args.action != "export":
+        raise logtool.LogToolError("--raw PORT is an export: log export LOG --raw PORT")
+    infos, plotted = {}, 0
+    for directory, robot in logs:
+        if fleet:
+            print(f"== {robot} ==")
+        if args.action == "info":
+            infos[robot] = logtool.info(directory, robot)
+            print(logtool.format_info(infos[robot]))
+        elif args.action == "export" and args.raw:
+            out = _fleet_out(args.out, fleet, f"{robot}-{args.raw}.bin")
+            n = logtool.export_raw(directory, robot, args.raw, out, args.direction)
+            print(f"{out}: {n} bytes the {'device sent' if args.direction == 'in' else 'robot sent'} on {args.raw}")
+        elif args.action == "export" and args.to == "tlog":
+            out = _fleet_out(args.out, fleet, f"{robot}.tlog")
+            counts = logtool.export_tlog(directory, robot, out)
             print(f"{out}: {counts['frames_in']} frames in, {counts['frames_out']} out, "
                   f"{counts['unframed_bytes']} bytes outside frames")
-        else:
-            paths = logtool.export_csv(args.log, robot, args.out or f"{robot}-csv")
+        elif args.action == "export":
+            paths = logtool.export_csv(directory, robot, _fleet_out(args.out, fleet, f"{robot}-csv", robot))
             print("\n".join(str(p) for p in paths))
-    else:
-        directory, robot = logtool.resolve(args.log, args.robot)
-        paths = logtool.plot(args.log, robot, args.out or f"{robot}-plots")
-        print("\n".join(str(p) for p in paths))
+        else:
+            try:
+                paths = logtool.plot(directory, robot, args.out or f"{robot}-plots")
+            except logtool.NothingToPlot as exc:
+                if not fleet:
+                    raise
+                print(f"  nothing to plot: {exc}")
+                continue
+            plotted += len(paths)
+            print("\n".join(str(p) for p in paths))
+    if args.action == "plot" and fleet and not plotted:
+        raise logtool.LogToolError(f"{args.log}: no robot's log in it has anything to plot")
+    if args.json and args.action == "info":
+        _write_json(args.json, infos if fleet else next(iter(infos.values())))
     return 0
+
+
+def _fleet_out(out: str | None, fleet: bool, default: str, sub: str | None = None) -> Path:
+    """Where one robot's export goes: ``out`` (a folder for a fleet: each robot's file in it,
+    or ``sub`` under it), else ``default`` here."""
+    if out is None:
+        return Path(default)
+    if not fleet:
+        return Path(out)
+    return Path(out) / (sub or default)
 
 
 def _cmd_faults(args: argparse.Namespace) -> int:
@@ -183,7 +220,7 @@ def _cmd_faults(args: argparse.Namespace) -> int:
 
 def _cmd_import(args: argparse.Namespace) -> int:
     from firmware_py.hil.data import importers
-    path = importers.import_dataset(args.kind, args.out, args.dataset, args.path)
+    path = importers.import_dataset(args.kind, args.out, args.dataset, args.path, replace=args.replace)
     print(f"{path}: {path.stat().st_size} bytes")
     return 0
 
@@ -270,7 +307,7 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     from firmware_py.hil.studies import campaign
     camp, rows, summary, wall = campaign.execute(args.campaign, workers=args.workers, scheduler=args.scheduler,
                                                  progress=not args.no_progress and sys.stderr.isatty(),
-                                                 max_samples=args.max_samples)
+                                                 max_samples=args.max_samples, robot=args.robot or ())
     print(campaign.markdown(camp, summary, wall, len(rows)))
     if args.json:
         _write_json(args.json, {"campaign": camp.name, "seed": camp.seed, "mode": camp.mode, "wall_s": wall,
@@ -325,6 +362,28 @@ def _cmd_dump(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_params(args: argparse.Namespace) -> int:
+    from firmware_py.kernel.files import write_atomic
+    from firmware_py.tools import paramdoc
+    path = Path(args.config) if args.config else paramdoc.DEFAULT_CONFIG
+    registry = paramdoc.registry_of(path)
+    source = f"deploy/{path.name}" if path.resolve() == paramdoc.DEFAULT_CONFIG else str(path)
+    if args.markdown:
+        write_atomic(args.markdown, paramdoc.markdown(registry, source))
+    if args.parm:
+        write_atomic(args.parm, paramdoc.parm(registry, source))
+    if not (args.markdown or args.parm):
+        print(paramdoc.markdown(registry, source), end="")
+    return 0
+
+
+def _cmd_reference(args: argparse.Namespace) -> int:
+    from firmware_py.tools import reference
+    for path in reference.write(args.out):
+        print(path)
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from firmware_py.hil.studies import bench
     if args.what == "sim":
@@ -347,14 +406,27 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse's parser with the project's error prefix (``firmware_py.ERROR_PREFIX``); its
+    subcommands' parsers are of the same class."""
+
+    def error(self, message: str):
+        self.print_usage(sys.stderr)
+        self.exit(2, f"{ERROR_PREFIX} {self.prog}: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from firmware_py.drivers.registry import DECODERS
-    parser = argparse.ArgumentParser(prog="python -m firmware_py", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = _Parser(prog="python -m firmware_py", description=__doc__,
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"firmware_py {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
+    # parsed by the base-station tool itself (main hands it its arguments): listed here for --help
+    sub.add_parser("gcs", help="the base-station tool (python -m firmware_py gcs -h)", add_help=False)
 
-    p = sub.add_parser("sim", help="run a scenario and write its result")
-    p.add_argument("scenario")
+    p = sub.add_parser("sim", help="run a scenario, print its summary (and write its result)",
+                       description="example: python -m firmware_py sim thesis-fullstack --report out/demo")
+    p.add_argument("scenario", help="a scenario file, or a shipped scenario by name (thesis-sec5, thesis-fullstack, ...)")
     p.add_argument("--result", help="result JSON to write")
     p.add_argument("--report", metavar="DIR", help="a report folder: result.json, summary.md, plots/, tlogs/, log/")
     p.add_argument("--plots", help="directory for the thesis-figure plots")
@@ -367,19 +439,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_sim)
 
-    p = sub.add_parser("run", help="the robot's runtime (what the systemd unit starts)")
+    p = sub.add_parser("run", help="the robot's runtime (what the systemd unit starts)",
+                       description="example: python -m firmware_py run --config /etc/firmware_py/robot.toml")
     p.add_argument("--config", required=True, help="the robot's TOML (deploy/robot.toml is the thesis robot's)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: until SIGTERM/SIGINT)")
     p.add_argument("--summary", help="write the loop statistics and counters here as JSON on exit")
     p.set_defaults(func=_cmd_run)
 
-    p = sub.add_parser("replay", help="replay a recorder log through the runtime and compare its commands")
+    p = sub.add_parser("replay", help="replay a recorder log through the runtime and compare its commands",
+                       description="example: python -m firmware_py replay out/demo/log --robot f1 --result out/replay.json --param SDRE_ALPHA=2")
     p.add_argument("log", help="a log directory (sim --record DIR) or one of its segment files")
     p.add_argument("--robot", help="whose log, when the directory holds several")
     p.add_argument("--run", type=int, default=-1,
                    help="which run of the robot's runtime (a log holds every boot), as a Python index (default -1: "
                         "the last)")
-    p.add_argument("--result", required=True)
+    p.add_argument("--result", required=True, help="the replay's report (JSON) to write")
     p.add_argument("--param", action="append", metavar="NAME=VALUE", help="override a parameter (repeatable)")
     p.add_argument("--key-file", help="the fleet signing key of the recorded run, if not where the log says")
     p.add_argument("--through-plant", action="store_true",
@@ -389,86 +463,128 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lead", action="store_true",
                    help="the log's vehicle (an imported recording) leads two simulated full-stack followers")
     p.add_argument("--plots", help="with --through-plant: plots of the replayed formation")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_replay)
 
-    p = sub.add_parser("log", help="a recorder log: info, export (csv, tlog), plot")
-    p.add_argument("action", choices=["info", "export", "plot"])
-    p.add_argument("log", help="a log directory or one of its segment files")
-    p.add_argument("--robot", help="whose log, when the directory holds several")
+    p = sub.add_parser("log", help="a recorder log: info, export (csv, tlog, raw bytes), plot",
+                       description="examples: python -m firmware_py log info out/thesis-fullstack/log; "
+                                   "python -m firmware_py log export LOG --robot f1 --raw mnav --out mnav.bin "
+                                   "(then: dump mnav.bin --device mnav)")
+    p.add_argument("action", choices=["info", "export", "plot"], help="what to do with the log")
+    p.add_argument("log", help="a log directory (a fleet's: every robot in it) or one of its segment files")
+    p.add_argument("--robot", help="only this robot's log, when the directory holds several")
     p.add_argument("--to", choices=["csv", "tlog"], default="csv", help="export: CSV per topic, or the MAVLink tlog")
-    p.add_argument("--out", help="export/plot: output directory (csv, plot) or file (tlog)")
+    p.add_argument("--raw", metavar="PORT", help="export: one port's raw bytes (mnav, encoder, pwm, radio, gcs) as a file")
+    p.add_argument("--direction", choices=["in", "out"], default="in",
+                   help="with --raw: what the device sent (in, default: what dump decodes) or the robot sent")
+    p.add_argument("--out", help="export/plot: output directory (csv, plot) or file (tlog, raw); "
+                                 "for a fleet's folder a directory for every robot's")
     p.add_argument("--json", help="info: also write it as JSON")
     p.set_defaults(func=_cmd_log)
 
-    p = sub.add_parser("faults", help="the fault matrix: every shipped fault for every controller")
+    p = sub.add_parser("faults", help="the fault matrix: every shipped fault for every controller",
+                       description="example: python -m firmware_py faults --quick --controller sdre")
     p.add_argument("--controller", action="append", help="only these controllers (repeatable)")
     p.add_argument("--quick", action="store_true", help="the rows CI runs")
     p.add_argument("--workers", type=int, help="processes (default: every core)")
     p.add_argument("--json", help="write the rows as JSON")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_faults)
 
-    p = sub.add_parser("import", help="a real recording as a recorder log, in the devices' byte formats")
-    p.add_argument("kind", choices=["comma2k19", "f1tenth"])
+    p = sub.add_parser("import", help="a real recording as a recorder log, in the devices' byte formats",
+                       description="example: python -m firmware_py import comma2k19 out/comma-log")
+    p.add_argument("kind", choices=["comma2k19", "f1tenth"], help="the recording's kind")
     p.add_argument("out", help="directory for the log")
     p.add_argument("--dataset", help="f1tenth: DS1..DS5 (default DS1)")
     p.add_argument("--path", help="the recording's directory (default: the recording shipped in hil/data/recordings)")
+    p.add_argument("--replace", action="store_true", help="overwrite a log of the same robot already in OUT")
     p.set_defaults(func=_cmd_import)
 
-    p = sub.add_parser("compare", help="compare controllers on scenarios (markdown table)")
-    p.add_argument("scenarios", nargs="+")
+    p = sub.add_parser("compare", help="compare controllers on scenarios (markdown table)",
+                       description="example: python -m firmware_py compare hil/scenarios/thesis-sec5.toml hil/scenarios/figure8.toml --plant single_track")
+    p.add_argument("scenarios", nargs="+", help="scenario files (or shipped names)")
     p.add_argument("--controller", action="append", help="controller to run every follower with (repeatable)")
     p.add_argument("--plant", action="append", help="run every scenario on this plant model instead of its own "
                                                     "([plant] model: thesis, single_track; repeatable)")
     p.add_argument("--json", help="also write the rows as JSON")
     p.set_defaults(func=_cmd_compare)
 
-    p = sub.add_parser("tune", help="search a controller's gains over scenarios (CMA-ES, resumable)")
-    p.add_argument("scenarios", nargs="+")
-    p.add_argument("--controller", required=True)
+    p = sub.add_parser("tune", help="search a controller's gains over scenarios (CMA-ES, resumable)",
+                       description="example: python -m firmware_py tune hil/scenarios/thesis-sec7.toml --controller sdre --generations 10 --out gains.toml")
+    p.add_argument("scenarios", nargs="+", help="the scenarios the gains are scored on")
+    p.add_argument("--controller", required=True, help="whose gains to search")
     p.add_argument("--params", help="comma-separated gains to tune (default: the controller's search space)")
-    p.add_argument("--generations", type=int, default=10)
+    p.add_argument("--generations", type=int, default=10, help="CMA-ES generations (default 10)")
     p.add_argument("--popsize", type=int, help="candidates per generation (default: CMA-ES's)")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--seed", type=int, default=1, help="the search's random seed")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: every core)")
     p.add_argument("--state", help="checkpoint to resume from (default: out/tune-CONTROLLER.state)")
     p.add_argument("--out", help="TOML of the tuned gains (default: out/tuned-CONTROLLER.toml)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_tune)
 
-    p = sub.add_parser("campaign", help="robustness campaign: a grid or Monte Carlo over scenario parameters")
-    p.add_argument("campaign")
+    p = sub.add_parser("campaign", help="robustness campaign: a grid or Monte Carlo over scenario parameters",
+                       description="example: python -m firmware_py campaign hil/campaigns/robustness.toml --workers 2 --json out/campaign.json")
+    p.add_argument("campaign", help="the campaign file (hil/campaigns/robustness.toml)")
     p.add_argument("--workers", type=int, help="local process pool size (default: every core)")
     p.add_argument("--scheduler", help="run on a Dask distributed cluster instead, e.g. tcp://10.0.0.5:8786")
     p.add_argument("--json", help="write every row and the summary as JSON")
     p.add_argument("--plots", help="directory for the campaign's plots")
     p.add_argument("--max-samples", type=int, help="run only the first N samples (the same draws)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--robot", action="append", metavar="TABLE.KEY=VALUE",
+                   help="set a key of every robot's config, e.g. vehicle.identify_actuation=true (repeatable)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_campaign)
 
-    p = sub.add_parser("estimate", help="run the navigation filter over a real recording and score it")
+    p = sub.add_parser("estimate", help="run the navigation filter over a real recording and score it",
+                       description="example: python -m firmware_py estimate hil/data/recordings/comma2k19-example --format comma2k19 --result out/est.json")
     p.add_argument("dataset", help="the recording's directory")
-    p.add_argument("--format", required=True, choices=["comma2k19", "f1tenth"])
-    p.add_argument("--result", required=True)
+    p.add_argument("--format", required=True, choices=["comma2k19", "f1tenth"], help="the recording's kind")
+    p.add_argument("--result", required=True, help="the scores (JSON) to write")
     p.add_argument("--gps-outage", help="START,DURATION in seconds from the start: drop the fixes inside")
-    p.add_argument("--plots")
+    p.add_argument("--plots", help="directory for the track and error plots")
     p.set_defaults(func=_cmd_estimate)
 
-    p = sub.add_parser("dump", help="decode a raw byte capture of a device, one JSON object per frame")
-    p.add_argument("file")
+    p = sub.add_parser("params", help="the parameter reference (markdown) and a defaults .parm of a robot config",
+                       description="example: python -m firmware_py params --markdown docs/parameters.md "
+                                   "--parm deploy/robot.parm")
+    p.add_argument("--config", help="the robot's TOML (default: deploy/robot.toml)")
+    p.add_argument("--markdown", metavar="OUT", help="write the reference here")
+    p.add_argument("--parm", metavar="OUT", help="write the defaults as NAME,VALUE lines (MAVProxy's param load)")
+    p.set_defaults(func=_cmd_params)
+
+    p = sub.add_parser("reference", help="the references of the robot config and scenario formats (markdown)",
+                       description="example: python -m firmware_py reference --out docs")
+    p.add_argument("--out", default="docs", help="directory for robot-config.md and scenario-format.md (default docs)")
+    p.set_defaults(func=_cmd_reference)
+
+    p = sub.add_parser("dump", help="decode a raw byte capture of a device, one JSON object per frame",
+                       description="example: python -m firmware_py dump mnav.bin --device mnav --format text")
+    p.add_argument("file", help="the raw bytes (e.g. from log export --raw PORT)")
     p.add_argument("--device", required=True, help=" | ".join(DECODERS))
-    p.add_argument("--format", choices=["jsonl", "text"], default="jsonl")
-    p.add_argument("--chunk", type=int, default=4096, help="bytes fed to the decoder at a time")
+    p.add_argument("--format", choices=["jsonl", "text"], default="jsonl", help="one JSON object per frame, or text")
+    p.add_argument("--chunk", type=_positive_int, default=4096, help="bytes fed to the decoder at a time")
     p.set_defaults(func=_cmd_dump)
 
-    p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["sim", "riccati", "codecs", "nav", "link", "runtime", "replay"])
+    p = sub.add_parser("bench", help="benchmarks",
+                       description="example: python -m firmware_py bench runtime --json out/bench-runtime.json")
+    p.add_argument("what", choices=["sim", "riccati", "codecs", "nav", "link", "runtime", "replay"], help="which benchmark")
     p.add_argument("--scenario", help="scenario file (default: the thesis section 5 scenario)")
-    p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--repeat", type=int, default=3, help="bench sim: repetitions (default 3)")
     p.add_argument("--json", help="write the figures as JSON")
     p.set_defaults(func=_cmd_bench)
     return parser
+
+
+def _positive_int(text: str) -> int:
+    """An argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -482,5 +598,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return args.func(args)
     except (TableError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"{ERROR_PREFIX} {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # the reader went away (``dump ... | head``): what it did not read is not an error; the
+        # interpreter's own flush of stdout at exit must not raise again
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+    except KeyboardInterrupt:
+        return 130
+    except OSError as exc:             # a file or folder named on the command line (or in one)
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"{ERROR_PREFIX} {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:
+        extra = EXTRA_OF.get((exc.name or "").partition(".")[0])
+        if extra is None:
+            raise
+        print(f"{ERROR_PREFIX} {argv[0]} needs {exc.name}, which a robot's install leaves out: "
+              f"pip install 'firmware_py[{extra}]'", file=sys.stderr)
+        return 2
+
+
+# the packages of pyproject's extras, by the extra that brings them (a robot installs none)
+EXTRA_OF = {"pymap3d": "hil", "scipy": "hil", "filterpy": "hil", "matplotlib": "hil", "threadpoolctl": "hil", "tqdm": "hil",
+            "tomli_w": "hil", "vehiclemodels": "hil", "cma": "tools", "distributed": "tools"}

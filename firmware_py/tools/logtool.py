@@ -51,12 +51,17 @@ MAX_EVENTS = 200                 # events listed by ``info``
 RAW_HEAD_BYTES = 32              # bytes of each raw record shown in raw.csv
 TLOG_PORTS = ("radio", "gcs")    # the ports carrying MAVLink
 MAX_EVENT_LINES = 200            # event markers drawn on the commands plot
+TRUTH = "firmware_py.hil.data.importers.Truth"   # the true pose: a HIL run's NAME.truth log, an import's
 
 _SAFE_RE = re.compile(r"[^A-Za-z0-9_.-]")
 
 
 class LogToolError(ValueError):
     """A path that is not a recorder log, or an output that cannot be written."""
+
+
+class NothingToPlot(LogToolError):
+    """A log with none of the plotted topics."""
 
 
 # --- finding and reading a log ------------------------------------------------------------
@@ -90,6 +95,21 @@ def resolve(path: str | os.PathLike[str], robot: str | None = None) -> tuple[Pat
     except OSError as e:
         raise LogToolError(f"{p}: cannot read: {e.strerror or e}") from e
     raise LogToolError(f"{p}: no such file or directory")
+
+
+def robots(path: str | os.PathLike[str], robot: str | None = None) -> list[tuple[Path, str]]:
+    """Every (directory, robot) that ``path`` names: the one robot's (``resolve``), or, for a
+    folder holding several robots' logs and no ``robot`` given, each of theirs (a fleet's log
+    folder, as ``sim --record`` writes it)."""
+    p = Path(path)
+    if robot is None:
+        try:
+            names = log_names(p) if p.is_dir() else []
+        except OSError as e:
+            raise LogToolError(f"{p}: cannot read: {e.strerror or e}") from e
+        if len(names) > 1:
+            return [(p, name) for name in names]
+    return [resolve(path, robot)]
 
 
 def _records(directory: Path, robot: str, stats: ReadStats) -> Iterator[Record]:
@@ -492,6 +512,32 @@ def export_tlog(path: str | os.PathLike[str], robot: str | None, out_file: str |
 # --- plots ---------------------------------------------------------------------------------
 
 
+def export_raw(path: str | os.PathLike[str], robot: str | None, port: str, out_file: str | os.PathLike[str],
+               direction: str = "in") -> int:
+    """The bytes of one port in one direction (``in``: what the device sent the robot, what
+    ``dump --device`` decodes; ``out``: what the robot sent it), in the order recorded, as one
+    file. Returns the byte count; refused if the log has no such port."""
+    directory, robot = resolve(path, robot)
+    kind = RAW_IN if direction == "in" else RAW_OUT
+    stats = ReadStats()
+    ports: set[str] = set()
+    with _outputs(Path(out_file).parent) as outs:
+        n = 0
+        with outs.open(Path(out_file).name, "wb") as fh:
+            for rec in _records(directory, robot, stats):
+                if rec.kind in (RAW_IN, RAW_OUT):
+                    ports.add(rec.name)
+                    if rec.kind == kind and rec.name == port:
+                        fh.write(rec.payload)
+                        n += len(rec.payload)
+        if port not in ports:
+            outs.discard()
+            raise LogToolError(f"{directory}: robot {robot!r} recorded no port {port!r} "
+                               f"(its ports: {', '.join(sorted(ports)) or 'none'})")
+        outs.commit()
+    return n
+
+
 def _num(v: Any) -> float:
     try:
         return float(v)
@@ -501,7 +547,8 @@ def _num(v: Any) -> float:
 
 _PLOTTED = {"VehicleState": ("x_m", "y_m", "speed_mps"), "LeaderState": ("x_m", "y_m"),
             "DriveCommand": ("tau_drive_n_m", "steer_cmd_rad"), "WheelSpeed": ("speed_mps",),
-            "GpsFix": ("vel_n_mps", "vel_e_mps")}
+            "GpsFix": ("vel_n_mps", "vel_e_mps"), "FormationError": ("separation_error_m", "bearing_error_deg"),
+            TRUTH: ("x_m", "y_m", "speed_mps")}
 
 
 def _plot_data(directory: Path, robot: str) -> tuple[dict[str, dict[str, list[float]]], list[float], str | None]:
@@ -546,7 +593,10 @@ def plot(path: str | os.PathLike[str], robot: str | None, out_dir: str | os.Path
     LeaderState when recorded), ``<robot>_commands.png`` (drive torque and steering command
     against time, events as vertical lines) and ``<robot>_speed.png`` (the estimated speed,
     the wheel speed and the GPS ground speed from the fresh GpsFix velocities, when recorded)
-    into ``out_dir``; a plot without data is skipped. Returns the paths written."""
+    and ``<robot>_formation.png`` (a follower's separation and bearing errors as it saw them,
+    FormationError) into ``out_dir``; a plot without data is skipped, and a log with none of
+    these topics (an imported recording holds its devices' bytes only) is refused. Returns the
+    paths written."""
     # the Agg canvas on a bare Figure: no pyplot, so the caller's backend and figures are untouched
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -556,12 +606,16 @@ def plot(path: str | os.PathLike[str], robot: str | None, out_dir: str | os.Path
     title = robot + (f" - {scenario}" if scenario else "")
     figures: list[tuple[str, Figure]] = []
 
-    state, leader = data.get("VehicleState"), data.get("LeaderState")
-    if state and _finite(state["x_m"], state["y_m"]):
+    state, leader, truth = data.get("VehicleState"), data.get("LeaderState"), data.get(TRUTH)
+    has_state = bool(state) and _finite(state["x_m"], state["y_m"])
+    has_truth = bool(truth) and _finite(truth["x_m"], truth["y_m"])
+    if has_state or has_truth:
         fig = Figure(figsize=(7, 6))
         ax = fig.subplots()
-        ax.plot(state["x_m"], state["y_m"], label=f"{robot} (estimate)")
-        ax.plot(state["x_m"][:1], state["y_m"][:1], "o", color="C0", label="start")
+        for track, label, colour in ((state, "estimate", "C0"), (truth, "true pose", "C2")):
+            if track and _finite(track["x_m"], track["y_m"]):
+                ax.plot(track["x_m"], track["y_m"], color=colour, label=f"{robot} ({label})")
+                ax.plot(track["x_m"][:1], track["y_m"][:1], "o", color=colour)
         if leader and _finite(leader["x_m"], leader["y_m"]):
             ax.plot(leader["x_m"], leader["y_m"], "--", color="C1", label="followed robot (received)")
         ax.set(xlabel="x (east), m", ylabel="y (north), m", title=f"{title}: track")
@@ -589,11 +643,14 @@ def plot(path: str | os.PathLike[str], robot: str | None, out_dir: str | os.Path
 
     wheel, gps = data.get("WheelSpeed"), data.get("GpsFix")
     has_gps = bool(gps) and _finite(gps["vel_n_mps"], gps["vel_e_mps"])
-    if (state and _finite(state["speed_mps"])) or (wheel and _finite(wheel["speed_mps"])) or has_gps:
+    if (state and _finite(state["speed_mps"])) or (wheel and _finite(wheel["speed_mps"])) or has_gps or \
+            (truth and _finite(truth["speed_mps"])):
         fig = Figure(figsize=(8, 4))
         ax = fig.subplots()
         if state:
             ax.plot(state["t_s"], state["speed_mps"], label="estimate")
+        if truth:
+            ax.plot(truth["t_s"], truth["speed_mps"], label="true")
         if wheel:
             ax.plot(wheel["t_s"], wheel["speed_mps"], label="wheel encoder")
         if gps and has_gps:
@@ -604,6 +661,22 @@ def plot(path: str | os.PathLike[str], robot: str | None, out_dir: str | os.Path
         ax.legend(fontsize=8)
         figures.append(("speed", fig))
 
+    formation = data.get("FormationError")
+    if formation and _finite(formation["separation_error_m"], formation["bearing_error_deg"]):
+        fig = Figure(figsize=(8, 5.4))
+        axes = fig.subplots(2, 1, sharex=True)
+        axes[0].plot(formation["t_s"], [1e3 * v for v in formation["separation_error_m"]], color="C0")
+        axes[0].set(ylabel="separation error, mm", title=f"{title}: formation error (own estimate)")
+        axes[1].plot(formation["t_s"], formation["bearing_error_deg"], color="C3")
+        axes[1].set(ylabel="bearing error, deg", xlabel="t, s")
+        for ax in axes:
+            ax.grid(True, alpha=0.3)
+        figures.append(("formation", fig))
+
+    if not figures:
+        raise NothingToPlot(f"{directory}: robot {robot!r} has nothing to plot: none of the topics "
+                           f"{', '.join(_PLOTTED)} is recorded (an imported recording holds its devices' "
+                           f"bytes: `replay` runs them through the runtime, `log export --raw PORT` extracts them)")
     with _outputs(out_dir) as outs:
         for name, fig in figures:
             FigureCanvasAgg(fig)

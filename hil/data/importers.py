@@ -31,6 +31,7 @@ from typing import Any
 from firmware_py.drivers.mnav import codec
 from firmware_py.drivers.mnav.driver import RC_CENTRE, RC_STEER_CHANNEL
 from firmware_py.kernel.messages import GpsFix, ImuSample
+from firmware_py.onboard.recorder.format import log_names, segment_files
 from firmware_py.onboard.recorder.writer import Recorder
 from firmware_py.hil.data.datasets import Recording, SteerSample, WheelSample, load_comma2k19, load_f1tenth
 from firmware_py.hil.world.devices import EncoderDevice
@@ -96,10 +97,20 @@ def robot_config(rec: Recording, wheel_radius_m: float, mass_kg: float) -> dict[
     return raw
 
 
-def write_log(rec: Recording, out_dir: str | Path, wheel_radius_m: float, mass_kg: float) -> Path:
-    """The recording as a recorder log in ``out_dir``; the segment's path."""
+def write_log(rec: Recording, out_dir: str | Path, wheel_radius_m: float, mass_kg: float,
+              replace: bool = False) -> Path:
+    """The recording as a recorder log in ``out_dir``; the segment's path. A folder that
+    holds a log of the same name already is refused (a second import would add a second run
+    to it), unless ``replace``: then that log's segments are removed first."""
     raw = robot_config(rec, wheel_radius_m, mass_kg)
     name = raw["robot"]["name"]
+    out = Path(out_dir)
+    if out.is_dir() and name in log_names(out):
+        if not replace:
+            raise ValueError(f"{out}: holds a log of {name!r} already; import into an empty folder, "
+                             f"or give --replace to overwrite it")
+        for _, segment in segment_files(out, name):
+            segment.unlink()
     t_first = min(rec.events[0].t_us, int(rec.reference.t_us[0]))
     t0 = t_first - START_MARGIN_US
     rx = Recorder(out_dir, name, flush_interval_s=1.0, fsync_interval_s=None, unix_us=0,
@@ -135,11 +146,13 @@ def write_log(rec: Recording, out_dir: str | Path, wheel_radius_m: float, mass_k
     return next(Path(out_dir).glob(f"{name}.*.fwrec"))
 
 
-def import_dataset(kind: str, out_dir: str | Path, dataset: str | None = None, path: str | Path | None = None) -> Path:
+def import_dataset(kind: str, out_dir: str | Path, dataset: str | None = None, path: str | Path | None = None,
+                   replace: bool = False) -> Path:
     if kind == "comma2k19":
-        return write_log(load_comma2k19(path), out_dir, wheel_radius_m=0.36, mass_kg=1600.0)
+        return write_log(load_comma2k19(path), out_dir, wheel_radius_m=0.36, mass_kg=1600.0, replace=replace)
     if kind == "f1tenth":
-        return write_log(load_f1tenth(dataset or "DS1", path), out_dir, wheel_radius_m=0.05, mass_kg=3.5)
+        return write_log(load_f1tenth(dataset or "DS1", path), out_dir, wheel_radius_m=0.05, mass_kg=3.5,
+                         replace=replace)
     raise ValueError(f"unknown dataset kind {kind!r}: comma2k19 or f1tenth")
 
 

@@ -31,6 +31,12 @@ FIGURES: dict[str, str] = {
 }
 
 
+def bearing_about(bearing_rad: np.ndarray, setpoint_rad: float) -> np.ndarray:
+    """The bearing drawn about its setpoint: the setpoint plus the wrapped error, so a follower
+    held at 180 deg is a line near 180, not a jump between +180 and -180."""
+    return setpoint_rad + (np.asarray(bearing_rad) - setpoint_rad + np.pi) % (2.0 * np.pi) - np.pi
+
+
 def _figure(rows: int):
     import matplotlib
     matplotlib.use("Agg")
@@ -175,7 +181,7 @@ def write_plots(sim: SimRun, out_dir: str | Path) -> list[Path]:
         plt, fig, axes = _figure(2)
         _lines(axes[0], t, [("L_LF", col("separation_m"), "-"),
                             ("L_LFD", np.full(t.size, tr.setpoint.separation_m), "k--")], "separation (m)")
-        _lines(axes[1], t, [("psi_LF", np.degrees(col("bearing_rad")), "-"),
+        _lines(axes[1], t, [("psi_LF", np.degrees(bearing_about(col("bearing_rad"), tr.setpoint.bearing_rad)), "-"),
                             ("psi_LFD", np.full(t.size, np.degrees(tr.setpoint.bearing_rad)), "k--")], "bearing (deg)")
         axes[-1].set_xlabel("t (s)")
         save("separation_bearing", f"separation and bearing; last-25 % RMS "

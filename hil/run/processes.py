@@ -31,6 +31,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -127,7 +128,11 @@ class ProcessStack:
 
     def __init__(self, scenario: Scenario, system_ids: dict[str, int], run_dir: str | Path | None = None, *,
                  signing_key: bytes | None = None, record_dir: str | Path | None = None,
-                 tlog_dir: str | Path | None = None) -> None:
+                 tlog_dir: str | Path | None = None, launch: Mapping[str, Sequence[str]] | None = None) -> None:
+        unknown = sorted(set(launch or ()) - set(system_ids))
+        if unknown:
+            raise ValueError(f"launch: no robot {', '.join(unknown)} in {scenario.source}")
+        self._launch = {name: list(prefix) for name, prefix in (launch or {}).items()}
         for i, f in enumerate(scenario.faults):
             if f.kind in TIMING_FAULT_KINDS and f.kind != "loop_stall":
                 raise ValueError(f"{scenario.source} [[faults]] #{i + 1} kind: {f.kind} is refused in real time "
@@ -235,7 +240,7 @@ class ProcessStack:
         log = open(self.run_dir / f"{name}.log", "ab" if append_log else "wb")
         self._started[name] = time.perf_counter()
         self._procs[name] = subprocess.Popen(
-            [sys.executable, "-m", "firmware_py.hil.run.robot_process", "--config", str(config),
+            [*self._launch.get(name, ()), sys.executable, "-m", "firmware_py.hil.run.robot_process", "--config", str(config),
              "--summary", str(self.run_dir / f"{name}-summary.json"),
              "--offset-us", str(self.clocks[name].offset_us), "--drift-ppm", repr(self.clocks[name].drift_ppm)],
             stdout=log, stderr=subprocess.STDOUT, env=env)

@@ -34,7 +34,7 @@ from __future__ import annotations
 import collections
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -275,7 +275,7 @@ class TruthStack(OneProcessStack):
 
 def make_stack(scenario: Scenario, traj: trajectories.Trajectory, states: dict[str, plant_model.State], *,
                realtime: bool = False, tlog_dir: str | Path | None = None, record_dir: str | Path | None = None,
-               run_dir: str | Path | None = None) -> Stack:
+               run_dir: str | Path | None = None, launch: Mapping[str, Sequence[str]] | None = None) -> Stack:
     """What runs the scenario's robots: the truth stack, or with emulated sensors every
     robot's runtime, in this process or (``realtime``) a process each (see ``run``). The
     robots' own clocks (``[world]`` clock keys) are refused where they do not act."""
@@ -288,14 +288,16 @@ def make_stack(scenario: Scenario, traj: trajectories.Trajectory, states: dict[s
     if realtime:
         from firmware_py.hil.run.processes import ProcessStack
         return ProcessStack(scenario, system_ids(scenario), run_dir, signing_key=fleet_key(scenario),
-                            record_dir=record_dir, tlog_dir=tlog_dir)
+                            record_dir=record_dir, tlog_dir=tlog_dir, launch=launch)
+    if launch:
+        raise ValueError("launch: a robot's process is started only in real time (realtime=True)")
     return FullStack(scenario, system_ids(scenario),
                      signing_key=fleet_key(scenario), record_dir=record_dir, tlog_dir=tlog_dir)
 
 
 def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog_dir: str | Path | None = None,
         inject: Callable[[int, Any], None] | None = None, record_dir: str | Path | None = None,
-        run_dir: str | Path | None = None) -> SimRun:
+        run_dir: str | Path | None = None, launch: Mapping[str, Sequence[str]] | None = None) -> SimRun:
     """Run the scenario. ``realtime`` paces the ticks to the wall clock (for a live base
     station); ``tlog_dir`` gets each robot's telemetry log; ``inject(t_us, target)`` is called
     every tick before the robots read their radios: in truth mode with the radio channel
@@ -303,7 +305,9 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
     run with the stack, whose ``network``, ``fleet.devices`` and ``runtimes`` it may touch.
     ``record_dir`` gets each robot's recorder log (full-stack runs only). A full-stack run in
     ``realtime`` runs each robot as its own process (``firmware_py.hil.run.processes``; its
-    configs, logs and summaries in ``run_dir``, default a fresh temporary directory)."""
+    configs, logs and summaries in ``run_dir``, default a fresh temporary directory; ``launch``:
+    a command each named robot's process is started through, its command line appended, e.g.
+    one that puts it in a cgroup: ``hil/studies/small_board.py``)."""
     p = scenario.plant
     d = p.length_m / 2.0
     dt_c = 1.0 / scenario.control_rate_hz
@@ -315,7 +319,7 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
     if realtime and p.actuation_delay_s > 0.0:          # refused before any robot process starts
         raise ValueError("[plant] actuation_delay_s is for one-process runs: in real time the delay is the machine's")
     stack = make_stack(scenario, traj, states, realtime=realtime, tlog_dir=tlog_dir, record_dir=record_dir,
-                       run_dir=run_dir)
+                       run_dir=run_dir, launch=launch)
     faults = stack.faults
     traces = [FollowerTrace(f.name, f.controller, f.formation, f.follows,
                             FormationSetpoint.from_degrees(f.separation_m, f.bearing_deg)) for f in scenario.followers]

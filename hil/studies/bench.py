@@ -277,7 +277,7 @@ def nav(repeat: int = 5) -> dict[str, Any]:
                                 hx=lambda x: np.array((x[3] * np.tan(x[4]) / cfg.wheelbase_m,)), points=points)
     ukf.x = nav_f.ekf.x.copy()
     ukf.P = nav_f.ekf.P.copy()
-    ukf.Q = nav_f._Q(0.01)
+    ukf.Q = np.diag(nav_f._Q(0.01))
     ukf.R = np.array(((cfg.carlike_sigma_radps ** 2,),))
     ukf_us = []
     last = imus[0].t_us
@@ -421,20 +421,32 @@ def runtime(seconds: float = 30.0, startup_seconds: float = 5.0) -> dict[str, An
     for row in rows.values():
         row["ratio_to_offset_p"] = row["control_us_mean"] / ref
     shutil.rmtree(log_dir, ignore_errors=True)
-    run_dir = Path(tempfile.mkdtemp(prefix="firmware-py-bench-"))
-    try:
-        rt_sc = dataclasses.replace(scenario_mod.load(REALTIME_SCENARIO), duration_s=startup_seconds)
-        live = sim.run(rt_sc, realtime=True, run_dir=run_dir)
-        processes = {n: {"ready_after_s": r["runtime"].get("ready_after_s"), "max_rss_mib": r["runtime"]["max_rss_kib"] / 1024.0,
-                         "startup_to_first_control_s": r["runtime"]["startup_to_first_control_s"]}
-                     for n, r in live.robots.items()}
-    finally:
-        shutil.rmtree(run_dir, ignore_errors=True)
+    rt_sc = dataclasses.replace(scenario_mod.load(REALTIME_SCENARIO), duration_s=startup_seconds)
+    processes = {n: {"ready_after_s": r["runtime"].get("ready_after_s"), "max_rss_mib": r["runtime"]["max_rss_kib"] / 1024.0,
+                     "startup_to_first_control_s": r["runtime"]["startup_to_first_control_s"]}
+                 for n, r in realtime_run(rt_sc).robots.items()}
+    # a robot's process as on its own board: the leader alone (no other robot starting beside it)
+    alone = [realtime_run(dataclasses.replace(rt_sc, followers=())).robots["leader"]["runtime"]["ready_after_s"]
+             for _ in range(ALONE_STARTS)]
     return {"simulated_s_per_controller": seconds, "controllers": rows, "robot_processes": processes,
+            "ready_after_s_alone": alone,
             "in_process_peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
             "note": "phases: mean us per control period (the sensor task's reads included), followers of "
                     "thesis-fullstack in one process on the simulated clock, recorder on; robot_processes: "
-                    "the same fleet in real time, a process per robot"}
+                    "the same fleet in real time, a process per robot (three starting together on this machine's "
+                    "cores); ready_after_s_alone: exec to READY of the leader's process started alone, "
+                    f"{ALONE_STARTS} times"}
+
+
+ALONE_STARTS = 3
+
+
+def realtime_run(sc: scenario_mod.Scenario, launch: dict[str, list[str]] | None = None) -> sim.SimRun:
+    """``sc`` run in real time, a process per robot (``launch``: ``sim.run``'s), its run
+    directory removed afterwards."""
+    import tempfile
+    with tempfile.TemporaryDirectory(prefix="firmware-py-rt-") as run_dir:
+        return sim.run(sc, realtime=True, run_dir=run_dir, launch=launch)
 
 
 def replay_speed(seconds: float = 60.0) -> dict[str, Any]:

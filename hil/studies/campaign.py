@@ -44,7 +44,7 @@ import tomllib
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Sequence
 
 import numpy as np
 
@@ -116,8 +116,10 @@ class Campaign:
         return out
 
 
-def load(path: str | Path, max_samples: int | None = None) -> Campaign:
-    """The campaign of a file; ``max_samples`` keeps only its first samples (the same draws)."""
+def load(path: str | Path, max_samples: int | None = None, robot: Sequence[str] = ()) -> Campaign:
+    """The campaign of a file; ``max_samples`` keeps only its first samples (the same draws);
+    ``robot``: ``TABLE.KEY=VALUE`` settings of every robot's configuration over the base's
+    ``[robot]`` tables (a TOML value: ``vehicle.identify_actuation=true``)."""
     path = Path(path)
     try:
         raw = tomllib.loads(path.read_text())
@@ -131,7 +133,26 @@ def load(path: str | Path, max_samples: int | None = None) -> Campaign:
         raise
     except TableError as exc:
         raise CampaignError(str(exc)) from None
+    if robot:
+        camp = dataclasses.replace(camp, base=_with_robot_settings(camp.base, robot, str(path)))
     return camp if max_samples is None else dataclasses.replace(camp, samples=camp.samples[:max_samples])
+
+
+def _with_robot_settings(base: scenario_mod.Scenario, settings: Sequence[str], src: str) -> scenario_mod.Scenario:
+    tables = {k: dict(v) for k, v in base.robot.tables.items()}
+    for item in settings:
+        key, eq, value = item.partition("=")
+        table, dot, name = key.strip().partition(".")
+        if not (eq and dot and table and name):
+            raise CampaignError(f"--robot {item!r}: expected TABLE.KEY=VALUE, e.g. vehicle.identify_actuation=true")
+        try:
+            tables.setdefault(table, {})[name] = tomllib.loads(f"v = {value.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            raise CampaignError(f"--robot {item!r}: {value.strip()!r} is not a TOML value") from None
+    try:
+        return dataclasses.replace(base, robot=scenario_mod.robot_tables(tables, f"{src} --robot"))
+    except TableError as exc:
+        raise CampaignError(str(exc)) from None
 
 
 def from_dict(raw: dict[str, Any], path: Path) -> Campaign:
@@ -380,9 +401,9 @@ def plots(camp: Campaign, rows: list[dict[str, Any]], out_dir: str | Path) -> li
 
 
 def execute(path: str | Path, workers: int | None = None, scheduler: str | None = None,
-            progress: bool = False, max_samples: int | None = None,
+            progress: bool = False, max_samples: int | None = None, robot: Sequence[str] = (),
             ) -> tuple[Campaign, list[dict[str, Any]], list[dict[str, Any]], float]:
-    camp = load(path, max_samples)
+    camp = load(path, max_samples, robot)
     t0 = time.perf_counter()
     rows = run(camp, workers, scheduler, progress)
     return camp, rows, summarise(camp, rows), time.perf_counter() - t0

@@ -1,6 +1,7 @@
 """How much actuation delay each controller takes (a study, not CI):
 
-    python -m firmware_py.hil.studies.delay_margin [--delays-ms 0,20,40,60,100] [--duration 60] [--told] [--json F]
+    python -m firmware_py.hil.studies.delay_margin [--delays-ms 0,20,40,60,100] [--duration 60]
+        [--told | --identified] [--json F]
 
 Each case is ``hil/scenarios/thesis-fullstack.toml`` (one process, every robot's runtime at the
 bytes of its device emulators) with both followers on the controller and ``[plant]
@@ -8,10 +9,11 @@ actuation_delay_s`` set: every command reaches the wheels that much later. The o
 HIL applies a command at once, the robot processes of ``--realtime`` late by their loop's
 wake lateness (p99 13-30 ms on this VM, up to 0.7 s) and a real servo after its 20 ms pulse
 frame; this asks which laws survive that. The robots are not told of the delay (their config
-at its default 10 ms of actuation latency) unless ``--told``: then ``[robot.vehicle]
-actuation_latency_s`` is the delay plus those 10 ms, as a commissioning step test would
-measure it. A case *holds* when both followers' separation RMS over the run is under 0.1 m
-and no plant ran away.
+at its default 10 ms of actuation latency) and keep that (``--configured``, the default), or
+measure it as they drive (``--identified``: ``[vehicle] identify_actuation``,
+``estimator.actuator_id``), or are told (``--told``: ``[robot.vehicle] actuation_latency_s``
+is the delay plus those 10 ms, as a commissioning step test would measure it). A case
+*holds* when both followers' separation RMS over the run is under 0.1 m and no plant ran away.
 """
 
 from __future__ import annotations
@@ -33,22 +35,29 @@ CONTROLLERS = CONTROLLER_NAMES
 HOLD_M = 0.1
 
 
-def case(args: tuple[str, float, float] | tuple[str, float, float, bool]) -> dict[str, Any]:
+MODES = ("configured", "identified", "told")
+
+
+def case(args: tuple[str, float, float] | tuple[str, float, float, str]) -> dict[str, Any]:
     from firmware_py.hil import scenario
     from firmware_py.hil.run import sim
 
     from firmware_py.kernel.thesis_robot import ACTUATION_LATENCY_S
-    controller, delay_s, duration_s, told = (*args, False)[:4]
+    controller, delay_s, duration_s, mode = (*args, "configured")[:4]
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     raw = tomllib.loads(SCENARIO.read_text())
     raw.update(name=f"delay-{controller}-{1000 * delay_s:g}ms", duration_s=duration_s)
     raw.setdefault("plant", {})["actuation_delay_s"] = delay_s
-    if told:
-        raw.setdefault("robot", {}).setdefault("vehicle", {})["actuation_latency_s"] = delay_s + ACTUATION_LATENCY_S
+    vehicle = raw.setdefault("robot", {}).setdefault("vehicle", {})
+    vehicle["identify_actuation"] = mode == "identified"
+    if mode == "told":
+        vehicle["actuation_latency_s"] = delay_s + ACTUATION_LATENCY_S
     for f in raw["followers"]:
         f["controller"] = controller
     run = sim.run(scenario.from_dict(raw, str(SCENARIO)))
     worst = max(run.result["followers"], key=lambda f: f["separation_error_rms_m"])
-    return {"controller": controller, "delay_s": delay_s, "separation_error_rms_m": worst["separation_error_rms_m"],
+    return {"controller": controller, "delay_s": delay_s, "mode": mode, "separation_error_rms_m": worst["separation_error_rms_m"],
             "bearing_error_rms_deg": worst["bearing_error_rms_deg"], "worst_follower": worst["name"],
             "aborted": run.aborted["reason"] if run.aborted else None,
             "holds": run.aborted is None and worst["separation_error_rms_m"] < HOLD_M}
@@ -74,11 +83,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--delays-ms", default="0,20,40,60,100")
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--controller", action="append", choices=CONTROLLERS)
-    ap.add_argument("--told", action="store_true", help="the robots' config says the delay")
+    told = ap.add_mutually_exclusive_group()
+    told.add_argument("--told", action="store_true", help="the robots' config says the delay")
+    told.add_argument("--identified", action="store_true", help="the robots measure their actuators as they drive")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     delays = [float(x) / 1000.0 for x in args.delays_ms.split(",")]
-    cases = [(c, d, args.duration, args.told) for c in (args.controller or CONTROLLERS) for d in delays]
+    mode = "told" if args.told else "identified" if args.identified else "configured"
+    cases = [(c, d, args.duration, mode) for c in (args.controller or CONTROLLERS) for d in delays]
     with ProcessPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
         rows = list(pool.map(case, cases))
     print(table(rows))

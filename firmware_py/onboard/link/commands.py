@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from firmware_py import __version__
 from firmware_py.controllers import by_wire_index
 from firmware_py.drivers.radio.mavlink import MAV
 from firmware_py.onboard.modes import MODE_BY_NUMBER
@@ -107,10 +108,19 @@ def ack(msg, result: int):
     return MAV.MAVLink_command_ack_message(msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
 
 
-def autopilot_version(software_version: int = 0x00010000):
-    """AUTOPILOT_VERSION: MAVLink 2 and parameters as floats (no mission, no FTP)."""
+def software_version(version: str = __version__) -> int:
+    """The package's version as AUTOPILOT_VERSION's ``flight_sw_version``: major, minor and
+    patch in the top three bytes, the release type (official) in the lowest."""
+    major, minor, patch = (int(part) for part in (version.split(".") + ["0", "0"])[:3])
+    return major << 24 | minor << 16 | patch << 8 | MAV.FIRMWARE_VERSION_TYPE_OFFICIAL
+
+
+def autopilot_version():
+    """AUTOPILOT_VERSION: MAVLink 2 and parameters as floats (no mission, no FTP: a ground
+    station then lists the parameters with PARAM_REQUEST_LIST); the package's version."""
     caps = MAV.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | MAV.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-    return MAV.MAVLink_autopilot_version_message(caps, software_version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0)
+    return MAV.MAVLink_autopilot_version_message(caps, software_version(), 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                                                 0, 0, 0)
 
 
 # --- MAVLink FTP: a proper refusal -------------------------------------------------------

@@ -4,7 +4,7 @@ Sent: ``FOLLOW_TARGET`` (#144), what ArduPilot's follow mode reads, so our leade
 an ArduPilot rover:
 
 * ``timestamp``: the state's time of validity, ms on the leader's clock (rounded);
-* ``lat``/``lon`` (degE7, 1.1 cm) and ``alt`` of the CG, from the local frame by pymap3d
+* ``lat``/``lon`` (degE7, 1.1 cm) and ``alt`` of the CG, from the local frame (``kernel.geodesy``)
   about the fleet's origin;
 * ``vel``: the CG's velocity, north/east/down m/s: v (cos, sin)(theta) + d w (-sin, cos)(theta);
 * ``attitude_q``: level, yaw = pi/2 - theta (NED: from north, clockwise);
@@ -27,8 +27,7 @@ from __future__ import annotations
 
 import math
 
-import pymap3d
-
+from firmware_py.kernel import geodesy
 from firmware_py.drivers.radio.mavlink import MAV
 from firmware_py.kernel.angles import wrap_angle
 from firmware_py.kernel.messages import LeaderState
@@ -41,7 +40,7 @@ MAX_HEADING_GAP_S = 1.0       # GLOBAL_POSITION_INT: a longer gap gives no yaw r
 def follow_target(state: LeaderState, origin: tuple[float, float, float], lever_m: float,
                   position_var_m2: tuple[float, float] = (0.0, 0.0)):
     """The FOLLOW_TARGET message for ``state`` (CG position in the local frame about ``origin``)."""
-    lat, lon, alt = pymap3d.enu2geodetic(state.x_m, state.y_m, 0.0, *origin)
+    lat, lon, alt = geodesy.enu2geodetic(state.x_m, state.y_m, 0.0, *origin)
     c, s = math.cos(state.heading_rad), math.sin(state.heading_rad)
     w = state.yaw_rate_radps
     ve = state.speed_mps * c - lever_m * w * s
@@ -70,7 +69,7 @@ def from_follow_target(msg, origin: tuple[float, float, float], length_m: float)
     vn, ve = msg.vel[0], msg.vel[1]
     v = ve * math.cos(theta) + vn * math.sin(theta)
     w = -msg.rates[2]
-    x, y, _ = pymap3d.geodetic2enu(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt, *origin)
+    x, y, _ = geodesy.geodetic2enu(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt, *origin)
     values = (float(x), float(y), theta, v, w)
     if not all(math.isfinite(a) for a in values):
         return None
@@ -100,5 +99,5 @@ class GlobalPositionTracker:
         if self._last is not None and 0 < t_us - self._last[0] <= MAX_HEADING_GAP_S * 1e6:
             w = wrap_angle(theta - self._last[1]) / ((t_us - self._last[0]) * 1e-6)
         self._last = (t_us, theta)
-        x, y, _ = pymap3d.geodetic2enu(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, *self.origin)
+        x, y, _ = geodesy.geodetic2enu(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, *self.origin)
         return LeaderState(t_us, float(x), float(y), theta, v, _steer(v, w, self.length_m), w)

@@ -28,8 +28,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
-import pymap3d
-
+from firmware_py.kernel import geodesy
 from firmware_py.onboard.modes import MODES
 from firmware_py.drivers.radio.mavlink import MAV
 from firmware_py.kernel.angles import wrap_angle
@@ -111,9 +110,18 @@ def _vector(t_us: int, name: str, values) -> object:
     return MAV.MAVLink_debug_vect_message(name.encode()[:10], int(t_us), x, y, z)
 
 
+# What a HEARTBEAT says the robot is: a ground rover flying ArduPilot's protocol, so that a
+# ground station picks its ArduPilot Rover support (QGroundControl's firmware plugin is chosen
+# from these two fields alone: APMFirmwarePluginFactory) and shows the modes by Rover's names
+# (custom_mode, ``modes.MODES``' rover numbers). The robot is not ArduPilot: it speaks the
+# parts of Rover's protocol listed in the README (Radio link and base station).
+VEHICLE_TYPE = MAV.MAV_TYPE_GROUND_ROVER
+AUTOPILOT = MAV.MAV_AUTOPILOT_ARDUPILOTMEGA
+
+
 def heartbeat(status: Status):
     base = MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (MAV.MAV_MODE_FLAG_SAFETY_ARMED if status.armed else 0)
-    return MAV.MAVLink_heartbeat_message(MAV.MAV_TYPE_GROUND_ROVER, MAV.MAV_AUTOPILOT_GENERIC, base,
+    return MAV.MAVLink_heartbeat_message(VEHICLE_TYPE, AUTOPILOT, base,
                                          MODES[status.mode].rover_number, status.system_status, 3)
 
 
@@ -135,7 +143,7 @@ def messages(stream: str, status: Status, origin: tuple[float, float, float]) ->
         ve, vn = s.speed_mps * c, s.speed_mps * sn
         if stream == "local_position":
             return [MAV.MAVLink_local_position_ned_message(_ms(t), s.y_m, s.x_m, 0.0, vn, ve, 0.0)]
-        lat, lon, alt = pymap3d.enu2geodetic(s.x_m, s.y_m, 0.0, *origin)
+        lat, lon, alt = geodesy.enu2geodetic(s.x_m, s.y_m, 0.0, *origin)
         hdg = int(round(math.degrees(math.pi / 2.0 - s.heading_rad) * 100.0)) % 36000
         return [MAV.MAVLink_global_position_int_message(_ms(t), int(round(lat * 1e7)), int(round(lon * 1e7)),
                                                         int(round(alt * 1000.0)), 0, int(round(vn * 100)),

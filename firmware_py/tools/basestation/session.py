@@ -35,6 +35,7 @@ from typing import Any, Callable, Sequence, TextIO
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from firmware_py import ERROR_PREFIX
 from firmware_py.controllers import CONTROLLER_NAMES
 from firmware_py.drivers.radio.tlog import TlogWriter
 from firmware_py.kernel.files import KeyFileError, read_key, write_atomic
@@ -462,18 +463,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                        duration_s=args.duration, json_path=args.json, quiet=args.quiet, actions=actions)
         conn = connect(args.url, args.baud)
     except (ValueError, OSError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"{ERROR_PREFIX} {exc}", file=sys.stderr)
         return 2
     try:
         session = Session(conn, opts, key, persisted)
     except (ValueError, OSError) as exc:
         conn.close()
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"{ERROR_PREFIX} {exc}", file=sys.stderr)
         return 2
     try:
         return session.run()
     except OSError as exc:                  # the link failed under us (the tlog is closed)
-        print(f"error: {args.url}: {exc}", file=sys.stderr)
+        print(f"{ERROR_PREFIX} {args.url}: {exc}", file=sys.stderr)
         return 2
     finally:
         conn.close()
