@@ -91,7 +91,7 @@ class Gains:
     a46: Literal["corrected", "printed"] = "corrected"   # erratum 3 of the notes
     rate_filter_s: float = 0.2           # low-pass of the feed-forward's rate estimates
     fallback_hold_s: float = 0.5         # last good gain this long, then a safe stop
-    riccati_tol: float = 1e-9
+    riccati_tol: float = 1e-6
     min_speed_mps: float = 0.1
     # integral action (module docstring; the thesis gives none): the rate at which each input's
     # integral takes up the position part of its Riccati command, (drive, steering) in 1/s (0: off),

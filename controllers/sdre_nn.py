@@ -78,7 +78,7 @@ class Gains:
     nn_input_scale: tuple[float, ...] = (1.0, 1.0, 0.1, 0.05, 5.0, 4.0, 1.5)
     rate_filter_s: float = 0.2
     fallback_hold_s: float = 0.5
-    riccati_tol: float = 1e-9
+    riccati_tol: float = 1e-6
     min_speed_mps: float = 0.1
 
     def validate(self) -> None:

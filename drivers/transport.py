@@ -27,13 +27,11 @@ import errno
 import fcntl
 import itertools
 import os
-import pty
 import select
 import socket
 import struct
 import termios
 import time                     # only the CLOCK_MONOTONIC id; no clock is read here
-import tty
 from pathlib import Path
 from typing import Callable, Protocol
 from urllib.parse import parse_qs, urlparse
@@ -224,6 +222,8 @@ class PtyTransport:
         self.reopen()
 
     def reopen(self) -> None:
+        import pty          # here: only the HIL's devices and the tests make pseudo-terminals
+        import tty
         self.close()
         self._master, self._slave = pty.openpty()
         tty.setraw(self._master)

@@ -12,11 +12,12 @@ characters (the robot's config and the base station read the same file)."""
 from __future__ import annotations
 
 import os
+import itertools
 import re
-import tempfile
 from pathlib import Path
 
 _HEX_KEY = re.compile(r"[0-9a-fA-F]{64}")
+_TMP_NAMES = itertools.count()
 
 
 class KeyFileError(ValueError):
@@ -57,6 +58,19 @@ def _umask() -> int:
     return 0o022
 
 
+def _create_temporary(path: Path) -> tuple[int, str]:
+    """A new file beside ``path``, owner-only, that no one else has: ``mkstemp``'s contract
+    without ``tempfile`` (which brings ``random`` and ``shutil``, and with it bz2 and lzma:
+    1.4 MiB of a robot process's 48)."""
+    for _ in range(100):
+        tmp = str(path.parent / f".{path.name}.{os.getpid()}.{next(_TMP_NAMES)}.{os.urandom(3).hex()}.tmp")
+        try:
+            return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o600), tmp
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"{path.parent}: no free temporary name for {path.name}")
+
+
 def write_atomic(path: str | os.PathLike[str], data: str | bytes, mode: int = 0o666) -> None:
     """``data`` at ``path`` as a new file (see the module docstring), with the permissions an
     ``open`` would give it (``mode`` less the umask: a report readable by the group under the
@@ -64,7 +78,7 @@ def write_atomic(path: str | os.PathLike[str], data: str | bytes, mode: int = 0o
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     raw = data.encode("utf-8") if isinstance(data, str) else bytes(data)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = _create_temporary(path)
     try:
         with os.fdopen(fd, "wb") as f:
             os.fchmod(f.fileno(), mode & ~_umask())

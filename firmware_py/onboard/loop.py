@@ -9,8 +9,9 @@ and the distributions of its run time and of its wake lateness (how late it star
 deadline). ``run_due(now)`` is the whole scheduler and is what HIL calls on its simulated
 clock; ``run()`` adds the sleeping for the robot.
 
-The run times are measured with ``time.perf_counter_ns``: they are statistics, never an
-input to the control, so a HIL run stays deterministic.
+The run times are measured with ``cost_ns`` (``time.perf_counter_ns`` on the robot; the
+one-process HIL gives a clock without its in-process devices' work): they are statistics,
+never an input to the control, so a HIL run stays deterministic.
 
 Real-time settings (``apply_realtime``): SCHED_FIFO priority, CPU affinity and locked memory
 from the config, each refused politely (a warning, the loop runs on) without the privilege.
@@ -21,7 +22,6 @@ from __future__ import annotations
 import math
 import os
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -46,26 +46,74 @@ class Task:
             raise ValueError(f"task {self.name}: budget_us must be positive, got {self.budget_us!r}")
 
 
+def percentile(a: np.ndarray, q: float) -> float | None:
+    """``np.percentile(a, q)`` (its default, linear interpolation between the order statistics),
+    None for no values. By hand: numpy's own calls ``np.unique``, which imports ``numpy.ma``,
+    a megabyte of a robot process, at its first summary."""
+    n = a.size
+    if n == 0:
+        return None
+    s = np.sort(a, axis=None)
+    pos = (n - 1) * q / 100.0
+    lo = int(pos)
+    hi = min(lo + 1, n - 1)
+    return float(s[lo] + (s[hi] - s[lo]) * (pos - lo))
+
+
+class Samples:
+    """The last ``size`` values of a series, oldest first, in one preallocated float array (a
+    deque of Python floats takes four times the memory: 190 KiB for 6000 against 47)."""
+
+    __slots__ = ("_a", "_n")
+
+    def __init__(self, size: int = SAMPLES) -> None:
+        self._a = np.zeros(size)
+        self._n = 0                     # values appended, ever
+
+    def append(self, value: float) -> None:
+        self._a[self._n % self._a.size] = value
+        self._n += 1
+
+    def __len__(self) -> int:
+        return min(self._n, self._a.size)
+
+    def last(self, n: int) -> np.ndarray:
+        """The newest ``n`` values (fewer if fewer were kept), oldest first."""
+        a, end = self._a, self._n % self._a.size
+        if self._n <= a.size:
+            return a[max(self._n - n, 0):self._n].copy()
+        ordered = np.concatenate((a[end:], a[:end]))
+        return ordered[ordered.size - min(n, ordered.size):]
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        out = self.last(self._a.size)
+        return out if dtype is None else out.astype(dtype)
+
+    def __getitem__(self, k):
+        return self.last(self._a.size)[k]
+
+
 @dataclass
 class TaskStats:
     runs: int = 0
     overruns: int = 0
     skipped: int = 0
-    run_us: deque = field(default_factory=lambda: deque(maxlen=SAMPLES))
-    late_us: deque = field(default_factory=lambda: deque(maxlen=SAMPLES))
+    run_us: Samples = field(default_factory=Samples)
+    late_us: Samples = field(default_factory=Samples)
 
     def summary(self) -> dict[str, float | int | None]:
         run, late = np.asarray(self.run_us, float), np.asarray(self.late_us, float)
 
         def pct(a, q):
-            return float(np.percentile(a, q)) if a.size else None
+            return percentile(a, q)
         return {"runs": self.runs, "overruns": self.overruns, "skipped": self.skipped,
                 "run_us_mean": float(run.mean()) if run.size else None, "run_us_p50": pct(run, 50), "run_us_p99": pct(run, 99), "run_us_max": pct(run, 100),
                 "late_us_p50": pct(late, 50), "late_us_p99": pct(late, 99), "late_us_max": pct(late, 100)}
 
 
 class Loop:
-    def __init__(self, tasks: list[Task], t0_us: int = 0) -> None:
+    def __init__(self, tasks: list[Task], t0_us: int = 0,
+                 cost_ns: Callable[[], int] = time.perf_counter_ns) -> None:
         names = [t.name for t in tasks]
         if len(set(names)) != len(names):
             raise ValueError(f"task names must be unique: {names}")
@@ -74,6 +122,7 @@ class Loop:
         self.t0_us = t0_us
         self._k = {t.name: 0 for t in tasks}                # deadline index: t0 + k * period
         self.stats = {t.name: TaskStats() for t in tasks}
+        self._cost_ns = cost_ns
 
     def deadline_us(self, task: Task) -> int:
         return self.t0_us + int(round(self._k[task.name] * self.period_us[task.name]))
@@ -88,9 +137,9 @@ class Loop:
             if deadline > now_us:
                 continue
             st = self.stats[task.name]
-            t0 = time.perf_counter_ns()
+            t0 = self._cost_ns()
             task.fn(now_us)
-            run_us = (time.perf_counter_ns() - t0) / 1000.0
+            run_us = (self._cost_ns() - t0) / 1000.0
             st.runs += 1
             st.run_us.append(run_us)
             st.late_us.append(now_us - deadline)

@@ -42,7 +42,7 @@ from firmware_py.estimator.nav_filter import NavFilter, extrapolate
 from firmware_py.estimator import time_sync
 from firmware_py.kernel.clock import Clock
 from firmware_py.onboard.config import RobotConfig
-from firmware_py.onboard.loop import Loop, Task, apply_realtime
+from firmware_py.onboard.loop import Loop, Samples, Task, apply_realtime, percentile
 from firmware_py.kernel.messages import DriveCommand, GpsFix, ImuSample, RcInput
 from firmware_py.onboard.modes import DeviceHealth
 from firmware_py.onboard.robot import Robot
@@ -111,20 +111,31 @@ class RecordedTransport:
 
 @dataclass
 class PhaseCosts:
-    """Time spent per phase of the control path, ns (for the benchmark and the status)."""
+    """Time spent per phase of the control path, ns (for the benchmark and the status), and
+    each control period's whole cost: the control tick's phases plus the sensor task's reads
+    since the previous tick (the last ``SAMPLES`` periods, for the percentiles)."""
 
     ns: dict[str, int] = field(default_factory=lambda: dict.fromkeys(PHASES, 0))
     ticks: int = 0
+    pending_ns: int = 0            # the sensor task's work since the last control tick
+    period_ns: Samples = field(default_factory=Samples)
 
     def per_tick_us(self) -> dict[str, float]:
         return {k: v / max(self.ticks, 1) / 1000.0 for k, v in self.ns.items()}
+
+    def period_us(self) -> dict[str, float | None]:
+        """The whole cost of a control period: median and p99, us."""
+        a = np.asarray(self.period_ns, float) / 1000.0
+        return {"p50": percentile(a, 50), "p99": percentile(a, 99)}
 
 
 class Runtime:
     def __init__(self, config: RobotConfig, clock: Clock, wall_us: Callable[[], int] | None = None,
                  notifier=None, recorder_metadata: dict | None = None,
-                 on_command: Callable[[DriveCommand], None] | None = None) -> None:
+                 on_command: Callable[[DriveCommand], None] | None = None,
+                 cost_ns: Callable[[], int] = time.perf_counter_ns) -> None:
         self.cfg = config
+        self._cost_ns = cost_ns       # what the phases and run times are measured by (Loop's)
         self.clock = clock
         self.started_us = clock.now_us()          # the loop's t0: its deadlines are t0 + k / rate
         self._task_us: int | None = None          # the running task's time
@@ -188,7 +199,8 @@ class Runtime:
         lp = config.loop
         self.loop = Loop([Task("sensors", lp.sensor_rate_hz, 1000.0, self.sensors),
                           Task("control", lp.control_rate_hz, 3000.0, self.control),
-                          Task("housekeeping", 4.0, 2000.0, self.housekeeping)], t0_us=self.started_us)
+                          Task("housekeeping", 4.0, 2000.0, self.housekeeping)], t0_us=self.started_us,
+                         cost_ns=cost_ns)
 
     # -- tasks --------------------------------------------------------------------------------
 
@@ -197,9 +209,9 @@ class Runtime:
 
     def sensors(self, t_us: int) -> None:
         self._task_us = t_us
-        t0 = time.perf_counter_ns()
+        t0 = self._cost_ns()
         messages = self.mnav.poll(t_us)
-        t1 = time.perf_counter_ns()
+        t1 = self._cost_ns()
         origin = self.cfg.robot.origin
         # each message carries the time its frame was sent (a backlog read after a stall keeps
         # its samples' times): the filter takes them in that order, a fix as received then
@@ -223,20 +235,26 @@ class Runtime:
                 self.nav.gps(msg.t_us, float(e), float(n), msg.vel_e_mps, msg.vel_n_mps)
                 self.last_fix_us = msg.t_us
                 self._ground_speed_mps = math.hypot(msg.vel_e_mps, msg.vel_n_mps)
-            if self.recorder is not None and not isinstance(msg, RcInput):
-                self.recorder.topic(t_us, msg)
-        t2 = time.perf_counter_ns()
-        self.costs.ns["drivers"] += t1 - t0
-        self.costs.ns["estimator"] += t2 - t1
+        t2 = self._cost_ns()
+        if self.recorder is not None:
+            for msg in messages:
+                if not isinstance(msg, RcInput):
+                    self.recorder.topic(t_us, msg)
+        t3 = self._cost_ns()
+        c = self.costs
+        c.ns["drivers"] += t1 - t0
+        c.ns["estimator"] += t2 - t1
+        c.ns["recorder"] += t3 - t2
+        c.pending_ns += t3 - t0
 
     def control(self, t_us: int) -> None:
         self._task_us = t_us
         unix_us = self.wall_us()
         c = self.costs
-        t0 = time.perf_counter_ns()
+        t0 = self._cost_ns()
         ticks = self.encoder.poll(t_us)
         wheel = self.speed.update(t_us, ticks.count, self.encoder.last_edge_t_us, self.encoder.quality)
-        t1 = time.perf_counter_ns()
+        t1 = self._cost_ns()
         self._wheel_readings += 1
         if self._wheel_usable(t_us):
             # the reading's span is centred mean_age_s before now; the filter's state is as of
@@ -245,7 +263,7 @@ class Runtime:
             self.nav.wheel_speed(wheel.speed_mps, age_s=wheel.mean_age_s - lag_s)
         est = self.nav.estimate()
         own = extrapolate(est.state, t_us) if est is not None and self.nav.ready else None
-        t2 = time.perf_counter_ns()
+        t2 = self._cost_ns()
         robot = self.robot
         fresh = self._age(self.last_fix_us, t_us) <= self.cfg.failsafe.gps_timeout_s
         robot.observe(own, self._ground_speed_mps if fresh else None)
@@ -255,7 +273,7 @@ class Runtime:
                                imu_age_s=self._age(self.last_imu_us, t_us), gps_age_s=self._age(self.last_fix_us, t_us),
                                actuator_ok=self._actuator_ok(t_us), manual_override=self.mnav.manual_override)
         command = robot.control(t_us, devices)
-        t3 = time.perf_counter_ns()
+        t3 = self._cost_ns()
         self.actuators.send(command)
         if self.on_command is not None:
             self.on_command(command)
@@ -275,9 +293,9 @@ class Runtime:
                 fitted = self.actuator_id.tick(t_us, command.steer_cmd_rad, s.speed_mps, s.yaw_rate_radps, s.t_us)
             if fitted:
                 self._actuators_identified(self.actuator_id.estimate)
-        t4 = time.perf_counter_ns()
+        t4 = self._cost_ns()
         robot.report(t_us, unix_us)
-        t5 = time.perf_counter_ns()
+        t5 = self._cost_ns()
         if self.recorder is not None:
             if own is not None:
                 self.recorder.topic(t_us, own)
@@ -286,10 +304,12 @@ class Runtime:
             if formation is not None:
                 self.recorder.topic(t_us, formation)
             self.recorder.poll(t_us)
-        t6 = time.perf_counter_ns()
+        t6 = self._cost_ns()
         for phase, dt in zip(PHASES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5)):
             c.ns[phase] += dt
         c.ticks += 1
+        c.period_ns.append(t6 - t0 + c.pending_ns)
+        c.pending_ns = 0
         if self.first_control_us is None:
             self.first_control_us = t_us
             if self.notifier is not None:
@@ -326,11 +346,10 @@ class Runtime:
         reads its trends from."""
         st = self.loop.stats["control"]
         n = st.runs - self._window_runs
-        recent = list(st.run_us)[-n:] if n > 0 else []
+        recent = st.run_us.last(max(n, 0))
         window = {"t_s": (t_us - self.started_us) * 1e-6, "runs": n,
                   "overruns": st.overruns - self._window_overruns, "skipped": st.skipped - self._window_skipped,
-                  "run_us_p50": float(np.percentile(recent, 50)) if recent else None,
-                  "run_us_p99": float(np.percentile(recent, 99)) if recent else None,
+                  "run_us_p50": percentile(recent, 50), "run_us_p99": percentile(recent, 99),
                   "rss_kib": proc_status_kib("VmRSS")}
         self.windows.append(window)
         if self.recorder is not None:
@@ -421,6 +440,7 @@ class Runtime:
         d = self.robot.supervisor.decision
         now_us = self.clock.now_us()
         return {"loop": self.loop.summary(), "phase_us_per_tick": self.costs.per_tick_us(),
+                "period_us": self.costs.period_us(),
                 "decision": {"mode": d.mode, "action": d.action, "cause": d.cause},
                 "windows": list(self.windows),
                 "events": [{"t_s": (t - self.started_us) * 1e-6, "severity": sev, "text": text}

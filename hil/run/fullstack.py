@@ -217,6 +217,50 @@ class OneProcessStack:
             time.sleep(ahead)
 
 
+class DevicesTime:
+    """The time the in-process device emulators take when a robot reads or writes them.
+
+    A robot's ``sim://`` write runs the emulator at once, inside the robot's phase (the PWM
+    controller's emulator parses and answers a command within the actuators phase). On the
+    robot that work is the device's own processor's; so the runtimes' costs are measured by
+    ``robot_ns``, the process's clock less this time: what the robot itself spends."""
+
+    def __init__(self) -> None:
+        self.ns = 0
+
+    def robot_ns(self) -> int:
+        return time.perf_counter_ns() - self.ns
+
+
+class TimedDevice:
+    """A device whose ``device_input``/``device_output`` time goes to a ``DevicesTime``; every
+    other attribute is the device's own."""
+
+    def __init__(self, device, spent: DevicesTime) -> None:
+        self._device, self._spent = device, spent
+
+    def device_output(self) -> bytes:
+        t0 = time.perf_counter_ns()
+        try:
+            return self._device.device_output()
+        finally:
+            self._spent.ns += time.perf_counter_ns() - t0
+
+    def device_input(self, data: bytes) -> None:
+        t0 = time.perf_counter_ns()
+        try:
+            self._device.device_input(data)
+        finally:
+            self._spent.ns += time.perf_counter_ns() - t0
+
+    @property
+    def connected(self) -> bool:        # read by the transport at every call: not through __getattr__
+        return getattr(self._device, "connected", True)
+
+    def __getattr__(self, name: str):
+        return getattr(self._device, name)
+
+
 def run_due_local(loop, local_us: int) -> None:
     """Run ``loop``'s tasks due by ``local_us`` (its robot's clock now). A task with more than
     one deadline passed runs first at its earliest (nothing else due later runs before it),
@@ -261,6 +305,7 @@ class FullStack(OneProcessStack):
         self.clocks: dict[str, RobotClock] = robot_clocks(self.clock, system_ids, scenario.seed,
                                                           w.clock_offset_s, w.clock_drift_ppm)
         self._sims = SimDevices("hil")
+        self._devices_time = DevicesTime()
         self._lever_m = scenario.plant.length_m / 2.0
         self.runtimes: dict[str, Runtime] = {}
         self.robots: dict[str, Robot] = {}          # the robot cores the run started with
@@ -277,7 +322,8 @@ class FullStack(OneProcessStack):
                 cfg = robot_config_mod.from_dict(raw, f"<hil {name}>")
                 self.fleet.devices[name].encoder.reader_clock = self.clocks[name]
                 runtime = Runtime(cfg, self.clocks[name], self._wall_us,
-                                  recorder_metadata={"scenario": scenario.name, "hil": True})
+                                  recorder_metadata={"scenario": scenario.name, "hil": True},
+                                  cost_ns=self._devices_time.robot_ns)
                 self.runtimes[name] = runtime
             self.robots = {name: runtime.robot for name, runtime in self.runtimes.items()}
             if scenario.faults:
@@ -290,7 +336,7 @@ class FullStack(OneProcessStack):
             raise
 
     def _register(self, name: str, kind: str, device) -> str:
-        return self._sims.add(f"{name}-{kind}", device)
+        return self._sims.add(f"{name}-{kind}", TimedDevice(device, self._devices_time))
 
     def _wall_us(self) -> int:
         return SIM_EPOCH_UNIX_US + self.clock.now_us()

@@ -60,8 +60,10 @@ def demo(tree: Path, pythonpath: Path | None, duration_s: float, out: Path) -> d
     local = shipped.with_name(f"_ab_{out.stem}.toml")
     local.write_text(text.replace(_duration_line(text), f"duration_s = {duration_s}", 1))
     try:
+        # run from the shim's folder: ``-m`` puts the working directory first on sys.path, and
+        # from the tree its bare firmware_py/ would be found without the subpackages beside it
         subprocess.run([sys.executable, "-m", "firmware_py", "sim", str(local), "--result", str(out), "--no-progress"],
-                       env=env, cwd=tree, check=True, stdout=subprocess.DEVNULL)
+                       env=env, cwd=pythonpath or tree, check=True, stdout=subprocess.DEVNULL)
     finally:
         local.unlink(missing_ok=True)
     result = json.loads(out.read_text())
@@ -69,7 +71,9 @@ def demo(tree: Path, pythonpath: Path | None, duration_s: float, out: Path) -> d
     for name, robot in result["robots"].items():
         phases = robot["runtime"]["phase_us_per_tick"]
         row.update({f"{name} {p} (us)": v for p, v in phases.items()})
-        row[f"{name} period (us)"] = sum(phases.values())
+        row[f"{name} period mean (us)"] = sum(phases.values())
+        if "period_us" in robot["runtime"]:           # the whole period's median (this tree's)
+            row[f"{name} period p50 (us)"] = robot["runtime"]["period_us"]["p50"]
     row.update({f"{f['name']} separation RMS (mm)": 1e3 * f["separation_error_rms_m"] for f in result["followers"]})
     return row
 
@@ -93,9 +97,9 @@ def run(base: str, rounds: int, duration_s: float) -> dict[str, Any]:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tmp_path / "tree")], check=False)
     base_rev = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", base], capture_output=True, text=True).stdout.strip()
     this_rev = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    keys = [k for k in rows["this"][0] if all(k in r for r in rows["base"])]
-    table = {k: {"base": statistics.median(r[k] for r in rows["base"]),
-                 "this": statistics.median(r[k] for r in rows["this"])} for k in keys}
+    # a figure the baseline does not report (measured since) has no ratio
+    table = {k: {"base": statistics.median(r[k] for r in rows["base"]) if all(k in r for r in rows["base"]) else None,
+                 "this": statistics.median(r[k] for r in rows["this"])} for k in rows["this"][0]}
     for v in table.values():
         v["ratio"] = v["this"] / v["base"] if v["base"] else None
     return {"base": base_rev, "this": this_rev, "rounds": rounds, "duration_s": duration_s, "median": table,
@@ -107,7 +111,8 @@ def markdown(out: dict[str, Any]) -> str:
              "|---|---:|---:|---:|"]
     for key, v in out["median"].items():
         ratio = "" if v["ratio"] is None else f"{v['ratio']:.2f}"
-        lines.append(f"| {key} | {v['base']:.2f} | {v['this']:.2f} | {ratio} |")
+        base = "" if v["base"] is None else f"{v['base']:.2f}"
+        lines.append(f"| {key} | {base} | {v['this']:.2f} | {ratio} |")
     return "\n".join(lines)
 
 

@@ -386,7 +386,8 @@ def runtime(seconds: float = 30.0, startup_seconds: float = 5.0) -> dict[str, An
     Per controller (both followers of the full-stack thesis scenario running it, in one
     process on the simulated clock): each follower's control-tick cost split by phase
     (drivers, estimator, controller, actuators, telemetry, recorder; mean us per tick), the
-    control task's p50/p99 run time, the sensors task's mean, and the CPU share of one core
+    whole period's p50/p99 (the control tick and the sensor task's work since the one before),
+    the control task's p50/p99 run time, the sensors task's mean, and the CPU share of one core
     the robot needs on this machine (the phases include the sensor task's share: they are
     everything done per control period). The ratio is each controller's whole control tick
     against ``offset_p``'s (the cheapest law) measured in the same process. Then the robot
@@ -410,11 +411,13 @@ def runtime(seconds: float = 30.0, startup_seconds: float = 5.0) -> dict[str, An
             control_us = sum(phases.values())      # every phase per control period, the sensor task's reads included
             cpu = control_us * loop["control"]["runs"] / (seconds * 1e6)
             follower_rows.append({"phases_us": phases, "control_us_mean": control_us,
+                                  "period_us_p50": rt["period_us"]["p50"], "period_us_p99": rt["period_us"]["p99"],
                                   "control_us_p50": loop["control"]["run_us_p50"],
                                   "control_us_p99": loop["control"]["run_us_p99"],
                                   "sensors_us_mean": sensors_us, "cpu_fraction": cpu,
                                   "separation_error_rms_m": f["separation_error_rms_m"]})
         rows[name] = {"followers": follower_rows,
+                      "period_us_p50": float(np.mean([r["period_us_p50"] for r in follower_rows])),
                       "control_us_mean": float(np.mean([r["control_us_mean"] for r in follower_rows])),
                       "cpu_fraction": float(np.mean([r["cpu_fraction"] for r in follower_rows]))}
     ref = rows["offset_p"]["control_us_mean"]
@@ -432,7 +435,8 @@ def runtime(seconds: float = 30.0, startup_seconds: float = 5.0) -> dict[str, An
             "ready_after_s_alone": alone,
             "in_process_peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
             "note": "phases: mean us per control period (the sensor task's reads included), followers of "
-                    "thesis-fullstack in one process on the simulated clock, recorder on; robot_processes: "
+                    "thesis-fullstack in one process on the simulated clock, recorder on, the device emulators' "
+                    "work left out (the world's, not the robot's); robot_processes: "
                     "the same fleet in real time, a process per robot (three starting together on this machine's "
                     "cores); ready_after_s_alone: exec to READY of the leader's process started alone, "
                     f"{ALONE_STARTS} times"}
