@@ -17,7 +17,8 @@ Each codec says which side runs it (``SIDES``):
 * hil -- the HIL world's device emulators parse it, never the robot: ``maestro-commands``
   (the Maestro emulator's command decoder), ``mnav-ss`` (the MNAV emulator's servo-packet
   decoder), ``scenario`` (a scenario's TOML).
-* tool -- the log tools: ``recorder`` (a log segment's reader).
+* tool -- the log tools: ``recorder`` (a log segment's reader; crashes and hangs only: an MCAP
+  stream has no sync marker to find after damage).
 
 Each byte input is a stream of valid frames mutated by random bit flips, byte replacements,
 insertions, deletions, truncations, duplications and splices of random bytes, fed to a fresh
@@ -137,15 +138,32 @@ def robot_corpus() -> tuple[list[bytes], Callable[[list], int]]:
 
 
 def recorder_frames() -> list[bytes]:
-    from firmware_py.onboard.recorder.format import EVENT, RAW_IN, TOPIC, encode_record
-    return [encode_record(RAW_IN, b"mnav", 1000, bytes(range(40))),
-            encode_record(TOPIC, b"DriveCommand", 2000,
-                          b'{"t_us":2000,"tau_drive_n_m":1.5,"steer_cmd_rad":0.1}'),
-            encode_record(EVENT, b"event", 3000, b'{"severity":4,"text":"x"}')]
+    """A recorder segment (MCAP) cut at its top-level records: the magic, the header and
+    metadata, the definitions, three chunks (raw bytes, a topic, an event), the end."""
+    import tempfile
+    from firmware_py.kernel.messages import DriveCommand
+    from firmware_py.onboard.recorder.writer import Recorder
+    with tempfile.TemporaryDirectory() as d:
+        with Recorder(d, "fuzz", flush_interval_s=0.0, fsync_interval_s=None) as rec:
+            rec.raw_in(1000, "mnav", bytes(range(40)))
+            rec.poll(1000)
+            rec.topic(2000, DriveCommand(2000, 1.5, 0.1))
+            rec.poll(2000)
+            rec.event(3000, "event", severity=4, text="x")
+        data = rec.paths[0].read_bytes()
+    frames, p = [data[:8]], 8
+    while p + 9 <= len(data):
+        end = p + 9 + int.from_bytes(data[p + 1:p + 9], "little")
+        frames.append(data[p:end])
+        p = end
+    frames.append(data[p:])
+    return frames
 
 
 def recorder_corpus() -> tuple[list[bytes], Callable[[list], int]]:
-    return recorder_frames(), len
+    # no sync check (the count is 0 whatever is read): MCAP has no sync marker, so a damaged
+    # length ends a segment, the reader's documented limit; crashes and hangs are checked
+    return recorder_frames(), lambda records: 0
 
 
 # -- harnesses: a decoder's ``feed`` with what the check needs around it ----------------------

@@ -56,7 +56,7 @@ def test_the_cli_names_the_extra_of_every_optional_package():
 
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     extra_of_dist = {}
-    for extra in ("hil", "tools"):
+    for extra in ("hil", "tools", "live"):
         for req in project["optional-dependencies"][extra]:
             name = re.split(r"[<>=\[; ]", req, maxsplit=1)[0].lower().replace("_", "-")
             if name != "firmware-py":
@@ -69,4 +69,4 @@ def test_the_cli_names_the_extra_of_every_optional_package():
     assert {d: e for d, e in named.items() if d in extra_of_dist} == named, "a module of no extra"
     assert named == extra_of_dist
     robot = {re.split(r"[<>=\[; ]", r, maxsplit=1)[0] for r in project["dependencies"]}
-    assert robot == {"numpy", "pyserial", "pymavlink"}
+    assert robot == {"numpy", "pyserial", "pymavlink", "mcap"}

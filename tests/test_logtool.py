@@ -5,16 +5,17 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 import shutil
 from collections import Counter
 from pathlib import Path
 
 import pytest
 
-from firmware_py.onboard.recorder.format import EVENT, RAW_IN, RAW_OUT, TOPIC, log_names
+from firmware_py.onboard.recorder.format import EVENT, HEADER, RAW_IN, RAW_OUT, TOPIC, log_names
 from firmware_py.onboard.recorder.reader import ReadStats, read_log
 from firmware_py.onboard.recorder.writer import Recorder
-from firmware_py.kernel.messages import DriveCommand
+from firmware_py.kernel.messages import DriveCommand, VehicleState
 from firmware_py.tools import logtool
 from firmware_py.hil import scenario
 from firmware_py.hil.run import sim
@@ -39,8 +40,8 @@ def leader_copy(run, tmp_path) -> Path:
     log, _ = run
     d = tmp_path / "one"
     d.mkdir()
-    shutil.copy(log / "leader.00000.fwrec", d)
-    return d / "leader.00000.fwrec"
+    shutil.copy(log / "leader.00000.mcap", d)
+    return d / "leader.00000.mcap"
 
 
 def direct_counts(path, name=None) -> tuple[Counter, ReadStats]:
@@ -59,8 +60,8 @@ def test_info_agrees_with_the_run(run):
     assert sorted(log_names(log)) == sorted([*ROBOTS, *(f"{r}{TRUTH_SUFFIX}" for r in ROBOTS)])
     d = logtool.info(log, "leader")
     assert d["robot"] == "leader"
-    assert d["segments"]["count"] == 1 and d["segments"]["files"][0]["name"] == "leader.00000.fwrec"
-    assert d["segments"]["bytes"] == (log / "leader.00000.fwrec").stat().st_size
+    assert d["segments"]["count"] == 1 and d["segments"]["files"][0]["name"] == "leader.00000.mcap"
+    assert d["segments"]["bytes"] == (log / "leader.00000.mcap").stat().st_size
     by_name = d["records"]["by_name"]
     # every control tick, on the robot's own (drifting) clock
     assert abs(by_name["topic"]["DriveCommand"] - round(rate_hz * DURATION_S)) <= 1
@@ -90,20 +91,29 @@ def test_info_agrees_with_the_run(run):
 
 def test_resolve_a_segment_file_reads_its_robots_segments(run):
     log, _ = run
-    assert logtool.resolve(log / "f1.00000.fwrec") == (log, "f1")
-    assert logtool.info(log / "f2.00000.fwrec")["robot"] == "f2"
+    assert logtool.resolve(log / "f1.00000.mcap") == (log, "f1")
+    assert logtool.info(log / "f2.00000.mcap")["robot"] == "f2"
+
+
+def _chunk_records(path):
+    """The records of a segment by the offset of the chunk that holds them."""
+    by_chunk = {}
+    for r in read_log(path):
+        by_chunk.setdefault(r.offset, []).append(r)
+    return by_chunk
 
 
 def test_torn_tail_is_reported_and_the_rest_counted(leader_copy):
     whole, whole_stats = direct_counts(leader_copy)
-    size = leader_copy.stat().st_size
+    chunks = _chunk_records(leader_copy)
+    last = max(chunks)
     with open(leader_copy, "r+b") as f:
-        f.truncate(size - 5)                                     # the last record torn
+        f.truncate(last + 100)                                   # the last chunk torn
     d = logtool.info(leader_copy)
     assert d["read"]["torn_tail"] is True
-    assert d["read"]["records"] == whole_stats.records - 1
-    assert d["read"]["skipped_bytes"] > 0 and d["read"]["corrupt_records"] == 0
-    assert sum(d["records"]["by_kind"].values()) == whole_stats.records - 1
+    assert d["read"]["records"] == whole_stats.records - len(chunks[last])
+    assert d["read"]["skipped_bytes"] == 100 and d["read"]["corrupt_records"] == 0
+    assert sum(d["records"]["by_kind"].values()) == d["read"]["records"]
     assert "DAMAGED" in logtool.format_info(d)
     out = leader_copy.parent.parent / "out"                      # every tool still works
     assert logtool.export_csv(leader_copy, None, out / "csv")
@@ -111,14 +121,16 @@ def test_torn_tail_is_reported_and_the_rest_counted(leader_copy):
     assert logtool.plot(leader_copy, None, out / "plots")
 
 
-def test_corrupt_record_is_counted_and_skipped(leader_copy):
+def test_corrupt_chunk_is_counted_and_skipped(leader_copy):
     _, whole_stats = direct_counts(leader_copy)
+    chunks = _chunk_records(leader_copy)
     data = bytearray(leader_copy.read_bytes())
-    data[len(data) // 2] ^= 0xFF
+    victim = sorted(chunks)[len(chunks) // 2]                    # a chunk in the middle
+    data[victim + 200] ^= 0xFF                                   # inside its messages
     leader_copy.write_bytes(bytes(data))
     d = logtool.info(leader_copy)
     assert d["read"]["corrupt_records"] == 1 and d["read"]["torn_tail"] is False
-    assert d["read"]["records"] == whole_stats.records - 1
+    assert d["read"]["records"] == whole_stats.records - len(chunks[victim])
 
 
 def test_csv_round_trip(run, tmp_path):
@@ -168,7 +180,7 @@ def test_csv_flattens_arrays_and_nested_objects(tmp_path):
     assert rows[0] == ["t_us", "msg.t_us", "channels_0", "channels_1", "channels_2", "inner.a",
                        "inner.b_0", "inner.b_1", "empty"]
     assert rows[1] == ["10", "10", "1", "2", "", "1.5", "True", "", "[]"]
-    assert rows[2] == ["20", "20", "3", "4", "5", "nan", "False", "x", "[]"]
+    assert rows[2] == ["20", "20", "3", "4", "5", "nan", "False", "x", "[]"]   # NaN restored
 
 
 def test_tlog_is_readable_by_pymavlink(run, tmp_path):
@@ -227,7 +239,7 @@ def test_errors(run, tmp_path):
     with pytest.raises(logtool.LogToolError, match="no log of robot 'f9'"):
         logtool.export_csv(log, "f9", tmp_path / "csv")
     with pytest.raises(logtool.LogToolError, match="not 'f2'"):
-        logtool.resolve(log / "f1.00000.fwrec", "f2")
+        logtool.resolve(log / "f1.00000.mcap", "f2")
     (tmp_path / "empty").mkdir()
     with pytest.raises(logtool.LogToolError, match="no recorder log"):
         logtool.plot(tmp_path / "empty", None, tmp_path / "plots")
@@ -241,8 +253,8 @@ def test_errors(run, tmp_path):
 def test_garbage_and_empty_segments_are_counted_not_raised(tmp_path):
     d = tmp_path / "log"
     d.mkdir()
-    (d / "junk.00000.fwrec").write_bytes(b"\x00garbage" * 50)
-    (d / "junk.00001.fwrec").write_bytes(b"")                   # a crash before the first write
+    (d / "junk.00000.mcap").write_bytes(b"\x00garbage" * 50)
+    (d / "junk.00001.mcap").write_bytes(b"")                   # a crash before the first write
     i = logtool.info(d)
     assert i["read"]["records"] == 0 and i["read"]["corrupt_records"] == 1
     assert i["read"]["skipped_bytes"] == 400 and i["segments"]["count"] == 2
@@ -277,7 +289,7 @@ def test_a_fleet_folder_is_every_robot(run, tmp_path, capsys):
 def test_every_follower_records_its_formation_error_from_its_own_estimate(run):
     log, rate = run
     for robot in ROBOTS:
-        errors = [json.loads(r.payload) for r in read_log(log / f"{robot}.00000.fwrec")
+        errors = [json.loads(r.payload) for r in read_log(log / f"{robot}.00000.mcap")
                   if r.kind == TOPIC and r.name == "FormationError"]
         if robot == "leader":
             assert errors == []
@@ -291,7 +303,7 @@ def test_every_follower_records_its_formation_error_from_its_own_estimate(run):
 def test_export_raw_gives_one_ports_bytes_for_dump(run, tmp_path, capsys):
     from firmware_py.tools.cli import main
     log, _ = run
-    sent = b"".join(r.payload for r in read_log(log / "f1.00000.fwrec") if r.kind == RAW_IN and r.name == "mnav")
+    sent = b"".join(r.payload for r in read_log(log / "f1.00000.mcap") if r.kind == RAW_IN and r.name == "mnav")
     assert main(["log", "export", str(log), "--robot", "f1", "--raw", "mnav", "--out", str(tmp_path / "m.bin")]) == 0
     assert (tmp_path / "m.bin").read_bytes() == sent and len(sent) > 1000
     capsys.readouterr()
@@ -301,3 +313,41 @@ def test_export_raw_gives_one_ports_bytes_for_dump(run, tmp_path, capsys):
     assert main(["log", "export", str(log), "--robot", "f1", "--raw", "can0", "--out", str(tmp_path / "c.bin")]) == 2
     assert "no port 'can0' (its ports: encoder, mnav, pwm, radio)" in capsys.readouterr().err
     assert not (tmp_path / "c.bin").exists()
+
+
+def _v1_record(kind, name, t_us, payload):
+    """One record of the version-1 layout (firmware_py/onboard/recorder/legacy.py)."""
+    import struct
+    import zlib
+    name = name.encode()
+    head = struct.pack("<BBqI", kind, len(name), t_us, len(payload))
+    hc = struct.pack("<I", zlib.crc32(head))
+    return b"\x5a\xa5" + head + hc + name + payload + struct.pack("<I", zlib.crc32(head + hc + name + payload))
+
+
+def test_a_version_1_log_converts_to_mcap(tmp_path, capsys):
+    from firmware_py.tools import cli
+    old = tmp_path / "old"
+    old.mkdir()
+    header = json.dumps({"format": 1, "robot": "f1", "segment": 0, "first_segment": 0, "unix_us": 1_700_000_000_000_000,
+                         "open_t_us": 100, "metadata": {"config": {"robot": {"name": "f1"}}}}).encode()
+    state = VehicleState(200, 1.0, 2.0, 0.3, 4.0, 0.0, 0.1)
+    records = [_v1_record(0, "header", 100, header), _v1_record(1, "mnav", 150, b"\x01\x02\x03"),
+               _v1_record(3, "VehicleState", 200, json.dumps(dataclasses.asdict(state)).encode()),
+               _v1_record(3, "some.module.Thing", 210, b'{"t_us":210,"v":1}'),
+               _v1_record(4, "failsafe", 220, b'{"cmd":NaN}'), _v1_record(2, "pwm", 230, b"\xff")]
+    (old / "f1.00000.fwrec").write_bytes(b"".join(records) + b"\x5a\xa5\x03")   # and a torn tail
+    assert cli.main(["log", "convert", str(old), "--out", str(tmp_path / "new")]) == 0
+    assert "f1: 5 records in 1 run(s)" in capsys.readouterr().out
+    got = [r for r in read_log(tmp_path / "new", "f1") if r.kind != HEADER]
+    assert [(r.kind, r.t_us, r.name) for r in got] == [(RAW_IN, 150, "mnav"), (TOPIC, 200, "VehicleState"),
+                                                      (TOPIC, 210, "some.module.Thing"), (EVENT, 220, "failsafe"),
+                                                      (RAW_OUT, 230, "pwm")]
+    assert got[0].payload == b"\x01\x02\x03" and got[1].message() == state
+    assert got[2].json() == {"t_us": 210, "v": 1} and math.isnan(got[3].json()["cmd"])
+    head = next(r for r in read_log(tmp_path / "new", "f1") if r.kind == HEADER).json()
+    assert head["unix_us"] == 1_700_000_000_000_000 and head["open_t_us"] == 100
+    assert head["metadata"] == {"config": {"robot": {"name": "f1"}}}
+    # converting into a folder that has that robot's MCAP log already is refused
+    assert cli.main(["log", "convert", str(old), "--out", str(tmp_path / "new")]) == 2
+    assert "already holds" in capsys.readouterr().err

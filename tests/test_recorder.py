@@ -12,7 +12,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import zlib
 from pathlib import Path
 
 import pytest
@@ -20,7 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from firmware_py.kernel.messages import DriveCommand, GpsFix, ImuSample, LeaderState, PulseTargets, RcInput, VehicleState, WheelSpeed
-from firmware_py.onboard.recorder import writer
+from firmware_py.onboard.recorder import format as fmt, writer
 from firmware_py.onboard.recorder.format import EVENT, HEADER, RAW_IN, RAW_OUT, TOPIC
 from firmware_py.onboard.recorder.reader import ReadStats, read_log, read_segment
 from firmware_py.onboard.recorder.writer import Recorder, RecorderError
@@ -57,13 +56,19 @@ def events(records, kind=None):
 
 
 def write_sample(directory, name="car", **kw):
-    with Recorder(directory, name, **kw) as rec:
+    """A log of every kind, flushed after each record: one chunk per record."""
+    with Recorder(directory, name, flush_interval_s=0.0, **kw) as rec:
         rec.raw_in(1, "mnav", b"\x5a\xa5\x00" * 7)
+        rec.poll(1)
         rec.raw_out(2, "radio", b"\xfd\x09hello")
+        rec.poll(2)
         for m in MESSAGES:
             rec.topic(m.t_us, m)
+            rec.poll(m.t_us)
         rec.event(20, "mode", old="manual", new="auto")
+        rec.poll(20)
         rec.event(21, "failsafe", reason="radio lost", cmd=[math.nan, 0.0])
+        rec.poll(21)
         rec.raw_in(22, "encoder", bytes(range(256)))
     return rec
 
@@ -93,13 +98,13 @@ def test_every_kind_round_trips(tmp_path):
     got = list(read_log(tmp_path, "car", stats))
     assert stats.records == len(got) and stats.corrupt_records == 0 and not stats.torn_tail
     assert stats.skipped_bytes == 0 and stats.segments == 1
-    assert rec.paths == [tmp_path / "car.00000.fwrec"]
+    assert rec.paths == [tmp_path / "car.00000.mcap"]
     assert rec.paths[0].stat().st_size == rec.counters.bytes_written
 
     header, *rest = got
     assert header.kind == HEADER and header.name == "header" and header.t_us == 5
-    assert header.json() == {"format": 1, "robot": "car", "segment": 0, "first_segment": 0,
-                             "unix_us": 1_700_000_000_000_000, "open_t_us": 5,
+    assert header.json() == {"format": 2, "robot": "car", "segment": 0, "first_segment": 0,
+                             "unix_us": 1_700_000_000_000_000, "open_t_us": 5, "t_us": 5,
                              "metadata": {"config": "f1.toml", "gains": [1, 2]}}
     raw = [(r.kind, r.t_us, r.name, r.payload) for r in rest if r.kind in (RAW_IN, RAW_OUT)]
     assert raw == [(RAW_IN, 1, "mnav", b"\x5a\xa5\x00\xff" * 10), (RAW_OUT, 3, "radio", b"\x01\x02"),
@@ -126,23 +131,51 @@ def test_every_kind_round_trips(tmp_path):
         rest[0].json()                                          # a raw record
 
 
-def test_the_documented_byte_layout(tmp_path):
-    with Recorder(tmp_path, "car") as rec:
-        rec.event(0x0102030405060708, "mode", a=1)
-    data = rec.paths[0].read_bytes()
-    first = next(read_segment(rec.paths[0]))
-    p = 24 + len("header") + len(first.payload)                 # the event record follows
-    rec_bytes = data[p:]
-    assert rec_bytes[:2] == b"\x5a\xa5"
-    assert rec_bytes[2] == EVENT and rec_bytes[3] == 4
-    assert rec_bytes[4:12] == bytes([8, 7, 6, 5, 4, 3, 2, 1])
-    payload = b'{"a":1}'
-    assert int.from_bytes(rec_bytes[12:16], "little") == len(payload)
-    assert int.from_bytes(rec_bytes[16:20], "little") == zlib.crc32(rec_bytes[2:16])
-    assert rec_bytes[20:24] == b"mode" and rec_bytes[24:24 + len(payload)] == payload
-    end = 24 + len(payload)
-    assert int.from_bytes(rec_bytes[end:end + 4], "little") == zlib.crc32(rec_bytes[2:end])
-    assert len(rec_bytes) == end + 4
+def test_a_third_party_reads_it_with_the_mcap_library_alone(tmp_path):
+    """What Foxglove, PlotJuggler or the mcap CLI see: the mcap library's own reader (none of
+    our code) finds the channels, their schemas, the metadata and the messages in order."""
+    import json as json_
+    from mcap.reader import make_reader
+    rec = write_sample(tmp_path, unix_us=1_700_000_000_000_000,
+                       metadata={"config": {"robot": {"name": "car"}, "loop": {"control_rate_hz": 50.0}},
+                                 "parameters": {"FOLL_CTRL": 1.0}})
+    with open(rec.paths[0], "rb") as f:
+        assert f.read(8) == b"\x89MCAP0\r\n"
+        f.seek(0)
+        reader = make_reader(f)
+        header = reader.get_header()
+        messages = list(reader.iter_messages(log_time_order=False))
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert header.profile == "firmware_py"
+    topics = [ch.topic.removeprefix("/car") for _, ch, _ in messages]       # under the robot's name
+    assert topics == ["/raw/mnav/in", "/raw/radio/out", *(f"/{type(m).__name__}" for m in MESSAGES),
+                      "/events", "/events", "/raw/encoder/in"]
+    assert all(ch.topic.startswith("/car/") for _, ch, _ in messages)
+    schemas = {ch.topic.removeprefix("/car"): (schema.name if schema else None, ch.message_encoding)
+               for schema, ch, _ in messages}
+    assert schemas["/raw/mnav/in"] == (None, "application/octet-stream")
+    assert schemas["/VehicleState"] == ("foxglove.PoseInFrame", "json")
+    assert schemas["/LeaderState"] == ("foxglove.PoseInFrame", "json")
+    assert schemas["/GpsFix"] == ("foxglove.LocationFix", "json")
+    assert schemas["/events"] == ("foxglove.Log", "json")
+    assert schemas["/ImuSample"] == ("firmware_py.ImuSample", "json")
+    by_topic = {ch.topic.removeprefix("/car"): (schema, m) for schema, ch, m in messages}
+    pose = json_.loads(by_topic["/VehicleState"][1].data)           # strict JSON
+    assert pose["frame_id"] == "enu" and pose["pose"]["position"] == {"x": 1.25, "y": -2.5, "z": 0.0}
+    assert pose["pose"]["orientation"]["z"] == pytest.approx(math.sin(0.15))
+    assert pose["timestamp"] == {"sec": 1_700_000_000, "nsec": 10_000}   # 10 us after the open
+    fix = json_.loads(by_topic["/GpsFix"][1].data)
+    assert (fix["latitude"], fix["longitude"], fix["altitude"]) == (47.123456789, 8.987654321, 410.5)
+    log = json_.loads(messages[-2][2].data)
+    assert log["name"] == "failsafe" and log["level"] == 4 and log["fields"]["cmd"] == ["NaN", 0.0]
+    schema = json_.loads(by_topic["/ImuSample"][0].data)
+    assert schema["properties"]["gyro_z_radps"]["type"] == ["number", "string"]
+    assert schema["properties"]["t_us"] == {"type": "integer"}
+    assert by_topic["/raw/encoder/in"][1].data == bytes(range(256))
+    assert [m.log_time for _, _, m in messages] == sorted(m.log_time for _, _, m in messages)
+    assert json_.loads(metadata["firmware_py.log"]["header"])["robot"] == "car"
+    assert metadata["firmware_py.config"] == {"robot.name": '"car"', "loop.control_rate_hz": "50.0"}
+    assert metadata["firmware_py.parameters"] == {"FOLL_CTRL": "1.0"}
 
 
 def test_bad_arguments_raise_and_io_is_not_needed_for_it(tmp_path):
@@ -182,17 +215,17 @@ def test_segments_continue_across_recorders_and_never_reopen_old_ones(tmp_path):
     first = write_sample(tmp_path, metadata={"run": 1})
     snapshot = {p: p.read_bytes() for p in first.paths}
     second = write_sample(tmp_path, metadata={"run": 2})
-    assert [p.name for p in first.paths] == ["car.00000.fwrec"]
-    assert [p.name for p in second.paths] == ["car.00001.fwrec"]
+    assert [p.name for p in first.paths] == ["car.00000.mcap"]
+    assert [p.name for p in second.paths] == ["car.00001.mcap"]
     assert {p: p.read_bytes() for p in first.paths} == snapshot
-    (tmp_path / "car.00041.fwrec").write_bytes(b"")           # a gap: continue after the highest
+    (tmp_path / "car.00041.mcap").write_bytes(b"")           # a gap: continue after the highest
     with Recorder(tmp_path, "car") as third, Recorder(tmp_path, "car") as fourth:
         third.event(1, "a")
         fourth.event(1, "b")
-    assert [p.name for p in third.paths + fourth.paths] == ["car.00042.fwrec", "car.00043.fwrec"]
+    assert [p.name for p in third.paths + fourth.paths] == ["car.00042.mcap", "car.00043.mcap"]
     with Recorder(tmp_path, "other") as other:                 # another robot's log beside it
         other.event(1, "c")
-    assert other.paths[0].name == "other.00000.fwrec"
+    assert other.paths[0].name == "other.00000.mcap"
 
     stats = ReadStats()
     got = list(read_log(tmp_path, "car", stats))
@@ -227,18 +260,21 @@ def test_rotation_at_the_size_bound(tmp_path):
         rec.poll(t)
     rec.close()
     assert len(rec.paths) > 10 and rec.counters.rotations == len(rec.paths) - 1
-    assert [p.name for p in rec.paths] == [f"car.{i:05d}.fwrec" for i in range(len(rec.paths))]
+    assert [p.name for p in rec.paths] == [f"car.{i:05d}.mcap" for i in range(len(rec.paths))]
     records = []
     for i, path in enumerate(rec.paths):
         stats = ReadStats()
         seg = list(read_segment(path, stats))
         assert stats.corrupt_records == 0 and not stats.torn_tail and stats.skipped_bytes == 0
-        assert seg[0].kind == HEADER and seg[0].offset == 0
+        assert seg[0].kind == HEADER
         assert seg[0].json()["segment"] == i and seg[0].json()["first_segment"] == 0
         assert all(r.kind != HEADER for r in seg[1:])
         size = path.stat().st_size
-        header_bytes = 24 + 6 + len(seg[0].payload)
-        assert size < rotate + tick_bytes + header_bytes, (path, size)
+        # the segment's start (header, metadata, every definition: up to its first chunk),
+        # one flush past the bound (a tick's messages in a chunk, 49 bytes of chunk record),
+        # and the segment's end
+        start_bytes = seg[1].offset
+        assert size < rotate + tick_bytes + 49 + start_bytes + len(fmt.segment_end()), (path, size)
         if path != rec.paths[-1]:
             assert size >= rotate
         records += seg[1:]
@@ -249,45 +285,69 @@ def test_rotation_at_the_size_bound(tmp_path):
 # --- reading damaged files ---------------------------------------------------------------
 
 
-def test_a_torn_tail_at_every_offset_of_the_last_record(tmp_path):
+def test_a_torn_tail_at_every_offset_of_the_last_chunk(tmp_path):
+    """A crash mid-write: the file ends inside the last chunk or inside the segment's end
+    (DataEnd, Footer, magic); every record before the tear is read."""
     rec = write_sample(tmp_path / "log")
     data = rec.paths[0].read_bytes()
     originals = list(read_segment(rec.paths[0]))
-    last = originals[-1].offset
-    cut_file = tmp_path / "cut.fwrec"
+    last = originals[-1].offset                                 # the last chunk
+    end = len(data) - len(fmt.segment_end())                    # where the segment's end begins
+    cut_file = tmp_path / "cut.mcap"
     for cut in range(last, len(data)):
         cut_file.write_bytes(data[:cut])
         stats = ReadStats()
         got = list(read_segment(cut_file, stats))
-        assert body(got) == body(originals[:-1]), cut
-        assert stats.torn_tail == (cut > last), cut
-        assert stats.corrupt_records == 0 and stats.skipped_bytes == cut - last, cut
+        if cut < end:
+            assert body(got) == body(originals[:-1]), cut
+            assert stats.torn_tail == (cut > last) and stats.skipped_bytes == cut - last, cut
+        else:                               # in the segment's end: DataEnd (13 bytes), Footer (29)
+            assert body(got) == body(originals), cut
+            boundary = max(b for b in (end, end + 13, end + 42) if b <= cut)
+            torn = boundary < end + 42 and cut > boundary          # after the footer nothing is read
+            assert stats.torn_tail == torn and stats.skipped_bytes == (cut - boundary if torn else 0), cut
+        assert stats.corrupt_records == 0, cut
 
 
-def test_a_corrupt_record_in_the_middle_is_skipped_and_the_reader_resyncs(tmp_path):
+def _chunk_spans(data):
+    """(offset, end) of every top-level MCAP record of a segment."""
+    spans, p = [], 8
+    while p + 9 <= len(data):
+        length = int.from_bytes(data[p + 1:p + 9], "little")
+        spans.append((data[p], p, p + 9 + length))
+        p += 9 + length
+    return spans
+
+
+def test_a_damaged_chunk_is_detected_by_its_crc_and_skipped(tmp_path):
     rec = write_sample(tmp_path / "log")
     data = rec.paths[0].read_bytes()
     originals = list(read_segment(rec.paths[0]))
-    victim = 5                                                  # a topic in the middle
-    start, end = originals[victim].offset, originals[victim + 1].offset
-    bad = tmp_path / "bad.fwrec"
-    for pos in range(start, end):                               # every byte, length fields included
+    victim = originals[5]                                       # a topic in the middle
+    start, end = next((p, e) for op, p, e in _chunk_spans(data) if p == victim.offset)
+    bad = tmp_path / "bad.mcap"
+    time_range = range(start + 9, start + 9 + 16)              # the chunk's message time range: unchecked
+    for pos in range(start + 9, end):                           # every byte after opcode and length
         damaged = bytearray(data)
         damaged[pos] ^= 0x40
         bad.write_bytes(damaged)
         stats = ReadStats()
         got = list(read_segment(bad, stats))
-        assert body(got) == body(originals[:victim] + originals[victim + 1:]), pos
+        if pos in time_range:
+            assert body(got) == body(originals) and stats.corrupt_records == 0, pos
+            continue
+        assert body(got) == body([r for r in originals if r.offset != start]), pos
         assert stats.corrupt_records == 1 and stats.skipped_bytes == end - start, pos
         assert not stats.torn_tail
-    # a length made huge (and head_crc made to match it) is still only that record
-    damaged = bytearray(data)
-    damaged[start + 12:start + 16] = (2**24 + 1).to_bytes(4, "little")
-    damaged[start + 16:start + 20] = zlib.crc32(bytes(damaged[start + 2:start + 16])).to_bytes(4, "little")
-    bad.write_bytes(damaged)
-    stats = ReadStats()
-    assert body(read_segment(bad, stats)) == body(originals[:victim] + originals[victim + 1:])
-    assert stats.corrupt_records == 1 and not stats.torn_tail
+    # a length field damaged: MCAP has no sync marker, the segment ends there, nothing before
+    # it is lost and nothing is invented
+    for pos in range(start + 1, start + 9):
+        damaged = bytearray(data)
+        damaged[pos] ^= 0x80
+        bad.write_bytes(damaged)
+        got = list(read_segment(bad, ReadStats()))
+        before = [r for r in originals if r.offset < start]
+        assert body(got)[:len(body(before))] == body(before), pos
 
 
 def _fuzz_sample():
@@ -303,26 +363,32 @@ _FUZZ_DATA, _FUZZ_RECORDS = _fuzz_sample()
 @given(flips=st.lists(st.tuples(st.integers(0, len(_FUZZ_DATA) - 1), st.integers(1, 255)), max_size=6),
        cut=st.one_of(st.none(), st.integers(0, len(_FUZZ_DATA))),
        garbage=st.binary(max_size=40))
-def test_any_damage_yields_exactly_the_intact_records(tmp_path, flips, cut, garbage):
+def test_any_damage_never_raises_and_invents_no_data(tmp_path, flips, cut, garbage):
+    """Whatever the damage: reading never raises; every record before the first damaged
+    byte is read as written; and every message read is one that was written (its time and
+    bytes: a chunk's CRC guards them; a damaged definition can only lose its channel or
+    rename it)."""
     damaged = bytearray(_FUZZ_DATA)
     for pos, x in flips:
         damaged[pos] ^= x
+    first_damage = min([pos for pos, _ in flips] + ([cut] if cut is not None else []), default=len(damaged))
     if cut is not None:
         damaged = damaged[:cut] + garbage                       # a torn end, maybe with junk
     damaged = bytes(damaged)
-
-    def intact(r):
-        end = r.offset + 24 + len(r.name) + len(r.payload)
-        return damaged[r.offset:end] == _FUZZ_DATA[r.offset:end]
-
-    intact = [r for r in _FUZZ_RECORDS if intact(r)]
-    with tempfile.NamedTemporaryFile(dir=tmp_path, suffix=".fwrec", delete=False) as f:
+    with tempfile.NamedTemporaryFile(dir=tmp_path, suffix=".mcap", delete=False) as f:
         f.write(damaged)
     stats = ReadStats()
     got = list(read_segment(f.name, stats))
     os.unlink(f.name)
-    assert [(r.offset, r.payload) for r in got] == [(r.offset, r.payload) for r in intact]
-    assert sum(24 + len(r.name) + len(r.payload) for r in got) + stats.skipped_bytes == len(damaged)
+    spans = {p: e for _, p, e in _chunk_spans(_FUZZ_DATA)}
+    clean = [r for r in _FUZZ_RECORDS if spans.get(r.offset, len(_FUZZ_DATA)) <= first_damage]
+    assert body(got)[:len(body(clean))] == body(clean)
+    def plain(r):               # a topic read through a damaged schema keeps its Foxglove fields
+        if r.kind == TOPIC:
+            return r.t_us, fmt.to_json({k: v for k, v in r.json().items() if k not in fmt.FOXGLOVE_KEYS})
+        return r.t_us, r.payload
+    written = {plain(r) for r in _FUZZ_RECORDS}
+    assert all(plain(r) in written for r in got if r.kind != HEADER)
 
 
 # --- flushing, crashes, errors -----------------------------------------------------------
@@ -493,7 +559,7 @@ def test_a_segment_that_cannot_be_opened_is_retried(tmp_path):
     log.unlink()
     (tmp_path / "away").rename(log)
     rec.close()
-    assert [p.name for p in rec.paths] == ["car.00000.fwrec", "car.00001.fwrec"]   # no gap
+    assert [p.name for p in rec.paths] == ["car.00000.mcap", "car.00001.mcap"]   # no gap
     stats = ReadStats()
     got = list(read_log(log, "car", stats))
     assert stats.corrupt_records == 0 and stats.segments == 2

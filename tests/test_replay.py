@@ -73,7 +73,7 @@ def test_replay_parameters_are_checked():
 def test_a_torn_log_replays_up_to_the_tear(fleet_log, tmp_path):
     torn = tmp_path / "torn"
     torn.mkdir()
-    segment = next(fleet_log.glob("f1.*.fwrec"))
+    segment = next(fleet_log.glob("f1.*.mcap"))
     data = segment.read_bytes()
     (torn / segment.name).write_bytes(data[: len(data) // 2 + 7])       # mid-record
     log = replay.load(torn)
@@ -163,7 +163,7 @@ def test_a_log_of_several_runs_replays_one_run(fleet_log, tmp_path):
     """A robot's log holds every boot: the replay takes one (the last by default), not a mix."""
     both = tmp_path / "log"
     both.mkdir()
-    for segment in fleet_log.glob("f1.*.fwrec"):
+    for segment in fleet_log.glob("f1.*.mcap"):
         (both / segment.name).write_bytes(segment.read_bytes())
     sc = dataclasses.replace(scenario.load(FULLSTACK), duration_s=5.0)
     sim.run(sc, record_dir=both)                          # a second run appended to f1's log

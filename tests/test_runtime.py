@@ -334,7 +334,7 @@ def test_the_main_job_writes_a_report_folder(tmp_path, capsys):
     assert list((report / "plots").glob("*.png"))
     assert sorted(p.name for p in (report / "tlogs").glob("*.tlog")) == ["f1.tlog", "f2.tlog", "leader.tlog"]
     for robot in ("leader", "f1", "f2"):
-        records = list(read_log(next((report / "log").glob(f"{robot}.[0-9]*.fwrec"))))
+        records = list(read_log(next((report / "log").glob(f"{robot}.[0-9]*.mcap"))))
         commands = [r for r in records if r.name == "DriveCommand"]
         assert abs(len(commands) - 300) <= 1       # every control tick of 6 s at 50 Hz, on its own clock
         assert {r.name for r in records} >= {"mnav", "encoder", "pwm", "radio", "ImuSample", "GpsFix"}
@@ -342,7 +342,7 @@ def test_the_main_job_writes_a_report_folder(tmp_path, capsys):
 
 # what a robot's process may import outside the standard library: its dependencies and theirs
 # (pymavlink's fastcrc)
-ROBOT_PACKAGES = {"firmware_py", "numpy", "serial", "pymavlink", "fastcrc"}
+ROBOT_PACKAGES = {"firmware_py", "numpy", "serial", "pymavlink", "fastcrc", "mcap"}
 # and of the project, beside the robot's own subpackages, only HIL's wrapper giving it its clock
 HIL_WRAPPER = {"firmware_py.hil", "firmware_py.hil.run", "firmware_py.hil.run.robot_process",
                "firmware_py.hil.world", "firmware_py.hil.world.clocks"}

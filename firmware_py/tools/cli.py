@@ -61,8 +61,20 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     if record and sc.sensors.mode != "emulated":
         raise scenario.ScenarioError(f"{args.scenario}: --record needs [sensors] mode = \"emulated\" (the recorder "
                                      f"is the runtime's, which only full-stack HIL runs)")
-    out = sim.run(sc, progress=not args.no_progress and sys.stderr.isatty(), realtime=args.realtime,
-                  tlog_dir=tlogs, record_dir=record, run_dir=args.run_dir)
+    live = None
+    if args.live:
+        from firmware_py.hil.run.live import LiveView
+        live = LiveView(["leader", *(f.name for f in sc.followers)],
+                        [f.name for f in sc.followers], host=args.live_host, port=args.live_port,
+                        speed=0.0 if args.realtime else args.live_speed)
+        print(f"live: ws://{args.live_host}:{live.port} (Foxglove: open a connection, "
+              f"layout docs/foxglove/firmware_py.json)", file=sys.stderr)
+    try:
+        out = sim.run(sc, progress=not args.no_progress and sys.stderr.isatty() and live is None,
+                      realtime=args.realtime, tlog_dir=tlogs, record_dir=record, run_dir=args.run_dir, live=live)
+    finally:
+        if live is not None:
+            live.close()
     if result:                          # else the summary alone
         _write_json(result, out.result)
     if plots:
@@ -155,6 +167,13 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 def _cmd_log(args: argparse.Namespace) -> int:
     """One robot's log, or each robot's of a fleet's folder (``--out`` then a folder for all)."""
     from firmware_py.tools import logtool
+    if args.action == "convert":
+        if not args.out:
+            raise logtool.LogToolError("log convert OLD_LOG --out NEW_LOG: say where the MCAP log goes")
+        for robot, c in logtool.convert(args.log, args.out).items():
+            print(f"{robot}: {c['records']} records in {c['runs']} run(s) -> {args.out}"
+                  + (f" ({c['corrupt_records']} damaged, skipped)" if c["corrupt_records"] else ""))
+        return 0
     logs = logtool.robots(args.log, args.robot)
     fleet = len(logs) > 1
     if args.raw and args.action != "export":
@@ -436,6 +455,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", metavar="DIR", help="write each robot's recorder log (full-stack HIL)")
     p.add_argument("--run-dir", metavar="DIR",
                    help="realtime full-stack HIL: the robots' configs, ptys, logs and summaries (default: a temp dir)")
+    p.add_argument("--live", action="store_true",
+                   help="serve the fleet to Foxglove over its WebSocket protocol as the run goes (the [live] extra)")
+    p.add_argument("--live-host", default="127.0.0.1", help="with --live: the address to serve on")
+    p.add_argument("--live-port", type=int, default=8765, help="with --live: the port (0: any free one)")
+    p.add_argument("--live-speed", type=float, default=1.0,
+                   help="with --live: the pace, times real time (1: as it happens; 0: as fast as it goes)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_sim)
 
@@ -466,11 +491,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_replay)
 
-    p = sub.add_parser("log", help="a recorder log: info, export (csv, tlog, raw bytes), plot",
+    p = sub.add_parser("log", help="a recorder log: info, export (csv, tlog, raw bytes), plot, convert",
                        description="examples: python -m firmware_py log info out/thesis-fullstack/log; "
                                    "python -m firmware_py log export LOG --robot f1 --raw mnav --out mnav.bin "
-                                   "(then: dump mnav.bin --device mnav)")
-    p.add_argument("action", choices=["info", "export", "plot"], help="what to do with the log")
+                                   "(then: dump mnav.bin --device mnav); "
+                                   "python -m firmware_py log convert OLD_LOG --out NEW_LOG (a log of the "
+                                   "version-1 format, .fwrec, to MCAP)")
+    p.add_argument("action", choices=["info", "export", "plot", "convert"], help="what to do with the log")
     p.add_argument("log", help="a log directory (a fleet's: every robot in it) or one of its segment files")
     p.add_argument("--robot", help="only this robot's log, when the directory holds several")
     p.add_argument("--to", choices=["csv", "tlog"], default="csv", help="export: CSV per topic, or the MAVLink tlog")
@@ -478,7 +505,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--direction", choices=["in", "out"], default="in",
                    help="with --raw: what the device sent (in, default: what dump decodes) or the robot sent")
     p.add_argument("--out", help="export/plot: output directory (csv, plot) or file (tlog, raw); "
-                                 "for a fleet's folder a directory for every robot's")
+                                 "for a fleet's folder a directory for every robot's; convert: the new log's directory")
     p.add_argument("--json", help="info: also write it as JSON")
     p.set_defaults(func=_cmd_log)
 
@@ -622,4 +649,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 # the packages of pyproject's extras, by the extra that brings them (a robot installs none)
 EXTRA_OF = {"pymap3d": "hil", "scipy": "hil", "filterpy": "hil", "matplotlib": "hil", "threadpoolctl": "hil", "tqdm": "hil",
-            "tomli_w": "hil", "vehiclemodels": "hil", "cma": "tools", "distributed": "tools"}
+            "tomli_w": "hil", "vehiclemodels": "hil", "cma": "tools", "distributed": "tools", "foxglove": "live"}

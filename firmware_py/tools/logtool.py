@@ -2,7 +2,7 @@
 ``python -m firmware_py log info|export|plot LOG``. Pure functions: nothing here prints.
 
 A log is named by a directory (``robot`` names whose, when it holds the segments of several
-robots) or by one segment file (``NAME.NNNNN.fwrec``: every segment of NAME beside it is read);
+robots) or by one segment file (``NAME.NNNNN.mcap``: every segment of NAME beside it is read);
 ``resolve`` turns either into (directory, robot).
 
 * ``info``: what a log holds. Its segments (names, bytes), first and last ``t_us`` (the
@@ -124,7 +124,7 @@ def _records(directory: Path, robot: str, stats: ReadStats) -> Iterator[Record]:
 def _json(rec: Record) -> Any:
     """The record's JSON payload, or None if it is not JSON (counted by the callers)."""
     try:
-        return json.loads(rec.payload)
+        return rec.json()
     except (ValueError, UnicodeDecodeError, RecursionError):
         return None
 
@@ -685,3 +685,65 @@ def plot(path: str | os.PathLike[str], robot: str | None, out_dir: str | os.Path
                 fig.savefig(fh, format="png", dpi=90)
         written = outs.commit()
     return written
+
+
+def convert(src: str | os.PathLike[str], out_dir: str | os.PathLike[str]) -> dict[str, dict[str, int]]:
+    """Every robot's log in ``src`` written before the recorder moved to MCAP (version-1
+    ``NAME.NNNNN.fwrec`` segments) as an MCAP log in ``out_dir``: each run (the segments from
+    one header whose ``first_segment`` is itself) a recorder's run with its header's clocks and
+    metadata, every record with its time. Topics of ``firmware_py.kernel.messages`` keep their
+    schemas; others are written from their JSON. Counts per robot: records, damaged ones."""
+    from firmware_py.onboard.recorder import legacy
+    from firmware_py.onboard.recorder.writer import Recorder
+    src = Path(src)
+    if not src.is_dir():
+        raise LogToolError(f"{src}: not a directory holding a version-1 log (NAME.NNNNN{legacy.SUFFIX})")
+    logs = legacy.segments(src)
+    if not logs:
+        raise LogToolError(f"{src}: no version-1 log here (no NAME.NNNNN{legacy.SUFFIX} file)")
+    out = Path(out_dir)
+    if out.is_dir() and any(n in log_names(out) for n in logs):
+        raise LogToolError(f"{out}: already holds an MCAP log of {', '.join(n for n in logs if n in log_names(out))}")
+    counts: dict[str, dict[str, int]] = {}
+    for robot, files in logs.items():
+        c = counts[robot] = {"records": 0, "corrupt_records": 0, "runs": 0}
+        rec: Recorder | None = None
+        try:
+            for path in files:
+                stats = legacy.LegacyStats()
+                for r in legacy.parse_segment(path.read_bytes(), stats):
+                    if r.kind == HEADER:
+                        h = json.loads(r.payload)
+                        if rec is None or h.get("first_segment") == h.get("segment"):
+                            if rec is not None:
+                                rec.close()
+                            rec = Recorder(out, robot, unix_us=int(h.get("unix_us", 0)), t_us=int(h.get("open_t_us", r.t_us)),
+                                           metadata=h.get("metadata") or {}, flush_interval_s=1.0, fsync_interval_s=None)
+                            c["runs"] += 1
+                        continue
+                    if rec is None:             # records before any header: a run of their own
+                        rec = Recorder(out, robot, t_us=r.t_us, flush_interval_s=1.0, fsync_interval_s=None)
+                        c["runs"] += 1
+                    c["records"] += 1
+                    if r.kind == RAW_IN:
+                        rec.raw_in(r.t_us, r.name, r.payload)
+                    elif r.kind == RAW_OUT:
+                        rec.raw_out(r.t_us, r.name, r.payload)
+                    elif r.kind == TOPIC:
+                        msg = Record(TOPIC, r.t_us, r.name, r.payload, str(path), 0).message()
+                        if msg is not None:
+                            rec.topic(r.t_us, msg)
+                        else:
+                            rec.topic_json(r.t_us, r.name, r.payload)
+                    elif r.kind == EVENT:
+                        fields = json.loads(r.payload)
+                        rec.event(r.t_us, r.name, **(fields if isinstance(fields, dict) else {"value": fields}))
+                    rec.poll(r.t_us)
+                c["corrupt_records"] += stats.corrupt_records + int(stats.torn_tail)
+        except OSError as e:
+            raise LogToolError(f"{out}: cannot write the converted log of {robot!r}: {e.strerror or e}") from e
+        finally:
+            if rec is not None:
+                rec.close()
+    return counts
+

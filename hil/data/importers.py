@@ -143,7 +143,7 @@ def write_log(rec: Recording, out_dir: str | Path, wheel_radius_m: float, mass_k
             rc[RC_STEER_CHANNEL] = max(1, min(65535, RC_CENTRE + round(msg.steer_rad / steer_limit * 32767)))
         rx.poll(msg.t_us)
     rx.close()
-    return next(Path(out_dir).glob(f"{name}.*.fwrec"))
+    return next(Path(out_dir).glob(f"{name}.*.mcap"))
 
 
 def import_dataset(kind: str, out_dir: str | Path, dataset: str | None = None, path: str | Path | None = None,

@@ -17,7 +17,6 @@ deadlines instead, and scored against their ``Truth`` topic.
 from __future__ import annotations
 
 import copy
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -86,11 +85,11 @@ def load(path: str | Path, robot: str | None = None, run: int = -1) -> Log:
     last_header: dict[str, Any] | None = None
     for rec in read_log(directory, robot, stats):
         if rec.kind == HEADER:
-            last_header = json.loads(rec.payload)
+            last_header = rec.json()
             header = header or last_header
             continue
         if rec.kind == EVENT and rec.name == "runtime_start":
-            fields = json.loads(rec.payload)
+            fields = rec.json()
             if runs[-1].started or runs[-1].times:
                 runs.append(_Run())
             runs[-1].started, runs[-1].header = True, last_header
@@ -141,7 +140,7 @@ class _Run:
         if rec.kind == RAW_IN:
             raw_in.setdefault(rec.name, []).append((rec.t_us, rec.payload))
         elif rec.kind == TOPIC:
-            fields = json.loads(rec.payload)
+            fields = rec.json()
             if rec.name == "DriveCommand":
                 commands.append(DriveCommand(int(fields["t_us"]), float(fields["tau_drive_n_m"]),
                                              float(fields["steer_cmd_rad"])))

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import bisect
 import copy
-import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -309,9 +308,9 @@ def recorded_truth(log: Log, robot: str | None = None) -> tuple[list[dict[str, A
     truth = []
     for rec in read_log(log.directory, f"{robot}{TRUTH_SUFFIX}", ReadStats()):
         if rec.kind == HEADER:
-            header = json.loads(rec.payload).get("metadata") or {}
+            header = rec.json().get("metadata") or {}
         elif rec.kind == TOPIC and rec.name.rsplit(".", 1)[-1] == "Truth":
-            fields = json.loads(rec.payload)
+            fields = rec.json()
             if fields.get(key) is not None and lo <= fields[key] <= hi:
                 meta = meta or header
                 truth.append(fields)
@@ -327,7 +326,7 @@ def _followed_robot(log: Log, system_id: int) -> str | None:
             continue
         for rec in read_log(log.directory, name, ReadStats()):
             if rec.kind == HEADER:
-                robot = ((json.loads(rec.payload).get("metadata") or {}).get("config") or {}).get("robot", {})
+                robot = ((rec.json().get("metadata") or {}).get("config") or {}).get("robot", {})
                 if robot.get("system_id") == system_id:
                     return name
                 break

@@ -297,7 +297,8 @@ def make_stack(scenario: Scenario, traj: trajectories.Trajectory, states: dict[s
 
 def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog_dir: str | Path | None = None,
         inject: Callable[[int, Any], None] | None = None, record_dir: str | Path | None = None,
-        run_dir: str | Path | None = None, launch: Mapping[str, Sequence[str]] | None = None) -> SimRun:
+        run_dir: str | Path | None = None, launch: Mapping[str, Sequence[str]] | None = None,
+        live: Any = None) -> SimRun:
     """Run the scenario. ``realtime`` paces the ticks to the wall clock (for a live base
     station); ``tlog_dir`` gets each robot's telemetry log; ``inject(t_us, target)`` is called
     every tick before the robots read their radios: in truth mode with the radio channel
@@ -307,7 +308,9 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
     ``realtime`` runs each robot as its own process (``firmware_py.hil.run.processes``; its
     configs, logs and summaries in ``run_dir``, default a fresh temporary directory; ``launch``:
     a command each named robot's process is started through, its command line appended, e.g.
-    one that puts it in a cgroup: ``hil/studies/small_board.py``)."""
+    one that puts it in a cgroup: ``hil/studies/small_board.py``). ``live``: a
+    ``firmware_py.hil.run.live.LiveView`` given every tick's poses and formation errors (it paces
+    the run)."""
     p = scenario.plant
     d = p.length_m / 2.0
     dt_c = 1.0 / scenario.control_rate_hz
@@ -370,10 +373,16 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
             for n in names:
                 s = sampled[n]
                 positions[n].append((s.x_m, s.y_m, s.heading_rad))
+            live_rows = {} if live is not None else None
             for i, f in enumerate(scenario.followers):
                 own, lead, sp = sampled[f.name], sampled[f.follows], traces[i].setpoint
                 err = formation_errors(lead.x_m, lead.y_m, lead.heading_rad, own.x_m, own.y_m, own.heading_rad,
                                        sp.separation_m, sp.bearing_rad, d, f.formation)
+                if live_rows is not None:
+                    live_rows[f.name] = {"separation_error_m": err.separation_m - sp.separation_m,
+                                         "bearing_error_deg": math.degrees(wrap_angle(err.bearing_rad - sp.bearing_rad)),
+                                         "tau_n_m": commands[f.name][0], "steer_cmd_rad": commands[f.name][1],
+                                         "speed_mps": own.speed_mps}
                 xd, yd, thd = desired_pose(lead.x_m, lead.y_m, lead.heading_rad, sp.separation_m, sp.bearing_rad, d)
                 tau, u = commands[f.name]
                 traces[i].append(
@@ -384,6 +393,8 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
                     leader_speed_mps=lead.speed_mps, leader_yaw_rate_radps=lead.yaw_rate_radps,
                     tau_n_m=tau, steer_cmd_rad=u)
 
+            if live is not None:
+                live.tick(t_s, unix0_us + t_us, sampled, stack.estimates(), live_rows)
             for j in range(1, reads):                # the plants follow the inputs as they change
                 stack.wait_until(wall0 + t_s + j * read_us * 1e-6, wall0)
                 now = stack.plant_inputs(t_us + j * read_us)

@@ -1,20 +1,22 @@
 """Reading a recorder log (the layout in ``firmware_py.onboard.recorder.format``): its
-segments' valid records in order, damage counted and skipped. Used by the replay, the log
-tool and the tests; it never writes.
+segments' records in order, damage counted and skipped. Used by the replay, the log tool and
+the tests; it never writes.
 
-At a record boundary the reader checks sync, head_crc, payload_len <= MAX_PAYLOAD and crc.
+Each segment is read as an MCAP stream, record by record (opcode and length; the records'
+contents parsed by the ``mcap`` library's record classes), so a segment without its footer
+(a crash) reads up to where it ends:
 
-* The file ends inside a record (fewer than 20 bytes left that start like a sync marker, or a
-  valid header whose record runs past the end): a torn tail, a crash mid-write. The bytes are
-  skipped (``skipped_bytes``), ``torn_tail`` is set, the segment ends.
-* Any other failure: a corrupt record (``corrupt_records``). The reader scans forward for the
-  next sync marker that starts a valid record (or a torn tail), skips the bytes in between and
-  continues; if there is none, the rest of the segment is skipped. head_crc is why a
-  corrupted length in the middle of a file is not mistaken for a torn tail (which would lose
-  the rest of the segment) and never makes the reader trust a bogus length.
+* The file ends inside a record: a torn tail, a crash mid-write. The bytes are skipped
+  (``skipped_bytes``), ``torn_tail`` is set, the segment ends.
+* A chunk whose CRC does not match, or a record that does not parse: a corrupt record
+  (``corrupt_records``), skipped by its length; the reader goes on with the next record.
+  A length that runs past the end of the file reads as a torn tail. (MCAP has no sync marker
+  to look for: a damaged length ends the segment.)
+* A file that does not start with the MCAP magic: every byte skipped, one corrupt record.
 
-A raw payload that itself holds a complete valid record image can be mistaken for a record
-only while resynchronising after a corrupt record in front of it.
+Records come out as the writer was given them: the header (from the ``firmware_py.log``
+metadata), raw bytes, topics (their JSON without the Foxglove fields the writer added) and
+events (their fields' JSON), each with the robot's own ``t_us``.
 """
 
 from __future__ import annotations
@@ -22,16 +24,24 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import struct
 import zlib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
+from io import BytesIO
 from pathlib import Path
 from typing import Any
 
-from firmware_py.onboard.recorder.format import (FULL_HEAD, HEADER_SIZE, KINDS, MAX_PAYLOAD, MESSAGES_MODULE, RAW_IN,
-                                                 RAW_OUT, SEGMENT_RE, SYNC, TOPIC, TRAILER_SIZE, U32, segment_files)
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, Metadata, Schema
 
-_crc32 = zlib.crc32
+from firmware_py.onboard.recorder.format import (EVENT, FOXGLOVE_KEYS, HEADER, KIND_KEY, KINDS_BY_NAME, LOG_METADATA,
+                                                 MAGIC, MESSAGES_MODULE, NAME_KEY, RAW_IN, RAW_OUT, SEGMENT_RE,
+                                                 T_OFFSET, TOPIC, restore_nonfinite, segment_files, to_json)
+
+_OPLEN = struct.Struct("<BQ")
+_MSG = struct.Struct("<HIQQ")
 
 
 def _tuples(v: Any) -> Any:
@@ -39,7 +49,7 @@ def _tuples(v: Any) -> Any:
         return tuple(_tuples(x) for x in v)
     if isinstance(v, dict):
         return {k: _tuples(x) for k, x in v.items()}
-    return v
+    return restore_nonfinite(v)
 
 
 def _message_class(name: str) -> type | None:
@@ -59,12 +69,16 @@ class Record:
     name: str
     payload: bytes
     segment: str        # the segment file's path
-    offset: int         # of the record's sync marker in the segment
+    offset: int         # of the MCAP record (a chunk, for the messages in one) in the segment
 
     def json(self) -> Any:
+        """The payload's JSON, non-finite floats (written as strings) restored."""
         if self.kind in (RAW_IN, RAW_OUT):
             raise ValueError(f"a raw record ({self.name}) has no JSON payload")
-        return json.loads(self.payload)
+        obj = json.loads(self.payload)
+        if b'"NaN"' in self.payload or b'Infinity"' in self.payload:
+            obj = restore_nonfinite(obj)
+        return obj
 
     def message(self, types: Mapping[str, type] | None = None) -> Any:
         """The dataclass of a TOPIC record, rebuilt from ``firmware_py.kernel.messages`` by name (or
@@ -79,8 +93,8 @@ class Record:
             return None
         try:
             obj = self.json()
-            derived = {f.name for f in dataclasses.fields(cls) if not f.init}
-            return cls(**{k: _tuples(v) for k, v in obj.items() if k not in derived})
+            init = {f.name for f in dataclasses.fields(cls) if f.init}
+            return cls(**{k: _tuples(v) for k, v in obj.items() if k in init})
         except (TypeError, ValueError, AttributeError):
             return None
 
@@ -88,7 +102,7 @@ class Record:
 @dataclass
 class ReadStats:
     records: int = 0
-    corrupt_records: int = 0    # damaged regions in the middle of a segment, each skipped
+    corrupt_records: int = 0    # damaged records or chunks, each skipped
     skipped_bytes: int = 0      # bytes not in a valid record (corrupt or torn)
     torn_tail: bool = False     # some segment ended inside a record
     segments: int = 0
@@ -97,64 +111,117 @@ class ReadStats:
         return dataclasses.asdict(self)
 
 
-_OK, _TORN, _BAD = 0, 1, 2
+def _strip_foxglove(payload: bytes) -> bytes:
+    obj = json.loads(payload)
+    return to_json({k: v for k, v in obj.items() if k not in FOXGLOVE_KEYS})
 
 
-def _check(data: bytes, p: int, n: int) -> tuple[int, int]:
-    """(status, end) of the record expected at ``p``."""
-    left = n - p
-    if left < HEADER_SIZE:
-        return (_TORN if data[p:p + 2] == SYNC[:left] else _BAD), n
-    _, kind, name_len, t_us, payload_len, hcrc = FULL_HEAD.unpack_from(data, p)
-    if data[p:p + 2] != SYNC or _crc32(data[p + 2:p + 16]) != hcrc or payload_len > MAX_PAYLOAD:
-        return _BAD, p
-    end = p + HEADER_SIZE + name_len + payload_len + TRAILER_SIZE
-    if end > n:
-        return _TORN, n
-    if _crc32(memoryview(data)[p + 2:end - 4]) != U32.unpack_from(data, end - 4)[0]:
-        return _BAD, p
-    return _OK, end
+class _Segment:
+    """The state of reading one segment: its channels (id -> kind, name, Foxglove-adapted)."""
+
+    def __init__(self, segment: str, stats: ReadStats) -> None:
+        self.segment, self.stats = segment, stats
+        self.channels: dict[int, tuple[int, str, bool]] = {}
+        self.schemas: dict[int, str] = {}
+
+    def channel(self, body: bytes) -> None:
+        ch = Channel.read(ReadDataStream(BytesIO(body)))
+        kind = KINDS_BY_NAME.get(ch.metadata.get(KIND_KEY, ""))
+        if kind is None:            # a channel of another writer: its messages are not ours
+            return
+        adapted = kind == TOPIC and self.schemas.get(ch.schema_id, "").startswith("foxglove.")
+        self.channels[ch.id] = (kind, ch.metadata.get(NAME_KEY, ch.topic), adapted)
+
+    def message(self, body: bytes, offset: int) -> Record | None:
+        channel_id, _, _, publish = _MSG.unpack_from(body, 0)
+        known = self.channels.get(channel_id)
+        if known is None:
+            return None
+        kind, name, adapted = known
+        data = bytes(body[_MSG.size:])
+        if kind == EVENT:
+            obj = json.loads(data)
+            name, data = obj.get("name", "event"), to_json(obj.get("fields", {}))
+        elif adapted:
+            data = _strip_foxglove(data)
+        self.stats.records += 1
+        return Record(kind, publish - T_OFFSET, name, data, self.segment, offset)
+
+    def records(self, data: bytes, start: int, end: int, offset: int | None) -> Iterator[Record]:
+        """The records in ``data[start:end]`` (a segment's or a chunk's); ``offset``: the
+        chunk's offset for the messages in it (None: each record's own)."""
+        p = start
+        while p < end:
+            if end - p < _OPLEN.size:
+                self._torn(end - p)
+                return
+            opcode, length = _OPLEN.unpack_from(data, p)
+            body_start = p + _OPLEN.size
+            if length > end - body_start:
+                self._torn(end - p)
+                return
+            body = memoryview(data)[body_start:body_start + length]
+            at = p if offset is None else offset
+            try:
+                if opcode == Opcode.MESSAGE:
+                    record = self.message(body, at)
+                    if record is not None:
+                        yield record
+                elif opcode == Opcode.CHANNEL:
+                    self.channel(bytes(body))
+                elif opcode == Opcode.SCHEMA:
+                    schema = Schema.read(ReadDataStream(BytesIO(bytes(body))))
+                    self.schemas[schema.id] = schema.name
+                elif opcode == Opcode.CHUNK:
+                    yield from self.chunk(bytes(body), p)
+                elif opcode == Opcode.METADATA:
+                    record = self.metadata(bytes(body), at)
+                    if record is not None:
+                        yield record
+                elif opcode == Opcode.FOOTER:
+                    return
+            except Exception:                   # noqa: BLE001 - any damage: counted, skipped by its length
+                self.stats.corrupt_records += 1
+                self.stats.skipped_bytes += _OPLEN.size + length
+            p = body_start + length
+
+    def chunk(self, body: bytes, offset: int) -> Iterator[Record]:
+        c = Chunk.read(ReadDataStream(BytesIO(body)))
+        # the layout: times (16), size (8), CRC (4), compression (4 + its bytes), records (8 + theirs)
+        fixed = 40 + len(c.compression.encode())
+        declared = int.from_bytes(body[fixed - 8:fixed], "little")
+        if c.compression != "" or not c.uncompressed_size == declared == len(c.data) == len(body) - fixed or \
+                (c.uncompressed_crc and zlib.crc32(c.data) != c.uncompressed_crc):
+            raise ValueError("a damaged (or compressed) chunk")
+        records = list(self.records(c.data, 0, len(c.data), offset))   # a chunk is whole or not at all
+        yield from records
+
+    def metadata(self, body: bytes, offset: int) -> Record | None:
+        m = Metadata.read(ReadDataStream(BytesIO(body)))
+        if m.name != LOG_METADATA:
+            return None
+        header = m.metadata["header"]
+        obj = json.loads(header)
+        self.stats.records += 1
+        return Record(HEADER, int(obj.get("t_us", obj.get("open_t_us", 0))), "header", header.encode(),
+                      self.segment, offset)
+
+    def _torn(self, n: int) -> None:
+        self.stats.torn_tail = True
+        self.stats.skipped_bytes += n
 
 
 def parse_segment(data: bytes, segment: str = "<bytes>", stats: ReadStats | None = None) -> Iterator[Record]:
     """The valid records in a segment's bytes, in order; ``segment`` names it in each Record."""
     stats = ReadStats() if stats is None else stats
-    n = len(data)
-    p = 0
-    while p < n:
-        status, end = _check(data, p, n)
-        if status == _OK:
-            _, kind, name_len, t_us, _, _ = FULL_HEAD.unpack_from(data, p)
-            try:
-                name = data[p + HEADER_SIZE:p + HEADER_SIZE + name_len].decode("ascii")
-            except UnicodeDecodeError:
-                name = data[p + HEADER_SIZE:p + HEADER_SIZE + name_len].decode("ascii", "replace")
-            stats.records += 1
-            yield Record(KINDS.get(kind, kind), t_us, name,
-                         data[p + HEADER_SIZE + name_len:end - TRAILER_SIZE], segment, p)
-            p = end
-            continue
-        if status == _TORN:
-            stats.torn_tail = True
-            stats.skipped_bytes += n - p
-            return
-        stats.corrupt_records += 1
-        q = p + 1
-        while True:
-            q = data.find(SYNC, q)
-            if q < 0:
-                stats.skipped_bytes += n - p
-                return
-            status, _ = _check(data, q, n)
-            if status == _OK:
-                stats.skipped_bytes += q - p
-                p = q
-                break
-            if status == _TORN:
-                stats.torn_tail = True
-                stats.skipped_bytes += n - p
-                return
-            q += 1
+    if data[:len(MAGIC)] != MAGIC:
+        if len(data) < len(MAGIC) and MAGIC.startswith(data):
+            stats.torn_tail = bool(data)
+        else:
+            stats.corrupt_records += 1
+        stats.skipped_bytes += len(data)
+        return iter(())
+    return _Segment(segment, stats).records(data, len(MAGIC), len(data), None)
 
 
 def read_segment(path: str | os.PathLike[str], stats: ReadStats | None = None) -> Iterator[Record]:

@@ -1,26 +1,28 @@
 """The recorder's on-board writer: records every port's raw bytes, the decoded topics and the
-events into append-only, checksummed, size-rotated segment files (the layout in
-``firmware_py.onboard.recorder.format``).
+events into MCAP segment files, size-rotated (the layout in ``firmware_py.onboard.recorder.format``).
 
 Writing
 -------
-Records are built in memory and written with one ``os.write`` (looped while partial) per
-flush to a file opened ``O_APPEND | O_EXCL``; ``poll(t_us)``, called every loop iteration,
+Each record is built in memory as an MCAP Message; ``poll(t_us)``, called every loop iteration,
 flushes once ``flush_interval_s`` has passed (by the injected ``t_us``; nothing here reads a
-clock), fdatasyncs once ``fsync_interval_s`` has passed and rotates the segment after the
-flush that took it to ``rotate_bytes`` or more. So:
+clock): the messages recorded since the last flush go out as one Chunk (with its CRC), after
+the definitions of channels first used among them, in one ``os.write`` (looped while partial)
+to a file opened ``O_APPEND | O_EXCL``. It fdatasyncs once ``fsync_interval_s`` has passed and
+rotates the segment after the flush that took it to ``rotate_bytes`` or more (the segment is
+closed with DataEnd, Footer and magic: a complete MCAP file). So:
 
 * a record is on disk (in the kernel, safe from a crash of the process, ``kill -9``
   included) at most ``flush_interval_s`` after it was recorded, and safe from a power loss
   at most ``fsync_interval_s`` later (and when its segment is rotated or the recorder
-  closed: both fsync). A flushed record is never touched again: a crash can only tear the
-  record being written, which the reader detects and skips.
+  closed: both fsync). A flushed chunk is never touched again: a crash can only tear the
+  chunk being written, which the reader detects (it ends the segment there).
 * an I/O error never raises into the caller: it is counted (``write_errors``), the records
   stay buffered and are retried at the next flush; beyond ``max_buffer_bytes`` the oldest
-  are dropped (``dropped_records``). (A buffer that outgrows ``max_buffer_bytes`` while the
-  writes succeed is flushed at once.) A write that failed part-way is truncated back to the
-  last whole record (``ftruncate``); if even that fails, the reader skips the torn bytes.
-* a segment holds at most ``rotate_bytes`` plus one flush (records are never split across
+  are dropped (``dropped_records``; a channel's definition is never dropped). (A buffer that
+  outgrows ``max_buffer_bytes`` while the writes succeed is flushed at once.) A write that
+  failed part-way is truncated back to where the flush began (``ftruncate``) and retried
+  whole; if even that fails the segment is given up and the next flush opens a new one.
+* a segment holds at most ``rotate_bytes`` plus one flush (a chunk is never split across
   segments); the next one is opened at the first flush after the rotation, so a segment
   never holds its header alone (a crash between creating a segment and its first write can
   leave an empty file: a segment without records).
@@ -31,17 +33,12 @@ flush that took it to ``rotate_bytes`` or more. So:
 * Invalid arguments (a name that is not 1-255 ASCII characters, a ``t_us`` that is not an
   int64, a topic that is not a dataclass instance, a use after ``close``) are programming
   errors and raise ``ValueError``/``TypeError``. A field value JSON cannot hold is written
-  as its ``repr`` (see ``format``, topic payloads); a payload JSON cannot encode at all (a dict with tuple keys)
-  is written as ``{"__unencodable__": repr}``: recording never fails on data.
+  as its ``repr``; a payload JSON cannot encode at all (a dict with tuple keys) is written as
+  ``{"__unencodable__": repr}``: recording never fails on data.
 * Not thread-safe: one recorder per loop.
 
-Cost, measured on the development machine (x86-64 VM, CPython 3.11, `time.perf_counter`
-over 200 000 records of one kind, 10 a 20 ms tick, the flushes included;
-``tests/bench_recorder.py``): a raw 64-byte chunk 1.4-2 us per record, an event with three
-fields 3-4.5 us, a ``VehicleState`` topic 5.5-7 us, an ``ImuSample`` (15 fields) 9.5-11 us
-(JSON encoding of the floats is most of it). A realistic 50 Hz tick (5 raw chunks, 4 topics,
-an event every fifth tick, ``poll``) costs 32 us, 3.5 us per record, 0.16 % of the period;
-reading back takes about 2.3 us per record.
+The cost of recording is measured by ``tests/bench_recorder.py`` and, per control period, by
+``python -m firmware_py bench runtime`` (its ``recorder`` phase).
 """
 
 from __future__ import annotations
@@ -55,11 +52,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from firmware_py.onboard.recorder.format import (EVENT, FORMAT_VERSION, HEADER, MAX_PAYLOAD, NAME_RE, RAW_IN, RAW_OUT,
-                                                 SUFFIX, TOPIC, Kind, encode_name, encode_record, segment_files,
-                                                 to_json, topic_name)
+from firmware_py.onboard.recorder import format as fmt
+from firmware_py.onboard.recorder.format import (EVENT_CHANNEL, FORMAT_VERSION, MAX_PAYLOAD, NAME_RE, RAW_IN, RAW_OUT,
+                                                 SUFFIX, ChannelSpec, Kind, encode_name, segment_files, to_json)
 
 _os_write = os.write                    # every write goes through this name (tests make it fail)
+_message_record = fmt.message_record
 _fdatasync = getattr(os, "fdatasync", os.fsync)
 
 
@@ -82,7 +80,7 @@ class RecorderCounters:
 
 
 class Recorder:
-    """Records into ``DIRECTORY/NAME.NNNNN.fwrec`` (see the module docstring and ``format``)."""
+    """Records into ``DIRECTORY/NAME.NNNNN.mcap`` (see the module docstring and ``format``)."""
 
     def __init__(self, directory: str | os.PathLike[str], name: str, *,
                  flush_interval_s: float = 0.5, fsync_interval_s: float | None = 5.0,
@@ -106,11 +104,13 @@ class Recorder:
         self._max_buffer = int(max_buffer_bytes)
         self._unix_us = int(unix_us)
         self._open_t_us = int(t_us)
+        # log_time = (unix_us + t_us - open_t_us) * 1000: wall-clock ns (format's "Times")
+        self._log_base_ns = (self._unix_us - self._open_t_us) * 1000
         self._metadata = json.loads(to_json({} if metadata is None else metadata))  # a snapshot
         self._now_us = self._open_t_us          # the last t_us given to poll
         self._last_flush_us = self._open_t_us
         self._last_fsync_us = self._open_t_us
-        self._pending: deque[bytes] = deque()   # encoded records not yet written
+        self._pending: deque[bytes] = deque()   # Message records not yet written
         self._pending_bytes = 0
         self._failing = False                   # the last write failed
         self._unsynced = False                  # bytes written since the last fsync
@@ -118,11 +118,14 @@ class Recorder:
         self._syncing: threading.Thread | None = None
         self._closed = False
         self._fd: int | None = None
-        self._head = b""                        # the current segment's unwritten header
+        self._head = b""                        # the current segment's unwritten start
         self._segment_bytes = 0
         self._paths: list[Path] = []
-        self._names: dict[str, bytes] = {}
-        self._topics: dict[type, tuple[bytes, tuple[str, ...]]] = {}
+        self._defs: list[bytes] = []            # every channel's definition, for each new segment
+        self._new_defs: list[bytes] = []        # definitions not yet in the current segment
+        self._channels: dict[Any, list[int]] = {}   # key -> [channel id, next sequence]
+        self._topics: dict[type, tuple[list[int], tuple[str, ...], str | None]] = {}
+        self._library = f"firmware_py {_version()}; mcap {_mcap_version()}"
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
             existing = segment_files(self.directory, name)
@@ -169,12 +172,31 @@ class Recorder:
         codec = self._topics.get(type(message))
         if codec is None:
             codec = self._topic_codec(type(message))
-        name, fields = codec
+        channel, fields, view = codec
+        log_ns = self._log_ns(t_us)
         payload = to_json({f: getattr(message, f) for f in fields})
-        self._append(encode_record(TOPIC, name, t_us, payload))
+        if view == "pose":
+            payload = fmt.with_pose(payload, message, log_ns)
+        elif view == "fix":
+            payload = fmt.with_fields(payload, fmt.fix_fields(message, log_ns))
+        self._message(channel, t_us, log_ns, payload)
+
+    def topic_json(self, t_us: int, name: str, payload: bytes) -> None:
+        """A topic given as its name and JSON (``log convert``: a class no longer at hand);
+        its channel has a schema without properties."""
+        key = ("topic-json", name)
+        channel = self._channels.get(key)
+        if channel is None:
+            spec = ChannelSpec(fmt.TOPIC, encode_name(name), f"/{name}", "json", f"firmware_py.{name}",
+                               b'{"type":"object"}')
+            channel = self._channel(spec, key)
+        self._message(channel, t_us, self._log_ns(t_us), bytes(payload))
 
     def event(self, t_us: int, kind: str, /, **fields: Any) -> None:
-        self._append(encode_record(EVENT, self._name(kind), t_us, to_json(fields)))
+        encode_name(kind)
+        log_ns = self._log_ns(t_us)
+        self._message(self._channel(EVENT_CHANNEL, ("event",)), t_us, log_ns,
+                      fmt.event_payload(kind, to_json(fields), log_ns))
 
     def poll(self, t_us: int) -> None:
         """Flush, sync and rotate as due at ``t_us``; call it every loop iteration. A time
@@ -194,16 +216,16 @@ class Recorder:
         """Write every buffered record now (never raises on an I/O error)."""
         self._check_open()
         self._last_flush_us = self._now_us
-        if self._pending:
+        if self._pending or self._new_defs:
             self._write_pending()
 
     def close(self) -> None:
-        """Flush, fsync and close; records that could not be written count as dropped.
-        Idempotent; never raises on an I/O error."""
+        """Flush, close the segment (DataEnd, Footer), fsync and close; records that could not
+        be written count as dropped. Idempotent; never raises on an I/O error."""
         if self._closed:
             return
         self._closed = True
-        if self._pending:
+        if self._pending or self._new_defs:
             self._write_pending()
         if self._pending:
             self.counters.dropped_records += len(self._pending)
@@ -223,33 +245,49 @@ class Recorder:
         if self._closed:
             raise ValueError(f"recorder {self.name!r} is closed")
 
-    def _name(self, name: str) -> bytes:
-        b = self._names.get(name)
-        if b is None:
-            b = encode_name(name)
-            if len(self._names) < 4096:
-                self._names[name] = b
-        return b
+    def _log_ns(self, t_us: int) -> int:
+        if not isinstance(t_us, int):
+            raise ValueError(f"t_us must be an int64, got {t_us!r}")
+        log_ns = self._log_base_ns + t_us * 1000
+        return log_ns if log_ns >= 0 else 0
 
-    def _topic_codec(self, cls: type) -> tuple[bytes, tuple[str, ...]]:
+    def _channel(self, spec: ChannelSpec, key: Any) -> list[int]:
+        """The [id, next sequence] of a channel, defined at its first use."""
+        entry = self._channels.get(key)
+        if entry is None:
+            channel_id = len(self._channels) + 1
+            definition = fmt.definitions(channel_id, channel_id, spec, self.name)
+            self._defs.append(definition)
+            self._new_defs.append(definition)
+            entry = self._channels[key] = [channel_id, 0]
+        return entry
+
+    def _topic_codec(self, cls: type) -> tuple[list[int], tuple[str, ...], str | None]:
         if not dataclasses.is_dataclass(cls):
             raise TypeError(f"a topic is a dataclass instance, got {cls.__name__}")
-        codec = (encode_name(topic_name(cls)), tuple(f.name for f in dataclasses.fields(cls)))
+        codec = (self._channel(fmt.topic_channel(cls), cls), tuple(f.name for f in dataclasses.fields(cls)),
+                 fmt.foxglove_view(cls))
         self._topics[cls] = codec
         return codec
 
     def _raw(self, kind: Kind, t_us: int, port: str, data: bytes) -> None:
-        name = self._name(port)
-        if not isinstance(data, (bytes, bytearray)):
+        channel = self._channels.get((kind, port))
+        if channel is None:
+            channel = self._channel(fmt.raw_channel(kind, encode_name(port)), (kind, port))
+        if type(data) is not bytes:
             data = bytes(data)
+        log_ns = self._log_ns(t_us)
         if len(data) <= MAX_PAYLOAD:
-            self._append(encode_record(kind, name, t_us, data))
-        else:
-            for i in range(0, len(data), MAX_PAYLOAD):
-                self._append(encode_record(kind, name, t_us, data[i:i + MAX_PAYLOAD]))
+            self._message(channel, t_us, log_ns, data)
+            return
+        for i in range(0, len(data), MAX_PAYLOAD):
+            self._message(channel, t_us, log_ns, data[i:i + MAX_PAYLOAD])
 
-    def _append(self, record: bytes) -> None:
-        self._check_open()
+    def _message(self, channel: list[int], t_us: int, log_ns: int, data: bytes) -> None:
+        if self._closed:
+            raise ValueError(f"recorder {self.name!r} is closed")
+        record = _message_record(channel[0], channel[1], log_ns, t_us, data)
+        channel[1] += 1
         self._pending.append(record)
         self._pending_bytes += len(record)
         self.counters.records += 1
@@ -273,7 +311,7 @@ class Recorder:
             done += _os_write(fd, view[done:])
 
     def _open_next(self) -> None:
-        """Create the next segment (O_EXCL: never an existing file) and build its header."""
+        """Create the next segment (O_EXCL: never an existing file) and build its start."""
         flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND | getattr(os, "O_CLOEXEC", 0)
         for _ in range(10_000):
             index = self._next_index
@@ -295,8 +333,10 @@ class Recorder:
         self._paths.append(path)
         header = {"format": FORMAT_VERSION, "robot": self.name, "segment": index,
                   "first_segment": self._first_segment, "unix_us": self._unix_us,
-                  "open_t_us": self._open_t_us, "metadata": self._metadata}
-        self._head = encode_record(HEADER, b"header", int(self._now_us), to_json(header))
+                  "open_t_us": self._open_t_us, "t_us": int(self._now_us), "metadata": self._metadata}
+        # every channel known so far is defined again: each segment is a file on its own
+        self._head = fmt.segment_start(header, self._library) + b"".join(self._defs)
+        self._new_defs = []
         try:                                    # make the new directory entry durable
             dir_fd = os.open(self.directory, os.O_RDONLY)
             try:
@@ -319,8 +359,7 @@ class Recorder:
             self._drop_oldest()
             return
         fd = self._fd
-        head = self._head
-        data = b"".join((head, *pending)) if head else b"".join(pending)
+        data = b"".join((self._head, *self._new_defs, fmt.chunk(list(pending)) if pending else b""))
         view = memoryview(data)
         done = 0
         try:
@@ -328,48 +367,34 @@ class Recorder:
                 done += _os_write(fd, view[done:])
         except OSError:
             pass
-        self._segment_bytes += done
-        self.counters.bytes_written += done
-        if done:
-            self._unsynced = True
         if done == len(data):
+            self._segment_bytes += done
+            self.counters.bytes_written += done
+            self._unsynced = True
             pending.clear()
             self._pending_bytes = 0
             self._head = b""
+            self._new_defs = []
             self._failing = False
             self.counters.flushes += 1
             if self._segment_bytes >= self._rotate_bytes:
                 self._close_segment()           # the next flush opens the next segment
             return
-        # failed part-way: forget what was written whole, cut back a torn record
+        # failed part-way: cut the segment back to where this flush began and retry it whole
         self.counters.write_errors += 1
         self._failing = True
-        rest = done
-        if head:
-            if rest >= len(head):
-                rest -= len(head)
-                self._head = b""
-            else:
-                self._cut(fd, rest)
-                rest = 0
-        while rest and rest >= len(pending[0]):
-            n = len(pending.popleft())
-            rest -= n
-            self._pending_bytes -= n
-        if rest:
-            self._cut(fd, rest)
+        if done:
+            try:
+                os.ftruncate(fd, self._segment_bytes)
+            except OSError:
+                # the torn bytes stay: this segment ends there, the next flush opens a new one
+                # (which carries the header and every definition again)
+                self.counters.write_errors += 1
+                self._segment_bytes += done
+                self.counters.bytes_written += done
+                self._unsynced = True
+                self._give_up_segment()
         self._drop_oldest()
-
-    def _cut(self, fd: int, torn: int) -> None:
-        """Truncate the ``torn`` bytes of a record written in part (the reader would skip
-        them anyway; this keeps the segment clean)."""
-        try:
-            os.ftruncate(fd, self._segment_bytes - torn)
-        except OSError:
-            self.counters.write_errors += 1
-            return
-        self._segment_bytes -= torn
-        self.counters.bytes_written -= torn
 
     def _sync(self, wait: bool = True) -> None:
         """fdatasync the segment: here (``wait``: at rotation and close) or, from ``poll``, on
@@ -414,6 +439,20 @@ class Recorder:
             self._syncing = None
 
     def _close_segment(self) -> None:
+        """End the segment as a complete MCAP file (DataEnd, Footer, magic), sync, close."""
+        if self._fd is None:
+            return
+        end = fmt.segment_end()
+        try:
+            self._write_all(self._fd, end)
+            self._segment_bytes += len(end)
+            self.counters.bytes_written += len(end)
+            self._unsynced = True
+        except OSError:
+            self.counters.write_errors += 1
+        self._give_up_segment()
+
+    def _give_up_segment(self) -> None:
         if self._fd is None:
             return
         self._sync()
@@ -433,3 +472,13 @@ class Recorder:
             except OSError:
                 pass
             self._fd = None
+
+
+def _version() -> str:
+    from firmware_py import __version__
+    return __version__
+
+
+def _mcap_version() -> str:
+    import mcap
+    return getattr(mcap, "__version__", "?")
