@@ -476,3 +476,26 @@ def test_the_filter_takes_each_steering_command_when_it_reaches_the_wheels():
     ticks = range(60, len(sent))
     assert sum(filtered[k] in (sent[k - 5], sent[k - 6]) for k in ticks) > 0.95 * len(ticks)
     assert sum(filtered[k] == sent[k] for k in ticks) < 0.2 * len(ticks)
+
+
+def test_no_robot_keeps_more_commands_in_flight_than_its_latency_holds(tmp_path):
+    """Every robot with an actuation latency keeps the commands it sent until they act (the
+    followers' laws predict through them); the leader, whose law never predicts, once kept
+    every command it ever sent (0.5 MiB a minute)."""
+    lengths: dict[str, list[int]] = {}
+
+    def inject(t_us, stack):
+        for name, runtime in stack.runtimes.items():
+            lengths.setdefault(name, []).append(len(runtime.robot._sent))
+    sc = scenario.load(_short_fullstack_file(tmp_path, 10.0))
+    stack_latency = {}
+
+    def probe(t_us, stack):
+        inject(t_us, stack)
+        if not stack_latency:
+            stack_latency.update({n: r.robot.spec.actuation_latency_s for n, r in stack.runtimes.items()})
+    sim.run(sc, inject=probe)
+    assert stack_latency["leader"] > 0.0
+    for name, seen in lengths.items():
+        bound = int(stack_latency[name] * sc.control_rate_hz) + 2
+        assert max(seen) <= bound, (name, max(seen), bound)

@@ -437,8 +437,7 @@ class Robot:
         is not known: that torque is the commands' running mean)."""
         latency_us = int(round(self.spec.actuation_latency_s * 1e6))
         sent = self._sent
-        while len(sent) > 1 and sent[1][0] <= t_us - latency_us:
-            sent.popleft()                       # acting already: the one before it is done
+        self._forget_done(t_us, latency_us)
         if not sent:
             return ((lead_s, self.own.steer_rad, 0.0),)
         m = self.spec.model
@@ -453,6 +452,12 @@ class Robot:
         if end_us > at_us:
             schedule.append(((end_us - at_us) * 1e-6, sent[-1][2], 0.0))
         return tuple(schedule)
+
+    def _forget_done(self, t_us: int, latency_us: int) -> None:
+        """Drop the commands sent that no longer act: each is done once the next one acts."""
+        sent = self._sent
+        while len(sent) > 1 and sent[1][0] <= t_us - latency_us:
+            sent.popleft()
 
     def hold_formation(self, t_us: int) -> DriveCommand:
         own, followed = self._acting(t_us)
@@ -529,6 +534,8 @@ class Robot:
         self._applied_steer = u
         if self.spec.actuation_latency_s > 0.0:
             self._sent.append((t_us, tau, u))
+            # pruned here too: a robot whose law never predicts (the leader) must not keep them all
+            self._forget_done(t_us, int(round(self.spec.actuation_latency_s * 1e6)))
             hold = self._hold_torque_n_m
             self._hold_torque_n_m = tau if hold is None else hold + HOLD_TORQUE_SMOOTHING * (tau - hold)
         self._last_control_us = t_us
