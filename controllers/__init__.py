@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from types import ModuleType
 
-from firmware_py.controllers import backstepping_nn, leader, lyapunov_nn, offset_p, sdre, sdre_nn
+from firmware_py.controllers import backstepping_nn, leader, lyapunov_nn, mpc, offset_p, sdre, sdre_nn
 
 
 class RegistryError(RuntimeError):
@@ -32,7 +32,7 @@ def _registry(modules: tuple[ModuleType, ...]) -> dict[str, ModuleType]:
 
 
 # name -> module, in wire order (FOLL_CTRL = 0, 1, ...)
-FORMATION_CONTROLLERS: dict[str, ModuleType] = _registry((backstepping_nn, sdre, sdre_nn, lyapunov_nn, offset_p))
+FORMATION_CONTROLLERS: dict[str, ModuleType] = _registry((backstepping_nn, sdre, sdre_nn, lyapunov_nn, offset_p, mpc))
 CONTROLLER_NAMES: tuple[str, ...] = tuple(FORMATION_CONTROLLERS)
 
 # every law with parameters, the leader's included: name -> parameter prefix

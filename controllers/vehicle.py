@@ -22,6 +22,7 @@ class VehicleModel:
     steer_tau_s: float = thesis_robot.STEER_TAU_S            # steering lag, eq (23)
     steer_limit_rad: float = thesis_robot.STEER_LIMIT_RAD
     drive_torque_limit_n_m: float = thesis_robot.DRIVE_TORQUE_LIMIT_N_M
+    steer_rate_limit_radps: float = thesis_robot.STEER_RATE_LIMIT_RADPS   # the servo's slew (the guard's)
 
     @property
     def d_m(self) -> float:

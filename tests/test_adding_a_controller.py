@@ -31,11 +31,11 @@ def package_with_example(tmp: Path) -> Path:
     (controllers / "example_p.py").write_text(EXAMPLE.read_text())
     registry = (ROOT / "controllers" / "__init__.py").read_text()
     # the registration: import the module, add it to the tuple
-    imports = "from firmware_py.controllers import backstepping_nn, leader, lyapunov_nn, offset_p, sdre, sdre_nn\n"
-    listed = "_registry((backstepping_nn, sdre, sdre_nn, lyapunov_nn, offset_p))"
+    imports = "from firmware_py.controllers import backstepping_nn, leader, lyapunov_nn, mpc, offset_p, sdre, sdre_nn\n"
+    listed = "_registry((backstepping_nn, sdre, sdre_nn, lyapunov_nn, offset_p, mpc))"
     assert imports in registry and listed in registry
     registry = registry.replace(imports, imports + "from firmware_py.controllers import example_p\n")
-    registry = registry.replace(listed, listed.replace("offset_p)", "offset_p, example_p)"))
+    registry = registry.replace(listed, listed.replace("mpc)", "mpc, example_p)"))
     (controllers / "__init__.py").write_text(registry)
     return tmp / "shim"
 

@@ -56,7 +56,7 @@ def test_the_cli_names_the_extra_of_every_optional_package():
 
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     extra_of_dist = {}
-    for extra in ("hil", "tools", "live"):
+    for extra in ("hil", "tools", "live", "mpc"):
         for req in project["optional-dependencies"][extra]:
             name = re.split(r"[<>=\[; ]", req, maxsplit=1)[0].lower().replace("_", "-")
             if name != "firmware-py":

@@ -166,7 +166,7 @@ class RobotConfig:
     def model(self) -> VehicleModel:
         v = self.vehicle
         return VehicleModel(v.mass_kg, v.length_m, v.wheel_radius_m, v.steer_tau_s, v.steer_limit_rad,
-                            v.drive_torque_limit_n_m)
+                            v.drive_torque_limit_n_m, v.steer_rate_limit_radps)
 
     @property
     def realtime(self) -> RealtimeSettings:

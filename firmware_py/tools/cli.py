@@ -649,4 +649,5 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 # the packages of pyproject's extras, by the extra that brings them (a robot installs none)
 EXTRA_OF = {"pymap3d": "hil", "scipy": "hil", "filterpy": "hil", "matplotlib": "hil", "threadpoolctl": "hil", "tqdm": "hil",
-            "tomli_w": "hil", "vehiclemodels": "hil", "cma": "tools", "distributed": "tools", "foxglove": "live"}
+            "tomli_w": "hil", "vehiclemodels": "hil", "cma": "tools", "distributed": "tools", "foxglove": "live",
+            "osqp": "mpc"}

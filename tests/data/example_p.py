@@ -21,7 +21,7 @@ from firmware_py.kernel.messages import DriveCommand, FormationSetpoint, LeaderS
 
 NAME = "example_p"           # the scenario's and the config's `controller`
 PARAM_PREFIX = "EXP_"        # its MAVLink parameters: EXP_<GAIN>
-WIRE_INDEX = 5               # FOLL_CTRL's number for it: the next free one
+WIRE_INDEX = 6               # FOLL_CTRL's number for it: the next free one
 N_NOISE_INPUTS = 0           # no neural network
 
 
