@@ -38,7 +38,7 @@ from firmware_py.kernel import thesis_robot
 from firmware_py.kernel.messages import FormationSetpoint
 from firmware_py.kernel.tables import TableError, load_toml, parse, pop_table
 from firmware_py.onboard import config as robot_config_mod
-from firmware_py.onboard.config import VehicleTable
+from firmware_py.onboard.config import VehicleTable, vehicle_model
 from firmware_py.onboard.robot import RobotSpec
 from firmware_py.hil import SCENARIOS_DIR
 from firmware_py.hil.world.actuators import ActuatorSpread
@@ -148,9 +148,7 @@ class RobotTables:
     vehicle: VehicleTable = VehicleTable()
 
     def model(self) -> VehicleModel:
-        v = self.vehicle
-        return VehicleModel(v.mass_kg, v.length_m, v.wheel_radius_m, v.steer_tau_s, v.steer_limit_rad,
-                            v.drive_torque_limit_n_m)
+        return vehicle_model(self.vehicle)
 
 
 def robot_tables(robot_t: dict[str, Any], source: str) -> RobotTables:

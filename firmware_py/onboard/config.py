@@ -164,9 +164,7 @@ class RobotConfig:
 
     @property
     def model(self) -> VehicleModel:
-        v = self.vehicle
-        return VehicleModel(v.mass_kg, v.length_m, v.wheel_radius_m, v.steer_tau_s, v.steer_limit_rad,
-                            v.drive_torque_limit_n_m, v.steer_rate_limit_radps)
+        return vehicle_model(self.vehicle)
 
     @property
     def realtime(self) -> RealtimeSettings:
@@ -285,8 +283,7 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
         raise ConfigError(f"{source} [controller] leash_m: expected >= 0 (0: no leash), got {controller.leash_m!r}")
     module = FORMATION_CONTROLLERS[controller.name]
     gains = parse(module.Gains, gains_t, f"{source} [controller.gains]")
-    model = VehicleModel(v.mass_kg, v.length_m, v.wheel_radius_m, v.steer_tau_s, v.steer_limit_rad,
-                         v.drive_torque_limit_n_m)
+    model = vehicle_model(v)
     try:
         module.check(FollowerParams.configured(model, gains, controller.formation))
     except ValueError as exc:
@@ -324,3 +321,9 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
 
 def load(path: str | Path) -> RobotConfig:
     return from_dict(load_toml(path, ConfigError, "config"), str(path))
+
+
+def vehicle_model(v: VehicleTable) -> VehicleModel:
+    """What a robot's laws know of its body and actuators: its ``[vehicle]`` table."""
+    return VehicleModel(v.mass_kg, v.length_m, v.wheel_radius_m, v.steer_tau_s, v.steer_limit_rad,
+                        v.drive_torque_limit_n_m, v.steer_rate_limit_radps)

@@ -1,0 +1,84 @@
+"""Every controller against tighter actuators, where constraints matter most (a study, not CI):
+
+    python -m firmware_py.hil.studies.limits_sweep [--slew 8 5 3 2] [--steer 0.6 0.45 0.3]
+                                                   [--scenario thesis-sec5 figure8] [--json F]
+
+Truth mode, 50 Hz: each shipped scenario named, each controller, with the steering's slew limit
+(rad/s) and then its angle limit (rad) set lower, both in the plant and in the robots'
+configuration (``[robot.vehicle]``: a robot knows its own actuators' limits; the guard and a
+law that plans with them, ``mpc``, use them). One cell per run: the worst follower's
+separation RMS (mm) and bearing RMS (deg) over the last quarter, or "lost" when the runner
+stopped a plant that ran away.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from firmware_py.controllers import CONTROLLER_NAMES
+from firmware_py.hil import scenario as scenario_mod
+from firmware_py.hil import studies
+from firmware_py.hil.run import sim
+
+
+def limited(sc: scenario_mod.Scenario, slew_radps: float | None = None, steer_rad: float | None = None
+            ) -> scenario_mod.Scenario:
+    """``sc`` with the plant's and the robots' steering limits lowered (None: as it is)."""
+    plant, vehicle = sc.plant, sc.robot.vehicle
+    if slew_radps is not None:
+        plant = dataclasses.replace(plant, steer_rate_limit_radps=slew_radps)
+        vehicle = dataclasses.replace(vehicle, steer_rate_limit_radps=slew_radps)
+    if steer_rad is not None:
+        plant = dataclasses.replace(plant, steer_limit_rad=steer_rad)
+        vehicle = dataclasses.replace(vehicle, steer_limit_rad=steer_rad)
+    return dataclasses.replace(sc, plant=plant, robot=dataclasses.replace(sc.robot, vehicle=vehicle))
+
+
+def cell(result: dict[str, Any]) -> dict[str, Any]:
+    if result.get("aborted"):
+        return {"lost": True}
+    worst = max(result["followers"], key=lambda f: f["separation_error_rms_m"])
+    return {"lost": False, "separation_rms_mm": 1e3 * worst["separation_error_rms_m"],
+            "bearing_rms_deg": worst["bearing_error_rms_deg"]}
+
+
+def run(scenarios: list[str], slews: list[float], steers: list[float]) -> dict[str, Any]:
+    rows: list[dict[str, Any]] = []
+    for name in scenarios:
+        base = scenario_mod.load(scenario_mod.resolve(name))
+        for kind, values in (("slew_radps", slews), ("steer_limit_rad", steers)):
+            for value in values:
+                sc = limited(base, slew_radps=value) if kind == "slew_radps" else limited(base, steer_rad=value)
+                row = {"scenario": name, "limit": kind, "value": value}
+                for controller in CONTROLLER_NAMES:
+                    row[controller] = cell(sim.run(sc.with_controller(controller)).result)
+                rows.append(row)
+    return {"controllers": list(CONTROLLER_NAMES), "rows": rows}
+
+
+def markdown(out: dict[str, Any]) -> str:
+    ctl = out["controllers"]
+    lines = ["cells: worst follower's separation RMS (mm) / bearing RMS (deg), last 25 %; lost: the plant ran away",
+             "| scenario | limit | " + " | ".join(ctl) + " |", "|---|---|" + "---:|" * len(ctl)]
+    for r in out["rows"]:
+        unit = "rad/s slew" if r["limit"] == "slew_radps" else "rad steering"
+        cells = ["**lost**" if r[c]["lost"] else f"{r[c]['separation_rms_mm']:.1f} / {r[c]['bearing_rms_deg']:.3f}"
+                 for c in ctl]
+        lines.append(f"| {r['scenario']} | {r['value']:g} {unit} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = studies.parser("firmware_py.hil.studies.limits_sweep", __doc__)
+    parser.add_argument("--slew", type=float, nargs="+", default=[8.0, 5.0, 3.0, 2.0])
+    parser.add_argument("--steer", type=float, nargs="+", default=[0.6, 0.45, 0.3])
+    parser.add_argument("--scenario", nargs="+", default=["thesis-sec5", "figure8"])
+    parser.add_argument("--json")
+    args = parser.parse_args(argv)
+    out = run(args.scenario, args.slew, args.steer)
+    return studies.finish(out, args.json, markdown(out))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
