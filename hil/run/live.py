@@ -37,12 +37,13 @@ class LiveView:
                  speed: float = 1.0, name: str = "firmware_py HIL") -> None:
         try:
             import foxglove
+            import foxglove.messages
             from foxglove.channels import PoseInFrameChannel
         except ImportError:
             raise LiveError("sim --live needs the foxglove-sdk package: pip install 'firmware_py[live]'") from None
         if not (math.isfinite(speed) and speed >= 0.0):
             raise LiveError(f"--live-speed must be a number >= 0, got {speed!r}")
-        self._m = __import__("foxglove.messages", fromlist=["PoseInFrame"])
+        self._m = foxglove.messages
         self._ctx = foxglove.Context()
         try:
             self.server = foxglove.start_server(name=name, host=host, port=port, context=self._ctx)

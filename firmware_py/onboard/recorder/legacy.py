@@ -72,6 +72,11 @@ def _check(data: bytes, p: int, n: int) -> tuple[int, int]:
     return _OK, end
 
 
+def _torn(stats: LegacyStats, skipped: int) -> None:
+    stats.torn_tail = True
+    stats.skipped_bytes += skipped
+
+
 def parse_segment(data: bytes, stats: LegacyStats | None = None) -> Iterator[LegacyRecord]:
     """The valid records of a version-1 segment's bytes, in order."""
     stats = LegacyStats() if stats is None else stats
@@ -86,8 +91,7 @@ def parse_segment(data: bytes, stats: LegacyStats | None = None) -> Iterator[Leg
             p = end
             continue
         if status == _TORN:
-            stats.torn_tail = True
-            stats.skipped_bytes += n - p
+            _torn(stats, n - p)
             return
         stats.corrupt_records += 1
         q = p + 1
@@ -102,8 +106,7 @@ def parse_segment(data: bytes, stats: LegacyStats | None = None) -> Iterator[Leg
                 p = q
                 break
             if status == _TORN:
-                stats.torn_tail = True
-                stats.skipped_bytes += n - p
+                _torn(stats, n - p)
                 return
             q += 1
 

@@ -284,8 +284,7 @@ class Recorder:
             self._message(channel, t_us, log_ns, data[i:i + MAX_PAYLOAD])
 
     def _message(self, channel: list[int], t_us: int, log_ns: int, data: bytes) -> None:
-        if self._closed:
-            raise ValueError(f"recorder {self.name!r} is closed")
+        self._check_open()
         record = _message_record(channel[0], channel[1], log_ns, t_us, data)
         channel[1] += 1
         self._pending.append(record)
