@@ -19,6 +19,13 @@ Constraints, hard: |tau_k| <= the drive torque limit (the law model's: the guard
 command). Horizon N (``horizon``, 25: 0.5 s, twice the servo's time constant, so that a
 steering change is seen to act within it).
 
+Offset-free: ``sdre``'s integral action, unchanged (its gains ``ki_per_s``, ``i_limit_n_m``,
+``i_limit_rad``; the signal the position part of the CARE gain's command, -K_p(E) e_p). Its
+integral I is the estimate of the input error d (a friction other than the nominal one, a
+steering trim): the plan is made for the wheels' input v = u - I, with the constraints on u
+itself (each bound moved by I), so the command u = v_0 + I keeps every limit and a standing
+input error leaves no standing formation error.
+
 Solver. The condensed QP in the 2N inputs, solved with OSQP (the ``osqp`` package, the
 ``[mpc]`` extra; imported at the first tick: a robot without it refuses the controller when
 it is configured or selected), set up afresh each tick (the same sparsity; the law stays pure:
@@ -60,6 +67,9 @@ class Gains:
     friction_lateral_n: float = sdre.Gains.friction_lateral_n
     rate_filter_s: float = sdre.Gains.rate_filter_s
     min_speed_mps: float = sdre.Gains.min_speed_mps
+    ki_per_s: tuple[float, ...] = sdre.Gains.ki_per_s
+    i_limit_n_m: float = sdre.Gains.i_limit_n_m
+    i_limit_rad: float = sdre.Gains.i_limit_rad
     max_iter: int = 200                  # OSQP's budget per tick (deterministic)
     eps: float = 1e-4                    # OSQP's absolute and relative tolerance
     fallback_hold_s: float = 0.5         # the last plan, shifted, this long; then a safe stop
@@ -71,7 +81,9 @@ class Gains:
         if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
             raise ValueError(f"gain max_iter must be a positive integer, got {self.max_iter!r}")
         check_signs(self, ("lambda_per_s", "z0", "eps"),
-                    ("friction_rear_n", "friction_front_n", "friction_lateral_n", "rate_filter_s", "fallback_hold_s"))
+                    ("friction_rear_n", "friction_front_n", "friction_lateral_n", "rate_filter_s", "fallback_hold_s",
+                     "i_limit_n_m", "i_limit_rad"))
+        sdre.check_integral(self)
 
 
 @dataclass(frozen=True)
@@ -84,6 +96,7 @@ class Memory:
     solves: int = 0
     fallbacks: int = 0                   # ticks on the shifted plan
     safe_stops: int = 0                  # ticks with no plan to fall back on
+    integral: tuple[float, float] = (0.0, 0.0)   # (N m, rad): the input error's estimate (offset-free)
 
 
 def solver_available() -> bool:
@@ -156,8 +169,10 @@ class Plan:
 
 def solve_plan(x0: np.ndarray, a: np.ndarray, b: np.ndarray, s_terminal: np.ndarray, q: np.ndarray,
                r: np.ndarray, h: float, n: int, tau_limit: float, steer_limit: float, slew: float,
-               last_steer: float, warm: np.ndarray | None, max_iter: int, eps: float) -> Plan:
-    """One constrained QP: the plan that minimises the cost from ``x0`` (module docstring)."""
+               last_steer: float, warm: np.ndarray | None, max_iter: int, eps: float,
+               offset: tuple[float, float] = (0.0, 0.0)) -> Plan:
+    """One constrained QP: the plan that minimises the cost from ``x0`` (module docstring).
+    ``offset``: the integral I; the QP's variables are v = u - I, the plan returned is u."""
     import osqp
     import scipy.sparse as sp
     ad, bd = discretise(a, b, h)
@@ -180,20 +195,22 @@ def solve_plan(x0: np.ndarray, a: np.ndarray, b: np.ndarray, s_terminal: np.ndar
     m = n * N_INPUTS
     limits = np.tile((tau_limit, steer_limit), n)
     step = slew * h
-    lo = np.concatenate((-limits, np.full(n, -step)))
-    hi = np.concatenate((limits, np.full(n, step)))
-    lo[m] += last_steer                                     # phi_0 - phi_{-1}, phi_{-1} the last command
-    hi[m] += last_steer
+    off = np.tile(offset, n)
+    lo = np.concatenate((-limits - off, np.full(n, -step)))
+    hi = np.concatenate((limits - off, np.full(n, step)))
+    lo[m] += last_steer - offset[1]                         # phi_0 - phi_{-1}, phi_{-1} the last command
+    hi[m] += last_steer - offset[1]
     solver = osqp.OSQP()
     solver.setup(P=sp.triu(sp.csc_matrix(0.5 * (hess + hess.T)), format="csc"), q=grad, A=_constraint_matrix(n),
                  l=lo, u=hi, verbose=False, warm_starting=True, polishing=False, max_iter=max_iter,
                  eps_abs=eps, eps_rel=eps)
     if warm is not None and warm.shape == (m,):
-        solver.warm_start(x=warm)
+        solver.warm_start(x=warm - off)
     res = solver.solve(raise_error=False)
     status = str(res.info.status)
     ok = status == "solved" and res.x is not None and np.isfinite(res.x).all()
-    return Plan(project(res.x, tau_limit, steer_limit, step, last_steer) if ok else None, status, int(res.info.iter))
+    return Plan(project(res.x + off, tau_limit, steer_limit, step, last_steer) if ok else None, status,
+                int(res.info.iter))
 
 
 def project(plan: np.ndarray, tau_limit: float, steer_limit: float, step: float, last_steer: float) -> np.ndarray:
@@ -221,9 +238,9 @@ def step(follower: VehicleState, leader: LeaderState, setpoint: FormationSetpoin
     a = sdc.a_matrix(e, op, p, True)
     b = sdc.b_matrix(p)
     problem = sdre.problem_for(p, g.q_diag, g.r_diag)
-    s_block = None
+    s_block = k = None
     try:
-        _, sol = riccati.gain_with_bias(problem, a, warm=memory.s)
+        k, sol = riccati.gain_with_bias(problem, a, warm=memory.s)
         s_block = sol.s
     except riccati.RiccatiError:
         pass
@@ -238,14 +255,16 @@ def step(follower: VehicleState, leader: LeaderState, setpoint: FormationSetpoin
         s6[:5, :5] = s_block
         result = solve_plan(e, a, b, s6, np.asarray(g.q_diag, float), np.asarray(g.r_diag, float),
                             params.nominal_dt_s, n, model.drive_torque_limit_n_m, model.steer_limit_rad,
-                            model.steer_rate_limit_radps, last_steer, warm, g.max_iter, g.eps)
+                            model.steer_rate_limit_radps, last_steer, warm, g.max_iter, g.eps, memory.integral)
         plan, iterations = result.inputs, result.iterations
-    solves, fallbacks, safe = memory.solves, memory.fallbacks, memory.safe_stops
+    solves, fallbacks, safe, integral = memory.solves, memory.fallbacks, memory.safe_stops, memory.integral
     if plan is not None:
         plan.setflags(write=False)
         tau, u = float(plan[0]), float(plan[1])
         new_plan, t_plan = plan, follower.t_us
         solves += 1
+        signal = (-(k[:, :3] @ e[:3])).tolist()             # sdre's integral: the position part of -K E
+        integral = sdre.integrate(integral, (signal[0], signal[1]), (tau, u), follower.speed_mps, params, timing.dt_s)
     elif (memory.plan is not None and memory.t_plan_us is not None
           and (follower.t_us - memory.t_plan_us) * 1e-6 <= g.fallback_hold_s):
         shifted = np.concatenate((memory.plan[N_INPUTS:], memory.plan[-N_INPUTS:]))
@@ -259,6 +278,8 @@ def step(follower: VehicleState, leader: LeaderState, setpoint: FormationSetpoin
         safe += 1
     internals = {"e1_m": err.e1_m, "e2_m": err.e2_m, "e3_rad": err.e3_rad, "v_fd_mps": ff.v_fd, "phi_fd_rad": ff.phi_fd,
                  "e_v_mps": float(e[3]), "e_phi_rad": float(e[4]), "qp_iterations": float(iterations),
-                 "qp_solved": float(plan is not None), "fallbacks": float(fallbacks), "safe_stops": float(safe)}
-    memory = Memory(ff, s_block if s_block is not None else memory.s, new_plan, t_plan, u, solves, fallbacks, safe)
+                 "qp_solved": float(plan is not None), "fallbacks": float(fallbacks), "safe_stops": float(safe),
+                 "integral_tau_n_m": memory.integral[0], "integral_steer_rad": memory.integral[1]}
+    memory = Memory(ff, s_block if s_block is not None else memory.s, new_plan, t_plan, u, solves, fallbacks, safe,
+                    integral)
     return StepResult(DriveCommand(follower.t_us, tau, u), memory, internals)

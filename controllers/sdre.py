@@ -59,7 +59,7 @@ import dataclasses
 import functools
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -107,11 +107,17 @@ class Gains:
         check_signs(self, ("lambda_per_s", "z0"),
                     ("friction_rear_n", "friction_front_n", "friction_lateral_n", "rate_filter_s", "fallback_hold_s",
                      "i_limit_n_m", "i_limit_rad"))
-        if len(self.ki_per_s) != 2 or not all(math.isfinite(k) and k >= 0.0 for k in self.ki_per_s):
-            raise ValueError(f"gain ki_per_s needs 2 finite values >= 0 (drive, steering), got {self.ki_per_s!r}")
-        if not (math.isfinite(self.i_limit_n_m) and math.isfinite(self.i_limit_rad)):
-            raise ValueError(f"gains i_limit_n_m and i_limit_rad must be finite, got "
-                             f"{self.i_limit_n_m!r} and {self.i_limit_rad!r}")
+        check_integral(self)
+
+
+def check_integral(g: Any) -> None:
+    """The integral action's gains (``ki_per_s``, ``i_limit_n_m``, ``i_limit_rad``), shared
+    with the laws that carry the same integral."""
+    if len(g.ki_per_s) != 2 or not all(math.isfinite(k) and k >= 0.0 for k in g.ki_per_s):
+        raise ValueError(f"gain ki_per_s needs 2 finite values >= 0 (drive, steering), got {g.ki_per_s!r}")
+    if not (math.isfinite(g.i_limit_n_m) and math.isfinite(g.i_limit_rad)):
+        raise ValueError(f"gains i_limit_n_m and i_limit_rad must be finite, got "
+                         f"{g.i_limit_n_m!r} and {g.i_limit_rad!r}")
 
 
 def check_weights(q_diag: tuple[float, ...], r_diag: tuple[float, ...]) -> None:

@@ -29,12 +29,13 @@ def _own(dx=0.0, dy=0.0, dth=0.0, v=4.667, phi=0.0141, t_us=0):
 
 @settings(max_examples=60, deadline=None)
 @given(dx=st.floats(-3, 3), dy=st.floats(-3, 3), dth=st.floats(-0.5, 0.5), v=st.floats(0.0, 9.0),
-       phi=st.floats(-0.6, 0.6), last=st.floats(-0.6, 0.6))
-def test_every_command_keeps_the_limits_whatever_the_state(dx, dy, dth, v, phi, last):
+       phi=st.floats(-0.6, 0.6), last=st.floats(-0.6, 0.6), i_tau=st.floats(-10, 10), i_u=st.floats(-0.05, 0.05))
+def test_every_command_keeps_the_limits_whatever_the_state(dx, dy, dth, v, phi, last, i_tau, i_u):
     """Torque, steering and the steering's step from the last command within the limits, as
-    hard constraints (the guard has nothing to clip); or a counted fallback."""
+    hard constraints (the guard has nothing to clip), whatever the integral; or a counted
+    fallback."""
     m = PARAMS.model
-    memory = dataclasses.replace(mpc.init(PARAMS, 0), last_steer_rad=last)
+    memory = dataclasses.replace(mpc.init(PARAMS, 0), last_steer_rad=last, integral=(i_tau, i_u))
     out = mpc.step(_own(dx, dy, dth, v, phi), LEADER, SETPOINT, PARAMS, memory)
     tau, u = out.command.tau_drive_n_m, out.command.steer_cmd_rad
     assert math.isfinite(tau) and math.isfinite(u)
@@ -91,6 +92,18 @@ def test_it_holds_the_thesis_scenario_at_50_hz_within_the_limits():
     f = res["followers"][0]
     assert f["separation_error_rms_m"] < 0.01 and f["bearing_error_rms_deg"] < 0.1
     assert f["nonfinite_commands"] == 0
+
+
+def test_its_integral_takes_out_a_friction_it_does_not_know():
+    """Doubled friction (the model has the nominal one): offset-free with the integral, a
+    standing error without it."""
+    sc = scenario.load(scenario.resolve("thesis-sec8-double-friction")).with_controller("mpc")
+    sc = dataclasses.replace(sc, duration_s=40.0)
+    held = sim.run(sc).result["followers"][0]
+    f = sc.followers[0]
+    off = dataclasses.replace(sc, followers=(dataclasses.replace(f, gains=dataclasses.replace(f.gains, ki_per_s=(0.0, 0.0))),))
+    standing = sim.run(off).result["followers"][0]
+    assert held["separation_error_rms_m"] < 1e-3 < 0.01 < standing["separation_error_rms_m"]
 
 
 def test_its_parameters_round_trip_over_mavlink():
