@@ -55,7 +55,7 @@ TABLE_SCENARIOS := thesis-sec5 thesis-sec8-double-friction figure8 figure8-behin
 table: $(STAMP)
 	$(PY) -m firmware_py compare $(patsubst %,$(S)/%.toml,$(TABLE_SCENARIOS)) \
 	  --controller backstepping_nn --controller sdre --controller sdre_nn --controller lyapunov_nn \
-	  --controller offset_p --plant thesis --plant single_track
+	  --controller mpc --controller offset_p --plant thesis --plant single_track
 	$(PY) -m firmware_py compare $(S)/thesis-sec5-printed.toml --controller backstepping_nn
 	$(PY) -m firmware_py compare $(S)/thesis-sec9-printed.toml --controller lyapunov_nn
 	$(PY) -m firmware_py compare $(S)/thesis-sec8-thesis-law.toml $(S)/thesis-sec8-double-friction-no-extra.toml \

@@ -158,12 +158,12 @@ def test_campaign_rows_match_direct_runs_and_pool_sizes(tmp_path):
 
 
 def test_the_shipped_campaign_on_a_local_dask_cluster_equals_the_process_pool():
-    """The README's campaign (its first 3 samples x all five controllers, to fit CI): a Dask
+    """The README's campaign (its first 3 samples x every controller, to fit CI): a Dask
     scheduler and two worker processes on loopback, started here, give the very same rows."""
     distributed = pytest.importorskip("distributed")
     camp = campaign.load(ROOT / "hil" / "campaigns" / "robustness.toml", max_samples=3)
     camp = dataclasses.replace(camp, base=dataclasses.replace(camp.base, duration_s=5.0))   # full stack: short
-    assert len(camp.jobs()) == 15
+    assert len(camp.jobs()) == 3 * len(camp.controllers) == 18
     local = campaign.run(camp, workers=2)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                                   dashboard_address=None) as cluster:

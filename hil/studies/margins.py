@@ -1,4 +1,4 @@
-"""The thesis controllers' margins in the honest world (a study, not CI):
+"""Every formation controller's margins in the honest world (a study, not CI):
 
     python -m firmware_py.hil.studies.margins [--duration 120] [--controller C ...] [--json F]
 
@@ -35,7 +35,7 @@ from typing import Any
 from firmware_py.hil import SCENARIOS_DIR
 
 SCENARIO = SCENARIOS_DIR / "thesis-fullstack.toml"
-THESIS_CONTROLLERS = ("sdre", "backstepping_nn", "sdre_nn", "lyapunov_nn")
+CONTROLLERS = ("sdre", "backstepping_nn", "sdre_nn", "lyapunov_nn", "mpc")
 SEPARATION_M, BEARING_DEG = 0.02, 0.5
 CONDITIONS: dict[str, dict[str, Any]] = {
     "honest": {},
@@ -101,12 +101,12 @@ def table(rows: list[dict[str, Any]]) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=120.0)
-    ap.add_argument("--controller", action="append", choices=THESIS_CONTROLLERS)
+    ap.add_argument("--controller", action="append", choices=CONTROLLERS)
     ap.add_argument("--condition", action="append", choices=list(CONDITIONS))
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--json")
     args = ap.parse_args(argv)
-    cases = [(c, cond, args.duration) for c in (args.controller or THESIS_CONTROLLERS)
+    cases = [(c, cond, args.duration) for c in (args.controller or CONTROLLERS)
              for cond in (args.condition or CONDITIONS)]
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         rows = list(pool.map(case, cases))
