@@ -200,7 +200,7 @@ class Scenario:
     def with_controller(self, controller: str) -> "Scenario":
         """The same scenario with every follower on ``controller`` at its default gains."""
         if controller not in FORMATION_CONTROLLERS:
-            raise ScenarioError(f"unknown controller {controller!r}")
+            raise ScenarioError(f"unknown controller {controller!r}; one of {', '.join(FORMATION_CONTROLLERS)}")
         gains = FORMATION_CONTROLLERS[controller].Gains()
         return dataclasses.replace(self, followers=tuple(
             dataclasses.replace(f, controller=controller, gains=gains) for f in self.followers))

@@ -103,7 +103,7 @@ def test_the_leash_brings_a_follower_back_after_manual_override():
 
 def test_a_long_blackout_does_not_send_the_followers_chasing():
     """After 30 s without the leader it is ~150 m ahead: the followers wait (leader_far)
-    instead of flooring it (which ran a plant away at 57 m/s before the rejoin bound)."""
+    instead of flooring it (a plant run away at 57 m/s without the rejoin bound)."""
     row = fault_matrix.run_case((2, "backstepping_nn"))
     assert row["passed"], row["problems"]
 
@@ -116,7 +116,7 @@ def test_faults_are_refused_in_realtime(tmp_path):
 
 
 @pytest.mark.parametrize("controller, delay_s", [("backstepping_nn", 0.04), ("sdre", 0.06)])
-def test_the_delay_margins_the_readme_reports(controller, delay_s):
+def test_the_delay_margins_the_docs_report(controller, delay_s):
     """firmware_py.hil.studies.delay_margin's table: a command 40 ms late (backstepping_nn, since K_wF = 0.25; with
     1.0 it lost the formation at 20 ms) and 60 ms late (sdre) still holds the formation."""
     from firmware_py.hil.studies import delay_margin

@@ -106,7 +106,7 @@ def test_the_thesis_drive_model_gains_d_w_squared_in_turns():
     """(75) as printed: v' = ... + d v^2 tan^2(phi) / L^2. The longitudinal share of the
     front constraint force is missing, so a turning robot without drive or friction speeds
     up by d w^2 (0.003 m/s^2 in the thesis scenario). Kept: it is the model the thesis
-    controllers are designed on; documented in the plant and the README."""
+    controllers are designed on; documented in the plant and docs/hil-world.md."""
     frictionless = pl.PlantParams(friction_rear_n=0.0, friction_front_n=0.0, friction_lateral_n=0.0)
     s = (0.0, 0.0, 0.0, V_FD, PHI_FD)
     w = V_FD * math.tan(PHI_FD) / L
@@ -223,7 +223,7 @@ def test_compare_marks_only_the_followers_a_controller_has_no_law_for(tmp_path, 
     path.write_text(text.replace("duration_s = ", "duration_s = 10.0\n# was ", 1))
     out = tmp_path / "rows.json"
     assert main(["compare", str(path), "--controller", "sdre", "--json", str(out)]) == 0
-    rows = json.loads(out.read_text())
+    rows = [r for r in json.loads(out.read_text())["records"] if "refused" not in r]
     assert [r["name"] for r in rows] == ["virtual_left"] and rows[0]["controller"] == "sdre"
     table = capsys.readouterr()
     assert "| front_point_right | front_point | n/a |" in table.out and "front_point_right, sdre: n/a" in table.err

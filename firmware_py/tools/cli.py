@@ -12,6 +12,7 @@
   faults [--controller C]... [--quick] [--json F]    the fault matrix (exit 1 on any failed case)
   gcs --url udpin:0.0.0.0:14550 [...]                 the base-station tool (python -m firmware_py gcs -h)
   compare SCENARIO.toml... [--controller NAME]... [--plant MODEL]...   a markdown table of controllers per scenario
+  results [NAME...] [--quick] [--render-only]        run the studies behind the docs' tables, render the tables
   tune SCENARIO.toml... --controller NAME            search gains (CMA-ES), write a gains TOML
   campaign CAMPAIGN.toml [--scheduler ADDR] [--robot T.K=V]   robustness campaign, locally or on Dask
   estimate DATASET --format comma2k19|f1tenth --result R.json   the filter on a real recording
@@ -53,6 +54,11 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     from firmware_py.hil import scenario
     from firmware_py.hil.run import results, sim
     sc = scenario.load(args.scenario)
+    if args.controller:
+        try:
+            sc = sc.with_controller(args.controller)
+        except scenario.ScenarioError as exc:
+            raise scenario.ScenarioError(f"--controller: {exc}") from None
     result, plots, tlogs, record = args.result, args.plots, args.tlogs, args.record
     if args.report:                     # the whole report folder
         report = Path(args.report)
@@ -270,41 +276,73 @@ def _refused_followers(sc) -> dict[str, str]:
     return refused
 
 
+def _compare_run(sc: Any) -> dict[str, Any]:
+    from firmware_py.hil.run import sim
+    return sim.run(sc).result
+
+
+def _pool(workers: int):
+    """A process pool of ``workers``, or the caller's process for 1 (``map`` alike)."""
+    if workers > 1:
+        from concurrent.futures import ProcessPoolExecutor
+        return ProcessPoolExecutor(max_workers=workers)
+    import contextlib
+
+    class _Here:
+        map = staticmethod(lambda fn, items: map(fn, items))
+    return contextlib.nullcontext(_Here())
+
+
+def _cmd_results(args: argparse.Namespace) -> int:
+    from firmware_py.hil.studies import results
+    if args.list:
+        print(results.listing())
+        return 0
+    return results.run(args.names, quick=args.quick, render_only=args.render_only)
+
+
 def _cmd_compare(args: argparse.Namespace) -> int:
     from firmware_py.hil import scenario
-    from firmware_py.hil.run import results, sim
+    from firmware_py.hil.run import results
     import dataclasses
 
     from firmware_py.hil.world import plant as plant_model
-    controllers = args.controller or ["backstepping_nn", "offset_p"]
+    if args.own and args.controller:
+        raise scenario.ScenarioError("compare: --own or --controller, not both")
+    controllers: list[str | None] = [None] if args.own else args.controller or ["backstepping_nn", "offset_p"]
     for model in args.plant or []:
         if model not in plant_model.SUPPORTED_MODELS:
             raise scenario.ScenarioError(f"--plant {model!r}: one of {plant_model.SUPPORTED_MODELS}")
-    rows: dict[tuple[str, str], dict[str, Any]] = {}
-    records = []
     loaded = [scenario.load(path) for path in args.scenarios]
     if args.plant:                               # each scenario on each plant, named by it
         loaded = [dataclasses.replace(sc, name=f"{sc.name} ({model})", plant=dataclasses.replace(sc.plant, model=model))
                   for sc in loaded for model in args.plant]
+    records: list[dict[str, Any]] = []           # per (scenario, follower, column), in table order
+    jobs = []
     for base in loaded:
         for ctrl in controllers:
-            sc = base if all(f.controller == ctrl for f in base.followers) else base.with_controller(ctrl)
+            sc = base if ctrl is None or all(f.controller == ctrl for f in base.followers) else base.with_controller(ctrl)
+            column = ctrl or "own"
             refused = _refused_followers(sc)      # a formation the controller has no law for
             for f in sc.followers:
                 if f.name in refused:
-                    print(f"{base.name}, {f.name}, {ctrl}: n/a: {refused[f.name]}", file=sys.stderr)
-                    rows.setdefault((base.name, f.name), {"formation": f.formation})[ctrl] = "n/a"
+                    print(f"{base.name}, {f.name}, {column}: n/a: {refused[f.name]}", file=sys.stderr)
+                    records.append({"scenario": base.name, "column": column, "name": f.name, "formation": f.formation,
+                                    "controller": ctrl, "refused": refused[f.name]})
             kept = tuple(f for f in sc.followers if f.name not in refused)
-            if not kept:
-                continue
-            res = sim.run(dataclasses.replace(sc, followers=kept)).result
-            for f in res["followers"]:
-                rows.setdefault((base.name, f["name"]), {"formation": f["formation"]})[ctrl] = \
-                    results.compare_cell(f, res.get("aborted"))
-                records.append({"scenario": base.name, **f})
-    print(results.compare_table(rows, controllers))
+            if kept:
+                jobs.append((base.name, column, dataclasses.replace(sc, followers=kept)))
+    with _pool(args.workers) as pool:             # every run is deterministic: the same rows in any order
+        outcomes = list(pool.map(_compare_run, [sc for _, _, sc in jobs]))
+    for (name, column, _), res in zip(jobs, outcomes):
+        records.extend({"scenario": name, "column": column, **f, "aborted": res.get("aborted")}
+                       for f in res["followers"])
+    columns = [c or "own" for c in controllers]
+    place = {(sc.name, f.name): (i, j) for i, sc in enumerate(loaded) for j, f in enumerate(sc.followers)}
+    records.sort(key=lambda r: (*place[(r["scenario"], r["name"])], columns.index(r["column"])))
+    print(results.compare_table(results.compare_rows(records), columns))
     if args.json:
-        _write_json(args.json, records)
+        _write_json(args.json, {"columns": columns, "records": records})
     return 0
 
 
@@ -447,6 +485,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="example: python -m firmware_py sim thesis-fullstack --report out/demo")
     p.add_argument("scenario", help="a scenario file, or a shipped scenario by name (thesis-sec5, thesis-fullstack, ...)")
     p.add_argument("--result", help="result JSON to write")
+    p.add_argument("--controller", help="fly every follower with this controller "
+                                                                   "(its default gains) instead of the scenario's")
     p.add_argument("--report", metavar="DIR", help="a report folder: result.json, summary.md, plots/, tlogs/, log/")
     p.add_argument("--plots", help="directory for the thesis-figure plots")
     p.add_argument("--realtime", action="store_true",
@@ -531,13 +571,25 @@ def build_parser() -> argparse.ArgumentParser:
                        description="example: python -m firmware_py compare hil/scenarios/thesis-sec5.toml hil/scenarios/figure8.toml --plant single_track")
     p.add_argument("scenarios", nargs="+", help="scenario files (or shipped names)")
     p.add_argument("--controller", action="append", help="controller to run every follower with (repeatable)")
+    p.add_argument("--own", action="store_true", help="each scenario with the controllers it names (one column)")
+    p.add_argument("--workers", type=int, default=1, help="runs at once, each in its own process (default 1)")
     p.add_argument("--plant", action="append", help="run every scenario on this plant model instead of its own "
                                                     "([plant] model: thesis, single_track; repeatable)")
     p.add_argument("--json", help="also write the rows as JSON")
     p.set_defaults(func=_cmd_compare)
 
+    p = sub.add_parser("results", help="run the studies behind the docs' result tables and render the tables",
+                       description="example: python -m firmware_py results --quick (the one-process demo and the "
+                                   "thesis scenarios; without --quick every entry, over an hour: --list says how long "
+                                   "each takes)")
+    p.add_argument("names", nargs="*", metavar="NAME", help="the entries to run (default: every one; see --list)")
+    p.add_argument("--quick", action="store_true", help="only the fast, deterministic entries")
+    p.add_argument("--render-only", action="store_true", help="render the tables from the records under out/results")
+    p.add_argument("--list", action="store_true", help="list the entries, how long each takes, which to run alone")
+    p.set_defaults(func=_cmd_results)
+
     p = sub.add_parser("tune", help="search a controller's gains over scenarios (CMA-ES, resumable)",
-                       description="example: python -m firmware_py tune hil/scenarios/thesis-sec7.toml --controller sdre --generations 10 --out gains.toml")
+                       description="example: python -m firmware_py tune hil/tuning/lyapunov_nn-thesis.toml --controller lyapunov_nn --generations 10 --out gains.toml")
     p.add_argument("scenarios", nargs="+", help="the scenarios the gains are scored on")
     p.add_argument("--controller", required=True, help="whose gains to search")
     p.add_argument("--params", help="comma-separated gains to tune (default: the controller's search space)")

@@ -347,6 +347,16 @@ def compare_cell(follower: dict[str, Any], aborted: dict[str, Any] | None = None
             f"{follower['drive_torque_max_abs_n_m']:.1f}" + ("" if follower["converged"] else " (not settled)"))
 
 
+def compare_rows(records: list[dict[str, Any]]) -> dict[tuple[str, str], dict[str, str]]:
+    """``compare``'s records (one per scenario, follower and column: a run's follower entry
+    with ``aborted``, or ``refused``) as ``compare_table``'s rows, in the records' order."""
+    rows: dict[tuple[str, str], dict[str, str]] = {}
+    for r in records:
+        cells = rows.setdefault((r["scenario"], r["name"]), {"formation": r["formation"]})
+        cells[r["column"]] = "n/a" if "refused" in r else compare_cell(r, r.get("aborted"))
+    return rows
+
+
 def compare_table(rows: dict[tuple[str, str], dict[str, str]], controllers: list[str]) -> str:
     """The ``compare`` command's markdown table: per (scenario, follower) its formation and
     one cell per controller (``compare_cell``, or "n/a" where the controller refused)."""

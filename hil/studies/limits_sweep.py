@@ -1,12 +1,14 @@
 """Every controller against tighter actuators, where constraints matter most (a study, not CI):
 
-    python -m firmware_py.hil.studies.limits_sweep [--slew 8 5 3 2] [--steer 0.6 0.45 0.3]
-                                                   [--scenario thesis-sec5 figure8] [--json F]
+    python -m firmware_py.hil.studies.limits_sweep [--slew 8 5 3 2] [--steer 0.6 0.3 0.1 0.05]
+                              [--scenario thesis-sec5 figure8 figure8-tight] [--workers N] [--json F]
 
 Truth mode, 50 Hz: each shipped scenario named, each controller, with the steering's slew limit
 (rad/s) and then its angle limit (rad) set lower, both in the plant and in the robots'
 configuration (``[robot.vehicle]``: a robot knows its own actuators' limits; the guard and a
-law that plans with them, ``mpc``, use them). One cell per run: the worst follower's
+law that plans with them, ``mpc``, use them). The scenarios' settled steering is under
+0.03 rad (figure8-tight's 30 m lobes): the angle limits of 0.1 and 0.05 rad bind in the
+start-up transient and at every change of lobe. One cell per run: the worst follower's
 separation RMS (mm) and bearing RMS (deg) over the last quarter, or "lost" when the runner
 stopped a plant that ran away.
 """
@@ -14,6 +16,8 @@ stopped a plant that ran away.
 from __future__ import annotations
 
 import dataclasses
+import os
+from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 from firmware_py.controllers import CONTROLLER_NAMES
@@ -43,17 +47,23 @@ def cell(result: dict[str, Any]) -> dict[str, Any]:
             "bearing_rms_deg": worst["bearing_error_rms_deg"]}
 
 
-def run(scenarios: list[str], slews: list[float], steers: list[float]) -> dict[str, Any]:
+def _cell_of(sc: scenario_mod.Scenario) -> dict[str, Any]:
+    return cell(sim.run(sc).result)
+
+
+def run(scenarios: list[str], slews: list[float], steers: list[float], workers: int = 1) -> dict[str, Any]:
     rows: list[dict[str, Any]] = []
+    jobs = []
     for name in scenarios:
         base = scenario_mod.load(scenario_mod.resolve(name))
         for kind, values in (("slew_radps", slews), ("steer_limit_rad", steers)):
             for value in values:
                 sc = limited(base, slew_radps=value) if kind == "slew_radps" else limited(base, steer_rad=value)
-                row = {"scenario": name, "limit": kind, "value": value}
-                for controller in CONTROLLER_NAMES:
-                    row[controller] = cell(sim.run(sc.with_controller(controller)).result)
-                rows.append(row)
+                rows.append({"scenario": name, "limit": kind, "value": value})
+                jobs.extend((rows[-1], c, sc.with_controller(c)) for c in CONTROLLER_NAMES)
+    with ProcessPoolExecutor(max_workers=workers) as pool:       # each run deterministic: any order
+        for (row, controller, _), out in zip(jobs, pool.map(_cell_of, [sc for _, _, sc in jobs])):
+            row[controller] = out
     return {"controllers": list(CONTROLLER_NAMES), "rows": rows}
 
 
@@ -72,11 +82,12 @@ def markdown(out: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = studies.parser("firmware_py.hil.studies.limits_sweep", __doc__)
     parser.add_argument("--slew", type=float, nargs="+", default=[8.0, 5.0, 3.0, 2.0])
-    parser.add_argument("--steer", type=float, nargs="+", default=[0.6, 0.45, 0.3])
-    parser.add_argument("--scenario", nargs="+", default=["thesis-sec5", "figure8"])
+    parser.add_argument("--steer", type=float, nargs="+", default=[0.6, 0.3, 0.1, 0.05])
+    parser.add_argument("--scenario", nargs="+", default=["thesis-sec5", "figure8", "figure8-tight"])
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--json")
     args = parser.parse_args(argv)
-    out = run(args.scenario, args.slew, args.steer)
+    out = run(args.scenario, args.slew, args.steer, args.workers)
     return studies.finish(out, args.json, markdown(out))
 
 

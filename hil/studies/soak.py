@@ -121,6 +121,25 @@ def soak_checks(robots: dict[str, dict[str, Any]], expected: list[str], duration
             "ok": not (died or short or missing) and nonfinite == 0}
 
 
+def table(report: dict[str, Any]) -> str:
+    """Per robot: memory and tick-time trends over the soak; per follower its formation."""
+    lines = ["| robot | windows | RSS first / last (MiB) | drift | tick p99 first / last (us) | p99 slope (us/h) | "
+             "overruns/min first / last | skipped |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, r in report["robots"].items():
+        t = r["trends"]
+        if "rss_drift_pct" not in t:
+            lines.append(f"| {name} | {t.get('windows', 0)} | too short | | | | | |")
+            continue
+        lines.append(f"| {name} | {t['windows']} | {t['rss_first_mib']:.1f} / {t['rss_last_mib']:.1f} | "
+                     f"{t['rss_drift_pct']:+.2f} % | {t['p99_us_first']:.0f} / {t['p99_us_last']:.0f} | "
+                     f"{t['p99_slope_us_per_h']:+.0f} | {t['overruns_per_min_first']:.1f} / {t['overruns_per_min_last']:.1f} | "
+                     f"{t['skipped_total']} |")
+    for f in report["followers"]:
+        lines.append(f"\n{f['name']} ({f['controller']}): separation RMS {1000 * f['separation_error_rms_m']:.1f} mm, "
+                     f"non-finite {f['nonfinite_commands']}")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     from firmware_py.hil.run import sim
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -146,20 +165,7 @@ def main(argv: list[str] | None = None) -> int:
               "recorded": not args.no_record, "checks": checks, "followers": run.result["followers"],
               "machine_baseline": run.result.get("machine_baseline"), "robots": robots}
     (out / "soak.json").write_text(json.dumps(report, indent=1, default=str) + "\n")
-    lines = ["| robot | windows | RSS first / last (MiB) | drift | tick p99 first / last (us) | p99 slope (us/h) | "
-             "overruns/min first / last | skipped |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
-    for name, r in robots.items():
-        t = r["trends"]
-        if "rss_drift_pct" not in t:
-            lines.append(f"| {name} | {t.get('windows', 0)} | too short | | | | | |")
-            continue
-        lines.append(f"| {name} | {t['windows']} | {t['rss_first_mib']:.1f} / {t['rss_last_mib']:.1f} | "
-                     f"{t['rss_drift_pct']:+.2f} % | {t['p99_us_first']:.0f} / {t['p99_us_last']:.0f} | "
-                     f"{t['p99_slope_us_per_h']:+.0f} | {t['overruns_per_min_first']:.1f} / {t['overruns_per_min_last']:.1f} | "
-                     f"{t['skipped_total']} |")
-    for f in run.result["followers"]:
-        lines.append(f"\n{f['name']} ({f['controller']}): separation RMS {1000 * f['separation_error_rms_m']:.1f} mm, "
-                     f"non-finite {f['nonfinite_commands']}")
+    lines = [table(report)]
     for name, r in robots.items():
         events = r["runtime"].get("events", [])
         lines.append(f"\n{name}: {len(events)} events" + "".join(
