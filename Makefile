@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS := 1
 
-.PHONY: demo demo-realtime test bench table campaign tune-lyapunov clean
+.PHONY: demo demo-realtime test bench results table docs campaign tune-lyapunov clean
 
 HIL    := $(VENV)/.installed-hil
 # the project's bytecode, as pip compiles it into a robot's install: the HIL's robot processes
@@ -47,19 +47,24 @@ bench: $(STAMP)
 	$(PY) -m firmware_py bench riccati --json out/bench-riccati.json
 	$(PY) -m firmware_py bench runtime --json out/bench-runtime.json
 
-S := hil/scenarios
-# every shipped truth-mode scenario once (thesis-sec7, -sec8 and -sec9 are thesis-sec5's circle
-# with another controller: the table runs every controller on it anyway)
-TABLE_SCENARIOS := thesis-sec5 thesis-sec8-double-friction figure8 figure8-behind figure8-tight lane-change \
-  three-followers
+# the docs' result tables: each study's JSON under out/results, its table under docs/results
+# (`python -m firmware_py results --list`: the entries, how long each takes, which to run alone)
+results: $(STAMP)
+	$(COMPILE)
+	$(PY) -m firmware_py results
+
+# the truth-mode tables alone: every controller on every shipped scenario, both plants
 table: $(STAMP)
-	$(PY) -m firmware_py compare $(patsubst %,$(S)/%.toml,$(TABLE_SCENARIOS)) \
-	  --controller backstepping_nn --controller sdre --controller sdre_nn --controller lyapunov_nn \
-	  --controller mpc --controller offset_p --plant thesis --plant single_track
-	$(PY) -m firmware_py compare $(S)/thesis-sec5-printed.toml --controller backstepping_nn
-	$(PY) -m firmware_py compare $(S)/thesis-sec9-printed.toml --controller lyapunov_nn
-	$(PY) -m firmware_py compare $(S)/thesis-sec8-thesis-law.toml $(S)/thesis-sec8-double-friction-no-extra.toml \
-	  --controller sdre_nn
+	$(PY) -m firmware_py results thesis truth
+
+DOCS_STAMP := $(VENV)/.installed-docs
+$(DOCS_STAMP): pyproject.toml | $(VENV)/bin/python
+	$(PY) -m pip install --quiet -e '.[docs]'
+	touch $(DOCS_STAMP)
+
+# the documentation site (MkDocs), warnings as errors, into out/site
+docs: $(DOCS_STAMP)
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --site-dir out/site
 
 campaign: $(STAMP)
 	$(PY) -m firmware_py campaign hil/campaigns/robustness.toml --json out/campaign-robustness.json \

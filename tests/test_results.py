@@ -1,0 +1,51 @@
+"""The docs' result tables are rendered from the current code's runs: the quick,
+deterministic entries (the one-process demo, the thesis scenarios) are re-run here and must
+render exactly the tables the docs include; every table the docs include is a generated one."""
+
+import re
+from pathlib import Path
+
+import pytest
+
+from firmware_py.hil.studies import results
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+
+
+@pytest.mark.parametrize("name", [e.name for e in results.ENTRIES if e.quick])
+def test_the_docs_quick_tables_are_the_current_codes(name, tmp_path):
+    entry = results.BY_NAME[name]
+    record = results.run_entry(entry, out=tmp_path, echo=lambda _: None)
+    rendered = results.render(entry, {name: record})
+    shipped = (results.DOCS / f"{name}.md").read_text()
+    assert rendered == shipped, (f"docs/results/{name}.md is not what the current code renders: "
+                                 f"run `python -m firmware_py results {name}`")
+
+
+def test_every_table_the_docs_include_is_a_generated_entry():
+    included = set()
+    for page in DOCS.rglob("*.md"):
+        included |= set(re.findall(r'--8<-- "results/([\w-]+)\.md"', page.read_text()))
+    assert included, "the docs include no result table"
+    assert included <= set(results.BY_NAME), f"not an entry: {sorted(included - set(results.BY_NAME))}"
+    for path in results.DOCS.glob("*.md"):
+        assert path.stem in results.BY_NAME, f"{path}: no entry renders it"
+        text = path.read_text()
+        assert text.startswith(results.MARK) or text.startswith("_Not rendered yet"), f"{path}: edited by hand"
+
+
+def test_a_timed_table_says_the_machine_and_the_date():
+    entry = results.BY_NAME["bench-replay"]
+    record = {"name": entry.name, "commands": ["python -m firmware_py bench replay --json OUT.json"],
+              "machine": "a CPU, 2 cores", "date": "2026-12-24",
+              "data": {"bench": {"recorded_s": 60, "robots": {"f1": {
+                  "controller": "sdre", "commands_identical": "3000/3000", "realtime_factor": 52.0,
+                  "ratio_to_reading": 14.0}}}}}
+    text = results.render(entry, {entry.name: record})
+    assert "a CPU, 2 cores, 2026-12-24" in text and "| f1 | `sdre` | 3000/3000 | 52× | 14.0× |" in text
+
+
+def test_an_unknown_entry_is_refused_by_name():
+    with pytest.raises(ValueError, match="nope"):
+        results.run(["nope"])
