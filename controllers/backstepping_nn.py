@@ -80,7 +80,7 @@ class Gains:
     k3: float = 0.01             # K3 of (61)
     k_v: float = 0.0001          # k_v of (68), m/s
     k: float = 180.0             # K = K1 = K2 of (64)
-    k_wf: float = 0.25           # K_wF of (68), m/s; never given in the thesis (why 0.25: README)
+    k_wf: float = 0.25           # K_wF of (68), m/s; never given in the thesis (why 0.25: docs/controllers.md)
     k1: float = 10.0             # speed error gain in K1 (88), 1/s
     k4: float = 20.0             # steering error gain in K1 (88), 1/s; must exceed 1/tau_s
     k_fp: float = 0.5            # front_point formation: position gain, 1/s

@@ -5,7 +5,7 @@ axles, so the rear point B of a robot is its rear axle and the front point A its
 The separation L_LF runs from the rear point of the robot being followed to the front point
 of the follower, and the bearing psi_LF is measured from the followed robot's heading.
 
-Errata applied (the README's design notes list every departure from the printed equations): eq (27) uses ``atan2`` and every
+Errata applied (docs/controllers.md lists every departure from the printed equations): eq (27) uses ``atan2`` and every
 angle is wrapped to (-pi, pi].
 
 Two definitions of the desired follower pose are offered:

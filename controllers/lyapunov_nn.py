@@ -44,7 +44,7 @@ K and K3 fall as sched_mps / v_FD, in V and so in both laws. The steering's late
 command then stays what it is at 6 m/s instead of growing with v_FD, while the heading's
 response to the steering grows with v_FD by itself: unscheduled, the loop asks for 6-31 rad
 of steering at 8-20 m/s and the follower is lost; scheduled, it holds the comma2k19-led
-formation (the README's table).
+formation (docs/results.md).
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
     A^T S + S A + Q - S B R^-1 B^T S = 0,   K = R^-1 B^T S
 
 Two methods, both on numpy's LAPACK (``numpy.linalg``: no scipy on the robot), measured on
-this problem (5x5, two inputs; see the README):
+this problem (5x5, two inputs; see docs/performance.md):
 
 * **Warm start** (the control loop's case): Newton-Kleinman steps from the previous tick's
   solution, each a Lyapunov equation (A - BK)^T S + S (A - BK) = -(Q + K^T R K) solved in

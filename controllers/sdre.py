@@ -9,7 +9,7 @@ v_FD = v_L - w_L L_LFD sin(psi_LFD), w_FD = w_L, phi_FD = atan(L w_FD / v_FD) (7
 thesis circle 4.6667 m/s and 0.01412 rad. Its rates (in a46, a56) are filtered backward
 differences over the ticks, restarted from zero after a gap between ticks (``api.tick_timing``).
 
-Working at the robot's rate and limits (see the README for the measurements): the weights
+Working at the robot's rate and limits (docs/controllers.md): the weights
 are in physical units, Q on the errors and R = diag(1/tau_ref^2, 1/u_ref^2) on the drive
 torque (N m) and the steering command (rad); the thesis's R = I prices a radian of steering
 like a newton-metre of torque, so its gain asks for 12 rad of steering and, sampled at
@@ -79,7 +79,7 @@ N_NOISE_INPUTS = 0      # no neural network: the thesis input-noise test does no
 class Gains:
     q_diag: tuple[float, ...] = (1400.0, 900.0, 900.0, 900.0, 1.0, 1.0)   # the thesis's Q (7.4)
     # R in physical units, diag(1/tau_ref^2, 1/u_ref^2) with tau_ref = 1 N m, u_ref = 0.01 rad;
-    # the thesis's R = I does not converge at 50 Hz with the steering limit (README)
+    # the thesis's R = I does not converge at 50 Hz with the steering limit (docs/controllers.md)
     r_diag: tuple[float, ...] = (1.0, 1.0e4)
     alpha: float = 1.0
     alpha1: float = 1.0

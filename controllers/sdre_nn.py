@@ -56,7 +56,7 @@ N_NOISE_INPUTS = N_INPUTS
 @dataclass(frozen=True)
 class Gains:
     q_diag: tuple[float, ...] = (900.0, 900.0, 900.0, 900.0, 400.0, 1.0)   # the thesis's Q (8.5)
-    r_diag: tuple[float, ...] = (1.0, 1.0e4)     # physical units, as for sdre (README)
+    r_diag: tuple[float, ...] = (1.0, 1.0e4)     # physical units, as for sdre (docs/controllers.md)
     alpha: float = 1.0
     alpha1: float = 1.0
     lambda_per_s: float = 0.01

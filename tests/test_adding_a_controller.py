@@ -1,4 +1,4 @@
-"""Adding a controller is one module and one registration (README: "Adding a controller"):
+"""Adding a controller is one module and one registration (docs/controllers.md: "Adding a controller"):
 a copy of the package in which ``controllers/`` holds the example module
 (tests/data/example_p.py) and ``controllers/__init__.py`` lists it, and nothing else changed,
 runs a full-stack scenario with a follower on it, lists its parameters and accepts it in a

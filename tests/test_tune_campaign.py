@@ -158,7 +158,7 @@ def test_campaign_rows_match_direct_runs_and_pool_sizes(tmp_path):
 
 
 def test_the_shipped_campaign_on_a_local_dask_cluster_equals_the_process_pool():
-    """The README's campaign (its first 3 samples x every controller, to fit CI): a Dask
+    """The shipped campaign (its first 3 samples x every controller, to fit CI): a Dask
     scheduler and two worker processes on loopback, started here, give the very same rows."""
     distributed = pytest.importorskip("distributed")
     camp = campaign.load(ROOT / "hil" / "campaigns" / "robustness.toml", max_samples=3)

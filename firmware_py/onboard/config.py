@@ -81,7 +81,7 @@ class VehicleTable:
     # true: measure the steering's latency and servo time constant while driving and use them in
     # place of actuation_latency_s and steer_tau_s (``estimator.actuator_id``); off by default: it
     # holds the neural laws where an unmeasured latency loses them, and costs the SDRE laws
-    # accuracy on a plant with tire slip, whose yaw lag it takes for latency (README, "The
+    # accuracy on a plant with tire slip, whose yaw lag it takes for latency (docs/estimator.md, "The
     # steering actuator")
     identify_actuation: bool = False
 

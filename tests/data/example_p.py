@@ -1,4 +1,4 @@
-"""A tiny formation controller: the example of the README's "Adding a controller" (the test
+"""A tiny formation controller: the example of docs/controllers.md, "Adding a controller" (the test
 tests/test_adding_a_controller.py installs it as ``firmware_py.controllers.example_p``).
 
 It drives its CG toward the moving desired CG of the thesis formation: a desired velocity of

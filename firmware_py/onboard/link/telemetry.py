@@ -1,7 +1,7 @@
 """Telemetry to the base station: a robot's status -> MAVLink messages, on a schedule that
 fits the modem. Pure: the runtime hands in a ``Status`` snapshot and the time.
 
-Streams and default rates (``TelemetryRates``; the link budget in the README is computed
+Streams and default rates (``TelemetryRates``; the link budget in docs/base-station.md is computed
 from these and measured in HIL):
 
 | stream | messages | Hz |
@@ -114,7 +114,7 @@ def _vector(t_us: int, name: str, values) -> object:
 # ground station picks its ArduPilot Rover support (QGroundControl's firmware plugin is chosen
 # from these two fields alone: APMFirmwarePluginFactory) and shows the modes by Rover's names
 # (custom_mode, ``modes.MODES``' rover numbers). The robot is not ArduPilot: it speaks the
-# parts of Rover's protocol listed in the README (Radio link and base station).
+# parts of Rover's protocol listed in docs/base-station.md.
 VEHICLE_TYPE = MAV.MAV_TYPE_GROUND_ROVER
 AUTOPILOT = MAV.MAV_AUTOPILOT_ARDUPILOTMEGA
 
