@@ -49,3 +49,20 @@ def test_a_timed_table_says_the_machine_and_the_date():
 def test_an_unknown_entry_is_refused_by_name():
     with pytest.raises(ValueError, match="nope"):
         results.run(["nope"])
+
+
+def test_the_mpc_comparison_names_the_laws_that_beat_it():
+    from firmware_py.hil.studies import mpc_comparison
+
+    def cell(column, sep, settle=3.0, torque=10.0, aborted=None):
+        return {"scenario": "circle (thesis)", "name": "f1", "column": column, "formation": "thesis",
+                "separation_error_rms_m": sep, "converged": settle is not None, "settling_time_s": settle,
+                "drive_torque_max_abs_n_m": torque, "aborted": aborted}
+    seps = {"backstepping_nn": 0.002, "sdre": 0.0005, "sdre_nn": 0.004, "lyapunov_nn": 0.001, "mpc": 0.001}
+    records = [cell(c, s, torque=5.0 if c == "backstepping_nn" else 30.0) for c, s in seps.items()]
+    records.append({**cell("lyapunov_nn", 0.0), "name": "f2", "aborted": {"robot": "f2", "t_s": 1.0}})
+    text = mpc_comparison.markdown({"truth": {"compare": {"records": records}}})
+    accuracy = next(line for line in text.splitlines() if line.startswith("| accuracy, truth mode, design-model"))
+    assert accuracy.endswith("| sdre |") and "**0.50 mm**" in accuracy     # f2 has no mpc cell: left out
+    torque = next(line for line in text.splitlines() if line.startswith("| torque spent"))
+    assert torque.endswith("| backstepping_nn |")

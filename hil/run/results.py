@@ -360,7 +360,7 @@ def compare_rows(records: list[dict[str, Any]]) -> dict[tuple[str, str], dict[st
 def compare_table(rows: dict[tuple[str, str], dict[str, str]], controllers: list[str]) -> str:
     """The ``compare`` command's markdown table: per (scenario, follower) its formation and
     one cell per controller (``compare_cell``, or "n/a" where the controller refused)."""
-    lines = ["cells: separation RMS (mm) / bearing RMS (deg) / peak drive torque (N m), last 25 % of the run",
+    lines = ["cells: separation RMS (mm) / bearing RMS (deg) / peak drive torque (N m), last 25 % of the run", "",
              "| scenario | follower | formation | " + " | ".join(controllers) + " |",
              "|---|---|---|" + "---:|" * len(controllers)]
     for (name, follower), cells in rows.items():

@@ -67,14 +67,22 @@ def run(scenarios: list[str], slews: list[float], steers: list[float], workers: 
     return {"controllers": list(CONTROLLER_NAMES), "rows": rows}
 
 
+def _cell_text(c: dict[str, Any]) -> str:
+    if c["lost"]:
+        return "**ran away**"
+    if c["separation_rms_mm"] >= 1000.0:          # off by a metre or more: the formation is lost
+        return f"**{c['separation_rms_mm'] / 1000:.1f} m**"
+    return f"{c['separation_rms_mm']:.1f} / {c['bearing_rms_deg']:.3f}"
+
+
 def markdown(out: dict[str, Any]) -> str:
     ctl = out["controllers"]
-    lines = ["cells: worst follower's separation RMS (mm) / bearing RMS (deg), last 25 %; lost: the plant ran away",
+    lines = ["cells: worst follower's separation RMS (mm) / bearing RMS (deg), last 25 %; bold: a metre or more off, "
+             "or the plant ran away", "",
              "| scenario | limit | " + " | ".join(ctl) + " |", "|---|---|" + "---:|" * len(ctl)]
     for r in out["rows"]:
         unit = "rad/s slew" if r["limit"] == "slew_radps" else "rad steering"
-        cells = ["**lost**" if r[c]["lost"] else f"{r[c]['separation_rms_mm']:.1f} / {r[c]['bearing_rms_deg']:.3f}"
-                 for c in ctl]
+        cells = [_cell_text(r[c]) for c in ctl]
         lines.append(f"| {r['scenario']} | {r['value']:g} {unit} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

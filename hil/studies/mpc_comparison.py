@@ -88,20 +88,22 @@ def rows(data: dict[str, Any]) -> list[tuple[str, str, dict[str, float], Callabl
             out.append((f"actuation delay held within 10 cm, {label}", "higher", held,
                         lambda x: "none" if x < 0 else f"{1000 * x:.0f} ms"))
     if "limits-sweep" in data:
-        rs = [r for r in data["limits-sweep"]["sweep"]["rows"] if r["limit"] == "slew_radps"]
-        if rs and all(k in rs[0] for k in COMPARED):
-            slowest = {}
+        for kind, label, unit in (("slew_radps", "slowest steering slew", "rad/s"),
+                                  ("steer_limit_rad", "smallest steering angle limit", "rad")):
+            rs = [r for r in data["limits-sweep"]["sweep"]["rows"] if r["limit"] == kind]
+            if not rs or not all(k in rs[0] for k in COMPARED):
+                continue
+            tightest = {}
             for k in COMPARED:
-                values = sorted({r["value"] for r in rs}, reverse=True)
                 best = math.inf
-                for v in values:
+                for v in sorted({r["value"] for r in rs}, reverse=True):
                     at = [r[k] for r in rs if r["value"] == v]
                     if any(c["lost"] or c["separation_rms_mm"] > 1000 * HOLD_M for c in at):
                         break
                     best = v
-                slowest[k] = best
-            out.append(("slowest steering slew held (every sweep scenario within 10 cm)", "lower", slowest,
-                        lambda x: "none" if not math.isfinite(x) else f"{x:g} rad/s"))
+                tightest[k] = best
+            out.append((f"{label} held (every sweep scenario within 10 cm)", "lower", tightest,
+                        lambda x, unit=unit: "none" if not math.isfinite(x) else f"{x:g} {unit}"))
     if "bench-runtime" in data:
         ctl = data["bench-runtime"]["bench"]["controllers"]
         if all(k in ctl for k in COMPARED):
