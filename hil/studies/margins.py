@@ -81,6 +81,10 @@ def case(args: tuple[str, str, float]) -> dict[str, Any]:
             "meets": meets}
 
 
+def _length(m: float) -> str:
+    return f"{1000 * m:.1f} mm" if m < 1.0 else f"{m:.1f} m"
+
+
 def table(rows: list[dict[str, Any]]) -> str:
     conditions = list(dict.fromkeys(r["condition"] for r in rows))
     lines = ["| controller | " + " | ".join(conditions) + " |", "|---|" + "---|" * len(conditions)]
@@ -91,7 +95,7 @@ def table(rows: list[dict[str, Any]]) -> str:
             if r["aborted"]:
                 cells.append("**ran away**")
                 continue
-            text = " / ".join(f"{1000 * f['separation_error_rms_m']:.1f} mm {f['bearing_error_rms_deg']:.2f}°"
+            text = " / ".join(f"{_length(f['separation_error_rms_m'])} {f['bearing_error_rms_deg']:.2f}°"
                               for f in r["followers"])
             cells.append(text if r["meets"] else f"**{text}**")
         lines.append(f"| {c} | " + " | ".join(cells) + " |")
