@@ -204,7 +204,7 @@ def test_compare_runs_each_scenario_on_each_plant_asked_for(tmp_path, capsys):
     out = tmp_path / "rows.json"
     assert main(["compare", str(path), "--plant", "thesis", "--plant", "single_track", "--controller", "sdre",
                  "--json", str(out)]) == 0
-    rows = json.loads(out.read_text())
+    rows = json.loads(out.read_text())["records"]
     assert [r["scenario"].rsplit(" ", 1)[1] for r in rows] == ["(thesis)", "(single_track)"]
     sep = [r["separation_error_rms_m"] for r in rows]
     assert sep[0] != sep[1] and max(sep) < 0.02
