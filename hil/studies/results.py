@@ -188,6 +188,39 @@ def render_bench_runtime(data: dict[str, Any], _: Any) -> str:
     return "\n".join(lines)
 
 
+def render_benches(data: dict[str, Any], _: Any) -> str:
+    """The benches that measure one part against a baseline run beside it, one row each."""
+    rows = []
+    if "sim" in data:
+        b = data["sim"]
+        costs = b["step_costs"]
+        steps = ", ".join(f"`{k[:-len('_step_us')]}` {v:.0f} µs" for k, v in costs.items()
+                          if k.endswith("_step_us") and k != "plant_rk4_step_us")
+        rows.append(f"| `bench sim` | {b['scenario']} ({b['duration_s']:g} s) at {b['realtime_factor_median']:.0f}× "
+                    f"real time; a controller step: {steps} | {b['sim_over_plant_alone_ratio_median']:.1f}× the plant "
+                    f"alone (its RK4 step {costs['plant_rk4_step_us']:.1f} µs) |")
+    if "riccati" in data:
+        b = data["riccati"]
+        rows.append(f"| `bench riccati` | the CARE of {b['ticks']} ticks: {b['ours_us_median']:.0f} µs median, "
+                    f"{b['ours_us_p99']:.0f} µs p99; largest gain difference {b['max_rel_gain_error']:.1e} | "
+                    f"{b['speedup_median']:.1f}× faster than scipy's `solve_continuous_are` |")
+    if "codecs" in data:
+        cells = ", ".join(f"{name} {c['mbytes_per_s']:.1f} MB/s" for name, c in data["codecs"].items())
+        rows.append(f"| `bench codecs` | decode throughput: {cells} | the MNAV decoder "
+                    f"{data['codecs']['mnav']['times_the_device_50hz_stream']:.0f}× as fast as its device's 50 Hz stream |")
+    if "nav" in data:
+        b = data["nav"]
+        rows.append(f"| `bench nav` | the EKF's predict + update per IMU sample: {b['ekf_predict_update_us_median']:.0f} µs "
+                    f"median, {b['ekf_predict_update_us_p99']:.0f} µs p99 ({b['imu_samples']} samples) | "
+                    f"filterpy's UKF on the same model {b['ukf_over_ekf_ratio']:.1f}× slower |")
+    if "link" in data:
+        b = data["link"]
+        rows.append(f"| `bench link` | {b['robots']} robots: {b['fleet_bytes_per_s']:.0f} B/s on the radio "
+                    f"({100 * b['modem_fraction']:.0f} % of the modem), {b['link_us_per_robot_tick_mean']:.0f} µs per robot "
+                    f"tick | decoding {b['ours_over_pymavlink_ratio']:.2f}× pymavlink's time per frame |")
+    return "| bench | measured | against its baseline |\n|---|---|---|\n" + "\n".join(rows)
+
+
 def render_bench_replay(data: dict[str, Any], _: Any) -> str:
     b = data["bench"]
     lines = ["| robot | controller | commands identical | replay (× real time) | replay / reading the log |",
@@ -284,6 +317,9 @@ ENTRIES: tuple[Entry, ...] = (
           render_replay, 10, alone=True),
     Entry("bench-runtime", "On-board cost per control period, start-up and memory",
           (Step(_m("bench", "runtime", "--json", "{json}"), "bench"),), render_bench_runtime, 1, alone=True),
+    Entry("benches", "The simulator, the Riccati solver, the codecs, the filter and the link against their baselines",
+          tuple(Step(_m("bench", what, "--json", "{json}"), what) for what in ("sim", "riccati", "codecs", "nav", "link")),
+          render_benches, 1, alone=True),
     Entry("bench-replay", "Open-loop replay speed",
           (Step(_m("bench", "replay", "--json", "{json}"), "bench"),), render_bench_replay, 0.5, alone=True),
     Entry("durability", "The recorder under kill -9",
