@@ -281,18 +281,6 @@ def _compare_run(sc: Any) -> dict[str, Any]:
     return sim.run(sc).result
 
 
-def _pool(workers: int):
-    """A process pool of ``workers``, or the caller's process for 1 (``map`` alike)."""
-    if workers > 1:
-        from concurrent.futures import ProcessPoolExecutor
-        return ProcessPoolExecutor(max_workers=workers)
-    import contextlib
-
-    class _Here:
-        map = staticmethod(lambda fn, items: map(fn, items))
-    return contextlib.nullcontext(_Here())
-
-
 def _cmd_results(args: argparse.Namespace) -> int:
     from firmware_py.hil.studies import results
     if args.list:
@@ -332,8 +320,13 @@ def _cmd_compare(args: argparse.Namespace) -> int:
             kept = tuple(f for f in sc.followers if f.name not in refused)
             if kept:
                 jobs.append((base.name, column, dataclasses.replace(sc, followers=kept)))
-    with _pool(args.workers) as pool:             # every run is deterministic: the same rows in any order
-        outcomes = list(pool.map(_compare_run, [sc for _, _, sc in jobs]))
+    runs = [sc for _, _, sc in jobs]
+    if args.workers > 1:                          # every run is deterministic: the same rows in any order
+        from concurrent.futures import ProcessPoolExecutor
+        with ProcessPoolExecutor(max_workers=args.workers) as pool:
+            outcomes = list(pool.map(_compare_run, runs))
+    else:
+        outcomes = [_compare_run(sc) for sc in runs]
     for (name, column, _), res in zip(jobs, outcomes):
         records.extend({"scenario": name, "column": column, **f, "aborted": res.get("aborted")}
                        for f in res["followers"])

@@ -359,17 +359,19 @@ def run_entry(entry: Entry, out: Path = OUT, echo: Callable[[str], None] = print
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
     for step in entry.steps:
         target = folder / f"{step.key or 'step'}.json"
+        record = _record_path(step, target, out)
+        record.unlink(missing_ok=True)            # a failed command must not leave the last run's record
         argv = [a.replace("{json}", str(target)).replace("{out}", str(out)) for a in step.argv]
         echo(f"{entry.name}: {command_text(step)}")
         done = subprocess.run([sys.executable, *argv], cwd=ROOT, env=env, stdout=subprocess.PIPE,
                               stderr=subprocess.STDOUT, text=True)
-        (folder / f"{step.key or 'step'}.log").write_text(done.stdout)
+        log = folder / f"{step.key or 'step'}.log"
+        log.write_text(done.stdout)
         # a study that finds a failure exits 1 and still writes its record: the table shows it
-        if done.returncode not in (0, 1) or (step.key and done.returncode == 1 and not _record_path(step, target, out).exists()):
-            raise RuntimeError(f"{entry.name}: {command_text(step)} exited {done.returncode}; "
-                               f"its output: {folder / (step.key or 'step')}.log")
+        if not (done.returncode == 0 or (done.returncode == 1 and step.key and record.exists())):
+            raise RuntimeError(f"{entry.name}: {command_text(step)} exited {done.returncode}; its output: {log}")
         if step.key:
-            data[step.key] = json.loads(_record_path(step, target, out).read_text())
+            data[step.key] = json.loads(record.read_text())
     record = {"name": entry.name, "title": entry.title, "commands": [command_text(s) for s in entry.steps],
               "wall_s": time.perf_counter() - t0, "data": data}
     if entry.alone:
@@ -389,11 +391,9 @@ def render(entry: Entry, records: dict[str, dict[str, Any]]) -> str:
     reproduce it; the machine and date where the figures depend on them."""
     rec = records.get(entry.name, {"data": {}, "commands": []})
     text = entry.render(rec["data"], records).replace(f"{ROOT}/", "")     # paths as the repository's
-    commands = [c for name in (entry.name, *entry.uses) if name in records for c in records[name]["commands"]
-                ] if entry.uses else rec["commands"]
     how = f"`python -m firmware_py results {entry.name}`"
     if not entry.uses:
-        how += " runs " + "; ".join(f"`{c}`" for c in commands)
+        how += " runs " + "; ".join(f"`{c}`" for c in rec["commands"])
     else:
         how += " renders it from the records of " + ", ".join(f"`{u}`" for u in entry.uses)
     foot = [f"Reproduce: {how}."]
