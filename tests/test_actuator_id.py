@@ -82,4 +82,4 @@ def test_a_robot_that_measures_its_latency_holds_where_its_config_alone_loses_it
     configured = delay_margin.case(("lyapunov_nn", 0.06, 30.0, "configured"))
     identified = delay_margin.case(("lyapunov_nn", 0.06, 30.0, "identified"))
     assert not configured["holds"], configured
-    assert identified["holds"] and identified["separation_error_rms_m"] < 0.03, identified
+    assert identified["holds"] and identified["separation_error_rms_settled_m"] < 0.03, identified

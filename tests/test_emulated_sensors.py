@@ -33,7 +33,7 @@ def test_rtk_estimates_to_centimetres_and_the_formation_holds():
         assert e["speed_error_rms_mps"] < 0.02 and e["steer_error_rms_rad"] < 0.005
     assert est["f1"]["relative_position_error_rms_m"] < 0.03
     f1 = run.result["followers"][0]
-    assert f1["separation_error_rms_m"] < 0.05 and f1["nonfinite_commands"] == 0
+    assert f1["separation_error_rms_last_quarter_m"] < 0.05 and f1["nonfinite_commands"] == 0
     assert run.aborted is None
 
 
@@ -45,7 +45,7 @@ def test_standard_gps_shared_error_cancels_in_the_relative_position():
     assert est["leader"]["position_error_rms_m"] > 1.0 and est["f1"]["position_error_rms_m"] > 1.0
     assert est["f1"]["relative_position_error_rms_m"] < 0.6
     f1 = run.result["followers"][0]
-    assert f1["separation_error_rms_m"] < 0.5 and f1["nonfinite_commands"] == 0
+    assert f1["separation_error_rms_last_quarter_m"] < 0.5 and f1["nonfinite_commands"] == 0
 
 
 def test_emulated_runs_are_deterministic_for_a_seed():

@@ -121,4 +121,4 @@ def test_the_delay_margins_the_docs_report(controller, delay_s):
     1.0 it lost the formation at 20 ms) and 60 ms late (sdre) still holds the formation."""
     from firmware_py.hil.studies import delay_margin
     row = delay_margin.case((controller, delay_s, 40.0))
-    assert row["holds"] and row["separation_error_rms_m"] < 0.05, row
+    assert row["holds"] and row["separation_error_rms_settled_m"] < 0.05, row

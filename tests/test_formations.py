@@ -32,11 +32,11 @@ def test_behind_and_ahead_without_an_error_floor(controller):
     feed-forward); between the changes every law is within a millimetre."""
     for name, f in run(controller, "virtual_leader").items():
         assert f["nonfinite_commands"] == 0, (name, f)
-        assert f["separation_error_rms_m"] < 0.01, (name, f)
-        assert f["bearing_error_rms_deg"] < 0.15, (name, f)
-        assert f["separation_error_max_m"] < 0.05, (name, f)
+        assert f["separation_error_rms_last_quarter_m"] < 0.01, (name, f)
+        assert f["bearing_error_rms_last_quarter_deg"] < 0.15, (name, f)
+        assert f["separation_error_max_last_quarter_m"] < 0.05, (name, f)
 
 
 def test_the_thesis_definition_has_the_floor_there():
     for name, f in run("sdre", "thesis").items():
-        assert f["separation_error_rms_m"] > 0.03, (name, f)
+        assert f["separation_error_rms_last_quarter_m"] > 0.03, (name, f)

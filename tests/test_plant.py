@@ -206,7 +206,7 @@ def test_compare_runs_each_scenario_on_each_plant_asked_for(tmp_path, capsys):
                  "--json", str(out)]) == 0
     rows = json.loads(out.read_text())["records"]
     assert [r["scenario"].rsplit(" ", 1)[1] for r in rows] == ["(thesis)", "(single_track)"]
-    sep = [r["separation_error_rms_m"] for r in rows]
+    sep = [r["separation_error_rms_last_quarter_m"] for r in rows]
     assert sep[0] != sep[1] and max(sep) < 0.02
     assert "(single_track)" in capsys.readouterr().out
     assert main(["compare", str(path), "--plant", "bicycle"]) == 2

@@ -322,9 +322,9 @@ def test_the_formation_is_as_without_the_attacker(runs):
     base, _, attacked, _ = runs
     assert not base.aborted and not attacked.aborted
     for quiet, hit in zip(base.result["followers"], attacked.result["followers"], strict=True):
-        assert quiet["separation_error_rms_m"] < 0.05 and quiet["bearing_error_rms_deg"] < 1.0   # in formation
-        assert hit["separation_error_rms_m"] == pytest.approx(quiet["separation_error_rms_m"], abs=FIGURE_TOLERANCE)
-        assert hit["bearing_error_rms_deg"] == pytest.approx(quiet["bearing_error_rms_deg"], abs=FIGURE_TOLERANCE)
+        assert quiet["separation_error_rms_last_quarter_m"] < 0.05 and quiet["bearing_error_rms_last_quarter_deg"] < 1.0   # in formation
+        assert hit["separation_error_rms_last_quarter_m"] == pytest.approx(quiet["separation_error_rms_last_quarter_m"], abs=FIGURE_TOLERANCE)
+        assert hit["bearing_error_rms_last_quarter_deg"] == pytest.approx(quiet["bearing_error_rms_last_quarter_deg"], abs=FIGURE_TOLERANCE)
         assert hit["nonfinite_commands"] == 0
 
 

@@ -174,7 +174,7 @@ def test_the_keys_parse_and_reach_the_network():
     res = sim.run(scenario.from_dict(dict(raw, duration_s=20.0))).result["followers"][0]
     link = res["radio"]
     assert link["leader_states_received"] > 0.8 * 20 * 20 and link["decoder"]["radio"]["lost"] > 0
-    assert res["separation_error_rms_m"] < 0.05
+    assert res["separation_error_rms_last_quarter_m"] < 0.05
 
 
 @pytest.mark.parametrize("table, words", [

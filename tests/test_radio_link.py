@@ -216,7 +216,7 @@ def fleet(n_followers=2, duration_s=60.0, signing=False, gcs_url=None, latency_s
 def test_leader_and_two_followers_converge_through_the_link_with_latency_and_loss():
     run = sim.run(fleet())
     for f in run.result["followers"]:
-        assert f["converged"] and f["separation_error_rms_m"] < 0.005
+        assert f["converged"] and f["separation_error_rms_last_quarter_m"] < 0.005
         link = f["radio"]
         assert 0.8 * 1200 < link["leader_states_received"] < 0.95 * 1200       # 20 Hz for 60 s, 10 % lost
         assert link["decoder"]["radio"]["lost"] > 0
@@ -259,10 +259,10 @@ def spoofer(start_s=20.0, offset_m=15.0):
 def test_with_signing_a_spoofed_leader_is_rejected_and_the_formation_holds():
     signed = sim.run(fleet(1, duration_s=40.0, signing=True, latency_s=0.0, loss=0.0), inject=spoofer())
     f1 = signed.result["followers"][0]
-    assert f1["separation_error_rms_m"] < 0.005
+    assert f1["separation_error_rms_last_quarter_m"] < 0.005
     assert f1["radio"]["decoder"]["radio"]["unsigned_rejected"] == 10 * 20
     open_link = sim.run(fleet(1, duration_s=40.0, signing=False, latency_s=0.0, loss=0.0), inject=spoofer())
-    assert open_link.result["followers"][0]["separation_error_rms_m"] > 1.0   # the same spoof, unsigned: driven off
+    assert open_link.result["followers"][0]["separation_error_rms_last_quarter_m"] > 1.0   # the same spoof, unsigned: driven off
 
 
 def test_a_statustext_is_ascii_cut_to_50_characters():

@@ -72,6 +72,6 @@ def test_latency_is_compensated_in_closed_loop():
     raw = {"duration_s": 60.0, "radio": {"latency_s": 0.2, "loss_fraction": 0.1},
            "followers": [{"name": "f1", "controller": "sdre"}]}
     res = sim.run(scenario.from_dict(raw)).result["followers"][0]
-    assert res["separation_error_rms_m"] < 0.005
+    assert res["separation_error_rms_last_quarter_m"] < 0.005
     link = res["radio"]
     assert link["leader_states_received"] > 0.85 * 20 * 60 and link["decoder"]["radio"]["lost"] > 0

@@ -175,7 +175,7 @@ def test_a_short_soak_writes_its_summary(tmp_path):
         assert isinstance(r["windows"], list) and len(r["windows"]) == checks["windows"][name]
         assert r["trends"]["windows"] == 0                  # none closed in 30 s: the runtime's are a minute
     for f in report["followers"]:
-        assert f["nonfinite_commands"] == 0 and math.isfinite(f["separation_error_rms_m"]), f
+        assert f["nonfinite_commands"] == 0 and math.isfinite(f["separation_error_rms_last_quarter_m"]), f
     assert report["machine_baseline"]["runs"] > 1000
     assert "checks: ok" in (out / "soak.md").read_text()
     assert list((out / "log").glob("f3.*"))

@@ -120,8 +120,9 @@ def test_closed_loop_replay_reproduces_the_live_run(fleet_log, robot):
     figures, _ = live(fleet_log, robot)
     assert result["sensor_errors_against"] == "truth"
     assert result["formation_scored_against"] == "the followed robot's truth"
-    assert replay_plant.reproduces(figures, result), (figures, result)
-    assert result["pose_error_vs_truth_rms_m"] < 0.03 and result["heading_error_vs_truth_rms_deg"] < 0.3
+    assert replay_plant.reproduces(result), result
+    assert result["pose_error_vs_truth_rms_m"] <= replay_plant.REPRODUCE_POSITION_M
+    assert result["converged"] == figures["converged"]
     assert result["estimate_error_rms_m"] < 0.05          # the re-encoded sensors agree with the plant
 
 
@@ -146,9 +147,10 @@ def test_the_replayed_encoder_reports_are_stamped_as_recorded(fleet_log):
     assert rejected <= max(20, 3 * runtime["nav"]["rejected"].get("wheel_speed", 0))
 
 
-def test_a_swapped_controller_replays_as_it_runs_live(fleet_log, tmp_path):
+def test_a_swapped_controller_replays_as_it_runs_live_and_does_not_reproduce_the_log(fleet_log, tmp_path):
     """f1's log (sdre) replayed with lyapunov_nn against a live run of the fleet with f1 on
-    lyapunov_nn: a user can try a new law on a field day's logs."""
+    lyapunov_nn: a user can try a new law on a field day's logs. The replayed plant drives
+    another path than the recorded one: it is a what-if, and does not reproduce the log."""
     result = replay_plant.run(replay.load(fleet_log, "f1"), "lyapunov_nn")
     sc = scenario.load(FULLSTACK)
     followers = [dataclasses.replace(f, controller="lyapunov_nn", gains=FORMATION_CONTROLLERS["lyapunov_nn"].Gains())
@@ -156,7 +158,17 @@ def test_a_swapped_controller_replays_as_it_runs_live(fleet_log, tmp_path):
     run = sim.run(dataclasses.replace(sc, duration_s=20.0, followers=followers))
     figures = run.result["followers"][0]
     assert result["controller"] == figures["controller"] == "lyapunov_nn"
-    assert replay_plant.reproduces(figures, result), (figures, result)
+    assert result["converged"] and figures["converged"]
+    assert result["separation_error_rms_settled_m"] == pytest.approx(figures["separation_error_rms_settled_m"], rel=0.5,
+                                                                     abs=0.005)
+    assert replay_plant.reproduces(result) is False, result
+    assert result["pose_error_vs_truth_rms_m"] > 2 * replay_plant.REPRODUCE_POSITION_M
+
+
+def test_a_replay_with_another_gain_does_not_reproduce_the_log(fleet_log):
+    """The same law with another gain drives the plant off the recorded path."""
+    result = replay_plant.run(replay.load(fleet_log, "f1"), overrides={"SDRE_ALPHA": 2.0})
+    assert replay_plant.reproduces(result) is False, result
 
 
 def test_a_log_of_several_runs_replays_one_run(fleet_log, tmp_path):
@@ -246,5 +258,5 @@ def test_followers_keep_formation_around_the_comma2k19_car(tmp_path):
     assert result["aborted"] is None and result["leader_speed_mps"]["mean"] > 10.0
     for f in result["followers"]:
         assert f["nonfinite_commands"] == 0 and f["decision"]["action"] == "run"
-        assert f["separation_error_vs_leader_estimate_rms_m"] < 0.06     # what the follower is told
-        assert f["separation_error_rms_m"] < 1.0                          # the truth (the leader's GPS error)
+        assert f["separation_error_vs_leader_estimate_rms_last_quarter_m"] < 0.06     # what the follower is told
+        assert f["separation_error_rms_last_quarter_m"] < 1.0                          # the truth (the leader's GPS error)

@@ -56,7 +56,7 @@ def test_the_mpc_comparison_names_the_laws_that_beat_it():
 
     def cell(column, sep, settle=3.0, torque=10.0, aborted=None):
         return {"scenario": "circle (thesis)", "name": "f1", "column": column, "formation": "thesis",
-                "separation_error_rms_m": sep, "converged": settle is not None, "settling_time_s": settle,
+                "separation_error_rms_settled_m": sep, "converged": settle is not None, "settling_time_s": settle,
                 "drive_torque_max_abs_n_m": torque, "aborted": aborted}
     seps = {"backstepping_nn": 0.002, "sdre": 0.0005, "sdre_nn": 0.004, "lyapunov_nn": 0.001, "mpc": 0.001}
     records = [cell(c, s, torque=5.0 if c == "backstepping_nn" else 30.0) for c, s in seps.items()]

@@ -275,7 +275,7 @@ def test_the_fullstack_thesis_run_holds_formation_with_both_controllers():
     assert run.aborted is None
     for f in run.result["followers"]:
         assert f["nonfinite_commands"] == 0
-        assert f["separation_error_rms_m"] < 0.05, f
+        assert f["separation_error_rms_last_quarter_m"] < 0.05, f
     for name, robot in run.result["robots"].items():
         assert robot["runtime"]["decision"] == {"mode": "leader" if name == "leader" else "follower",
                                                 "action": "run", "cause": None}
@@ -419,7 +419,7 @@ def test_a_runtime_restarted_while_its_robot_moves(discard):
     run = sim.run(sc, inject=restart)
     f1 = run.result["followers"][0]
     assert run.aborted is None and f1["nonfinite_commands"] == 0
-    assert f1["separation_error_rms_m"] < 0.03 and st["new"].summary()["decision"]["action"] == "run"
+    assert f1["separation_error_rms_last_quarter_m"] < 0.03 and st["new"].summary()["decision"]["action"] == "run"
 
 
 def test_a_runtime_restarted_while_its_robot_stands_drives_off_and_rejoins(monkeypatch):

@@ -132,8 +132,9 @@ def test_cli_sim_writes_the_result_contract_and_plots(tmp_path):
     assert set(res["loop"]) == {"ticks", "overruns", "tick_us_p50", "tick_us_p99"}
     assert res["loop"]["ticks"] == 500
     f = res["followers"][0]
-    for key in ("name", "controller", "separation_error_rms_m", "separation_error_max_m",
-                "bearing_error_rms_deg", "bearing_error_max_deg", "body_error_rms", "settling_time_s",
+    for key in ("name", "controller", "separation_error_rms_settled_m", "bearing_error_rms_settled_deg",
+                "separation_error_rms_last_quarter_m", "separation_error_max_last_quarter_m",
+                "bearing_error_rms_last_quarter_deg", "bearing_error_max_last_quarter_deg", "body_error_rms", "settling_time_s",
                 "converged", "drive_torque_max_abs_n_m", "steer_command_max_abs_rad", "nonfinite_commands"):
         assert key in f
     assert [x["controller"] for x in res["followers"]] == ["backstepping_nn", "offset_p"]

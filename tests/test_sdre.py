@@ -163,7 +163,7 @@ def run(name, **overrides):
 @pytest.mark.parametrize("name", ["thesis-sec7.toml", "thesis-sec8.toml", "thesis-sec8-double-friction.toml"])
 def test_sdre_controllers_converge_at_50hz_with_limits(name):
     f = run(name)["followers"][0]
-    assert f["separation_error_rms_m"] <= 0.01 and f["bearing_error_rms_deg"] <= 0.1
+    assert f["separation_error_rms_last_quarter_m"] <= 0.01 and f["bearing_error_rms_last_quarter_deg"] <= 0.1
     assert f["converged"] and f["nonfinite_commands"] == 0
     assert f["steer_command_max_abs_rad"] <= 0.6
 
@@ -171,7 +171,7 @@ def test_sdre_controllers_converge_at_50hz_with_limits(name):
 def test_extra_control_ablation_is_at_least_5x_worse_under_doubled_friction():
     with_ex = run("thesis-sec8-double-friction.toml")["followers"][0]
     without = run("thesis-sec8-double-friction-no-extra.toml")["followers"][0]
-    assert without["separation_error_rms_m"] >= 5 * with_ex["separation_error_rms_m"]
+    assert without["separation_error_rms_last_quarter_m"] >= 5 * with_ex["separation_error_rms_last_quarter_m"]
     assert not without["converged"]
 
 
@@ -186,7 +186,7 @@ def test_thesis_r_does_not_converge_at_50hz_with_the_steering_limit():
     raw["duration_s"] = 60.0
     raw["followers"][0]["gains"] = {"r_diag": [1.0, 1.0]}
     f = sim.run(scenario.from_dict(raw)).result["followers"][0]
-    assert f["separation_error_rms_m"] > 0.1
+    assert f["separation_error_rms_last_quarter_m"] > 0.1
 
 
 @pytest.mark.parametrize("controller", ["sdre", "sdre_nn"])
@@ -195,8 +195,8 @@ def test_sdre_controllers_converge_on_the_manoeuvres(controller, name):
     sc = scenario.load(SCENARIOS / name).with_controller(controller)
     res = sim.run(sc).result
     for f in res["followers"]:
-        assert f["separation_error_rms_m"] <= 0.01, f
-        assert f["bearing_error_rms_deg"] <= 0.1, f
+        assert f["separation_error_rms_last_quarter_m"] <= 0.01, f
+        assert f["bearing_error_rms_last_quarter_deg"] <= 0.1, f
         assert f["converged"] and f["nonfinite_commands"] == 0
 
 
@@ -235,13 +235,13 @@ def test_riccati_benchmark_reports_the_contract_keys_and_matches_scipy(tmp_path)
 @pytest.mark.parametrize("name", ["thesis-sec9.toml"])
 def test_corrected_lyapunov_nn_converges_at_50hz_with_limits(name):
     f = run(name)["followers"][0]
-    assert f["separation_error_rms_m"] <= 0.01 and f["bearing_error_rms_deg"] <= 0.1
+    assert f["separation_error_rms_last_quarter_m"] <= 0.01 and f["bearing_error_rms_last_quarter_deg"] <= 0.1
     assert f["converged"] and f["nonfinite_commands"] == 0
 
 
 def test_lyapunov_nn_as_printed_does_not_keep_the_formation():
     f = run("thesis-sec9-printed.toml")["followers"][0]
-    assert f["separation_error_rms_m"] > 0.5 and not f["converged"]
+    assert f["separation_error_rms_last_quarter_m"] > 0.5 and not f["converged"]
     assert f["nonfinite_commands"] == 0              # the unbounded robust term is clipped, never NaN
 
 
@@ -249,7 +249,7 @@ def test_lyapunov_nn_as_printed_does_not_keep_the_formation():
 def test_lyapunov_nn_converges_on_the_manoeuvres(name):
     res = sim.run(scenario.load(SCENARIOS / name).with_controller("lyapunov_nn")).result
     for f in res["followers"]:
-        assert f["separation_error_rms_m"] <= 0.01 and f["bearing_error_rms_deg"] <= 0.1, f
+        assert f["separation_error_rms_last_quarter_m"] <= 0.01 and f["bearing_error_rms_last_quarter_deg"] <= 0.1, f
 
 
 def test_lyapunov_nn_gains_are_validated():

@@ -102,8 +102,8 @@ def test_offset_p_keeps_formation_on_a_straight_line_but_not_on_a_circle():
                                        "followers": [{"name": "f1", "controller": "offset_p"}]}))
     circle = sim.run(scenario.from_dict({"duration_s": 120.0,
                                          "followers": [{"name": "f1", "controller": "offset_p"}]}))
-    assert line.result["followers"][0]["separation_error_rms_m"] < 0.01
-    assert circle.result["followers"][0]["separation_error_rms_m"] > 0.5
+    assert line.result["followers"][0]["separation_error_rms_last_quarter_m"] < 0.01
+    assert circle.result["followers"][0]["separation_error_rms_last_quarter_m"] > 0.5
 
 
 def test_runs_are_deterministic_for_a_seed_and_differ_across_seeds():

@@ -151,7 +151,8 @@ def test_campaign_rows_match_direct_runs_and_pool_sizes(tmp_path):
     rows2 = campaign.run(camp, workers=2)
     assert rows1 == rows2
     direct = sim.run(campaign.build_scenario(camp, "backstepping_nn", camp.samples[1], 1)).result["followers"][0]
-    assert rows1[2]["separation_rms_m"] == direct["separation_error_rms_m"]
+    assert rows1[2]["separation_rms_m"] == direct["separation_error_rms_settled_m"]
+    assert rows1[2]["separation_rms_last_quarter_m"] == direct["separation_error_rms_last_quarter_m"]
     summary = campaign.summarise(camp, rows1)
     assert [t["rank"] for t in summary] == [1, 2]
     assert {t["controller"] for t in summary} == {"backstepping_nn", "offset_p"}
@@ -243,7 +244,7 @@ def test_the_plant_model_is_a_varied_dimension_that_acts(tmp_path):
     same_world = dict(camp.samples[i], plant_model="thesis")
     on = sim.run(sc).result["followers"][0]
     off = sim.run(campaign.build_scenario(camp, "backstepping_nn", same_world, i)).result["followers"][0]
-    assert on["separation_error_rms_m"] != off["separation_error_rms_m"]     # the plant acted
+    assert on["separation_error_rms_last_quarter_m"] != off["separation_error_rms_last_quarter_m"]     # the plant acted
     rows = [campaign.run_job(camp, job) for job in camp.jobs()[:4]]
     by_plant = campaign.summarise(camp, rows)[0]["success_by_plant"]
     assert set(by_plant) == {s["plant_model"] for s in camp.samples[:2]}

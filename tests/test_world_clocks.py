@@ -188,8 +188,8 @@ def test_default_clocks_are_the_one_shared_clock(monkeypatch):
     for name in own.positions:
         assert np.array_equal(own.positions[name], shared.positions[name])
     for a, b in zip(own.result["followers"], shared.result["followers"]):
-        assert a["separation_error_rms_m"] == b["separation_error_rms_m"]
-        assert a["bearing_error_rms_deg"] == b["bearing_error_rms_deg"]
+        assert a["separation_error_rms_last_quarter_m"] == b["separation_error_rms_last_quarter_m"]
+        assert a["bearing_error_rms_last_quarter_deg"] == b["bearing_error_rms_last_quarter_deg"]
     for name in own.robots:
         ra, rb = own.robots[name]["runtime"], shared.robots[name]["runtime"]
         assert ra["loop"]["control"]["runs"] == rb["loop"]["control"]["runs"]
@@ -205,7 +205,7 @@ def test_the_formation_holds_with_offset_and_drifting_clocks():
     assert run.aborted is None
     for f in run.result["followers"]:
         assert f["nonfinite_commands"] == 0
-        assert f["separation_error_rms_m"] < 0.05 and f["separation_error_max_m"] < 0.1
-        assert f["bearing_error_rms_deg"] < 5.0
+        assert f["separation_error_rms_last_quarter_m"] < 0.05 and f["separation_error_max_last_quarter_m"] < 0.1
+        assert f["bearing_error_rms_last_quarter_deg"] < 5.0
     for name, final in run.robots.items():
         assert final["runtime"]["decision"]["action"] == "run", name

@@ -100,6 +100,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 def _cmd_replay(args: argparse.Namespace) -> int:
     from firmware_py.hil.replay import open_loop as replay
+    from firmware_py.hil.run.results import formation_cell
     log = replay.load(args.log, args.robot, args.run)
     bar = None
     if not args.no_progress and sys.stderr.isatty():
@@ -118,11 +119,12 @@ def _cmd_replay(args: argparse.Namespace) -> int:
             result = replay_formation.run(log, controller.strip())
             rows.append(result)
             for f in result["followers"]:
-                est = f["separation_error_vs_leader_estimate_rms_m"]
-                print(f"{log.robot} leads {f['name']} ({f['controller']}, {f['bearing_deg']:+.1f} deg): separation RMS "
-                      f"{1000 * f['separation_error_rms_m']:.1f} mm against the recording's reference, "
-                      f"{'-' if est is None else f'{1000 * est:.1f} mm'} against the leader's broadcast estimate, "
-                      f"bearing RMS {f['bearing_error_rms_deg']:.2f} deg, non-finite {f['nonfinite_commands']}")
+                est = f["separation_error_vs_leader_estimate_rms_last_quarter_m"]
+                print(f"{log.robot} leads {f['name']} ({f['controller']}, {f['bearing_deg']:+.1f} deg): separation / "
+                      f"bearing RMS {formation_cell(f)} over the settled window against the recording's reference "
+                      f"(last quarter {1000 * f['separation_error_rms_last_quarter_m']:.1f} mm; against the leader's "
+                      f"broadcast estimate {'-' if est is None else f'{1000 * est:.1f} mm'}), "
+                      f"non-finite {f['nonfinite_commands']}")
         _write_json(args.result, rows if len(rows) > 1 else rows[0])
         return 0
     if args.through_plant:
@@ -132,11 +134,10 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         _write_json(args.result, result)
         if args.plots:
             replay_plant.plot(trace, result, args.plots)
-        sep, settle = result["separation_error_rms_m"], result["settling_time_s"]
-        sep_text = "-" if sep is None else f"{1000 * sep:.2f} mm"
+        settle = result["settling_time_s"]
         settle_text = "never" if settle is None else f"at {settle:.1f} s"
-        print(f"{log.robot} through a simulated plant with {result['controller']}: separation RMS {sep_text}, "
-              f"bearing RMS {result['bearing_error_rms_deg'] or 0:.3f} deg against {result['formation_scored_against']}, "
+        print(f"{log.robot} through a simulated plant with {result['controller']}: separation / bearing RMS "
+              f"{formation_cell(result, 2)} over the settled window against {result['formation_scored_against']}, "
               f"settled {settle_text}, non-finite {result['nonfinite_commands']}; "
               f"{result['realtime_factor'] or 0:.0f}x real time")
         if result["pose_error_vs_truth_rms_m"] is not None:
@@ -361,6 +362,7 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     print(campaign.markdown(camp, summary, wall, len(rows)))
     if args.json:
         _write_json(args.json, {"campaign": camp.name, "seed": camp.seed, "mode": camp.mode, "wall_s": wall,
+                                "duration_s": camp.base.duration_s,
                                 "engine": args.scheduler or f"process pool ({args.workers or os.cpu_count()} workers)",
                                 "summary": summary, "rows": rows})
     if args.plots:

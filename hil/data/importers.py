@@ -44,9 +44,10 @@ START_MARGIN_US = 100_000            # the log starts this long before the first
 @dataclass(frozen=True)
 class Truth:
     """The recording's reference pose (not a measurement: what replay scores against). In
-    a real-time HIL run's ``NAME.truth`` log (``firmware_py.hil.run.processes``) also the
-    world's time of the plant tick (``world_t_us``: it relates the robots' clocks) and the
-    steering angle."""
+    HIL run's ``NAME.truth`` log (``firmware_py.hil.run.fullstack.Fleet.record_truth``) also
+    the world's time of the plant tick (``world_t_us``: it relates the robots' clocks), the
+    steering angle, and what a perfect IMU at the device felt then (the plant's acceleration,
+    yaw rate and yaw acceleration), so that a replay rebuilds the sensors' errors exactly."""
 
     t_us: int
     x_m: float
@@ -55,6 +56,10 @@ class Truth:
     speed_mps: float
     world_t_us: int | None = None
     steer_rad: float | None = None
+    accel_mps2: float | None = None
+    yaw_rate_radps: float | None = None
+    yaw_accel_radps2: float | None = None
+    slip_rad: float | None = None          # the CG's velocity off its heading (a tire-slip plant's)
 
 
 def _wheel_period_s(rec: Recording) -> float:

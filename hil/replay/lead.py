@@ -29,7 +29,7 @@ from firmware_py.hil.world import plant as plant_model
 from firmware_py.hil.run.fullstack import SIM_EPOCH_UNIX_US, Fleet
 from firmware_py.hil.replay.open_loop import Log, RecordedPort, ReplayError, _runtime_config
 from firmware_py.hil.scenario import from_dict as scenario_from_dict
-from firmware_py.hil.run.results import settling_time
+from firmware_py.hil.run.results import formation_figures
 
 SCENARIO = SCENARIOS_DIR / "thesis-fullstack.toml"
 
@@ -138,18 +138,13 @@ def run(log: Log, controller: str = "sdre", separation_m: float = 4.0774, bearin
         followers = []
         for f in sc.followers:
             tr = {k: np.asarray(v) for k, v in trace[f.name].items()}
-            n = tr["t"].size
-            tail = slice(int(0.75 * n), n)
-            settle = None if aborted else settling_time(tr["t"], tr["sep"], tr["bear"])
             summary = runtimes[f.name].summary()
             followers.append({
                 "name": f.name, "controller": f.controller, "bearing_deg": f.bearing_deg,
-                "separation_error_rms_m": float(np.sqrt(np.mean(tr["sep"][tail] ** 2))),
-                "bearing_error_rms_deg": float(np.sqrt(np.mean(tr["bear"][tail] ** 2))),
-                "separation_error_max_m": float(np.max(np.abs(tr["sep"][tail]))),
-                "separation_error_vs_leader_estimate_rms_m":
+                **formation_figures(tr["t"], tr["sep"], tr["bear"], stopped=aborted is not None),
+                "separation_error_vs_leader_estimate_rms_last_quarter_m":
                     float(np.sqrt(np.mean(tr["sep_est"][int(0.75 * tr["sep_est"].size):] ** 2))) if tr["sep_est"].size else None,
-                "settling_time_s": settle, "nonfinite_commands": summary["nonfinite_commands"],
+                "nonfinite_commands": summary["nonfinite_commands"],
                 "drive_torque_max_abs_n_m": float(np.max(np.abs(tr["tau"]))),
                 "decision": summary["decision"], "events": summary["events"][:20]})
         speed = truth["speed_mps"]

@@ -29,7 +29,8 @@ were on the robot's clock, however late its loop ran:
 Scores: separation and bearing of the replayed plant against the followed robot's truth
 where its truth log is there (the truth logs' world time relates the two robots' clocks;
 comparable with the live run's figures), else against its recorded broadcast states; and the
-replayed plant's pose against the recorded truth (``pose_error_vs_truth_*``).
+replayed plant's pose against the recorded truth (``pose_error_vs_truth_*``), over the run,
+which is what ``reproduces`` judges.
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ from firmware_py.kernel.clock import SimClock
 from firmware_py.kernel.angles import wrap_angle
 from firmware_py.kernel.messages import DriveCommand, GpsFix, ImuSample, RcInput
 from firmware_py.hil.world import plant as plant_model
+from firmware_py.hil.world.devices import sensed
 from firmware_py.hil.world.emulators.maestro import MaestroEmulator
 from firmware_py.hil.world.emulators.mnav import Truth, ideal_imu
 from firmware_py.hil.replay.open_loop import Log, RecordedPort, ReplayError, _runtime_config
@@ -63,14 +65,13 @@ from firmware_py.hil.run.fullstack import TRUTH_SUFFIX
 from firmware_py.hil.world.actuators import ActuatorErrors, Actuators
 from firmware_py.onboard.recorder.format import HEADER, TOPIC, log_names
 from firmware_py.onboard.recorder.reader import ReadStats, read_log
-from firmware_py.hil.run.results import converged, settling_time
+from firmware_py.hil.run.results import formation_figures
 
 PLANT_STEP_S = 0.001
-# a replay reproduces a live run when each figure is within this factor of the live one, or
-# within these of it, whichever is looser (``reproduces``)
-REPRODUCE_FACTOR = 1.5
-REPRODUCE_SEPARATION_M = 0.005
-REPRODUCE_BEARING_DEG = 0.2
+# a replay reproduces the run its log recorded when the replayed plant's poses keep this close
+# to the recorded truth over the run (RMS; ``reproduces``)
+REPRODUCE_POSITION_M = 0.02
+REPRODUCE_HEADING_DEG = 0.2
 MAX_STEP = 64
 EDGE_STAMP_WINDOW_US = 1_000_000     # an encoder stamp this close before its read is on the log's clock
 
@@ -78,11 +79,13 @@ EDGE_STAMP_WINDOW_US = 1_000_000     # an encoder stamp this close before its re
 class Track:
     """A robot's motion as functions of time (linear between the samples): the world's truth
     of a HIL run, or the robot's recorded own estimate. The accelerations a perfect IMU felt
-    are the derivatives of its speed and yaw rate smoothed over ~0.4 s (Savitzky-Golay), or
-    the samples' own tick-to-tick noise would be taken for the accelerometer's error and come
-    back amplified; a truth without yaw rates gets them from its headings the same way."""
+    are the truth's own where it recorded them (a HIL run's), else the derivatives of its
+    speed and yaw rate smoothed over ~0.4 s (Savitzky-Golay), or the samples' own
+    tick-to-tick noise would be taken for the accelerometer's error and come back amplified;
+    a truth without yaw rates gets them from its headings the same way."""
 
-    def __init__(self, t: np.ndarray, x, y, th, v, w: np.ndarray | None, phi, source: str) -> None:
+    def __init__(self, t: np.ndarray, x, y, th, v, w: np.ndarray | None, phi, source: str,
+                 a: np.ndarray | None = None, dw: np.ndarray | None = None, slip: np.ndarray | None = None) -> None:
         if t.size < 2:
             raise ReplayError(f"the log holds fewer than two {source} samples: nothing to replay against")
         self.t, self.x, self.y, self.th, self.v, self.phi, self.source = t, x, y, np.unwrap(th), v, phi, source
@@ -94,7 +97,9 @@ class Track:
                 return savgol_filter(a, window, 2, deriv=1, delta=dt)
             return np.gradient(a, self.t * 1e-6)
         self.w = derivative(self.th) if w is None else w
-        self.a, self.dw = derivative(self.v), derivative(self.w)
+        self.a = derivative(self.v) if a is None else a
+        self.dw = derivative(self.w) if dw is None else dw
+        self.slip = np.zeros_like(self.v) if slip is None else slip
         self.distance = np.concatenate(([0.0], np.cumsum(0.5 * (self.v[1:] + self.v[:-1]) * np.diff(self.t) * 1e-6)))
 
     @classmethod
@@ -108,15 +113,20 @@ class Track:
     @classmethod
     def from_truth(cls, truth: list[dict[str, Any]]) -> "Track":
         col = {k: np.array([f[k] if f.get(k) is not None else np.nan for f in truth], float)
-               for k in ("t_us", "x_m", "y_m", "heading_rad", "speed_mps", "steer_rad")}
-        return cls(col["t_us"], col["x_m"], col["y_m"], col["heading_rad"], col["speed_mps"], None, col["steer_rad"],
-                   "truth")
+               for k in ("t_us", "x_m", "y_m", "heading_rad", "speed_mps", "steer_rad", "accel_mps2", "yaw_rate_radps",
+                         "yaw_accel_radps2", "slip_rad")}
+
+        def felt(key: str) -> np.ndarray | None:         # what the world's IMU felt, where the truth has it
+            return col[key] if np.isfinite(col[key]).all() else None
+        return cls(col["t_us"], col["x_m"], col["y_m"], col["heading_rad"], col["speed_mps"], felt("yaw_rate_radps"),
+                   col["steer_rad"], "truth", felt("accel_mps2"), felt("yaw_accel_radps2"), felt("slip_rad"))
 
     def at(self, t_us: float, lever_m: float) -> Truth:
-        f = [float(np.interp(t_us, self.t, arr)) for arr in (self.x, self.y, self.th, self.v, self.a, self.w, self.dw)]
-        x, y, th, v, a, w, dw = f
-        return Truth(int(t_us), x, y, th, v, a, w, v * math.cos(th) - lever_m * w * math.sin(th),
-                     v * math.sin(th) + lever_m * w * math.cos(th), lever_m, dw)
+        f = [float(np.interp(t_us, self.t, arr)) for arr in (self.x, self.y, self.th, self.v, self.a, self.w, self.dw,
+                                                              self.slip)]
+        x, y, th, v, a, w, dw, slip = f
+        return Truth(int(t_us), x, y, th, v, a, w, v * math.cos(th + slip) - lever_m * w * math.sin(th),
+                     v * math.sin(th + slip) + lever_m * w * math.cos(th), lever_m, dw)
 
     def pose_at(self, t_us: float) -> tuple[float, float, float]:
         return (float(np.interp(t_us, self.t, self.x)), float(np.interp(t_us, self.t, self.y)),
@@ -146,12 +156,12 @@ class PlantTruth:
         integrated)."""
         i = self._index(t_us)
         s = self.history[i]
-        d = plant_model.derivative(s, *plant_model.clip_inputs(*last_cmd, self.params), self.params)
+        inputs = plant_model.clip_inputs(*last_cmd, self.params)
+        d = plant_model.derivative(s, *inputs, self.params)
         dt = max(t_us - self.history_t[i], 0) * 1e-6
-        x, y, th, v, _ = (s[k] + d[k] * dt for k in range(5))
-        w, lever = d[2], self.lever_m
-        return Truth(int(t_us), x, y, th, v, d[3], w, v * math.cos(th) - lever * w * math.sin(th),
-                     v * math.sin(th) + lever * w * math.cos(th), lever, 0.0)
+        now = tuple(a + b * dt for a, b in zip(s, d))
+        return sensed(int(t_us), now, plant_model.derivative(now, *inputs, self.params), self.lever_m,
+                      self.params.length_m)
 
     def distance_at(self, t_us: float) -> float:
         i = self._index(t_us)
@@ -407,7 +417,6 @@ def run(log: Log, controller: str | None = None, overrides: dict[str, float] | N
         cfg = config_mod.from_dict({**cfg.raw, "devices": {**cfg.raw["devices"], **urls, "gcs": ""}}, cfg.source)
         unix0 = int(log.header.get("unix_us", 0)) - int(log.header.get("open_t_us", log.loop_t0_us))
         runtime = Runtime(cfg, clock, lambda: unix0 + clock.now_us(), on_command=commands.append)
-        runtime.robot.start_steer(steer0)
         for name, value in {**log.params, **(overrides or {})}.items():
             if controller and name == "FOLL_CTRL":
                 continue
@@ -490,12 +499,10 @@ def _result(log, runtime, trace, commands, wall_s, aborted, controller, devices,
     t = np.asarray(trace["t"])
     sep, bear = np.asarray(trace["sep"]), np.asarray(trace["bear"])
     n = t.size
-    tail = slice(int(0.75 * n), n)
 
     def rms(a):
         a = np.asarray(a)
         return float(np.sqrt(np.mean(np.square(a)))) if a.size else None
-    settle = settling_time(t, sep, bear) if n and aborted is None else None
     truth_pos = np.hypot(trace["truth_dx"], trace["truth_dy"])
     return {"robot": log.robot, "mode": "through_plant", "controller": controller,
             "log_duration_s": log.duration_s, "wall_s": wall_s,
@@ -504,9 +511,7 @@ def _result(log, runtime, trace, commands, wall_s, aborted, controller, devices,
             "formation_scored_against": "the followed robot's truth" if leader_truth is not None
             else "the followed robot's broadcast states, as the replayed robot's predictor has them",
             "commands": len(commands), "nonfinite_commands": summary["nonfinite_commands"],
-            "separation_error_rms_m": rms(sep[tail]), "bearing_error_rms_deg": rms(bear[tail]),
-            "separation_error_max_m": float(np.max(np.abs(sep[tail]))) if n else None,
-            "settling_time_s": settle, "converged": converged(t, settle),
+            **formation_figures(t, sep, bear, stopped=aborted is not None),
             "drive_torque_max_abs_n_m": float(np.max(np.abs(trace["tau"]))) if n else None,
             "aborted": aborted, "mnav_frames": devices["mnav"].frames,
             "estimate_error_rms_m": rms(np.hypot(trace["est_dx"], trace["est_dy"])[len(trace["est_dx"]) // 4:])
@@ -519,16 +524,16 @@ def _result(log, runtime, trace, commands, wall_s, aborted, controller, devices,
             "trace": {k: [float(x) for x in v] for k, v in trace.items()}}
 
 
-def reproduces(live: dict[str, Any], replayed: dict[str, Any]) -> bool:
-    """Whether a replay's separation and bearing RMS reproduce the live run's (``live``: a
-    run result's follower entry), and it did not lose a follower that converged live."""
-    def close(a: float | None, b: float | None, slack: float) -> bool:
-        if a is None or b is None:
-            return False
-        return abs(b - a) <= slack or a / REPRODUCE_FACTOR <= b <= a * REPRODUCE_FACTOR
-    return (replayed["aborted"] is None and (replayed["converged"] or not live["converged"])
-            and close(live["separation_error_rms_m"], replayed["separation_error_rms_m"], REPRODUCE_SEPARATION_M)
-            and close(live["bearing_error_rms_deg"], replayed["bearing_error_rms_deg"], REPRODUCE_BEARING_DEG))
+def reproduces(replayed: dict[str, Any]) -> bool | None:
+    """Whether a replay reproduces the run its log recorded: the replayed plant's position and
+    heading against the recorded truth, RMS over the run, within ``REPRODUCE_POSITION_M`` and
+    ``REPRODUCE_HEADING_DEG``, and the plant did not run away. None where the log has no
+    truth to compare with (a real robot's log). Only a replay with the controller and gains
+    the robot flew can reproduce its run; one with others is a what-if."""
+    pos, heading = replayed.get("pose_error_vs_truth_rms_m"), replayed.get("heading_error_vs_truth_rms_deg")
+    if pos is None or heading is None:
+        return None
+    return replayed["aborted"] is None and pos <= REPRODUCE_POSITION_M and heading <= REPRODUCE_HEADING_DEG
 
 
 def plot(trace: dict[str, list[float]], result: dict[str, Any], out_dir) -> list:

@@ -164,15 +164,18 @@ class Fleet:
 
     def record_truth(self, t_us: int, states: dict[str, tuple], local_us: dict[str, int]) -> None:
         """With a record directory: each robot's truth at the plant tick ``t_us``, a ``Truth``
-        topic (pose, speed, steering and ``t_us`` as the world's time) stamped ``local_us``,
+        topic (pose, speed, steering, ``t_us`` as the world's time and what the devices sensed
+        of the plant's motion at ``t_us``: after ``sense``) stamped ``local_us``,
         the tick's instant on that robot's clock (the clock its log is on), into
         ``NAME.truth`` beside its log. Its metadata: the world's plant and this robot's ESC
         and servo as they are. A replay of the robot's log is scored against it and rebuilds
         that world (``firmware_py.hil.replay.through_plant``)."""
         if self._record_dir is None:
             return
-        for name, (x, y, heading, speed, steer) in ((n, states[n][:5]) for n in self.devices):
+        for name, state in states.items():
+            x, y, heading, speed, steer = state[:5]
             t = local_us[name]
+            felt = self.devices[name].truth
             rec = self._truth.get(name)
             if rec is None:
                 world = {"plant": dataclasses.asdict(self.scenario.plant),
@@ -180,7 +183,8 @@ class Fleet:
                 rec = self._truth[name] = Recorder(self._record_dir, f"{name}{TRUTH_SUFFIX}", flush_interval_s=1.0,
                                                    fsync_interval_s=None, t_us=t,
                                                    metadata={"truth_of": name, "world": world})
-            rec.topic(t, Truth(t, x, y, heading, speed, t_us, steer))
+            rec.topic(t, Truth(t, x, y, heading, speed, t_us, steer, felt.accel_mps2, felt.yaw_rate_radps,
+                               felt.yaw_accel_radps2, state[6] if len(state) > 6 else 0.0))
             rec.poll(t)
 
     def sense(self, t_us: int, states: dict[str, tuple], rates: dict[str, tuple], lever_m: float) -> None:

@@ -2,12 +2,26 @@
 
 The runner (``firmware_py.hil.run.sim``) records per control tick each follower's formation
 (``FollowerTrace``) and, with emulated sensors, each robot's navigation errors against the
-truth (``record_navigation``); ``SimRun`` holds the run. ``summarise`` is
-its result: errors over the
-last 25 % of the run from the true poses, the settling time, the non-finite commands, the
-closest two robots came, the loop's timing, the radio's load and the estimation errors.
-``summary_table`` and ``compare_table`` are the terminal tables of the ``sim`` and
-``compare`` commands.
+truth (``record_navigation``); ``SimRun`` holds the run. ``summarise`` is its result: each
+follower's formation error from the true poses (``formation_figures``), the non-finite
+commands, the closest two robots came, the loop's timing, the radio's load and the
+estimation errors. ``summary_table`` and ``compare_table`` are the terminal tables of the
+``sim`` and ``compare`` commands.
+
+The formation error, one definition everywhere (``formation_figures``):
+
+* the settling rule: a follower has *settled* at the first tick after which its separation
+  error stays below ``SETTLING_SEPARATION_M`` (5 cm) and its bearing error below
+  ``SETTLING_BEARING_DEG`` (1 deg) to the run's end; it has *converged* when it settled at
+  least ``CONVERGED_DWELL_S`` (10 s) before the end;
+* ``separation_error_rms_settled_m`` / ``bearing_error_rms_settled_deg``: the RMS over the
+  settled window, from the settling time to the run's end; None when the follower has not
+  converged (or the run was stopped);
+* ``separation_error_rms_last_quarter_m`` / ``bearing_error_rms_last_quarter_deg``: the RMS
+  over the last 25 % of the run, whatever happened before.
+
+Tables show the settled-window RMS, and say "not settled" (with the last-quarter figure)
+where there is none.
 """
 
 from __future__ import annotations
@@ -134,6 +148,56 @@ def converged(t_s: np.ndarray, settle_s: float | None, dwell_s: float = CONVERGE
     return settle_s is not None and t_s.size > 0 and float(t_s[-1]) - settle_s >= dwell_s
 
 
+def formation_figures(t_s: np.ndarray, sep_err_m: np.ndarray, bearing_err_deg: np.ndarray,
+                      stopped: bool = False) -> dict[str, Any]:
+    """A follower's formation error over a run (the module docstring's definitions): the
+    settling time, whether it converged, the settled-window and the last-quarter RMS and the
+    last quarter's largest errors. ``stopped``: the run was cut short (nothing settled)."""
+    t_s, sep, bearing = np.asarray(t_s, float), np.asarray(sep_err_m, float), np.asarray(bearing_err_deg, float)
+    n = min(t_s.size, sep.size, bearing.size)
+    t_s, sep, bearing = t_s[:n], sep[:n], bearing[:n]
+    settle = None if stopped or n == 0 else settling_time(t_s, sep, bearing)
+    done = converged(t_s, settle)
+    tail = slice(int(math.floor(0.75 * n)), n)
+    window = t_s >= settle if done else None
+    return {"settling_time_s": settle, "converged": done,
+            "separation_error_rms_settled_m": _rms(sep[window]) if done else None,
+            "bearing_error_rms_settled_deg": _rms(bearing[window]) if done else None,
+            "separation_error_rms_last_quarter_m": _rms(sep[tail]) if n else None,
+            "bearing_error_rms_last_quarter_deg": _rms(bearing[tail]) if n else None,
+            "separation_error_max_last_quarter_m": float(np.max(np.abs(sep[tail]))) if n else None,
+            "bearing_error_max_last_quarter_deg": float(np.max(np.abs(bearing[tail]))) if n else None}
+
+
+def formation_rms(f: dict[str, Any]) -> tuple[float | None, float | None]:
+    """A result's (separation m, bearing deg) settled-window RMS: None, None if it did not settle."""
+    return f.get("separation_error_rms_settled_m"), f.get("bearing_error_rms_settled_deg")
+
+
+def worst_rms(f: dict[str, Any]) -> float:
+    """The separation figure a verdict ranks followers by: the settled-window RMS, infinite
+    for a follower that did not settle."""
+    sep = f.get("separation_error_rms_settled_m")
+    return math.inf if sep is None else sep
+
+
+def formation_cell(f: dict[str, Any], digits: int = 1) -> str:
+    """A table cell: the settled-window separation and bearing RMS, or "not settled" with the
+    last quarter's figures."""
+    sep, bearing = formation_rms(f)
+    if sep is not None:
+        return f"{_length(sep, digits)} / {bearing:.{max(digits + 1, 2)}f}°"
+    last_sep, last_bearing = f.get("separation_error_rms_last_quarter_m"), f.get("bearing_error_rms_last_quarter_deg")
+    if last_sep is None:
+        return "—"
+    return f"not settled (last quarter {_length(last_sep, digits)} / {last_bearing:.{max(digits + 1, 2)}f}°)"
+
+
+def _length(x: float, digits: int = 1) -> str:
+    """Millimetres below a metre, metres above."""
+    return f"{1000 * x:.{digits}f} mm" if abs(x) < 1.0 else f"{x:.2f} m"
+
+
 def along_track_error(trace: FollowerTrace) -> np.ndarray:
     """How far ahead of its formation point the follower is along the leader's heading (m):
     for an abreast follower, what its bearing error is made of."""
@@ -252,23 +316,17 @@ def summarise(sim: SimRun) -> dict[str, Any]:
     for trace in sim.followers:
         sep, bearing = follower_errors(trace)
         body = [trace.array(k)[tail] for k in ("body_e1_m", "body_e2_m", "body_e3_rad")]
-        settle = None if sim.aborted else settling_time(sim.t_s, sep, bearing)
         along = along_track_error(trace)[tail]
         followers.append({
             "name": trace.name,
             "controller": trace.controller,
             "formation": trace.formation,
             "follows": trace.follows,
-            "separation_error_rms_m": _rms(sep[tail]),
-            "separation_error_max_m": float(np.max(np.abs(sep[tail]))),
-            "bearing_error_rms_deg": _rms(bearing[tail]),
-            "bearing_error_max_deg": float(np.max(np.abs(bearing[tail]))),
+            **formation_figures(sim.t_s, sep, bearing, stopped=sim.aborted is not None),
             "body_error_rms": [_rms(b) for b in body],
             "body_error_mean": [float(np.mean(b)) for b in body],
             "along_track_error_rms_m": _rms(along),
             "along_track_error_mean_m": float(np.mean(along)),
-            "settling_time_s": settle,
-            "converged": converged(sim.t_s, settle),
             "drive_torque_max_abs_n_m": float(np.max(np.abs(trace.array("tau_n_m")))),
             "steer_command_max_abs_rad": float(np.max(np.abs(trace.array("steer_cmd_rad")))),
             "nonfinite_commands": sim.nonfinite.get(trace.name),   # None: the robot reported nothing
@@ -315,13 +373,13 @@ def summary_table(result: dict[str, Any]) -> str:
     """The terminal summary of a run: the formation per follower, then each runtime's loop."""
     lines = [f"{result['scenario']}: {result['duration_s']:.0f} s simulated in {result['wall_s']:.2f} s "
              f"({result['realtime_factor']:.1f}x real time)", "",
-             "| follower | controller | separation RMS (mm) | bearing RMS (deg) | along-track mean (mm) | settled (s) "
+             "| follower | controller | separation / bearing RMS, settled window | along-track mean (mm) | settled (s) "
              "| non-finite |",
-             "|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|"]
     for f in result["followers"]:
         settle = f["settling_time_s"]
-        lines.append(f"| {f['name']} | {f['controller']} | {1000 * f['separation_error_rms_m']:.2f} | "
-                     f"{f['bearing_error_rms_deg']:.3f} | {1000 * f['along_track_error_mean_m']:+.1f} | "
+        lines.append(f"| {f['name']} | {f['controller']} | {formation_cell(f, 2)} | "
+                     f"{1000 * f['along_track_error_mean_m']:+.1f} | "
                      f"{'never' if settle is None else f'{settle:.1f}'} | {f['nonfinite_commands']} |")
     robots = {n: r for n, r in result.get("robots", {}).items() if "runtime" in r}
     if robots:
@@ -343,8 +401,12 @@ def compare_cell(follower: dict[str, Any], aborted: dict[str, Any] | None = None
     runner stopped (a plant that ran away: ``aborted``) is "lost", with who and when."""
     if aborted:
         return f"lost ({aborted.get('robot', '?')} ran away at {aborted.get('t_s', math.nan):.1f} s)"
-    return (f"{1000 * follower['separation_error_rms_m']:.3f} / {follower['bearing_error_rms_deg']:.4f} / "
-            f"{follower['drive_torque_max_abs_n_m']:.1f}" + ("" if follower["converged"] else " (not settled)"))
+    sep, bearing = formation_rms(follower)
+    if sep is None:
+        return (f"not settled ({1000 * follower['separation_error_rms_last_quarter_m']:.1f} / "
+                f"{follower['bearing_error_rms_last_quarter_deg']:.3f} last quarter) / "
+                f"{follower['drive_torque_max_abs_n_m']:.1f}")
+    return f"{1000 * sep:.3f} / {bearing:.4f} / {follower['drive_torque_max_abs_n_m']:.1f}"
 
 
 def compare_rows(records: list[dict[str, Any]]) -> dict[tuple[str, str], dict[str, str]]:
@@ -360,7 +422,7 @@ def compare_rows(records: list[dict[str, Any]]) -> dict[tuple[str, str], dict[st
 def compare_table(rows: dict[tuple[str, str], dict[str, str]], controllers: list[str]) -> str:
     """The ``compare`` command's markdown table: per (scenario, follower) its formation and
     one cell per controller (``compare_cell``, or "n/a" where the controller refused)."""
-    lines = ["cells: separation RMS (mm) / bearing RMS (deg) / peak drive torque (N m), last 25 % of the run", "",
+    lines = ["cells: separation RMS (mm) / bearing RMS (deg) over the settled window / peak drive torque (N m)", "",
              "| scenario | follower | formation | " + " | ".join(controllers) + " |",
              "|---|---|---|" + "---:|" * len(controllers)]
     for (name, follower), cells in rows.items():

@@ -74,7 +74,9 @@ def demo(tree: Path, pythonpath: Path | None, duration_s: float, out: Path) -> d
         row[f"{name} period mean (us)"] = sum(phases.values())
         if "period_us" in robot["runtime"]:           # the whole period's median (this tree's)
             row[f"{name} period p50 (us)"] = robot["runtime"]["period_us"]["p50"]
-    row.update({f"{f['name']} separation RMS (mm)": 1e3 * f["separation_error_rms_m"] for f in result["followers"]})
+    # the last quarter's RMS: the one figure every tree's result has (older ones call it separation_error_rms_m)
+    row.update({f"{f['name']} separation RMS, last quarter (mm)":
+                1e3 * f.get("separation_error_rms_last_quarter_m", f.get("separation_error_rms_m")) for f in result["followers"]})
     return row
 
 

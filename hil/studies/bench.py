@@ -109,7 +109,7 @@ def run(scenario_path: str | Path = DEFAULT_SCENARIO, repeat: int = 3) -> dict[s
         "controller_tick_us_p99_median": statistics.median(p99s),
         "step_costs": step_costs(sc),
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-        "followers": [{k: f[k] for k in ("name", "separation_error_rms_m", "bearing_error_rms_deg")}
+        "followers": [{k: f[k] for k in ("name", "separation_error_rms_settled_m", "bearing_error_rms_settled_deg")}
                       for f in result["followers"]],
     }
 
@@ -415,7 +415,7 @@ def runtime(seconds: float = 30.0, startup_seconds: float = 5.0) -> dict[str, An
                                   "control_us_p50": loop["control"]["run_us_p50"],
                                   "control_us_p99": loop["control"]["run_us_p99"],
                                   "sensors_us_mean": sensors_us, "cpu_fraction": cpu,
-                                  "separation_error_rms_m": f["separation_error_rms_m"]})
+                                  "separation_error_rms_settled_m": f["separation_error_rms_settled_m"]})
         rows[name] = {"followers": follower_rows,
                       "period_us_p50": float(np.mean([r["period_us_p50"] for r in follower_rows])),
                       "control_us_mean": float(np.mean([r["control_us_mean"] for r in follower_rows])),

@@ -51,7 +51,7 @@ import numpy as np
 from firmware_py.controllers import FORMATION_CONTROLLERS
 from firmware_py.kernel.tables import TableError, parse, pop_table
 from firmware_py.hil import scenario as scenario_mod
-from firmware_py.hil.run import sim
+from firmware_py.hil.run import results, sim
 from firmware_py.hil.world import plant as plant_model
 from firmware_py.hil.world.radio import RadioSpec
 
@@ -272,13 +272,16 @@ def run_job(camp: Campaign, job: tuple[int, int, str, dict[str, Any]]) -> dict[s
     index, sample_index, controller, sample = job
     sc = build_scenario(camp, controller, sample, sample_index)
     out = sim.run(sc)
-    worst = max(out.result["followers"], key=lambda f: f["separation_error_rms_m"])
-    sep, brg = worst["separation_error_rms_m"], worst["bearing_error_rms_deg"]
-    nonfinite = sum(f["nonfinite_commands"] for f in out.result["followers"])
-    success = (out.aborted is None and nonfinite == 0 and sep <= camp.success.separation_rms_m
-               and brg <= camp.success.bearing_rms_deg)
+    followers = out.result["followers"]
+    worst = max(followers, key=results.worst_rms)
+    sep, brg = results.formation_rms(worst)
+    nonfinite = sum(f["nonfinite_commands"] for f in followers)
+    success = (out.aborted is None and nonfinite == 0 and sep is not None and sep <= camp.success.separation_rms_m
+               and max(f["bearing_error_rms_settled_deg"] for f in followers) <= camp.success.bearing_rms_deg)
+    last = max(f["separation_error_rms_last_quarter_m"] or math.inf for f in followers)
     return {"job": index, "sample": sample_index, "controller": controller, **sample,
-            "separation_rms_m": sep if math.isfinite(sep) else None, "bearing_rms_deg": brg if math.isfinite(brg) else None,
+            "separation_rms_m": sep, "bearing_rms_deg": brg,
+            "separation_rms_last_quarter_m": last if math.isfinite(last) else None,
             "settling_time_s": worst["settling_time_s"], "success": bool(success), "aborted": out.aborted is not None,
             "nonfinite_commands": nonfinite, "min_separation_m": out.result["min_separation_between_robots_m"]}
 
@@ -322,7 +325,8 @@ def run(camp: Campaign, workers: int | None = None, scheduler: str | None = None
 
 
 def summarise(camp: Campaign, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per controller: success rate, separation RMS percentiles, worst case; ranked."""
+    """Per controller: success rate, percentiles of the worst follower's settled-window
+    separation RMS (infinite for a run that did not settle), worst case; ranked."""
     table = []
     for ctrl in camp.controllers:
         mine = [r for r in rows if r["controller"] == ctrl]
@@ -348,9 +352,10 @@ def summarise(camp: Campaign, rows: list[dict[str, Any]]) -> list[dict[str, Any]
 
 def markdown(camp: Campaign, summary: list[dict[str, Any]], wall_s: float, n_rows: int) -> str:
     def mm(x: float) -> str:
-        return "inf" if not math.isfinite(x) else f"{1000 * x:.2f}"
+        return "not settled" if not math.isfinite(x) else f"{1000 * x:.2f}"
     lines = [f"campaign {camp.name}: {n_rows} runs ({len(camp.samples)} {camp.mode.replace('_', ' ')} samples x "
-             f"{len(camp.controllers)} controllers), seed {camp.seed}, {wall_s:.0f} s; success = separation RMS <= "
+             f"{len(camp.controllers)} controllers), seed {camp.seed}, {wall_s:.0f} s; success = every follower settled "
+             f"(within 5 cm / 1 deg at least 10 s before the end) with a settled-window separation RMS <= "
              f"{1000 * camp.success.separation_rms_m:.0f} mm and bearing RMS <= {camp.success.bearing_rms_deg} deg",
              "", "| rank | controller | success | separation RMS p50 (mm) | p90 (mm) | worst (mm) | runaways | worst case |",
              "|---:|---|---:|---:|---:|---:|---:|---|"]
@@ -372,7 +377,8 @@ def plots(camp: Campaign, rows: list[dict[str, Any]], out_dir: str | Path) -> li
     out.mkdir(parents=True, exist_ok=True)
     written = []
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    data = [[max(r["separation_rms_m"] or 1e3, 1e-7) for r in rows if r["controller"] == c] for c in camp.controllers]
+    data = [[max(r["separation_rms_last_quarter_m"] or 1e3, 1e-7) for r in rows if r["controller"] == c]
+            for c in camp.controllers]
     ax.boxplot(data, tick_labels=camp.controllers, whis=(0, 100))
     ax.set_yscale("log")
     ax.axhline(camp.success.separation_rms_m, ls="--", c="k", lw=0.8)
@@ -388,10 +394,11 @@ def plots(camp: Campaign, rows: list[dict[str, Any]], out_dir: str | Path) -> li
         for ax, var in zip(axes[:, 0], varied):
             for c in camp.controllers:
                 mine = [r for r in rows if r["controller"] == c]
-                ax.scatter([r[var] for r in mine], [max(r["separation_rms_m"] or 1e3, 1e-7) for r in mine], s=8, label=c)
+                ax.scatter([r[var] for r in mine], [max(r["separation_rms_last_quarter_m"] or 1e3, 1e-7) for r in mine],
+                           s=8, label=c)
             ax.set_yscale("log")
             ax.set_xlabel(var)
-            ax.set_ylabel("sep RMS (m)")
+            ax.set_ylabel("sep RMS, last 25 % (m)")
         axes[0, 0].legend(fontsize=7, ncol=3)
         fig.tight_layout()
         written.append(out / "separation_vs_parameters.png")

@@ -13,7 +13,10 @@ at its default 10 ms of actuation latency) and keep that (``--configured``, the 
 measure it as they drive (``--identified``: ``[vehicle] identify_actuation``,
 ``estimator.actuator_id``), or are told (``--told``: ``[robot.vehicle] actuation_latency_s``
 is the delay plus those 10 ms, as a commissioning step test would measure it). A case
-*holds* when both followers' separation RMS over the run is under 0.1 m and no plant ran away.
+*holds* when no plant ran away and both followers settled (``firmware_py.hil.run.results``:
+within 5 cm / 1 deg from some time on, at least 10 s before the run's end); a cell is the
+worst follower's separation RMS over its settled window, or "not settled" with its RMS over
+the last quarter of the run.
 """
 
 from __future__ import annotations
@@ -32,7 +35,6 @@ from firmware_py.hil import SCENARIOS_DIR
 
 SCENARIO = SCENARIOS_DIR / "thesis-fullstack.toml"
 CONTROLLERS = CONTROLLER_NAMES
-HOLD_M = 0.1
 
 
 MODES = ("configured", "identified", "told")
@@ -55,12 +57,20 @@ def case(args: tuple[str, float, float] | tuple[str, float, float, str]) -> dict
         vehicle["actuation_latency_s"] = delay_s + ACTUATION_LATENCY_S
     for f in raw["followers"]:
         f["controller"] = controller
+    from firmware_py.hil.run import results
     run = sim.run(scenario.from_dict(raw, str(SCENARIO)))
-    worst = max(run.result["followers"], key=lambda f: f["separation_error_rms_m"])
-    return {"controller": controller, "delay_s": delay_s, "mode": mode, "separation_error_rms_m": worst["separation_error_rms_m"],
-            "bearing_error_rms_deg": worst["bearing_error_rms_deg"], "worst_follower": worst["name"],
-            "aborted": run.aborted["reason"] if run.aborted else None,
-            "holds": run.aborted is None and worst["separation_error_rms_m"] < HOLD_M}
+    followers = run.result["followers"]
+    worst = max(followers, key=lambda f: (results.worst_rms(f), f["separation_error_rms_last_quarter_m"] or 0.0))
+    return {"controller": controller, "delay_s": delay_s, "mode": mode, "duration_s": duration_s,
+            **{k: worst[k] for k in ("separation_error_rms_settled_m", "bearing_error_rms_settled_deg",
+                                     "separation_error_rms_last_quarter_m", "bearing_error_rms_last_quarter_deg",
+                                     "settling_time_s", "converged")},
+            "worst_follower": worst["name"], "aborted": run.aborted["reason"] if run.aborted else None,
+            "holds": run.aborted is None and all(f["converged"] for f in followers)}
+
+
+def _length(x: float) -> str:
+    return f"{1000 * x:.0f} mm" if x < 1 else f"{x:.1f} m"
 
 
 def table(rows: list[dict[str, Any]]) -> str:
@@ -71,8 +81,12 @@ def table(rows: list[dict[str, Any]]) -> str:
         cells = []
         for d in delays:
             r = next(x for x in rows if x["controller"] == c and x["delay_s"] == d)
-            sep = r["separation_error_rms_m"]
-            text = "ran away" if r["aborted"] else (f"{1000 * sep:.0f} mm" if sep < 1 else f"{sep:.1f} m")
+            if r["aborted"]:
+                text = "ran away"
+            elif r["holds"]:
+                text = _length(r["separation_error_rms_settled_m"])
+            else:
+                text = f"not settled ({_length(r['separation_error_rms_last_quarter_m'])})"
             cells.append(text if r["holds"] else f"**{text}**")
         lines.append(f"| {c} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -94,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     with ProcessPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
         rows = list(pool.map(case, cases))
     print(table(rows))
-    print(f"\nworst follower's separation RMS over {args.duration:g} s; bold: lost (>= {100 * HOLD_M:g} cm or ran away)")
+    print(f"\nworst follower's separation RMS over its settled window, {args.duration:g} s runs; bold: not settled "
+          f"(its RMS over the last quarter) or ran away")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1) + "\n")
     return 0

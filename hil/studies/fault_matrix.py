@@ -143,7 +143,7 @@ def run_case(args: tuple[int, str] | tuple[int, str, dict[str, Any]]) -> dict[st
             "effect": effect_text(faults[0]) if faults else "",
             "detected_after_s": max(det) if det else None, "back_after_s": back, "held_before": held_before,
             "min_separation_m": min_sep, "worst_command_n_m": worst_tau, "worst_steer_rad": worst_steer,
-            "separation_error_rms_m": max(f["separation_error_rms_m"] for f in followers),
+            "separation_error_rms_last_quarter_m": max(f["separation_error_rms_last_quarter_m"] for f in followers),
             "nonfinite_commands": nonfinite, "passed": not problems, "problems": problems}
 
 

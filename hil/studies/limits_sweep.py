@@ -9,7 +9,8 @@ configuration (``[robot.vehicle]``: a robot knows its own actuators' limits; the
 law that plans with them, ``mpc``, use them). The scenarios' settled steering is under
 0.03 rad (figure8-tight's 30 m lobes): the angle limits of 0.1 and 0.05 rad bind in the
 start-up transient and at every change of lobe. One cell per run: the worst follower's
-separation RMS (mm) and bearing RMS (deg) over the last quarter, or "lost" when the runner
+separation RMS (mm) and bearing RMS (deg) over its settled window (``firmware_py.hil.run.results``),
+or "not settled" with its RMS over the last quarter of the run, or "ran away" when the runner
 stopped a plant that ran away.
 """
 
@@ -23,7 +24,7 @@ from typing import Any
 from firmware_py.controllers import CONTROLLER_NAMES
 from firmware_py.hil import scenario as scenario_mod
 from firmware_py.hil import studies
-from firmware_py.hil.run import sim
+from firmware_py.hil.run import results, sim
 
 
 def limited(sc: scenario_mod.Scenario, slew_radps: float | None = None, steer_rad: float | None = None
@@ -42,9 +43,14 @@ def limited(sc: scenario_mod.Scenario, slew_radps: float | None = None, steer_ra
 def cell(result: dict[str, Any]) -> dict[str, Any]:
     if result.get("aborted"):
         return {"lost": True}
-    worst = max(result["followers"], key=lambda f: f["separation_error_rms_m"])
-    return {"lost": False, "separation_rms_mm": 1e3 * worst["separation_error_rms_m"],
-            "bearing_rms_deg": worst["bearing_error_rms_deg"]}
+    followers = result["followers"]
+    settled = all(f["converged"] for f in followers)
+    worst = max(followers, key=lambda f: (results.worst_rms(f), f["separation_error_rms_last_quarter_m"]))
+    return {"lost": False, "settled": settled,
+            "separation_rms_mm": 1e3 * worst["separation_error_rms_settled_m"] if settled else None,
+            "bearing_rms_deg": worst["bearing_error_rms_settled_deg"] if settled else None,
+            "separation_rms_last_quarter_mm": 1e3 * max(f["separation_error_rms_last_quarter_m"] for f in followers),
+            "bearing_rms_last_quarter_deg": max(f["bearing_error_rms_last_quarter_deg"] for f in followers)}
 
 
 def _cell_of(sc: scenario_mod.Scenario) -> dict[str, Any]:
@@ -70,15 +76,18 @@ def run(scenarios: list[str], slews: list[float], steers: list[float], workers: 
 def _cell_text(c: dict[str, Any]) -> str:
     if c["lost"]:
         return "**ran away**"
-    if c["separation_rms_mm"] >= 1000.0:          # off by a metre or more: the formation is lost
-        return f"**{c['separation_rms_mm'] / 1000:.1f} m**"
+    last = c["separation_rms_last_quarter_mm"]
+    if last >= 1000.0:                            # off by a metre or more: the formation is lost
+        return f"**not settled ({last / 1000:.1f} m)**"
+    if not c["settled"]:
+        return f"not settled ({last:.1f} / {c['bearing_rms_last_quarter_deg']:.3f})"
     return f"{c['separation_rms_mm']:.1f} / {c['bearing_rms_deg']:.3f}"
 
 
 def markdown(out: dict[str, Any]) -> str:
     ctl = out["controllers"]
-    lines = ["cells: worst follower's separation RMS (mm) / bearing RMS (deg), last 25 %; bold: a metre or more off, "
-             "or the plant ran away", "",
+    lines = ["cells: worst follower's separation RMS (mm) / bearing RMS (deg) over the settled window, or \"not settled\" "
+             "with the last 25 % of the run; bold: a metre or more off, or the plant ran away", "",
              "| scenario | limit | " + " | ".join(ctl) + " |", "|---|---|" + "---:|" * len(ctl)]
     for r in out["rows"]:
         unit = "rad/s slew" if r["limit"] == "slew_radps" else "rad steering"

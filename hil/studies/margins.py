@@ -17,8 +17,10 @@ under one of these conditions:
 * ``stall 300 ms / 5 s``: each follower's runtime stops for 300 ms every 5 s from 5 s
   (``loop_stall``) while its devices stream.
 
-A case *meets* the margins when both followers' separation RMS is at most 2 cm and their
-bearing RMS at most 0.5 deg (the last quarter of the run), and no plant ran away.
+A case *meets* the margins when no plant ran away and both followers settled
+(``firmware_py.hil.run.results``: within 5 cm / 1 deg from some time on, at least 10 s before
+the run's end) with a separation RMS of at most 2 cm and a bearing RMS of at most 0.5 deg over
+their settled window.
 """
 
 from __future__ import annotations
@@ -70,15 +72,25 @@ def case(args: tuple[str, str, float]) -> dict[str, Any]:
     from firmware_py.hil.run import sim
     controller, condition, duration_s = args
     run = sim.run(scenario.from_dict(scenario_raw(controller, condition, duration_s), str(SCENARIO)))
-    followers = [{"name": f["name"], "separation_error_rms_m": f["separation_error_rms_m"],
-                  "bearing_error_rms_deg": f["bearing_error_rms_deg"], "along_track_mean_m": f["along_track_error_mean_m"]}
+    followers = [{"name": f["name"], **{k: f[k] for k in FIGURES}, "along_track_mean_m": f["along_track_error_mean_m"]}
                  for f in run.result["followers"]]
     reacquisitions = {name: r["runtime"]["nav"]["reacquisitions"] for name, r in run.result["robots"].items()}
-    meets = run.aborted is None and all(f["separation_error_rms_m"] <= SEPARATION_M
-                                        and f["bearing_error_rms_deg"] <= BEARING_DEG for f in followers)
+    meets = run.aborted is None and all(f["converged"] and f["separation_error_rms_settled_m"] <= SEPARATION_M
+                                        and f["bearing_error_rms_settled_deg"] <= BEARING_DEG for f in followers)
     return {"controller": controller, "condition": condition, "duration_s": duration_s, "followers": followers,
             "reacquisitions": reacquisitions, "aborted": run.aborted["reason"] if run.aborted else None,
             "meets": meets}
+
+
+FIGURES = ("separation_error_rms_settled_m", "bearing_error_rms_settled_deg", "separation_error_rms_last_quarter_m",
+           "bearing_error_rms_last_quarter_deg", "settling_time_s", "converged")
+
+
+def _cell(f: dict[str, Any]) -> str:
+    if f["converged"]:
+        return f"{_length(f['separation_error_rms_settled_m'])} {f['bearing_error_rms_settled_deg']:.2f}°"
+    return (f"not settled ({_length(f['separation_error_rms_last_quarter_m'])} "
+            f"{f['bearing_error_rms_last_quarter_deg']:.2f}° last quarter)")
 
 
 def _length(m: float) -> str:
@@ -95,8 +107,7 @@ def table(rows: list[dict[str, Any]]) -> str:
             if r["aborted"]:
                 cells.append("**ran away**")
                 continue
-            text = " / ".join(f"{_length(f['separation_error_rms_m'])} {f['bearing_error_rms_deg']:.2f}°"
-                              for f in r["followers"])
+            text = " / ".join(_cell(f) for f in r["followers"])
             cells.append(text if r["meets"] else f"**{text}**")
         lines.append(f"| {c} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -115,8 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         rows = list(pool.map(case, cases))
     print(table(rows))
-    print(f"\nf1 / f2 separation and bearing RMS over the last quarter of {args.duration:g} s, one process, "
-          f"the honest world; bold: misses {1000 * SEPARATION_M:g} mm or {BEARING_DEG:g} deg")
+    print(f"\nf1 / f2 separation and bearing RMS over their settled window, {args.duration:g} s runs, one process, "
+          f"the honest world; bold: misses {1000 * SEPARATION_M:g} mm or {BEARING_DEG:g} deg, or did not settle")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1) + "\n")
     return 0

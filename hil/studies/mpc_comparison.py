@@ -14,7 +14,7 @@ from typing import Any
 
 THESIS_LAWS = ("backstepping_nn", "sdre", "sdre_nn", "lyapunov_nn")
 COMPARED = (*THESIS_LAWS, "mpc")
-HOLD_M = 0.1          # a limit is held when the worst follower stays within 10 cm
+HOLD_M = 0.1          # a limit is held when the worst follower's last-quarter RMS stays within 10 cm
 
 
 def _truth_cells(records: list[dict[str, Any]], plant: str) -> dict[str, list[dict[str, Any]]]:
@@ -28,7 +28,9 @@ def _truth_cells(records: list[dict[str, Any]], plant: str) -> dict[str, list[di
 
 
 def _sep(r: dict[str, Any]) -> float:
-    return math.inf if r.get("aborted") else r["separation_error_rms_m"]
+    """The settled-window separation RMS; infinite for a follower lost or not settled."""
+    sep = r.get("separation_error_rms_settled_m")
+    return math.inf if r.get("aborted") or sep is None else sep
 
 
 def rows(data: dict[str, Any]) -> list[tuple[str, str, dict[str, float], Callable[[float], str]]]:
@@ -36,7 +38,7 @@ def rows(data: dict[str, Any]) -> list[tuple[str, str, dict[str, float], Callabl
     out: list[tuple[str, str, dict[str, float], Callable[[float], str]]] = []
 
     def mm(x: float) -> str:
-        return "lost" if not math.isfinite(x) else f"{1000 * x:.2f} mm"
+        return "lost or not settled" if not math.isfinite(x) else f"{1000 * x:.2f} mm"
 
     if "truth" in data:
         records = data["truth"]["compare"]["records"]
@@ -85,7 +87,7 @@ def rows(data: dict[str, Any]) -> list[tuple[str, str, dict[str, float], Callabl
                         break
                     best = r["delay_s"]
                 held[k] = best
-            out.append((f"actuation delay held within 10 cm, {label}", "higher", held,
+            out.append((f"actuation delay held (both followers settled), {label}", "higher", held,
                         lambda x: "none" if x < 0 else f"{1000 * x:.0f} ms"))
     if "limits-sweep" in data:
         for kind, label, unit in (("slew_radps", "slowest steering slew", "rad/s"),
@@ -98,11 +100,11 @@ def rows(data: dict[str, Any]) -> list[tuple[str, str, dict[str, float], Callabl
                 best = math.inf
                 for v in sorted({r["value"] for r in rs}, reverse=True):
                     at = [r[k] for r in rs if r["value"] == v]
-                    if any(c["lost"] or c["separation_rms_mm"] > 1000 * HOLD_M for c in at):
+                    if any(c["lost"] or c["separation_rms_last_quarter_mm"] > 1000 * HOLD_M for c in at):
                         break
                     best = v
                 tightest[k] = best
-            out.append((f"{label} held (every sweep scenario within 10 cm)", "lower", tightest,
+            out.append((f"{label} held (every sweep scenario within 10 cm RMS over the last quarter)", "lower", tightest,
                         lambda x, unit=unit: "none" if not math.isfinite(x) else f"{x:g} {unit}"))
     if "bench-runtime" in data:
         ctl = data["bench-runtime"]["bench"]["controllers"]

@@ -5,15 +5,18 @@
 Each RUN_DIR is a HIL run's report folder (``sim ... --report DIR``: ``result.json`` and
 ``log/``) or a soak's output folder (``soak.json`` and ``log/``). Every follower of the run is
 replayed through the simulated plant (``firmware_py.hil.replay.through_plant``, the last run
-of its log) and its separation and bearing RMS (last quarter, against the followed robot's
-truth) set beside the live run's (the same figures, from the true poses). A follower is
-reproduced (``through_plant.reproduces``) when each figure is within a factor
-``REPRODUCE_FACTOR`` of the live one or within ``REPRODUCE_SEPARATION_M`` /
-``REPRODUCE_BEARING_DEG`` of it, whichever is looser, and the replay did not lose a follower
-that converged live. ``--controller C`` replays every follower with C instead, set beside
-``--live LIVE_DIR``, a live run of the same scenario with every follower on C: what a user
-trying a new law on a field day's logs relies on. Prints a markdown table; exit status 0 when
-every follower is reproduced.
+of its log) with the controller it flew. The replay *reproduces* the run
+(``through_plant.reproduces``) when the replayed plant's position and heading keep within
+``REPRODUCE_POSITION_M`` and ``REPRODUCE_HEADING_DEG`` (RMS over the run) of the recorded
+truth; its formation figures (settled-window RMS, against the followed robot's truth) stand
+beside the live run's, with their ratio, as a second column.
+
+``--controller C`` replays every follower with C instead: a what-if (what a user trying a new
+law on a field day's logs sees), set beside ``--live LIVE_DIR``, a live run of the same
+scenario with every follower on C. Such a row is never "reproduced": it shows how far the
+replayed plant went from the recorded truth and how its formation compares with the live C
+run's. Prints a markdown table; exit status 0 when every same-controller follower is
+reproduced.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from firmware_py.hil.replay import open_loop, through_plant
+from firmware_py.hil.run import results
 
 
 def live_result(run_dir: Path) -> dict[str, Any]:
@@ -36,23 +40,30 @@ def live_result(run_dir: Path) -> dict[str, Any]:
 
 
 def rows_of(run_dir: Path, controller: str | None = None, live_dir: Path | None = None) -> list[dict[str, Any]]:
+    flew = {f["name"]: f["controller"] for f in live_result(run_dir)["followers"]}
     live = live_result(live_dir or run_dir)
     rows = []
     for f in live["followers"]:
         replayed = through_plant.run(open_loop.load(run_dir / "log", f["name"]), controller)
         replayed.pop("trace")
-        rows.append({"run": str(run_dir) if live_dir is None else f"{run_dir} (live: {live_dir})", "follower": f["name"], "controller": replayed["controller"],
-                     "live_controller": f["controller"],
-                     "live_separation_rms_m": f["separation_error_rms_m"], "live_bearing_rms_deg": f["bearing_error_rms_deg"],
-                     "live_converged": f["converged"],
-                     "replay_separation_rms_m": replayed["separation_error_rms_m"],
-                     "replay_bearing_rms_deg": replayed["bearing_error_rms_deg"],
-                     "replay_converged": replayed["converged"], "scored_against": replayed["formation_scored_against"],
+        same = replayed["controller"] == flew.get(f["name"])
+        live_sep, _ = results.formation_rms(f)
+        replay_sep, _ = results.formation_rms(replayed)
+        rows.append({"run": str(run_dir), "live_run": str(live_dir or run_dir), "follower": f["name"],
+                     "controller": replayed["controller"], "flew": flew.get(f["name"]), "what_if": not same,
+                     "live": {k: f[k] for k in FIGURES}, "replayed": {k: replayed[k] for k in FIGURES},
+                     "separation_ratio": None if live_sep is None or replay_sep is None or live_sep == 0
+                     else replay_sep / live_sep,
+                     "scored_against": replayed["formation_scored_against"],
                      "pose_error_vs_truth_rms_m": replayed["pose_error_vs_truth_rms_m"],
                      "heading_error_vs_truth_rms_deg": replayed["heading_error_vs_truth_rms_deg"],
                      "aborted": replayed["aborted"],
-                     "reproduced": through_plant.reproduces(f, replayed)})
+                     "reproduced": None if not same else through_plant.reproduces(replayed)})
     return rows
+
+
+FIGURES = ("separation_error_rms_settled_m", "bearing_error_rms_settled_deg", "separation_error_rms_last_quarter_m",
+           "bearing_error_rms_last_quarter_deg", "settling_time_s", "converged")
 
 
 def table(rows: list[dict[str, Any]]) -> str:
@@ -61,15 +72,25 @@ def table(rows: list[dict[str, Any]]) -> str:
 
     def deg(x):
         return "—" if x is None else f"{x:.3f}°"
-    lines = ["| run | follower | live | replayed through the plant | plant vs recorded truth (position / heading RMS) | reproduced |",
-             "|---|---|---:|---:|---:|---|"]
+    what_if = any(r["what_if"] for r in rows)
+    head = ("| run | follower | replayed plant vs recorded truth (position / heading RMS, the run) | "
+            + ("live run of the replayed controller" if what_if else "live") + " | replayed through the plant | "
+            "replayed / live separation | " + ("what-if |" if what_if else "reproduced |"))
+    lines = [head, "|---|---|---:|---:|---:|---:|---|"]
     for r in rows:
-        name = r["controller"] if r["controller"] == r["live_controller"] else f"{r['controller']} (live {r['live_controller']})"
+        name = r["controller"] if not r["what_if"] else f"{r['controller']} (flew {r['flew']})"
+        ratio = "—" if r["separation_ratio"] is None else f"{r['separation_ratio']:.2f}"
+        if r["what_if"]:
+            verdict = "lost" if r["aborted"] else "what-if"
+        else:
+            verdict = {True: "yes", False: "NO", None: "no truth"}[r["reproduced"]]
         lines.append(f"| {r['run']} | {r['follower']} `{name}` | "
-                     f"{mm(r['live_separation_rms_m'])} / {deg(r['live_bearing_rms_deg'])} | "
-                     f"{mm(r['replay_separation_rms_m'])} / {deg(r['replay_bearing_rms_deg'])} | "
                      f"{mm(r['pose_error_vs_truth_rms_m'])} / {deg(r['heading_error_vs_truth_rms_deg'])} | "
-                     f"{'yes' if r['reproduced'] else 'NO'} |")
+                     f"{results.formation_cell(r['live'])} | {results.formation_cell(r['replayed'])} | {ratio} | "
+                     f"{verdict} |")
+    lines += ["", f"Reproduced: the replayed plant within {1000 * through_plant.REPRODUCE_POSITION_M:.0f} mm and "
+              f"{through_plant.REPRODUCE_HEADING_DEG:g}° (RMS over the run) of the recorded truth. Formation cells: "
+              f"separation / bearing RMS over the settled window."]
     return "\n".join(lines)
 
 
@@ -89,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(rows, indent=1))
-    return 0 if all(r["reproduced"] for r in rows) else 1
+    return 0 if all(r["reproduced"] for r in rows if not r["what_if"]) else 1
 
 
 if __name__ == "__main__":

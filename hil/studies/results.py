@@ -70,6 +70,10 @@ def command_text(step: Step) -> str:
 
 # --- renderers: (the entry's data, every record by name) -> markdown ---------------------
 
+def _settled_mm(x: float, digits: int) -> str:
+    return "not settled" if x == float("inf") else f"{1000 * x:.{digits}f}"
+
+
 def _mm(x: float | None) -> str:
     if x is None:
         return "—"
@@ -78,22 +82,35 @@ def _mm(x: float | None) -> str:
 
 def render_fullstack(data: dict[str, Any], _: Any) -> str:
     res = data["run"]
-    lines = ["| follower | controller | separation RMS | bearing RMS | along-track mean | peak torque (N m) |",
-             "|---|---|---:|---:|---:|---:|"]
+    lines = ["| follower | controller | settled after | separation / bearing RMS, settled window | "
+             "separation / bearing RMS, last quarter | along-track mean | peak torque (N m) |",
+             "|---|---|---:|---:|---:|---:|---:|"]
     for f in res["followers"]:
-        lines.append(f"| {f['name']} | `{f['controller']}` | {_mm(f['separation_error_rms_m'])} | "
-                     f"{f['bearing_error_rms_deg']:.3f}° | {1000 * f['along_track_error_mean_m']:+.1f} mm | "
+        settled = f"{f['settling_time_s']:.1f} s" if f["converged"] else "not settled"
+        lines.append(f"| {f['name']} | `{f['controller']}` | {settled} | {_pair(f, 'settled')} | "
+                     f"{_pair(f, 'last_quarter')} | {1000 * f['along_track_error_mean_m']:+.1f} mm | "
                      f"{f['drive_torque_max_abs_n_m']:.1f} |")
-    return "\n".join(lines)
+    return "\n".join(lines) + f"\n\n{res['duration_s']:g} s run."
+
+
+def _pair(f: dict[str, Any], window: str) -> str:
+    sep, bearing = f[f"separation_error_rms_{window}_m"], f[f"bearing_error_rms_{window}_deg"]
+    return "—" if sep is None else f"{_mm(sep)} / {bearing:.3f}°"
 
 
 def render_thesis(data: dict[str, Any], _: Any) -> str:
-    lines = ["| scenario | controller | separation RMS (mm) | bearing RMS (°) | peak torque (N m) | settled after (s) |",
+    lines = ["| scenario | controller | separation RMS, settled window (mm) | bearing RMS, settled window (°) | "
+             "peak torque (N m) | settled after (s) |",
              "|---|---|---:|---:|---:|---:|"]
     for r in data["compare"]["records"]:
-        settled = f"{r['settling_time_s']:.1f}" if r["converged"] and r["settling_time_s"] is not None else "not settled"
-        lines.append(f"| {r['scenario']} | `{r['controller']}` | {1000 * r['separation_error_rms_m']:.3f} | "
-                     f"{r['bearing_error_rms_deg']:.4f} | {r['drive_torque_max_abs_n_m']:.1f} | {settled} |")
+        if r["converged"]:
+            sep, bearing = f"{1000 * r['separation_error_rms_settled_m']:.3f}", f"{r['bearing_error_rms_settled_deg']:.4f}"
+            settled = f"{r['settling_time_s']:.1f}"
+        else:
+            sep = f"not settled ({1000 * r['separation_error_rms_last_quarter_m']:.3f} last quarter)"
+            bearing, settled = f"{r['bearing_error_rms_last_quarter_deg']:.4f}", "not settled"
+        lines.append(f"| {r['scenario']} | `{r['controller']}` | {sep} | {bearing} | "
+                     f"{r['drive_torque_max_abs_n_m']:.1f} | {settled} |")
     return "\n".join(lines)
 
 
@@ -117,7 +134,9 @@ DELAY_MODES = (("configured", "Not told (the robots' config at its default 10 ms
 def render_delay(data: dict[str, Any], _: Any) -> str:
     from firmware_py.hil.studies import delay_margin
     parts = [f"{text}\n\n{delay_margin.table(data[mode])}" for mode, text in DELAY_MODES if mode in data]
-    return "\n\n".join(parts) + "\n\nCells: the worst follower's separation RMS over the run; bold: 10 cm or more, or lost."
+    return "\n\n".join(parts) + ("\n\nCells: the worst follower's separation RMS over its settled window (both settled "
+                                  "within 5 cm / 1° at least 10 s before the end of the 60 s run); bold: a follower not "
+                                  "settled (its RMS over the last quarter), or the plant ran away.")
 
 
 def render_limits(data: dict[str, Any], _: Any) -> str:
@@ -140,16 +159,17 @@ def render_campaign(data: dict[str, Any], _: Any) -> str:
         if key not in data:
             continue
         c = data[key]
-        lines = [text, "", "| controller | success (thesis plant / single-track plant) | separation RMS p50 / p90 (mm) "
-                 "| lost (ran away) |", "|---|---:|---:|---:|"]
+        lines = [text, "", "| controller | success (thesis plant / single-track plant) | separation RMS p50 / p90, "
+                 "settled window (mm) | lost (ran away) |", "|---|---:|---:|---:|"]
         for t in sorted(c["summary"], key=lambda t: t["rank"]):
             plants = " / ".join(f"{100 * t['success_by_plant'][m]:.0f} %" for m in ("thesis", "single_track")
                                 if m in t["success_by_plant"])
             lines.append(f"| `{t['controller']}` | {100 * t['success_rate']:.0f} % ({plants}) | "
-                         f"{1000 * t['separation_rms_m_p50']:.1f} / {1000 * t['separation_rms_m_p90']:.0f} | "
+                         f"{_settled_mm(t['separation_rms_m_p50'], 1)} / {_settled_mm(t['separation_rms_m_p90'], 0)} | "
                          f"{t['aborted']} |")
         runs = len(c["rows"])
-        lines.append(f"\n{runs} runs, seed {c['seed']}.")
+        lines.append(f"\n{runs} runs of {c.get('duration_s', 60):g} s, seed {c['seed']}. Success: every follower settled "
+                     f"(within 5 cm / 1° at least 10 s before the end) with a settled-window RMS of at most 5 cm / 1°.")
         parts.append("\n".join(lines))
     return "\n\n".join(parts)
 

@@ -110,8 +110,9 @@ def robot_row(result: dict[str, Any], robots: dict[str, Any], name: str) -> dict
            "notes": rt.get("notes", [])}
     follower = next((f for f in result["followers"] if f["name"] == name), None)
     if follower is not None:
-        row.update(separation_rms_mm=1e3 * follower["separation_error_rms_m"],
-                   bearing_rms_deg=follower["bearing_error_rms_deg"])
+        sep, bearing = follower["separation_error_rms_settled_m"], follower["bearing_error_rms_settled_deg"]
+        row.update(separation_rms_settled_mm=None if sep is None else 1e3 * sep, bearing_rms_settled_deg=bearing,
+                   separation_rms_last_quarter_mm=1e3 * follower["separation_error_rms_last_quarter_m"])
     return row
 
 

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from firmware_py.hil import SCENARIOS_DIR
+from firmware_py.hil.run import results
 from firmware_py.onboard.runtime import WINDOW_S
 
 SCENARIO = SCENARIOS_DIR / "thesis-fullstack.toml"
@@ -135,8 +136,8 @@ def table(report: dict[str, Any]) -> str:
                      f"{t['p99_slope_us_per_h']:+.0f} | {t['overruns_per_min_first']:.1f} / {t['overruns_per_min_last']:.1f} | "
                      f"{t['skipped_total']} |")
     for f in report["followers"]:
-        lines.append(f"\n{f['name']} ({f['controller']}): separation RMS {1000 * f['separation_error_rms_m']:.1f} mm, "
-                     f"non-finite {f['nonfinite_commands']}")
+        lines.append(f"\n{f['name']} ({f['controller']}): separation / bearing RMS {results.formation_cell(f)} over the "
+                     f"settled window, non-finite {f['nonfinite_commands']}")
     return "\n".join(lines)
 
 

@@ -83,7 +83,8 @@ def run_cost(run: results.SimRun) -> float:
         tau, u = tr.array("tau_n_m"), tr.array("steer_cmd_rad")
         at_limit = (np.abs(tau) >= 0.999 * p.drive_torque_limit_n_m) | (np.abs(u) >= 0.999 * p.steer_limit_rad)
         settle = f["settling_time_s"] if f["settling_time_s"] is not None else run.scenario.duration_s
-        costs.append(math.log1p(f["separation_error_rms_m"] / 0.01 + f["bearing_error_rms_deg"] / 0.1)
+        # the last quarter's RMS: defined for every run, so that the search sees a slope
+        costs.append(math.log1p(f["separation_error_rms_last_quarter_m"] / 0.01 + f["bearing_error_rms_last_quarter_deg"] / 0.1)
                      + settle / run.scenario.duration_s
                      + 0.1 * (float(np.sqrt(np.mean(tau[tail] ** 2))) / 10.0 + float(np.sqrt(np.mean(u[tail] ** 2))) / 0.6)
                      + 2.0 * float(np.mean(at_limit)))

@@ -129,6 +129,22 @@ class EncoderDevice:
         self._out += data
 
 
+def sensed(t_us: int, state: tuple[float, ...], rate: tuple[float, ...], lever_m: float, length_m: float) -> Truth:
+    """What the MNAV senses of a plant at ``t_us``: ``state`` is the plant's (x, y, heading, v,
+    phi) of the CG (the single-track plant's also its yaw rate and slip angle: the CG's
+    velocity along heading + slip), ``rate`` its time derivative; the device ``lever_m`` ahead."""
+    x, y, th, v, phi = state[:5]
+    w, accel = rate[2], rate[3]
+    if len(state) > 6:                                   # single track: yaw rate and slip are states
+        yaw_accel, slip = rate[5], state[6]
+    else:
+        yaw_accel, slip = (accel * math.tan(phi) + v * rate[4] / math.cos(phi) ** 2) / length_m, 0.0
+    course = th + slip
+    vel_e = v * math.cos(course) - lever_m * w * math.sin(th)
+    vel_n = v * math.sin(course) + lever_m * w * math.cos(th)
+    return Truth(t_us, x, y, th, v, accel, w, vel_e, vel_n, lever_m, yaw_accel)
+
+
 class RobotDevices:
     """A robot's MNAV, encoder and Maestro; ``sense`` before the runtime's tick, ``plant_inputs``
     after it."""
@@ -143,24 +159,18 @@ class RobotDevices:
         self.encoder = EncoderDevice(wheel_radius_m)
         self.maestro = MaestroEmulator(actuator_map)
         self.actuators = Actuators(actuator_map, actuator_errors)     # the ESC and servo on its outputs
+        self.truth: Truth | None = None                 # what the devices sensed last (``sense``)
 
     def sense(self, t_us: int, state: tuple[float, ...], rate: tuple[float, ...], lever_m: float,
               length_m: float) -> None:
-        """Emit what the devices send at ``t_us``: ``state`` is the plant's (x, y, heading, v,
-        phi) of the CG (the single-track plant's also its yaw rate and slip angle: the CG's
-        velocity along heading + slip) and ``rate`` its time derivative."""
-        x, y, th, v, phi = state[:5]
-        w, accel = rate[2], rate[3]
-        if len(state) > 6:                                   # single track: yaw rate and slip are states
-            yaw_accel, slip = rate[5], state[6]
-        else:
-            yaw_accel, slip = (accel * math.tan(phi) + v * rate[4] / math.cos(phi) ** 2) / length_m, 0.0
-        course = th + slip
-        vel_e = v * math.cos(course) - lever_m * w * math.sin(th)
-        vel_n = v * math.sin(course) + lever_m * w * math.cos(th)
-        self.mnav.update(Truth(t_us, x, y, th, v, accel, w, vel_e, vel_n, lever_m, yaw_accel))
+        """Emit what the devices send at ``t_us``: ``state`` is the plant's (``sensed``) and
+        ``rate`` its time derivative."""
+        self.truth = sensed(t_us, state, rate, lever_m, length_m)
+        self.mnav.update(self.truth)
+        slip = state[6] if len(state) > 6 else 0.0
         kappa = min(max(self._drive_n_m * self.wheel_slip_per_n_m, -MAX_WHEEL_SLIP), MAX_WHEEL_SLIP)
-        self.encoder.update(t_us, v * math.cos(slip) * (1.0 + kappa))   # the body's longitudinal speed, slipping
+        # the body's longitudinal speed, slipping
+        self.encoder.update(t_us, state[3] * math.cos(slip) * (1.0 + kappa))
 
     def plant_inputs(self, t_us: int) -> DriveCommand:
         """What the ESC and servo make of the Maestro's pulses at ``t_us``."""
