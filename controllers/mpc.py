@@ -32,7 +32,9 @@ it is configured or selected), set up afresh each tick (the same sparsity; the l
 the memory holds the last plan, not a solver) and warm-started from the last plan shifted by
 one step. Its budget is ``max_iter`` iterations (deterministic: a HIL run is the same on any
 machine); a solve that ends without ``solved`` falls back to the last plan shifted, for at most
-``fallback_hold_s``, then a safe stop (no torque, steering neutral); both counted.
+``fallback_hold_s``, then a safe stop (no torque, the steering turned back towards neutral
+within its slew limit); both counted. Every command, the fallbacks' included, keeps the
+steering's slew limit.
 """
 
 from __future__ import annotations
@@ -273,7 +275,10 @@ def step(follower: VehicleState, leader: LeaderState, setpoint: FormationSetpoin
         new_plan, t_plan = shifted, memory.t_plan_us
         fallbacks += 1
     else:
-        tau, u = 0.0, 0.0
+        # the safe stop: no drive torque, the wheels turned back towards straight no faster
+        # than the steering's own slew limit allows in a period
+        step = model.steer_rate_limit_radps * params.nominal_dt_s
+        tau, u = 0.0, max(-step, min(step, 0.0 - last_steer)) + last_steer
         new_plan, t_plan = None, memory.t_plan_us
         safe += 1
     internals = {"e1_m": err.e1_m, "e2_m": err.e2_m, "e3_rad": err.e3_rad, "v_fd_mps": ff.v_fd, "phi_fd_rad": ff.phi_fd,

@@ -131,7 +131,7 @@ class WorldSpec:
 
 
 ROBOT_TABLES = ("vehicle", "calibration", "estimator", "link", "failsafe")
-ROBOT_LINK_KEYS = ("latency_floor_s", "leader_timing", "timesync_rate_hz")
+ROBOT_LINK_KEYS = ("broadcast_rate_hz", "latency_floor_s", "leader_timing", "timesync_rate_hz")
 
 
 @dataclass(frozen=True)
@@ -139,8 +139,9 @@ class RobotTables:
     """``[robot]``: what every robot's configuration says beyond the shipped defaults, in the
     robot config's own tables (``deploy/robot.toml``): ``[robot.vehicle]`` (the body and limits
     its controllers and filter are designed with), ``[robot.calibration]``,
-    ``[robot.estimator]``, ``[robot.failsafe]`` and ``[robot.link]`` (``latency_floor_s``,
-    ``leader_timing``, ``timesync_rate_hz``). The world (``[plant]``, ``[radio]``,
+    ``[robot.estimator]``, ``[robot.failsafe]`` and ``[robot.link]`` (``broadcast_rate_hz``:
+    how often a robot others follow sends its state; ``latency_floor_s``, ``leader_timing``,
+    ``timesync_rate_hz``). The world (``[plant]``, ``[radio]``,
     ``[sensors]``, ``[world]``, ``[actuators]``) is never copied into a robot: a robot knows
     what its config says and nothing else."""
 
@@ -149,6 +150,11 @@ class RobotTables:
 
     def model(self) -> VehicleModel:
         return vehicle_model(self.vehicle)
+
+    def broadcast_rate_hz(self) -> float:
+        """How often a robot others follow broadcasts its state: ``[robot.link]``, else the
+        shipped default."""
+        return float(self.tables.get("link", {}).get("broadcast_rate_hz", robot_config_mod.LinkTable().broadcast_rate_hz))
 
 
 def robot_tables(robot_t: dict[str, Any], source: str) -> RobotTables:
@@ -408,7 +414,6 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         if not isinstance(radio_t, dict):
             raise ScenarioError(f"{source} radio: expected a table")
         radio = parse(TABLES["radio"], radio_t, f"{source} [radio]")
-        _positive(radio.rate_hz, f"{source} [radio] rate_hz")
         if radio.latency_s < 0.0:
             raise ScenarioError(f"{source} [radio] latency_s: must not be negative")
         if not 0.0 <= radio.loss_fraction < 1.0:

@@ -39,8 +39,9 @@ def test_every_command_keeps_the_limits_whatever_the_state(dx, dy, dth, v, phi, 
     out = mpc.step(_own(dx, dy, dth, v, phi), LEADER, SETPOINT, PARAMS, memory)
     tau, u = out.command.tau_drive_n_m, out.command.steer_cmd_rad
     assert math.isfinite(tau) and math.isfinite(u)
+    step, tol = m.steer_rate_limit_radps * PARAMS.nominal_dt_s, 1e-12
+    assert abs(u - last) <= step + tol                  # the fallbacks too
     if out.internals["qp_solved"]:
-        step, tol = m.steer_rate_limit_radps * PARAMS.nominal_dt_s, 1e-12
         assert abs(tau) <= m.drive_torque_limit_n_m + tol and abs(u) <= m.steer_limit_rad + tol
         assert abs(u - last) <= step + tol
         plan = out.memory.plan
@@ -78,6 +79,17 @@ def test_a_solve_that_fails_falls_back_to_the_shifted_plan_then_stops():
         mem = out.memory
     assert out.internals["safe_stops"] >= 1 and out.command.tau_drive_n_m == 0.0 and out.command.steer_cmd_rad == 0.0
     assert mem.fallbacks == 25                  # 0.5 s of the shifted plan at 50 Hz (ticks 1..25)
+
+
+def test_the_safe_stop_turns_the_wheels_back_within_the_slew_limit():
+    """With no plan to fall back on and the wheels turned hard, the safe stop steps the
+    steering towards neutral by at most the slew limit per period, not at once."""
+    starved = dataclasses.replace(PARAMS, gains=dataclasses.replace(PARAMS.gains, max_iter=1, eps=1e-12))
+    memory = dataclasses.replace(mpc.init(PARAMS, 0), last_steer_rad=0.5)
+    out = mpc.step(_own(0.5), LEADER, SETPOINT, starved, memory)
+    step = PARAMS.model.steer_rate_limit_radps * PARAMS.nominal_dt_s
+    assert out.internals["safe_stops"] == 1 and out.command.tau_drive_n_m == 0.0
+    assert out.command.steer_cmd_rad == pytest.approx(0.5 - step)
 
 
 def test_gains_that_cannot_work_are_refused():

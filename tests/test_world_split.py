@@ -1,7 +1,9 @@
 """The world apart from the robots: a HIL robot is configured with the shipped defaults and
 the scenario's ``[robot]`` tables, never with a value of the simulated world. Changing every
 world figure of a scenario -- plant, radio channel, GPS errors, clocks, actuators, the
-plant's start -- leaves every robot's configuration and its start-up state unchanged."""
+plant's start -- leaves every robot's configuration and its start-up state unchanged, in
+every run mode: one process, robot processes (the configuration each is started with) and
+truth mode (the robot cores' specs)."""
 
 import tomllib
 from pathlib import Path
@@ -37,7 +39,6 @@ def other_world(raw: dict) -> dict:
     out = dict(raw)
     for table, values in OTHER_WORLD.items():
         out[table] = {**raw.get(table, {}), **values}
-    out["radio"]["rate_hz"] = raw["radio"]["rate_hz"]      # the robots' broadcast rate: their setting
     for f in out["followers"]:                              # where the plants start
         f["initial_error"] = {"along_m": 1.0, "across_m": -0.3, "heading_rad": 0.2}
     out["leader"] = {**raw["leader"], "radius_m": 20.0}     # a tighter turn: another start steering
@@ -58,12 +59,31 @@ def without_mission(configs: dict[str, dict]) -> dict[str, dict]:
     return {name: {k: v for k, v in raw.items() if k != "leader"} for name, raw in configs.items()}
 
 
-def test_no_robot_config_value_comes_from_the_world():
+def process_configs(sc: scenario.Scenario, run_dir: Path) -> dict[str, dict]:
+    """What each robot process of a real-time run is started with."""
+    from firmware_py.hil.run import processes
+    return {name: processes.process_config(raw, run_dir, name) for name, raw in fleet_configs(sc).items()}
+
+
+def truth_specs(raw: dict) -> dict[str, dict]:
+    """The truth-mode robot cores' specs (less the leader's trajectory: the scenario's path)."""
+    import dataclasses
+    raw = {k: v for k, v in raw.items() if k not in ("sensors", "world", "actuators")}
+    raw["plant"] = {k: v for k, v in raw["plant"].items() if k != "actuation_delay_s"}
+    sc = scenario.from_dict(raw, "truth")
+    return {spec.name: {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec) if f.name != "trajectory"}
+            for spec in sim.robot_specs(sc, sim.build_trajectory(sc))}
+
+
+def test_no_robot_config_value_comes_from_the_world(tmp_path):
     kind = scenario.from_dict(base_raw(), "base")
     other = scenario.from_dict(other_world(base_raw()), "other world")
     assert other.plant != kind.plant and other.radio != kind.radio and other.world != kind.world
     a, b = fleet_configs(kind), fleet_configs(other)
     assert without_mission(a) == without_mission(b)
+    assert without_mission(process_configs(kind, tmp_path)) == without_mission(process_configs(other, tmp_path))
+    for raw in process_configs(kind, tmp_path).values():          # the encoder's latency: the robot measures it
+        assert robot_config.from_dict(raw, "robot process").calibration == robot_config.CalibrationTable()
     robot_tables = base_raw()["robot"]
     for raw in a.values():
         cfg = robot_config.from_dict(raw, "hil robot")
@@ -72,6 +92,28 @@ def test_no_robot_config_value_comes_from_the_world():
         assert cfg.estimator.gps_pos_sigma_m == robot_tables["estimator"]["gps_pos_sigma_m"]
         assert cfg.vehicle == robot_config.VehicleTable()
     assert kind.controller_model() == other.controller_model()
+
+
+def test_truth_mode_robots_are_told_nothing_of_the_world():
+    base = base_raw()
+    assert truth_specs(base) == truth_specs(other_world(base))
+    spec = truth_specs(base)["f1"]
+    assert spec["steer_rate_limit_radps"] == robot_config.VehicleTable().steer_rate_limit_radps
+    assert truth_specs(base)["leader"]["leader_rate_hz"] == robot_config.LinkTable().broadcast_rate_hz
+    assert spec["leader_rate_hz"] == 0.0                                # nobody follows f1
+
+
+def test_the_broadcast_rate_is_the_robots_own_setting(tmp_path):
+    raw = base_raw()
+    raw["robot"].setdefault("link", {})["broadcast_rate_hz"] = 10.0
+    sc = scenario.from_dict(raw, "robot broadcast")
+    configs = fleet_configs(sc)
+    assert configs["leader"]["link"]["broadcast_rate_hz"] == 10.0      # followed: its configured rate
+    assert configs["f2"]["link"]["broadcast_rate_hz"] == 0.0           # nobody follows f2
+    raw = base_raw()
+    raw["radio"]["rate_hz"] = 10.0                                     # not the channel's to say
+    with pytest.raises(scenario.ScenarioError, match=r"\[radio\].*rate_hz"):
+        scenario.from_dict(raw, "channel rate")
 
 
 def test_robot_tables_reach_every_robot_and_nothing_else():
@@ -87,13 +129,16 @@ def test_robot_tables_reach_every_robot_and_nothing_else():
 
 
 @pytest.mark.parametrize("world", ["base", "other"])
-def test_robots_start_with_what_they_know_not_the_plants_state(world):
+@pytest.mark.parametrize("mode", ["emulated", "truth"])
+def test_robots_start_with_what_they_know_not_the_plants_state(world, mode):
     raw = base_raw() if world == "base" else other_world(base_raw())
+    if mode == "truth":
+        raw = {k: v for k, v in raw.items() if k not in ("sensors", "world", "actuators")}
     sc = scenario.from_dict(raw, world)
     traj = sim.build_trajectory(sc)
     states = sim.initial_states(sc, traj)
     assert any(abs(s[4]) > 1e-3 for s in states.values())          # the plants' wheels are turned
-    stack = fullstack.FullStack(sc, sim.system_ids(sc))
+    stack = sim.make_stack(sc, traj)
     try:
         for robot in stack.robots.values():
             assert robot._applied_steer is None                   # no start steering given: the servo's own
@@ -106,6 +151,6 @@ def test_world_tables_are_refused_as_robot_tables():
     raw["robot"] = {"radio": {"latency_s": 0.02}}
     with pytest.raises(scenario.ScenarioError, match=r"\[robot\] radio"):
         scenario.from_dict(raw, "leak")
-    raw["robot"] = {"link": {"broadcast_rate_hz": 5.0}}
-    with pytest.raises(scenario.ScenarioError, match=r"\[robot\] link broadcast_rate_hz"):
+    raw["robot"] = {"link": {"tlog_dir": "/tmp"}}
+    with pytest.raises(scenario.ScenarioError, match=r"\[robot\] link tlog_dir"):
         scenario.from_dict(raw, "leak")

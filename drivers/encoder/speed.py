@@ -41,8 +41,13 @@ count in s (else the next edge would have arrived), so the estimate is limited t
 clipping a wheel that is still turning: a real encoder's states are not all one count wide
 (the HEDS-5500 datasheet allows a state-width error of some 35 electrical degrees, so a state
 can be ~1.4 counts wide: ``widest_state_counts``), and an edge's stamp becomes visible only
-after the interrupt latency or the sampling period (``edge_latency_s``), so the bound is
-``widest_state_counts / (s - edge_latency_s)``. For polled counts there is no latency and
+after the interrupt latency or the sampling period, so the bound is
+``widest_state_counts / (s - latency)``. The latency is measured as the wheel turns: while
+edges come less than ``DENSE_EDGE_S`` apart, the newest edge seen at an update is about as
+old as the path from the encoder to the reader is long, so its age then is a sample of that
+latency; the latency used is the largest of the last ``LATENCY_SAMPLES`` samples, and never
+less than ``edge_latency_s`` (the configured floor: an interrupt's). For polled counts there
+is no latency and
 s runs from the poll that first saw the current count (no earlier than the edge). After
 ``stop_timeout_s`` without an edge the speed is 0: speeds below one count per
 ``stop_timeout_s`` (1.8 mm/s at 0.25 s) read as standing still.
@@ -60,6 +65,8 @@ from firmware_py.kernel import thesis_robot
 from firmware_py.kernel.messages import WheelSpeed
 
 WHEEL_RADIUS_M = thesis_robot.WHEEL_RADIUS_M
+DENSE_EDGE_S = 0.001            # edges this close: the newest one's age at a read is the path's latency
+LATENCY_SAMPLES = 250           # the latency is the largest of this many recent samples (5 s at 50 Hz)
 
 
 class SpeedError(EncoderError):
@@ -115,7 +122,8 @@ class SpeedEstimator:
         self._stop_us = stop_timeout_s * 1e6
         self.stop_timeout_s = stop_timeout_s
         self.widest_state_counts = widest_state_counts
-        self._latency_us = edge_latency_s * 1e6
+        self._floor_us = self._latency_us = edge_latency_s * 1e6
+        self._latency_samples: deque[float] = deque(maxlen=LATENCY_SAMPLES)
         self.method = ""
         self.timed = False        # the last estimate had a time base (see ``update``)
         self._edges: deque[tuple[int, int]] = deque()     # (edge time, count after it)
@@ -144,6 +152,8 @@ class SpeedEstimator:
             edge_us = int(last_edge_t_us)
             if self._edges and edge_us < self._edges[-1][0]:
                 self._edges.clear()                       # the source's clock or history restarted
+            elif self._edges and edge_us != self._edges[-1][0]:
+                self._measure_latency(t_us, edge_us, count)
             self._remember(self._edges, edge_us, count)
 
         if last_edge_t_us is not None and len(self._edges) >= 2:
@@ -167,6 +177,19 @@ class SpeedEstimator:
         dpc = self.distance_per_count_m
         return WheelSpeed(t_us, rate_cps * dpc, count * dpc, min(1.0, max(0.0, float(quality))),
                           max(0.0, (t_us - centre_us) * 1e-6))
+
+    @property
+    def latency_s(self) -> float:
+        """The edges' latency the stop bound allows for (measured, at least the floor)."""
+        return self._latency_us * 1e-6
+
+    def _measure_latency(self, t_us: int, edge_us: int, count: int) -> None:
+        """A new newest edge at a read: with dense edges, its age is a latency sample."""
+        prev_us, prev_count = self._edges[-1]
+        counts = abs(count - prev_count)
+        if counts and (edge_us - prev_us) <= DENSE_EDGE_S * 1e6 * counts and t_us >= edge_us:
+            self._latency_samples.append(float(t_us - edge_us))
+            self._latency_us = max(self._floor_us, max(self._latency_samples))
 
     def _remember(self, history: deque[tuple[int, int]], t_us: int, count: int) -> None:
         """Append (t, count), or update the count of an entry with the same time; keep one

@@ -96,7 +96,7 @@ class CalibrationTable:
     steering: ChannelCalibration = ChannelCalibration(1, 1500.0, 1100.0, 1900.0, 1, 0.0)
     encoder_counts_per_rev: int = 2000
     speed_window_s: float = 0.02
-    encoder_edge_latency_s: float = 0.001     # an edge reaches the reader at most this late
+    encoder_edge_latency_s: float = 0.001     # an edge reaches the reader at least this late (the rest is measured)
 
 
 @dataclass(frozen=True)

@@ -562,10 +562,6 @@ class Robot:
         self.event(f"actuators identified: latency {1000 * latency_s:.0f} ms, servo tau {steer_tau_s:.3f} s{note}")
         return True
 
-    def start_steer(self, steer_rad: float) -> None:
-        """Where the steering servo is at start (the guard's slew limit starts from it)."""
-        self._applied_steer = steer_rad
-
     # -- to the base station ------------------------------------------------------------------
 
     def formation_error(self, t_us: int) -> FormationError | None:

@@ -455,6 +455,6 @@ class Runtime:
                 "nav": {"rejected": dict(self.nav.counters.rejected), "reacquisitions": self.nav.counters.reacquisitions,
                         "imu_saturated": self.nav.counters.imu_saturated,
                         "mag_alignments": self.nav.counters.mag_alignments},
-                "mnav": self.mnav.decoder.counters.as_dict(), "encoder": self.encoder.counters.as_dict(),
+                "mnav": self.mnav.decoder.counters.as_dict(), "encoder": {**self.encoder.counters.as_dict(), "edge_latency_s": self.speed.latency_s},
                 "actuators": self.actuators.counters.as_dict(),
                 "recorder": None if self.recorder is None else self.recorder.counters.__dict__.copy()}

@@ -88,8 +88,8 @@ def robot_config(scenario: Scenario, name: str, system_id: int, urls: dict[str, 
                    "turn": leader.turn, "start": _plain(leader.start), "waypoints": _plain(leader.waypoints),
                    "amplitude_m": leader.amplitude_m, "period_s": leader.period_s,
                    "stop_decel_mps2": leader.stop_decel_mps2, "gains": _plain(leader.gains)},
-        "link": {"broadcast_rate_hz": broadcast_rate_hz, "signing_key_file": signing_key_file,
-                 "tlog_dir": str(tlog_dir) if tlog_dir else "", **own.get("link", {})},
+        "link": {**own.get("link", {}), "broadcast_rate_hz": broadcast_rate_hz, "signing_key_file": signing_key_file,
+                 "tlog_dir": str(tlog_dir) if tlog_dir else ""},
         "loop": {"control_rate_hz": scenario.control_rate_hz, "sensor_rate_hz": scenario.control_rate_hz},
         # as deploy/robot.toml: no faster than the MNAV's accelerometers (+-2 g) can follow
         "failsafe": {"max_accel_mps2": MAX_ACCEL_MPS2, **own.get("failsafe", {})},
@@ -125,6 +125,7 @@ class Fleet:
         shared = SharedGpsError(prof, np.random.default_rng((scenario.seed, 4)))
         followed = {f.follows for f in scenario.followers}
         follows = {f.name: f.follows for f in scenario.followers}
+        broadcast_hz = scenario.robot.broadcast_rate_hz()          # the robots' own setting
         key_file = ""
         if signing_key is not None:
             key_path = Path(key_dir or record_dir or tlog_dir or tempfile.gettempdir()) / f".{tag}-fleet.key"
@@ -155,7 +156,7 @@ class Fleet:
                 urls["gcs"] = connect(name, "gcs", self.bridge.port(name))
             self.configs[name] = robot_config(scenario, name, sysid, urls,
                                               follows_system_id=system_ids.get(follows.get(name, "leader"), 1),
-                                              broadcast_rate_hz=radio.rate_hz if name in followed else 0.0,
+                                              broadcast_rate_hz=broadcast_hz if name in followed else 0.0,
                                               signing_key_file=key_file, record_dir=record_dir, tlog_dir=tlog_dir)
             self.configs[name]["robot"]["origin"] = list(origin)
 

@@ -52,9 +52,6 @@ if TYPE_CHECKING:
 READY_TIMEOUT_S = 60.0
 PUMP_INTERVAL_S = 0.001
 SENSOR_RATE_HZ = 200.0
-# the emulated encoder is a process that writes its edges every millisecond (and later when the
-# machine stalls), not a kernel driver stamping each edge at its interrupt: the robots allow it
-ENCODER_EDGE_LATENCY_S = 0.01
 ROBOT_PRIORITY = 20             # SCHED_FIFO for the robots where permitted (root, or RLIMIT_RTPRIO)
 DEVICE_PRIORITY = 30            # and above them the orchestrator: the devices never wait for a robot
 PTY_BAUD = {"mnav": 38400, "encoder": 115200, "pwm": 115200, "radio": 115200, "gcs": 115200}
@@ -115,6 +112,16 @@ class ProcessFaults:
 
     def after_tick(self, t_us: int) -> None:
         return None
+
+
+def process_config(raw: dict[str, Any], run_dir: Path, name: str) -> dict[str, Any]:
+    """A robot process's configuration: the fleet's one for the robot (``Fleet.configs``), with
+    what a robot process sets as a robot does (its parameter file, the sensors polled at the
+    robot's rate, the unit's real-time priority); nothing of the world."""
+    raw["params"]["file"] = str(run_dir / f"{name}-params.toml")
+    raw["loop"]["sensor_rate_hz"] = SENSOR_RATE_HZ        # polled as on the robot
+    raw["loop"]["realtime_priority"] = ROBOT_PRIORITY       # as the unit allows; refused politely
+    return raw
 
 
 class ProcessStack:
@@ -178,12 +185,8 @@ class ProcessStack:
                 dev.encoder.reader_clock = self.clocks[name]
             self._start_baseline()
             for name, raw in self.fleet.configs.items():
-                raw["params"]["file"] = str(self.run_dir / f"{name}-params.toml")
-                raw["loop"]["sensor_rate_hz"] = SENSOR_RATE_HZ        # polled as on the robot
-                raw["loop"]["realtime_priority"] = ROBOT_PRIORITY       # as the unit allows; refused politely
-                raw["calibration"]["encoder_edge_latency_s"] = ENCODER_EDGE_LATENCY_S
                 path = self.run_dir / f"{name}.toml"
-                path.write_bytes(tomli_w.dumps(_toml_ready(raw)).encode())
+                path.write_bytes(tomli_w.dumps(_toml_ready(process_config(raw, self.run_dir, name))).encode())
                 self._start(name, path)
         except BaseException:
             self.close()

@@ -120,14 +120,14 @@ def fleet_key(scenario: Scenario) -> bytes | None:
 
 def robot_specs(scenario: Scenario, traj: trajectories.Trajectory) -> list[RobotSpec]:
     """Each robot's runtime configuration, from the scenario."""
-    p, model = scenario.plant, scenario.controller_model()
+    model = scenario.controller_model()
     ids = system_ids(scenario)
-    common = dict(model=model, steer_rate_limit_radps=p.steer_rate_limit_radps,
+    common = dict(model=model, steer_rate_limit_radps=scenario.robot.vehicle.steer_rate_limit_radps,
                   control_rate_hz=scenario.control_rate_hz, signing_key=fleet_key(scenario),
                   predictor=leader_predictor.PredictorConfig(model.length_m, synchronised_clocks=True))  # one sim clock
     noisy = scenario.sensors.noise_fraction > 0.0 and scenario.sensors.mode == "truth"   # the thesis's test
     followed = {f.follows for f in scenario.followers}
-    rate = {name: (scenario.radio.rate_hz if scenario.radio and name in followed else 0.0) for name in ids}
+    rate = {name: (scenario.robot.broadcast_rate_hz() if scenario.radio and name in followed else 0.0) for name in ids}
     specs = [RobotSpec("leader", 1, "leader", trajectory=traj, leader_gains=scenario.leader.gains,
                        leader_rate_hz=rate["leader"], **common)]
     for i, f in enumerate(scenario.followers):
@@ -211,8 +211,7 @@ class TruthStack(OneProcessStack):
     plant_reads = 1
     faults = None
 
-    def __init__(self, scenario: Scenario, traj: trajectories.Trajectory, states: dict[str, plant_model.State],
-                 tlog_dir: str | Path | None = None) -> None:
+    def __init__(self, scenario: Scenario, traj: trajectories.Trajectory, tlog_dir: str | Path | None = None) -> None:
         self.network = RadioNetwork(scenario.radio, np.random.default_rng((scenario.seed, 3))) if scenario.radio else None
         self._bridge = GcsBridge(scenario.gcs.url) if scenario.gcs else None
         self._follows = {f.name: f.follows for f in scenario.followers}
@@ -226,7 +225,6 @@ class TruthStack(OneProcessStack):
                 ports["gcs"] = self._bridge.port(spec.name)
             tlog = TlogWriter(Path(tlog_dir) / f"{spec.name}.tlog") if tlog_dir is not None else None
             self.robots[spec.name] = Robot(spec, ports, tlog)
-            self.robots[spec.name].start_steer(states[spec.name][4])      # the servo starts where the wheels are
 
 
     def prepare(self, tick: Tick) -> RadioNetwork | None:
@@ -273,7 +271,7 @@ class TruthStack(OneProcessStack):
             self._bridge.close()
 
 
-def make_stack(scenario: Scenario, traj: trajectories.Trajectory, states: dict[str, plant_model.State], *,
+def make_stack(scenario: Scenario, traj: trajectories.Trajectory, *,
                realtime: bool = False, tlog_dir: str | Path | None = None, record_dir: str | Path | None = None,
                run_dir: str | Path | None = None, launch: Mapping[str, Sequence[str]] | None = None) -> Stack:
     """What runs the scenario's robots: the truth stack, or with emulated sensors every
@@ -284,7 +282,7 @@ def make_stack(scenario: Scenario, traj: trajectories.Trajectory, states: dict[s
         raise ScenarioError(f"{scenario.source} [world] {', '.join(clock_keys)}: the robots' own clocks act only "
                             f"in full-stack runs ([sensors] mode = \"emulated\"), not in truth mode")
     if scenario.sensors.mode != "emulated":
-        return TruthStack(scenario, traj, states, tlog_dir=tlog_dir)
+        return TruthStack(scenario, traj, tlog_dir=tlog_dir)
     if realtime:
         from firmware_py.hil.run.processes import ProcessStack
         return ProcessStack(scenario, system_ids(scenario), run_dir, signing_key=fleet_key(scenario),
@@ -321,7 +319,7 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
     names = list(states)
     if realtime and p.actuation_delay_s > 0.0:          # refused before any robot process starts
         raise ValueError("[plant] actuation_delay_s is for one-process runs: in real time the delay is the machine's")
-    stack = make_stack(scenario, traj, states, realtime=realtime, tlog_dir=tlog_dir, record_dir=record_dir,
+    stack = make_stack(scenario, traj, realtime=realtime, tlog_dir=tlog_dir, record_dir=record_dir,
                        run_dir=run_dir, launch=launch)
     faults = stack.faults
     traces = [FollowerTrace(f.name, f.controller, f.formation, f.follows,

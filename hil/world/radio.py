@@ -7,9 +7,9 @@ link (a sender -> listener pair) has its own loss process and its own delivery o
 link never reorders its frames. The channel model is ``RadioSpec``'s. All randomness comes
 from the seeded generator the network is given. An outsider can put frames or garbage on
 the channel (``inject``): a spoofer, a modem banner. Bytes are counted per sender, for the
-link budget. The robots broadcast their state at ``rate_hz`` (their ``BCAST_RATE_HZ``); with
-``signing`` the fleet's frames are signed with a key drawn from the scenario seed and
-unsigned ones are refused.
+link budget. How often a robot broadcasts its state is its own configuration's (``[link]
+broadcast_rate_hz``, ``BCAST_RATE_HZ``), not the channel's; with ``signing`` the fleet's
+frames are signed with a key drawn from the scenario seed and unsigned ones are refused.
 """
 
 from __future__ import annotations
@@ -25,10 +25,8 @@ from firmware_py.drivers.transport import TransportAsDevice
 
 @dataclass(frozen=True)
 class RadioSpec:
-    """The ``[radio]`` table: the fleet's broadcast rate and the modem channel, per link
-    (sender -> listener).
+    """The ``[radio]`` table: the modem channel, per link (sender -> listener).
 
-    - ``rate_hz`` (20): each robot's state broadcast rate.
     - ``latency_s`` (0 s): the fixed one-way latency of every frame.
     - ``jitter_s`` (0 s): the mean of a random extra latency per frame and link, drawn from
       an exponential distribution (rate ``1 / jitter_s``); 0 draws nothing. The modem
@@ -50,7 +48,6 @@ class RadioSpec:
     - ``signing`` (off): sign the fleet's frames with a key drawn from the scenario seed.
     """
 
-    rate_hz: float = 20.0
     latency_s: float = 0.0
     loss_fraction: float = 0.0
     signing: bool = False
