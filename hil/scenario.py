@@ -239,7 +239,9 @@ class FaultSpec:
       stall's length); with ``period_s`` > 0 a stall starts every ``period_s`` (at ``start_s +
       k period_s``) while it starts before ``until_s`` (default: the run's end).
     - ``tick_jitter``: from ``start_s`` for ``duration_s``, each wake of the target's loop is
-      late by an exponential draw of mean ``jitter_s`` (required), capped at one control period.
+      late by a draw of mean ``jitter_s`` (required; below half a control period): an
+      exponential truncated at one control period, its rate set for that mean
+      (``firmware_py.hil.world.wakes``).
     - ``sensor_latency``: the bytes the target's MNAV and encoder send from ``start_s`` for
       ``duration_s`` reach it ``latency_s`` (required) later, plus an exponential extra of mean
       ``jitter_s``, in order.
@@ -277,8 +279,9 @@ class FaultSpec:
         return self.windows_s(run_s)[-1][1]
 
 
-def _check_fault(fault: FaultSpec, given: dict[str, Any], where: str) -> None:
-    """The keys ``given`` for ``fault`` apply to its kind and hold values it can use."""
+def _check_fault(fault: FaultSpec, given: dict[str, Any], where: str, control_period_s: float) -> None:
+    """The keys ``given`` for ``fault`` apply to its kind and hold values it can act with
+    (a value that would leave the fault inert is refused)."""
     k = fault.kind
     own = FAULT_KEYS.get(k, ())
     for key in given:
@@ -292,13 +295,17 @@ def _check_fault(fault: FaultSpec, given: dict[str, Any], where: str) -> None:
         raise ScenarioError(f"{where}: start_s must be >= 0 and duration_s > 0")
     if not 0.0 < fault.loss_fraction <= 1.0:
         raise ScenarioError(f"{where} loss_fraction: must be in (0, 1], got {fault.loss_fraction!r}")
-    if fault.latency_s < 0.0:
-        raise ScenarioError(f"{where} latency_s: must be >= 0 s, got {fault.latency_s!r}")
+    if fault.latency_s < 0.0 or (k == "latency_spike" and fault.latency_s == 0.0):
+        raise ScenarioError(f"{where} latency_s: must be {'> 0' if k == 'latency_spike' else '>= 0'} s, "
+                            f"got {fault.latency_s!r}")
     if not fault.rate_hz > 0.0:
         raise ScenarioError(f"{where} rate_hz: must be positive, got {fault.rate_hz!r}")
     if fault.jitter_s < 0.0 or (k == "tick_jitter" and fault.jitter_s == 0.0):
         raise ScenarioError(f"{where} jitter_s: must be {'> 0' if k == 'tick_jitter' else '>= 0'} s, "
                             f"got {fault.jitter_s!r}")
+    if k == "tick_jitter" and not fault.jitter_s < 0.5 * control_period_s:
+        raise ScenarioError(f"{where} jitter_s: the mean lateness must be below half a control period "
+                            f"({0.5 * control_period_s:g} s: each draw is at most one period), got {fault.jitter_s!r}")
     if k in ("sensor_latency", "actuation_delay") and fault.latency_s + fault.jitter_s == 0.0:
         raise ScenarioError(f"{where} latency_s: a {k} needs a delay (latency_s or jitter_s > 0)")
     if fault.period_s < 0.0 or (fault.period_s > 0.0 and not fault.period_s > fault.duration_s):
@@ -505,7 +512,7 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         if not isinstance(ft, dict):
             raise ScenarioError(f"{where}: expected a table")
         fault = parse(TABLES["faults"], dict(ft), where)
-        _check_fault(fault, ft, where)
+        _check_fault(fault, ft, where, 1.0 / top.control_rate_hz)
         if fault.target and fault.target not in names:
             raise ScenarioError(f"{where} target: no robot {fault.target!r}")
         if fault.kind == "process_kill" and not fault.target:

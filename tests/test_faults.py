@@ -20,15 +20,16 @@ def fleet(duration_s: float, faults_raw: list[dict], **top):
 
 
 def test_radio_loss_drops_the_fraction_it_is_configured_with():
-    """Each frame is treated once, known by its bytes: keyed by id() it dropped about 8 % for
-    a configured 30 % (CPython gives new frames the ids of frames gone). 20 s of the fleet's
-    frames to f1 (the leader's and f2's broadcasts, TIMESYNC): about 800."""
+    """Each frame due at f1's modem over 20 s (the leader's and f2's broadcasts, TIMESYNC: about
+    800) is lost with 30 %: the injector's draws and the leader states f1's link missed both
+    show it."""
     from firmware_py.hil.run import sim
     run = sim.run(fleet(30.0, [{"kind": "radio_loss", "start_s": 10.0, "duration_s": 20.0, "loss_fraction": 0.3,
                                 "target": "f1"}]))
     report, = run.result["faults"]
-    a = report["applied"]
-    assert a["frames"] > 600 and a["loss_fraction"] == pytest.approx(0.3, abs=0.03)
+    a = report["injected"]
+    assert a["frames"] > 600 and a["dropped"] / a["frames"] == pytest.approx(0.3, abs=0.03)
+    assert report["effect"]["loss_fraction"] == pytest.approx(0.3, abs=0.05)
     assert report["effect_problem"] is None
 
 
@@ -40,9 +41,9 @@ def test_faults_on_one_device_state_compose():
                                {"kind": "gps_loss", "start_s": 6.0, "duration_s": 2.0, "target": "f1"},
                                {"kind": "encoder_stuck", "start_s": 2.0, "duration_s": 8.0, "target": "f1"}]))
     first, second, stuck = run.result["faults"]
-    assert first["applied"]["frames_without_fix"] == pytest.approx(100, abs=2)
-    assert second["applied"]["frames_without_fix"] == pytest.approx(100, abs=2)
-    assert stuck["applied"]["counts_lost"] > 1000            # 8 s at 5 m/s: ~2 counts per mm
+    assert first["effect"]["frames_without_fix"] == pytest.approx(100, abs=2)    # as f1's MNAV driver read them
+    assert second["effect"]["frames_without_fix"] == pytest.approx(100, abs=2)
+    assert stuck["effect"]["heard"] <= 0.1 * stuck["effect"]["expected_without_the_fault"]   # f1's encoder reports
     assert all(r["effect_problem"] is None for r in run.result["faults"])
 
 
@@ -72,14 +73,14 @@ def test_what_nothing_can_carry_is_refused(change, words):
 
 
 def test_the_matrix_fails_a_fault_that_does_not_act(monkeypatch):
-    """A radio_loss whose injector does nothing (the frames pass untouched): the row fails on
-    its measured effect, though the behaviour ("continue") is the documented one."""
-    from firmware_py.hil.world.faults import FaultInjector
-    monkeypatch.setattr(FaultInjector, "_apply", lambda self, *args: None)
+    """A radio_loss that the modem ignores (the frames pass untouched): the row fails on the
+    effect the robot saw, though the behaviour ("continue") is the documented one."""
+    from firmware_py.hil.world.radio import RadioPort
+    monkeypatch.setattr(RadioPort, "impair", lambda self, arrival_us, frame: arrival_us)
     row = fault_matrix.run_case((fault_matrix.SUITE.index({"kind": "radio_loss", "duration_s": 20.0,
                                                            "loss_fraction": 0.3}), "sdre"))
     assert row["behaviour"] == "continue" and not row["passed"]
-    assert any("radio_loss saw no frames" in p for p in row["problems"]), row["problems"]
+    assert any("radio_loss: the robot missed" in p for p in row["problems"]), row["problems"]
 
 
 @pytest.mark.parametrize("case", fault_matrix.QUICK, ids=lambda c: f"{fault_matrix.SUITE[c[0]]['kind']}-"

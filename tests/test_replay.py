@@ -260,3 +260,40 @@ def test_followers_keep_formation_around_the_comma2k19_car(tmp_path):
         assert f["nonfinite_commands"] == 0 and f["decision"]["action"] == "run"
         assert f["separation_error_vs_leader_estimate_rms_last_quarter_m"] < 0.06     # what the follower is told
         assert f["separation_error_rms_last_quarter_m"] < 1.0                          # the truth (the leader's GPS error)
+
+
+# -- a real-time log through the plant ---------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def realtime_log(tmp_path_factory) -> Path:
+    """20 s of the demo fleet in real time, a process per robot, recorded."""
+    out = tmp_path_factory.mktemp("rt")
+    sc = dataclasses.replace(scenario.load(FULLSTACK), duration_s=20.0)
+    run = sim.run(sc, realtime=True, run_dir=out / "run", record_dir=out / "log")
+    assert run.aborted is None
+    (out / "result.json").write_text(json.dumps(run.result, default=str))
+    return out / "log"
+
+
+def test_a_real_time_log_replays_through_the_plant_on_its_recorded_path(realtime_log):
+    """The same controller: the replayed plant keeps within the trajectory bound of the truth."""
+    result = replay_plant.run(replay.load(realtime_log, "f1"))
+    assert replay_plant.reproduces(result), {k: result[k] for k in ("pose_error_vs_truth_rms_m",
+                                                                    "heading_error_vs_truth_rms_deg", "aborted")}
+
+
+def test_a_real_time_log_replayed_with_another_law_leaves_the_recorded_path(realtime_log):
+    result = replay_plant.run(replay.load(realtime_log, "f1"), "backstepping_nn")
+    assert result["aborted"] is None and replay_plant.reproduces(result) is False, result["pose_error_vs_truth_rms_m"]
+
+
+def test_robots_report_their_imu_samples_age_at_control_in_both_stacks(fleet_log, realtime_log):
+    """Each robot's control ticks have their own phase behind the MNAV's frames, in one process
+    (each robot booted at its own instant) and in real time (each robot process at its own
+    start): the newest IMU sample's age spreads over the 20 ms frame period."""
+    for log_dir in (fleet_log, realtime_log):
+        robots = json.loads((log_dir.parent / "result.json").read_text())["robots"]
+        ages = {name: r["runtime"]["imu_age_at_control_us"] for name, r in robots.items()}
+        assert all(0 <= a["p50"] <= 25_000 and a["p50"] <= a["p99"] for a in ages.values()), ages
+    one = json.loads((fleet_log.parent / "result.json").read_text())["robots"]
+    assert len({round(r["runtime"]["imu_age_at_control_us"]["p50"], -3) for r in one.values()}) > 1   # own phases

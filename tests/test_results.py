@@ -1,6 +1,8 @@
-"""The docs' result tables are rendered from the current code's runs: the quick,
-deterministic entries (the one-process demo, the thesis scenarios) are re-run here and must
-render exactly the tables the docs include; every table the docs include is a generated one."""
+"""The docs' result tables are what their records say: every table is rendered again from the
+record kept beside it (``docs/results/NAME.json``) and must be the file to the byte, so a hand
+edit or a renderer changed without its tables fails; the quick, deterministic entries (the
+one-process demo, the thesis scenarios) are re-run here and must give the kept records' tables;
+every table the docs include is a generated one."""
 
 import re
 from pathlib import Path
@@ -13,14 +15,39 @@ ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 
 
+def _without_provenance(text: str) -> str:
+    """A table less the commit and date it was produced at (a re-run is at another)."""
+    return re.sub(r" Produced at commit `[^`]*` on [\d-]+\.", "", text)
+
+
+@pytest.mark.parametrize("name", [e.name for e in results.ENTRIES])
+def test_every_table_is_rendered_from_the_record_kept_beside_it(name):
+    entry = results.BY_NAME[name]
+    records = results.load_records()
+    for needed in entry.uses or (name,):
+        assert needed in records, f"docs/results/{needed}.json is missing: run `python -m firmware_py results {needed}`"
+        assert records[needed].get("commit") and records[needed].get("date"), f"{needed}: no commit or date kept"
+    shipped = (results.DOCS / f"{name}.md").read_text()
+    assert results.render(entry, records) == shipped, (f"docs/results/{name}.md is not what its record renders: "
+                                                       f"run `python -m firmware_py results {name} --render-only`")
+
+
+def test_a_hand_edit_of_a_number_fails():
+    """The check above catches an edited figure: one digit changed in a table."""
+    entry = results.BY_NAME["fullstack"]
+    shipped = (results.DOCS / "fullstack.md").read_text()
+    edited = re.sub(r"(\d)(\.\d+ mm)", lambda m: str((int(m.group(1)) + 1) % 10) + m.group(2), shipped, count=1)
+    assert edited != shipped and results.render(entry, results.load_records()) != edited
+
+
 @pytest.mark.parametrize("name", [e.name for e in results.ENTRIES if e.quick])
 def test_the_docs_quick_tables_are_the_current_codes(name, tmp_path):
     entry = results.BY_NAME[name]
     record = results.run_entry(entry, out=tmp_path, echo=lambda _: None)
-    rendered = results.render(entry, {name: record})
+    rendered = results.render(entry, {name: results.kept(record)})
     shipped = (results.DOCS / f"{name}.md").read_text()
-    assert rendered == shipped, (f"docs/results/{name}.md is not what the current code renders: "
-                                 f"run `python -m firmware_py results {name}`")
+    assert _without_provenance(rendered) == _without_provenance(shipped), (
+        f"docs/results/{name}.md is not what the current code renders: run `python -m firmware_py results {name}`")
 
 
 def test_every_table_the_docs_include_is_a_generated_entry():

@@ -65,7 +65,8 @@ def stalled_run(request):
 def test_every_stall_was_applied_and_every_sample_used(stalled_run):
     run, seen, stall_s = stalled_run
     row = next(f for f in run.result["faults"] if f["kind"] == "loop_stall")
-    assert row["applied"] == {"stalls": 4, "stalled_s": pytest.approx(4 * stall_s)}
+    assert row["injected"] == {"stalls": 4, "stalled_s": pytest.approx(4 * stall_s)}
+    assert row["effect_problem"] is None
     c = seen["stack"].runtimes["f1"].nav.counters
     frames = round(DURATION_S * run.scenario.control_rate_hz)
     assert c.imu == frames - 1                         # every sample but the first (it starts the state)

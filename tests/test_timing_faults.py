@@ -3,10 +3,11 @@
 what it applied, a run is reproducible for a seed, an idle timing fault changes nothing, and
 the bad entries and the real-time runs that cannot have them are refused.
 
-The runs are the thesis's full stack without ``[world]`` (every robot on the world's clock, so
-its deadlines fall on the control ticks and the lateness its loop records is the fault's)."""
+The runs are the thesis's full stack without ``[world]`` and with every robot booted at the
+world's start (every robot on the world's clock, so its control deadlines fall on the control
+ticks and the lateness its loop records is the fault's); the loops' sensor task reads at its
+210 Hz in between."""
 
-import math
 import re
 import signal
 import struct
@@ -22,6 +23,12 @@ from firmware_py.hil.scenario import FaultSpec
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "hil" / "scenarios"
 TICK_US = 20_000
+
+
+@pytest.fixture(autouse=True)
+def booted_together(monkeypatch):
+    from firmware_py.hil.run import fullstack as fullstack_mod
+    monkeypatch.setattr(fullstack_mod, "boot_phases", lambda seed, names, period_us: dict.fromkeys(names, 0))
 
 
 def fullstack_raw(duration_s: float, fault_list: list[dict], **changes) -> dict:
@@ -99,7 +106,8 @@ def test_a_stalled_loop_runs_nothing_its_devices_buffer_and_it_wakes_once():
     assert f1["runs"] == 400 - 30 and f1["skipped"] == 30
     assert run.robots["f2"]["runtime"]["loop"]["control"]["skipped"] == 0
     row = only(run, "loop_stall", "f1")
-    assert row["applied"] == {"stalls": 2, "stalled_s": 0.6}
+    assert row["injected"] == {"stalls": 2, "stalled_s": 0.6}
+    assert row["effect"] == {"control_periods_skipped": 30.0, "periods_stalled": 28} and row["effect_problem"] is None
     assert row["detected_after_s"] == pytest.approx(0.3) and row["action"] == "continue" and row["as_expected"]
 
 
@@ -116,10 +124,12 @@ def test_stall_windows_repeat_until_until_s_or_the_runs_end():
 # -- tick_jitter ------------------------------------------------------------------------------
 
 def test_tick_jitter_makes_each_wake_late_by_the_configured_draw():
-    """f1's loop from 2 s for 8 s: each wake late after the loop's next deadline by an
-    exponential draw of mean 5 ms (capped at one control period: mean 5 (1 - e^-4) = 4.91 ms),
-    at instants inside the control period; the wakes' lateness is the lateness the fault applied,
-    and the control task's recorded lateness has the configured mean. Before and after: on time."""
+    """f1's loop from 2 s for 8 s: each wake late after the loop's next deadline by a draw of
+    mean 5 ms (an exponential truncated at one control period, its rate set for that mean), at
+    instants inside the control period; the wakes' lateness is the lateness the fault applied,
+    and the control task's recorded lateness has about the configured mean (a little less: a
+    late sensor wake that passes a control deadline runs the control task at once). Before and
+    after: on time."""
     mean_s = 0.005
     sc = fullstack(12.0, [{"kind": "tick_jitter", "target": "f1", "start_s": 2.0, "duration_s": 8.0,
                            "jitter_s": mean_s}])
@@ -135,20 +145,21 @@ def test_tick_jitter_makes_each_wake_late_by_the_configured_draw():
         loop.run_due = timed
     run, stack = run_with(sc, first=first)
     row = only(run, "tick_jitter", "f1")
-    applied = stack.faults.watches[0].samples
-    assert row["applied"]["wakes"] == len(applied) > 350
+    applied = stack.faults.injector.parts[(0, "f1")].jitter.samples
+    assert row["injected"]["wakes"] == len(applied) > 350
     in_window = [2_000_000 <= t - late < 10_000_000 for t, late in wakes]     # by the deadline woken for
     assert [late for (_, late), w in zip(wakes, in_window) if w] == applied     # each wake as drawn
-    assert all(t % TICK_US == 0 for (t, _), w in zip(wakes, in_window) if not w)     # at the ticks, as without it
-    want = mean_s * (1.0 - math.exp(-0.02 / mean_s))
-    assert row["applied"]["late_s_mean"] == pytest.approx(want, rel=0.15)
-    assert row["applied"]["late_s_mean"] == pytest.approx(np.mean(applied) / 1e6)
-    assert row["applied"]["late_s_max"] == max(applied) / 1e6 <= 0.02
+    assert all(late == 0 for (_, late), w in zip(wakes, in_window) if not w)     # at its deadline, as without it
+    want = mean_s
+    assert row["injected"]["late_s_mean"] == pytest.approx(want, rel=0.1)
+    assert row["injected"]["late_s_mean"] == pytest.approx(np.mean(applied) / 1e6)
+    assert row["injected"]["late_s_max"] == max(applied) / 1e6 <= 0.02
+    assert row["effect"]["late_s_mean"] == pytest.approx(want, rel=0.25) and row["effect_problem"] is None
     assert np.mean(np.asarray(applied) % 1000 != 0) > 0.9                # between the plant's steps too
     control = stack.runtimes["f1"].loop.stats["control"]
     late = np.asarray(control.late_us)
-    assert late.size == 600 - control.skipped and np.all(late[:100] == 0) and np.all(late[-100:] == 0)
-    assert late[100:-100].mean() / 1e6 == pytest.approx(want, rel=0.15)
+    assert late.size == 600 - control.skipped and np.all(late[:100] == 0) and np.all(late[-99:] == 0)
+    assert late[100:-100].mean() / 1e6 == pytest.approx(want, rel=0.25)
     assert np.all(np.asarray(stack.runtimes["f2"].loop.stats["control"].late_us) == 0)
 
 
@@ -186,26 +197,29 @@ def _read_delays(emitted, reads):
 
 def test_sensor_latency_delays_the_mnav_and_encoder_bytes_in_order():
     """f1's sensors from 2 s for 3 s, 60 ms late: every MNAV packet sent then is read 60 ms after
-    it was sent (three control periods), in order; the encoder's records 60 to 80 ms after their
-    edges (0 to 20 ms without the fault). The line drains in order after the fault."""
+    it was sent (three control periods) and at most a sensor period more, in order (within a
+    sensor period without the fault); the encoder's records 60 to 80 ms after their edges (0 to
+    20 ms without the fault). The line drains in order after the fault."""
     sc = fullstack(6.0, [{"kind": "sensor_latency", "target": "f1", "start_s": 2.0, "duration_s": 3.0,
                           "latency_s": 0.06}])
     emitted, reads, events = [], [], []
     run, _ = run_with(sc, first=lambda stack: _record_sensor_bytes(stack, emitted, reads, events))
     delays = dict(_read_delays(emitted, reads))
+    sensor_us = 1e6 / 210.0
     inside = [d for t, d in delays.items() if 2_000_000 <= t < 5_000_000]
-    assert len(inside) == 150 and set(inside) == {60_000}
-    assert {d for t, d in delays.items() if t < 2_000_000 or t >= 5_100_000} == {0}
-    assert [delays[t] for t in (5_000_000, 5_020_000, 5_040_000, 5_060_000)] == [40_000, 20_000, 0, 0]
+    assert len(inside) == 150 and all(60_000 <= d < 60_000 + sensor_us for d in inside)
+    assert all(0 <= d < sensor_us for t, d in delays.items() if t < 2_000_000 or t >= 5_100_000)
+    assert [delays[t] // 10_000 for t in (5_000_000, 5_020_000, 5_040_000)] == [4, 2, 0]
     ages = [(ev[0] * 1_000_000 + ev[1], t_us - (ev[0] * 1_000_000 + ev[1]))
             for t_us, data in events for ev in struct.iter_unpack(EVENT_FORMAT, data) if ev[2] == EV_REL]
     late = [age for stamp, age in ages if 2_000_000 <= stamp <= 4_980_000]
     early = [age for stamp, age in ages if 500_000 <= stamp < 1_980_000]
     assert late and min(late) >= 60_000 and max(late) < 80_000
     assert early and max(early) < 20_000
-    row = only(run, "sensor_latency", "f1")["applied"]
-    assert row["by_device"]["mnav"] == {"chunks": 150, "delay_s_mean": 0.06, "delay_s_max": 0.06}
-    assert row["by_device"]["encoder"]["delay_s_mean"] == 0.06 and row["chunks"] > 250
+    row = only(run, "sensor_latency", "f1")
+    assert row["injected"]["by_device"]["mnav"] == {"chunks": 150, "delay_s_mean": 0.06, "delay_s_max": 0.06}
+    assert row["injected"]["by_device"]["encoder"]["delay_s_mean"] == 0.06 and row["injected"]["chunks"] > 250
+    assert 0.06 <= row["effect"]["encoder_age_s"] < 0.08 and row["effect_problem"] is None
 
 
 def test_sensor_latency_jitter_is_drawn_and_read_no_earlier_than_applied():
@@ -216,13 +230,13 @@ def test_sensor_latency_jitter_is_drawn_and_read_no_earlier_than_applied():
                           "latency_s": 0.04, "jitter_s": 0.01}])
     emitted, reads, events = [], [], []
     run, stack = run_with(sc, first=lambda stack: _record_sensor_bytes(stack, emitted, reads, events))
-    mnav = dict(stack.faults.watches[0].delays)["mnav"].samples
+    mnav = dict(stack.faults.injector.parts[(0, "f1")].delays)["mnav"].samples
     assert len(mnav) == 250 and min(mnav) >= 40_000
-    row = only(run, "sensor_latency", "f1")["applied"]
+    row = only(run, "sensor_latency", "f1")["injected"]
     assert row["by_device"]["mnav"]["delay_s_mean"] == pytest.approx(0.05, rel=0.15)
     assert row["by_device"]["mnav"]["delay_s_max"] == max(mnav) / 1e6
     read = [d for t, d in _read_delays(emitted, reads) if 2_000_000 <= t < 7_000_000]
-    assert all(0 <= r - a < TICK_US for r, a in zip(read, mnav))
+    assert all(0 <= r - a < 1e6 / 210.0 for r, a in zip(read, mnav))          # at the first sensor read after
 
 
 # -- actuation_delay --------------------------------------------------------------------------
@@ -255,9 +269,11 @@ def test_actuation_delay_hands_the_maestro_its_bytes_late_in_order():
     inside = [d for t, d in lag.items() if 2_000_000 <= t < 5_000_000]
     assert len(inside) == 150 and set(inside) == {100_000}
     assert all(-TICK_US < d <= 0 for t, d in lag.items() if t < 2_000_000)     # the tick it was written in
-    row = only(run, "actuation_delay", "f1")["applied"]
-    assert row == {"chunks": 150, "delay_s_mean": 0.1, "delay_s_max": 0.1,
-                   "by_device": {"pwm": {"chunks": 150, "delay_s_mean": 0.1, "delay_s_max": 0.1}}}
+    row = only(run, "actuation_delay", "f1")
+    assert row["injected"] == {"chunks": 150, "delay_s_mean": 0.1, "delay_s_max": 0.1,
+                               "by_device": {"pwm": {"chunks": 150, "delay_s_mean": 0.1, "delay_s_max": 0.1}}}
+    assert row["effect"] == {"writes": 150, "arrival_after_write_s_median": pytest.approx(0.1)}
+    assert row["effect_problem"] is None
 
 
 def test_actuation_delay_jitter_arrives_at_the_drawn_instants():
@@ -265,11 +281,11 @@ def test_actuation_delay_jitter_arrives_at_the_drawn_instants():
                           "latency_s": 0.02, "jitter_s": 0.01}])
     written, received = [], []
     run, stack = run_with(sc, first=lambda stack: _record_pwm(stack, written, received))
-    applied = stack.faults.watches[0].delays[0][1].samples
+    applied = stack.faults.injector.parts[(0, "f1")].delays[0][1].samples
     lag = [tr - tw for (tw, _), (tr, _) in zip(written, received) if 1_000_000 <= tw < 5_000_000]
     assert lag == applied and min(lag) >= 20_000
     assert np.mean(np.asarray(lag) % 1000 != 0) > 0.9                   # at their own instants
-    assert only(run, "actuation_delay", "f1")["applied"]["delay_s_mean"] == pytest.approx(0.03, rel=0.15)
+    assert only(run, "actuation_delay", "f1")["injected"]["delay_s_mean"] == pytest.approx(0.03, rel=0.15)
 
 
 # -- every kind together ----------------------------------------------------------------------
@@ -287,23 +303,21 @@ def test_timing_faults_are_reproducible_for_a_seed():
     b = sim.run(fullstack(5.0, MIXED)).result
     c = sim.run(fullstack(5.0, MIXED, seed=2)).result
     assert a["faults"] == b["faults"] and a["followers"] == b["followers"]
-    assert [f["applied"]["stalls"] for f in a["faults"] if f["kind"] == "loop_stall"] == [4]
+    assert [f["injected"]["stalls"] for f in a["faults"] if f["kind"] == "loop_stall"] == [4]
     for kind in ("tick_jitter", "sensor_latency", "actuation_delay"):
         key = "late_s_mean" if kind == "tick_jitter" else "delay_s_mean"
-        ra, rc = (next(f["applied"][key] for f in r["faults"] if f["kind"] == kind) for r in (a, c))
+        ra, rc = (next(f["injected"][key] for f in r["faults"] if f["kind"] == kind) for r in (a, c))
         assert ra != rc and ra > 0.0
 
 
 def test_an_idle_timing_fault_changes_nothing():
-    """Timing faults not yet due (they start at 5.5 s): until then the stack reads the plants'
-    inputs at every plant step and runs the loops through their timing, and the run is the one
-    without them, to the bit."""
+    """Timing faults not yet due (they start at 5.5 s): until then the run is the one without
+    them, to the bit."""
     plain = fullstack(6.0, [])
     idle = fullstack(6.0, [{**f, "start_s": 5.5} for f in MIXED])
     run_a, stack_a = run_with(plain)
     run_b, stack_b = run_with(idle)
-    assert stack_a.plant_reads == 1 and stack_b.plant_reads == 20
-    assert set(stack_b.faults.loops) == {"f1", "f2"}
+    assert {name for name, w in stack_b.wakes.items() if w.jitters or w.stalls} == {"f1", "f2"}
     before = int(5.5 * 50)
     for name in run_a.positions:
         assert np.array_equal(run_a.positions[name][:before], run_b.positions[name][:before])
@@ -345,7 +359,7 @@ def test_timing_fault_entries_are_checked(entry, key, words):
     assert message.startswith(f"my.toml [[faults]] #2 {key}: ") and words in message, message
 
 
-@pytest.mark.parametrize("kind, keys", [("tick_jitter", {"jitter_s": 0.01}), ("sensor_latency", {"latency_s": 0.05}),
+@pytest.mark.parametrize("kind, keys", [("tick_jitter", {"jitter_s": 0.005}), ("sensor_latency", {"latency_s": 0.05}),
                                         ("actuation_delay", {"latency_s": 0.05})])
 def test_timing_kinds_but_the_stall_are_refused_in_real_time(kind, keys, tmp_path):
     sc = fullstack(5.0, [{"kind": "loop_stall", "target": "f1", "start_s": 1.0, "duration_s": 0.5},
@@ -377,7 +391,7 @@ def test_a_real_time_stall_stops_and_continues_the_robots_process():
     stop, cont = signal.SIGSTOP, signal.SIGCONT
     assert stack.sent == [(t, n, s) for a in (1_000_000, 5_000_000, 9_000_000)
                           for t, s in ((a, stop), (a + 500_000, cont)) if t < 10_000_000 for n in ("f1", "f2")]
-    assert [row["applied"]["stalls"] for row in injected.stalls] == [3, 3]
+    assert [row["injected"]["stalls"] for row in injected.stalls] == [3, 3]
     assert [row["target"] for row in injected.stalls] == ["f1", "f2"]
     stack.sent.clear()
     late = processes.ProcessFaults(stack, [FaultSpec("loop_stall", 1.0, 5.0, "f1")], 10.0)
@@ -385,16 +399,16 @@ def test_a_real_time_stall_stops_and_continues_the_robots_process():
     late.before_tick(t_now)
     late.release()
     assert stack.sent == [(t_now, "f1", stop), (t_now, "f1", cont)]
-    assert late.stalls[0]["applied"]["stalls"] == 1 and late.stalls[0]["applied"]["stalled_s"] >= 0.0
+    assert late.stalls[0]["injected"]["stalls"] == 1 and late.stalls[0]["injected"]["stalled_s"] >= 0.0
 
 
 def test_under_tick_jitter_the_encoder_counts_up_to_each_late_wake():
     """A late wake reads the edges the wheel made up to it (a real encoder reports edges as
-    they happen): under 20 ms of mean tick jitter the followers' filters take their wheel
-    speeds (not one in ten refused) and keep their position."""
+    they happen): under 8 ms of mean tick jitter (wakes up to a control period late) the
+    followers' filters take their wheel speeds (not one in ten refused) and keep their position."""
     raw = tomllib.loads((SCENARIOS / "thesis-fullstack.toml").read_text())
     raw.update(duration_s=12.0)
-    raw["faults"] = [{"kind": "tick_jitter", "start_s": 2.0, "duration_s": 10.0, "jitter_s": 0.02}]
+    raw["faults"] = [{"kind": "tick_jitter", "start_s": 2.0, "duration_s": 10.0, "jitter_s": 0.008}]
     run = sim.run(scenario.from_dict(raw, "jitter"))
     for name in ("f1", "f2"):
         rt = run.result["robots"][name]["runtime"]

@@ -166,7 +166,7 @@ def test_each_robot_ticks_at_its_own_local_deadlines(monkeypatch):
 
 def test_default_clocks_are_the_one_shared_clock(monkeypatch):
     """No [world]: every runtime's clock is the world's time, and the run is the one where every
-    runtime reads the world's clock itself and runs what is due at each tick."""
+    runtime reads the world's clock itself."""
     sc = fullstack_scenario(4.0)
     own = sim.run(sc)
 
@@ -183,7 +183,6 @@ def test_default_clocks_are_the_one_shared_clock(monkeypatch):
             return world_us
 
     monkeypatch.setattr(fullstack, "robot_clocks", lambda world, names, *a: {n: Shared(world) for n in names})
-    monkeypatch.setattr(fullstack, "run_due_local", lambda loop, now_us: loop.run_due(now_us))
     shared = sim.run(sc)
     for name in own.positions:
         assert np.array_equal(own.positions[name], shared.positions[name])

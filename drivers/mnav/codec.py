@@ -101,6 +101,7 @@ class MnavDecoder:
         self.itow_bytes = itow_bytes
         self.counters = CodecCounters()
         self.gps_checksum_errors = 0
+        self.no_fix_frames = 0             # frames whose GPS block says "no fix" (zeros)
         self._buf = bytearray()
         self._skipped = 0                  # bytes skipped since the last good frame
         self._last_gps: GpsFields | None = None
@@ -211,7 +212,9 @@ class MnavDecoder:
         itow = int.from_bytes(f[58:58 + self.itow_bytes], "little")
         fields = GpsFields(vn, ve, vd, lon, lat, alt, itow)
         # a receiver without a fix yet sends zeros: not a fix at 0 N 0 E
-        fresh = fields != self._last_gps and (lat != 0 or lon != 0)
+        fixed = lat != 0 or lon != 0
+        self.no_fix_frames += not fixed
+        fresh = fields != self._last_gps and fixed
         self._last_gps = fields
         return GpsFix(t_us, lat * GPS_DEG, lon * GPS_DEG, alt * GPS_ALT_M, vn * GPS_VEL_MPS, ve * GPS_VEL_MPS,
                       vd * GPS_VEL_MPS, itow, fresh)

@@ -123,7 +123,9 @@ class LinkTable:
 @dataclass(frozen=True)
 class LoopTable:
     control_rate_hz: float = 50.0
-    sensor_rate_hz: float = 200.0             # sensors are polled this often (read as they arrive)
+    # the MNAV and the links are read this often: off any multiple of the MNAV's 50 Hz, so that
+    # the reads sweep the frame period and the frames' send times are found (drivers.mnav.timing)
+    sensor_rate_hz: float = 210.0
     realtime_priority: int = 0                # SCHED_FIFO 1..99; 0: normal
     cpus: tuple[int, ...] = ()
     lock_memory: bool = False

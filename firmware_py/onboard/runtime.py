@@ -8,7 +8,7 @@ Tasks (``firmware_py.onboard.loop``):
 
 | task | rate | does |
 |---|---|---|
-| sensors | ``[loop] sensor_rate_hz`` (200) | read the MNAV as it arrives: IMU -> predict, GPS -> update, R/C -> manual override |
+| sensors | ``[loop] sensor_rate_hz`` (210) | read the MNAV as it arrives: IMU -> predict, GPS -> update, R/C -> manual override; read the radio and base-station links (TIMESYNC answered, the followed robot's states taken) |
 | control | ``[loop] control_rate_hz`` (50) | encoder -> wheel speed -> update; the estimate and the devices' health -> the robot core (broadcast, receive, supervisor, controller) -> actuators; telemetry; recorder |
 | housekeeping | 4 Hz | systemd watchdog (only the loop pings it: a stalled loop stops the pings), status, recorder flush |
 
@@ -133,11 +133,13 @@ class Runtime:
     def __init__(self, config: RobotConfig, clock: Clock, wall_us: Callable[[], int] | None = None,
                  notifier=None, recorder_metadata: dict | None = None,
                  on_command: Callable[[DriveCommand], None] | None = None,
-                 cost_ns: Callable[[], int] = time.perf_counter_ns) -> None:
+                 cost_ns: Callable[[], int] = time.perf_counter_ns, t0_us: int | None = None) -> None:
         self.cfg = config
         self._cost_ns = cost_ns       # what the phases and run times are measured by (Loop's)
         self.clock = clock
-        self.started_us = clock.now_us()          # the loop's t0: its deadlines are t0 + k / rate
+        # the loop's t0: its deadlines are t0 + k / rate; the loop starts now (a robot that boots
+        # at a later instant of a simulated clock: that instant, ``t0_us``, on its clock)
+        self.started_us = clock.now_us() if t0_us is None else int(t0_us)
         self._task_us: int | None = None          # the running task's time
         self.on_command = on_command
         self.wall_us = wall_us or (lambda: time.time_ns() // 1000)
@@ -150,7 +152,8 @@ class Runtime:
             r = config.recorder
             self.recorder = Recorder(r.directory, config.robot.name, flush_interval_s=r.flush_interval_s,
                                      fsync_interval_s=r.fsync_interval_s, rotate_bytes=int(r.rotate_mb * 2 ** 20),
-                                     unix_us=self.wall_us(), t_us=self.started_us,   # the wall and own clocks, together
+                                     # the wall and own clocks, together, at the loop's start
+                                     unix_us=self.wall_us() + self.started_us - clock.now_us(), t_us=self.started_us,
                                      metadata={"source": config.source, "config": config.raw,
                                                                       "loop_t0_us": self.started_us,
                                                                       **(recorder_metadata or {})})
@@ -183,6 +186,8 @@ class Runtime:
                             if config.vehicle.identify_actuation else None)
         self.costs = PhaseCosts()
         self.last_imu_us: int | None = None
+        self.imu_age_us = Samples()          # the newest IMU sample's age at each control tick
+        self.encoder_report_age_us: int | None = None   # the newest edge's age when its report was read
         # steering commands on their way to the wheels ([vehicle] actuation_latency_s): the
         # filter's steering model takes each when it acts, (t_us it acts, rad)
         self._steer_in_flight: collections.deque[tuple[int, float]] = collections.deque()
@@ -236,23 +241,31 @@ class Runtime:
                 self.last_fix_us = msg.t_us
                 self._ground_speed_mps = math.hypot(msg.vel_e_mps, msg.vel_n_mps)
         t2 = self._cost_ns()
+        # the links too, as they arrive: a TIMESYNC request is answered within a sensor period
+        # of its arrival, and the followed robot's states are taken then
+        self.robot.receive(t_us, self.wall_us())
+        t3 = self._cost_ns()
         if self.recorder is not None:
             for msg in messages:
                 if not isinstance(msg, RcInput):
                     self.recorder.topic(t_us, msg)
-        t3 = self._cost_ns()
+        t4 = self._cost_ns()
         c = self.costs
         c.ns["drivers"] += t1 - t0
         c.ns["estimator"] += t2 - t1
-        c.ns["recorder"] += t3 - t2
-        c.pending_ns += t3 - t0
+        c.ns["controller"] += t3 - t2
+        c.ns["recorder"] += t4 - t3
+        c.pending_ns += t4 - t0
 
     def control(self, t_us: int) -> None:
         self._task_us = t_us
         unix_us = self.wall_us()
         c = self.costs
         t0 = self._cost_ns()
+        edge_before = self.encoder.last_edge_t_us
         ticks = self.encoder.poll(t_us)
+        if self.encoder.last_edge_t_us is not None and self.encoder.last_edge_t_us != edge_before:
+            self.encoder_report_age_us = t_us - self.encoder.last_edge_t_us
         wheel = self.speed.update(t_us, ticks.count, self.encoder.last_edge_t_us, self.encoder.quality)
         t1 = self._cost_ns()
         self._wheel_readings += 1
@@ -265,6 +278,8 @@ class Runtime:
         own = extrapolate(est.state, t_us) if est is not None and self.nav.ready else None
         t2 = self._cost_ns()
         robot = self.robot
+        if self.last_imu_us is not None:
+            self.imu_age_us.append(t_us - self.last_imu_us)
         fresh = self._age(self.last_fix_us, t_us) <= self.cfg.failsafe.gps_timeout_s
         robot.observe(own, self._ground_speed_mps if fresh else None)
         robot.broadcast(t_us, unix_us)
@@ -439,8 +454,12 @@ class Runtime:
         """Loop statistics, per-phase costs, counters: for the result file and the benchmark."""
         d = self.robot.supervisor.decision
         now_us = self.clock.now_us()
+        ages = np.asarray(self.imu_age_us, float)
         return {"loop": self.loop.summary(), "phase_us_per_tick": self.costs.per_tick_us(),
                 "period_us": self.costs.period_us(),
+                # how old the newest IMU sample the filter has taken is when a control tick runs
+                "imu_age_at_control_us": {"p50": percentile(ages, 50), "p99": percentile(ages, 99),
+                                          "max": percentile(ages, 100)},
                 "decision": {"mode": d.mode, "action": d.action, "cause": d.cause},
                 "windows": list(self.windows),
                 "events": [{"t_s": (t - self.started_us) * 1e-6, "severity": sev, "text": text}
@@ -455,6 +474,6 @@ class Runtime:
                 "nav": {"rejected": dict(self.nav.counters.rejected), "reacquisitions": self.nav.counters.reacquisitions,
                         "imu_saturated": self.nav.counters.imu_saturated,
                         "mag_alignments": self.nav.counters.mag_alignments},
-                "mnav": self.mnav.decoder.counters.as_dict(), "encoder": {**self.encoder.counters.as_dict(), "edge_latency_s": self.speed.latency_s},
+                "mnav": {**self.mnav.decoder.counters.as_dict(), "no_fix_frames": self.mnav.decoder.no_fix_frames}, "encoder": {**self.encoder.counters.as_dict(), "edge_latency_s": self.speed.latency_s},
                 "actuators": self.actuators.counters.as_dict(),
                 "recorder": None if self.recorder is None else self.recorder.counters.__dict__.copy()}

@@ -579,7 +579,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "each takes)")
     p.add_argument("names", nargs="*", metavar="NAME", help="the entries to run (default: every one; see --list)")
     p.add_argument("--quick", action="store_true", help="only the fast, deterministic entries")
-    p.add_argument("--render-only", action="store_true", help="render the tables from the records under out/results")
+    p.add_argument("--render-only", action="store_true", help="render the tables from the records kept beside them (docs/results/NAME.json)")
     p.add_argument("--list", action="store_true", help="list the entries, how long each takes, which to run alone")
     p.set_defaults(func=_cmd_results)
 

@@ -90,7 +90,7 @@ def robot_config(rec: Recording, wheel_radius_m: float, mass_kg: float) -> dict[
         "calibration": {"speed_window_s": 0.05, "encoder_edge_latency_s": 2.0 * _wheel_period_s(rec)},
         "estimator": estimator,
         "link": {"broadcast_rate_hz": 20.0},
-        "loop": {"control_rate_hz": 50.0, "sensor_rate_hz": 200.0},
+        "loop": {"control_rate_hz": 50.0, "sensor_rate_hz": 210.0},
         "recorder": {"enabled": False},
         "params": {"file": ""},
     }

@@ -14,17 +14,16 @@ stack's ``clock``); each runtime reads its own monotonic clock (``clocks[name]``
 ``firmware_py.hil.world.clocks.RobotClock``: the scenario's ``[world]`` offset and drift; by
 default the world's time itself), and its encoder's records are stamped on that clock.
 
-Per control tick: the devices emit what they send at t (the MNAV packet, the encoder's
-records), every runtime runs its tasks due by its own clock at t (leader first, so its
-broadcast is on the air for the followers at zero latency), and the Maestro emulators turn
-the PWM bytes written into the plant's inputs for the next control period. A runtime whose
-clock has passed two deadlines of a task since the last tick (a fast clock, now and then)
-runs the earlier one at its deadline and then the rest at its time now: it ticks as often as
-its clock says, never skipping a period the world's tick granularity hid from it.
+Per control period: the devices emit what they send at the world's tick t (the MNAV packet,
+the encoder's records, the GPS epochs due), every runtime runs at its own wakes between t and
+the next tick (each robot boots at its own instant of the first period, so its deadlines have
+their own phase behind the sensors' frames), and the Maestro emulators turn the PWM bytes
+written into the plant's inputs from the instant they arrive (``FullStack``).
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import tempfile
 import time
@@ -43,10 +42,12 @@ from firmware_py.hil.data.importers import Truth
 from firmware_py.onboard.runtime import Runtime
 from firmware_py.hil.world.clocks import RobotClock, clocks_report, robot_clocks
 from firmware_py.hil.world.devices import GPS_PERIOD_US, RobotDevices
+from firmware_py.hil.run.fault_report import FaultWatcher
 from firmware_py.hil.world.faults import FaultInjector
 from firmware_py.hil.world.gcs import GcsBridge
 from firmware_py.hil.world.gps_error import SharedGpsError, profile as gps_profile
 from firmware_py.hil.world.radio import RadioNetwork, RadioSpec
+from firmware_py.hil.world.wakes import LoopWakes
 from firmware_py.hil.run import results
 from firmware_py.hil.scenario import Scenario
 
@@ -90,7 +91,7 @@ def robot_config(scenario: Scenario, name: str, system_id: int, urls: dict[str, 
                    "stop_decel_mps2": leader.stop_decel_mps2, "gains": _plain(leader.gains)},
         "link": {**own.get("link", {}), "broadcast_rate_hz": broadcast_rate_hz, "signing_key_file": signing_key_file,
                  "tlog_dir": str(tlog_dir) if tlog_dir else ""},
-        "loop": {"control_rate_hz": scenario.control_rate_hz, "sensor_rate_hz": scenario.control_rate_hz},
+        "loop": {"control_rate_hz": scenario.control_rate_hz},
         # as deploy/robot.toml: no faster than the MNAV's accelerometers (+-2 g) can follow
         "failsafe": {"max_accel_mps2": MAX_ACCEL_MPS2, **own.get("failsafe", {})},
         "recorder": {"enabled": record_dir is not None, "directory": str(record_dir or ""), "flush_interval_s": 1.0},
@@ -239,10 +240,13 @@ class DevicesTime:
 
 class TimedDevice:
     """A device whose ``device_input``/``device_output`` time goes to a ``DevicesTime``; every
-    other attribute is the device's own."""
+    other attribute is the device's own. ``now``: the world's clock, to note when the robot
+    wrote to the device (``written_us``: the robot's end of the wire)."""
 
-    def __init__(self, device, spent: DevicesTime) -> None:
-        self._device, self._spent = device, spent
+    def __init__(self, device, spent: DevicesTime, now=None) -> None:
+        self._device, self._spent, self._now = device, spent, now
+        self.written_us: collections.deque[int] = collections.deque(maxlen=1024)
+        self.writes = 0
 
     def device_output(self) -> bytes:
         t0 = time.perf_counter_ns()
@@ -253,6 +257,9 @@ class TimedDevice:
 
     def device_input(self, data: bytes) -> None:
         t0 = time.perf_counter_ns()
+        if self._now is not None:
+            self.written_us.append(self._now())
+            self.writes += 1
         try:
             self._device.device_input(data)
         finally:
@@ -266,21 +273,31 @@ class TimedDevice:
         return getattr(self._device, name)
 
 
-def run_due_local(loop, local_us: int) -> None:
-    """Run ``loop``'s tasks due by ``local_us`` (its robot's clock now). A task with more than
-    one deadline passed runs first at its earliest (nothing else due later runs before it),
-    so that every deadline is run once; the last run is at ``local_us``. A loop that does not
-    move on past the deadline it was run at (a stopped robot) is left there."""
-    while True:
-        due = [(loop.deadline_us(t), loop.period_us[t.name]) for t in loop.tasks if loop.deadline_us(t) <= local_us]
-        if not due:
-            return
-        if all(deadline + period > local_us for deadline, period in due):
-            loop.run_due(local_us)
-            return
-        earliest = min(deadline for deadline, _ in due)
-        if loop.run_due(earliest) <= earliest:
-            return
+Segments = dict[str, list[tuple[int, float, float]]]   # robot -> [(from t_us, drive torque, steering command)]
+
+
+def boot_phases(seed: int, names: list[str], period_us: int) -> dict[str, int]:
+    """When each robot boots in the world's first control period (world us, from the seed):
+    the phase of its loop's deadlines behind the sensors' frames."""
+    rng = np.random.default_rng((seed, 14))
+    return {name: int(rng.integers(0, period_us)) for name in names}
+
+
+class Faults:
+    """A one-process run's faults: injected (``firmware_py.hil.world.faults``) and watched at
+    the robots (``firmware_py.hil.run.fault_report``); ``run``'s ``Faults``."""
+
+    def __init__(self, injector: FaultInjector, watcher: FaultWatcher) -> None:
+        self.injector, self.watcher = injector, watcher
+
+    def before_tick(self, t_us: int) -> None:
+        self.injector.before_tick(t_us)
+
+    def after_tick(self, t_us: int) -> None:
+        self.watcher.after_tick(t_us)
+
+    def report(self) -> list[dict[str, Any]]:
+        return self.watcher.report(self.injector.injected())
 
 
 class FullStack(OneProcessStack):
@@ -289,17 +306,20 @@ class FullStack(OneProcessStack):
     (``firmware_py.hil.world.faults``) act on its devices and radio; ``run``'s inject hook
     gets the stack itself.
 
-    With a timing fault (``loop_stall``, ``tick_jitter``, ``sensor_latency``,
-    ``actuation_delay``) the world also acts between the ticks: the plants read their inputs
-    at every plant step (``plant_reads``), and before each read -- and before each tick's
-    sensing, for what falls just before it -- the stack runs, in world-time order, the late
-    wakes of the robots whose loop a fault times (the world's clock and the radio's set to the
-    wake; the runtime called once, ``loop.run_due`` at its local time) and hands the Maestros
-    the delayed PWM bytes due. Such a robot's loop runs at the ticks as without faults
-    whenever its wake is not late. Without a timing fault every runtime runs at the ticks
-    only (``run_due_local``)."""
+    Each robot boots at its own instant of the world's first control period (drawn from the
+    seed: ``boot_us``), so its loop's deadlines fall at their own phase between the world's
+    sensor frames, as a robot's do. A control period from the world's tick t: the devices
+    sense the plants at t (the MNAV's frame, the encoder's edges, the GPS epochs due); then, in
+    world-time order, every robot's wakes before t + period (``firmware_py.hil.world.wakes``:
+    its deadlines on the world's time, moved by the timing faults): the world's clock and the
+    radio set to the wake, the robot's encoder counted up to it (at the speed extrapolated from
+    t with the plant's own acceleration, as its edges come as they happen), the Maestro
+    advanced to it, and the runtime run once at its local time (``loop.run_due``); the delayed
+    PWM bytes reach their Maestros at their due times. Each plant's inputs over the period are
+    then piecewise constant (``step``'s segments): they change where its Maestro's pulses
+    change (a write, a delivery) and where its servo reads a new pulse (its frames)."""
 
-    plant_reads = 1
+    segmented = True
 
     def __init__(self, scenario: Scenario, system_ids: dict[str, int], *,
                  signing_key: bytes | None = None, record_dir: str | Path | None = None,
@@ -309,15 +329,18 @@ class FullStack(OneProcessStack):
         w = scenario.world
         self.clocks: dict[str, RobotClock] = robot_clocks(self.clock, system_ids, scenario.seed,
                                                           w.clock_offset_s, w.clock_drift_ppm)
+        self.period_us = int(round(1e6 / scenario.control_rate_hz))
+        self.boot_us = boot_phases(scenario.seed, list(system_ids), self.period_us)
         self._sims = SimDevices("hil")
         self._devices_time = DevicesTime()
         self._lever_m = scenario.plant.length_m / 2.0
         self.runtimes: dict[str, Runtime] = {}
         self.robots: dict[str, Robot] = {}          # the robot cores the run started with
+        self.wakes: dict[str, LoopWakes] = {}
+        self.wires: dict[tuple[str, str], TimedDevice] = {}     # (robot, device kind): the robot's side of it
         self.fleet: Fleet | None = None
         self.network: RadioNetwork | None = None
-        self.faults: FaultInjector | None = None
-        self._timed = False                         # a timing fault: the world acts between the ticks
+        self.faults: Faults | None = None
         self._motion: dict[str, tuple[int, float, float]] = {}   # each plant at the last tick: t, v, dv/dt
         try:
             self.fleet = Fleet(scenario, system_ids, self._register, tag=self._sims.tag, signing_key=signing_key,
@@ -325,23 +348,24 @@ class FullStack(OneProcessStack):
             self.network = self.fleet.network
             for name, raw in self.fleet.configs.items():
                 cfg = robot_config_mod.from_dict(raw, f"<hil {name}>")
-                self.fleet.devices[name].encoder.reader_clock = self.clocks[name]
-                runtime = Runtime(cfg, self.clocks[name], self._wall_us,
+                clock = self.clocks[name]
+                self.fleet.devices[name].encoder.reader_clock = clock
+                runtime = Runtime(cfg, clock, self._wall_us,
                                   recorder_metadata={"scenario": scenario.name, "hil": True},
-                                  cost_ns=self._devices_time.robot_ns)
+                                  cost_ns=self._devices_time.robot_ns, t0_us=clock.local_us(self.boot_us[name]))
                 self.runtimes[name] = runtime
+                self.wakes[name] = LoopWakes(runtime.loop, clock, self.period_us)
             self.robots = {name: runtime.robot for name, runtime in self.runtimes.items()}
             if scenario.faults:
-                self.faults = FaultInjector(scenario, self)
-            self._timed = self.faults is not None and self.faults.timing
-            if self._timed:
-                self.plant_reads = int(round(1.0 / (scenario.control_rate_hz * scenario.plant_step_s)))
+                self.faults = Faults(FaultInjector(scenario, self), FaultWatcher(scenario, self))
         except BaseException:
             self.close()
             raise
 
     def _register(self, name: str, kind: str, device) -> str:
-        return self._sims.add(f"{name}-{kind}", TimedDevice(device, self._devices_time))
+        timed = TimedDevice(device, self._devices_time, self.clock.now_us if kind == "pwm" else None)
+        self.wires[name, kind] = timed
+        return self._sims.add(f"{name}-{kind}", timed)
 
     def _wall_us(self) -> int:
         return SIM_EPOCH_UNIX_US + self.clock.now_us()
@@ -354,65 +378,63 @@ class FullStack(OneProcessStack):
     def prepare(self, tick: Tick) -> FullStack:
         return self
 
-    def step(self, tick: Tick) -> dict[str, tuple[float, float]]:
-        """One control period's start: the devices sense, every runtime runs its due tasks;
-        the plants' inputs."""
-        t_us = tick.t_us
-        if self._timed:
-            self._between_ticks(t_us, inclusive=False)
+    def step(self, tick: Tick) -> Segments:
+        """One control period from the world's tick: the devices sense, every robot runs at
+        its wakes in the period; each plant's inputs over the period (see the class)."""
+        t_us, end_us = tick.t_us, tick.t_us + self.period_us
         self.clock.set_us(t_us)
-        self.fleet.sense(t_us, tick.states, tick.rates, self._lever_m)
-        self.fleet.record_truth(t_us, tick.states, {n: c.local_us(t_us) for n, c in self.clocks.items()})
-        if not self._timed:
-            for name, runtime in self.runtimes.items():
-                run_due_local(runtime.loop, self.clocks[name].now_us())
-            return self.fleet.plant_inputs(t_us)
+        fleet, devices = self.fleet, self.fleet.devices
+        fleet.sense(t_us, tick.states, tick.rates, self._lever_m)
+        fleet.record_truth(t_us, tick.states, {n: c.local_us(t_us) for n, c in self.clocks.items()})
         self._motion = {n: (t_us, tick.states[n][3], tick.rates[n][3]) for n in tick.states}
-        self.faults.after_sense(t_us)
-        self._between_ticks(t_us, inclusive=True)
-        loops = self.faults.loops
-        for name, runtime in self.runtimes.items():
-            timing = loops.get(name)
-            if timing is None:
-                run_due_local(runtime.loop, self.clocks[name].now_us())
-            elif timing.schedule(t_us):
-                run_due_local(runtime.loop, self.clocks[name].now_us())
-                timing.plan()
-        return self.fleet.plant_inputs(t_us)
-
-    def plant_inputs(self, t_us: int) -> dict[str, tuple[float, float]]:
-        if self._timed:
-            self._between_ticks(t_us, inclusive=True)
-        return self.fleet.plant_inputs(t_us)
-
-    def _between_ticks(self, t_us: int, inclusive: bool) -> None:
-        """Run the late wakes due before ``t_us`` (``inclusive``: or at it) in world-time order
-        (robots in fleet order at the same instant), each after the delayed PWM bytes due by
-        then; then the PWM bytes due by ``t_us``."""
-        faults = self.faults
-        order = list(self.runtimes)
+        faults = None if self.faults is None else self.faults.injector
+        if faults is not None:
+            faults.after_sense(t_us)
+        segments: Segments = {}
+        for name, dev in devices.items():
+            cmd = dev.plant_inputs(t_us)
+            segments[name] = [(t_us, cmd.tau_drive_n_m, cmd.steer_cmd_rad)]
+        order = {name: i for i, name in enumerate(self.runtimes)}
         while True:
-            due = [(timing.pending_us, order.index(name), name) for name, timing in faults.loops.items()
-                   if timing.pending_us is not None
-                   and (timing.pending_us < t_us or (inclusive and timing.pending_us == t_us))]
-            if not due:
+            # the next event before the period's end: a wake, a delayed PWM delivery, a servo frame
+            best = None
+            for name, wakes in self.wakes.items():
+                if wakes.pending_us < end_us and (best is None or (wakes.pending_us, 2, order[name]) < best[:3]):
+                    best = (wakes.pending_us, 2, order[name], name)
+            for name, due in (faults.deliveries() if faults is not None else ()):
+                if due < end_us and (best is None or (due, 0, order[name]) < best[:3]):
+                    best = (due, 0, order[name], name)
+            for name, dev in devices.items():
+                frame = dev.actuators.next_frame_us
+                if frame is not None and t_us < frame < end_us and (best is None or (frame, 1, order[name]) < best[:3]):
+                    best = (frame, 1, order[name], name)
+            if best is None:
                 break
-            wake_us, _, name = min(due)
-            faults.deliver(wake_us)
-            self._edges_until(name, wake_us)
-            self.clock.set_us(wake_us)
-            self.network.advance(wake_us)
-            timing = faults.loops[name]
-            self.runtimes[name].loop.run_due(timing.wake())
-            timing.plan()
-        faults.deliver(t_us)
+            at_us, kind, _, name = best
+            dev = devices[name]
+            if kind == 0:
+                faults.deliver(name, at_us)
+            elif kind == 2:
+                self._edges_until(name, at_us)
+                self.clock.set_us(at_us)
+                self.network.advance(at_us)
+                dev.maestro.advance_to(at_us)
+                wakes = self.wakes[name]
+                self.runtimes[name].loop.run_due(wakes.wake())
+                wakes.plan()
+            cmd = dev.plant_inputs(at_us)
+            seg = segments[name]
+            if (cmd.tau_drive_n_m, cmd.steer_cmd_rad) != seg[-1][1:]:
+                if seg[-1][0] == at_us:
+                    seg[-1] = (at_us, cmd.tau_drive_n_m, cmd.steer_cmd_rad)
+                else:
+                    seg.append((at_us, cmd.tau_drive_n_m, cmd.steer_cmd_rad))
+        return segments
 
     def _edges_until(self, name: str, t_us: int) -> None:
         """A wheel encoder reports its edges as they happen, not at the plant's ticks: before a
-        late wake, the robot's encoder counts up to the wake at the speed extrapolated from the
-        last tick (the plant's own acceleration), as the real-time stack's encoders do."""
-        if name not in self._motion:
-            return
+        wake, the robot's encoder counts up to it at the speed extrapolated from the last tick
+        (the plant's own acceleration), as the real-time stack's encoders do."""
         t0_us, v, a = self._motion[name]
         if t_us > t0_us:
             self.fleet.devices[name].encoder.update(t_us, v + a * (t_us - t0_us) * 1e-6)
@@ -427,7 +449,8 @@ class FullStack(OneProcessStack):
         return finals, {name: robot.nonfinite for name, robot in self.robots.items()}
 
     def report(self, run: results.SimRun) -> dict[str, Any]:
-        out: dict[str, Any] = {"robot_clocks": clocks_report(self.clocks)}
+        out: dict[str, Any] = {"robot_clocks": clocks_report(self.clocks),
+                               "robot_boot_us": dict(self.boot_us)}
         if self.faults is not None:
             out["faults"] = self.faults.report()
         return out

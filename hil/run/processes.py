@@ -51,7 +51,6 @@ if TYPE_CHECKING:
 
 READY_TIMEOUT_S = 60.0
 PUMP_INTERVAL_S = 0.001
-SENSOR_RATE_HZ = 200.0
 ROBOT_PRIORITY = 20             # SCHED_FIFO for the robots where permitted (root, or RLIMIT_RTPRIO)
 DEVICE_PRIORITY = 30            # and above them the orchestrator: the devices never wait for a robot
 PTY_BAUD = {"mnav": 38400, "encoder": 115200, "pwm": 115200, "radio": 115200, "gcs": 115200}
@@ -65,7 +64,7 @@ class ProcessFaults:
     (the target's process killed and restarted when due) and ``loop_stall`` (the target's
     process stopped, SIGSTOP, at each stall's first tick and continued, SIGCONT, at the first
     tick from its end: what a stalled board is; its ptys keep the devices' bytes meanwhile).
-    ``stalls``: a report row per loop_stall and target, ``applied`` the stalls and the wall
+    ``stalls``: a report row per loop_stall and target, ``injected`` the stalls and the wall
     time the process was stopped."""
 
     def __init__(self, stack: ProcessStack, faults: list[FaultSpec], run_s: float) -> None:
@@ -79,7 +78,7 @@ class ProcessFaults:
                 continue
             for target in [fault.target] if fault.target else followers:
                 row = {"kind": "loop_stall", "target": target, "start_s": fault.start_s,
-                       "duration_s": fault.duration_s, "applied": {"stalls": 0, "stalled_s": 0.0}}
+                       "duration_s": fault.duration_s, "injected": {"stalls": 0, "stalled_s": 0.0}}
                 self.stalls.append(row)
                 self._windows += [[int(round(a * 1e6)), int(round(b * 1e6)), target, row, None]
                                   for a, b in fault.windows_s(run_s)]
@@ -94,13 +93,13 @@ class ProcessFaults:
             if stopped is None and begin <= t_us < end:
                 self._stack.signal(name, signal.SIGSTOP)
                 window[4] = time.perf_counter()
-                row["applied"]["stalls"] += 1
+                row["injected"]["stalls"] += 1
             elif stopped is not None and t_us >= end:
                 self._continue(window)
 
     def _continue(self, window: list[Any]) -> None:
         self._stack.signal(window[2], signal.SIGCONT)
-        window[3]["applied"]["stalled_s"] += time.perf_counter() - window[4]
+        window[3]["injected"]["stalled_s"] += time.perf_counter() - window[4]
         window[0] = window[1] = -1                          # done
         window[4] = None
 
@@ -116,10 +115,9 @@ class ProcessFaults:
 
 def process_config(raw: dict[str, Any], run_dir: Path, name: str) -> dict[str, Any]:
     """A robot process's configuration: the fleet's one for the robot (``Fleet.configs``), with
-    what a robot process sets as a robot does (its parameter file, the sensors polled at the
-    robot's rate, the unit's real-time priority); nothing of the world."""
+    what a robot process sets as a robot does (its parameter file, the unit's real-time
+    priority); nothing of the world."""
     raw["params"]["file"] = str(run_dir / f"{name}-params.toml")
-    raw["loop"]["sensor_rate_hz"] = SENSOR_RATE_HZ        # polled as on the robot
     raw["loop"]["realtime_priority"] = ROBOT_PRIORITY       # as the unit allows; refused politely
     return raw
 

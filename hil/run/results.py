@@ -384,15 +384,18 @@ def summary_table(result: dict[str, Any]) -> str:
     robots = {n: r for n, r in result.get("robots", {}).items() if "runtime" in r}
     if robots:
         est = result.get("estimation", {})
-        lines += ["", "| robot | mode (action) | control p50 / p99 (us) | overruns | position error RMS (m) | events |",
-                  "|---|---|---|---|---|---|"]
+        lines += ["", "| robot | mode (action) | control p50 / p99 (us) | overruns | IMU sample's age at control p50 (ms) "
+                  "| position error RMS (m) | events |",
+                  "|---|---|---|---|---|---|---|"]
         for name, r in robots.items():
             rt = r["runtime"]
             c = rt["loop"]["control"]
             d = rt["decision"]
             pos = est.get(name, {}).get("position_error_rms_m")
+            age = (rt.get("imu_age_at_control_us") or {}).get("p50")
             lines.append(f"| {name} | {d['mode']} ({d['action']}) | {c['run_us_p50'] or 0:.0f} / {c['run_us_p99'] or 0:.0f} "
-                         f"| {c['overruns']} | {'-' if pos is None else f'{pos:.3f}'} | {len(rt['events'])} |")
+                         f"| {c['overruns']} | {'-' if age is None else f'{age / 1000:.1f}'} "
+                         f"| {'-' if pos is None else f'{pos:.3f}'} | {len(rt['events'])} |")
     return "\n".join(lines)
 
 

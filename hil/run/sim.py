@@ -165,7 +165,9 @@ class Stack(Protocol):
     """What runs a scenario's robots, for ``run``'s loop. Per tick: ``prepare``, then ``run``'s
     ``inject`` hook and the faults' ``before_tick``, then ``step``, whose commands the plants
     hold over the control period. With ``plant_reads`` > 1 the plants re-read their inputs
-    (``plant_inputs``) that many times per period, at the wall clock (``wait_until``)."""
+    (``plant_inputs``) that many times per period, at the wall clock (``wait_until``). A
+    ``segmented`` stack (the one-process full stack) gives instead, per plant, its inputs over
+    the whole period: ``[(from t_us, tau, u), ...]``, the first from the tick."""
 
     robots: dict[str, Robot]          # the robot cores in this process (their internals, the link report)
     network: RadioNetwork | None      # the robots' radio channel, if they have one
@@ -330,10 +332,14 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
     t_axis = np.arange(n_ticks) * dt_c
 
     last_cmd = {n: (0.0, states[n][4]) for n in names}
-    reads = stack.plant_reads if substeps % stack.plant_reads == 0 else 1
-    read_us = int(round(dt_c * 1e6)) // reads
+    segmented = getattr(stack, "segmented", False)      # step gives each plant's inputs over the period
+    reads = 1 if segmented or substeps % stack.plant_reads else stack.plant_reads
+    period_us = int(round(dt_c * 1e6))
+    read_us = period_us // reads
+    step_us = int(round(scenario.plant_step_s * 1e6))
     delay_ticks = int(round(p.actuation_delay_s * scenario.control_rate_hz))
-    in_flight = {n: collections.deque([last_cmd[n]] * delay_ticks) for n in names}   # commands on their way
+    # inputs on their way to the plants: per period, [(from us after the period's start, tau, u)]
+    in_flight = {n: collections.deque([[(0, *last_cmd[n])]] * delay_ticks) for n in names}
     bar = None
     if progress:
         from tqdm import tqdm
@@ -359,6 +365,11 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
             if faults is not None:
                 faults.before_tick(t_us)
             commands = stack.step(tick)
+            if segmented:                        # the period's inputs, and the command each robot wrote
+                pieces = {n: [(a - t_us, tau, u) for a, tau, u in commands[n]] for n in names}
+                commands = {n: pieces[n][-1][1:] for n in names}
+            else:
+                pieces = {n: [(0, *commands[n])] for n in names}
             if faults is not None:
                 faults.after_tick(t_us)
             results.record_navigation(estimation, stack.estimates(), t_s, sampled, scenario.followers)
@@ -401,13 +412,21 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
                                                       substeps // reads)
                 commands = now
             for n in names:
-                tau, u = commands[n]
+                if reads > 1:                        # the last read's inputs, for the period's rest
+                    pieces[n] = [(0, *commands[n])]
+                held = pieces[n]
                 if delay_ticks:
-                    in_flight[n].append((tau, u))
-                    tau, u = in_flight[n].popleft()
-                last_cmd[n] = (tau, u)
+                    in_flight[n].append(held)
+                    held = in_flight[n].popleft()
+                last_cmd[n] = held[-1][1:]
                 try:
-                    nxt = plant_model.integrate(states[n], tau, u, p, scenario.plant_step_s, substeps // reads)
+                    nxt = states[n]
+                    for i, (a_us, tau, u) in enumerate(held):
+                        # an input acts from the first plant step that begins at or after it
+                        first = -(-a_us // step_us) if i else 0
+                        last = -(-held[i + 1][0] // step_us) if i + 1 < len(held) else substeps // reads
+                        if last > first:
+                            nxt = plant_model.integrate(nxt, tau, u, p, scenario.plant_step_s, last - first)
                 except (ValueError, OverflowError):
                     nxt = (math.nan,) * 5
                 spin = abs(nxt[5]) if len(nxt) > 5 else 0.0

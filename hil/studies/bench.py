@@ -380,6 +380,10 @@ FULLSTACK_SCENARIO = SCENARIOS_DIR / "thesis-fullstack.toml"
 REALTIME_SCENARIO = FULLSTACK_SCENARIO
 
 
+# the on-board targets a bench figure is held to (docs/performance.md lists them all)
+MPC_CONTROL_P99_TARGET_US = 2000.0       # mpc's control task, p99
+
+
 def runtime(seconds: float = 30.0, startup_seconds: float = 5.0) -> dict[str, Any]:
     """The on-board runtime's cost: ``python -m firmware_py bench runtime``.
 
@@ -431,7 +435,10 @@ def runtime(seconds: float = 30.0, startup_seconds: float = 5.0) -> dict[str, An
     # a robot's process as on its own board: the leader alone (no other robot starting beside it)
     alone = [realtime_run(dataclasses.replace(rt_sc, followers=())).robots["leader"]["runtime"]["ready_after_s"]
              for _ in range(ALONE_STARTS)]
+    mpc_p99 = max(f["control_us_p99"] for f in rows["mpc"]["followers"]) if "mpc" in rows else None
     return {"simulated_s_per_controller": seconds, "controllers": rows, "robot_processes": processes,
+            "mpc_control_p99_us": mpc_p99, "mpc_control_p99_target_us": MPC_CONTROL_P99_TARGET_US,
+            "mpc_control_p99_met": None if mpc_p99 is None else mpc_p99 <= MPC_CONTROL_P99_TARGET_US,
             "ready_after_s_alone": alone,
             "in_process_peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
             "note": "phases: mean us per control period (the sensor task's reads included), followers of "

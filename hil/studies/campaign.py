@@ -206,6 +206,10 @@ def from_dict(raw: dict[str, Any], path: Path) -> Campaign:
             raise CampaignError(f"{src} [vary] {name} uniform: lo must not exceed hi")
         if v.grid is not None and not v.grid:
             raise CampaignError(f"{src} [vary] {name} grid: list at least one value")
+        half_period_s = 0.5 / base.control_rate_hz
+        if name == "tick_jitter_s" and not max(v.uniform or v.grid or (0.0,)) < half_period_s:
+            raise CampaignError(f"{src} [vary] tick_jitter_s: the mean lateness must stay below half a control "
+                                f"period ({half_period_s:g} s: each draw is at most one period)")
         variations[name] = v
     kinds = {v.grid is not None for v in variations.values()}
     if kinds == {True, False}:

@@ -12,8 +12,8 @@ under one of these conditions:
   the robots' config says so (``[robot.vehicle] actuation_latency_s = 0.11``: the 100 ms
   plus the servo's 10 ms, what a commissioning step test measures);
 * ``delay 100 ms, unknown``: the same delay, the robots' config at its default;
-* ``jitter 20 ms``: each task of each follower runs late by an exponential draw of mean 20 ms
-  (``tick_jitter``, capped at a control period);
+* ``jitter 8 ms``: each wake of each follower's loop is late by a draw of mean 8 ms, up to a
+  control period (``tick_jitter``: an exponential truncated at 20 ms);
 * ``stall 300 ms / 5 s``: each follower's runtime stops for 300 ms every 5 s from 5 s
   (``loop_stall``) while its devices stream.
 
@@ -44,7 +44,7 @@ CONDITIONS: dict[str, dict[str, Any]] = {
     "delay 100 ms": {"faults": [{"kind": "actuation_delay", "start_s": 0.0, "latency_s": 0.1}],
                      "robot_vehicle": {"actuation_latency_s": 0.11}},
     "delay 100 ms, unknown": {"faults": [{"kind": "actuation_delay", "start_s": 0.0, "latency_s": 0.1}]},
-    "jitter 20 ms": {"faults": [{"kind": "tick_jitter", "start_s": 0.0, "jitter_s": 0.02}]},
+    "jitter 8 ms": {"faults": [{"kind": "tick_jitter", "start_s": 0.0, "jitter_s": 0.008}]},
     "stall 300 ms / 5 s": {"faults": [{"kind": "loop_stall", "start_s": 5.0, "duration_s": 0.3, "period_s": 5.0}]},
 }
 

@@ -94,6 +94,11 @@ class Actuators:
         self._band_rad = errors.servo_deadband_us * actuator_map.steer_limit_rad / (st.max_us - st.centre_us)
         self._servo_rad: float | None = None          # where the servo last moved to (its dead band)
 
+    @property
+    def next_frame_us(self) -> int | None:
+        """When the servo reads its next pulse (None: it reads every pulse as it comes)."""
+        return self._next_frame_us if self._frame_us > 0 and not self._exact else None
+
     def inputs(self, pulses: PulseTargets) -> DriveCommand:
         believed = self.map.to_command(pulses)
         if self._exact:

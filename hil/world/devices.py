@@ -105,14 +105,14 @@ class EncoderDevice:
             while done != delta:
                 step = sign * min(MAX_STEP, abs(delta - done))
                 done += step
-                edge_us = self._stamp_us(t0 + int((t_us - t0) * done / delta))   # the last count's edge
+                edge_us = self.stamp_us(t0 + int((t_us - t0) * done / delta))   # the last count's edge
                 events += [InputEvent.at(edge_us, EV_REL, REL_X, step), InputEvent.at(edge_us, EV_SYN, SYN_REPORT, 0)]
             self._count = new
             if events:
                 self._out += encode_events(events)
         self._last = (t_us, speed_mps)
 
-    def _stamp_us(self, world_us: int) -> int:
+    def stamp_us(self, world_us: int) -> int:
         """An edge at world time ``world_us`` as the reader's CLOCK_MONOTONIC stamps it."""
         mono_us = self.epoch_us + world_us
         return mono_us if self.reader_clock is None else self.reader_clock.local_us(mono_us)

@@ -15,6 +15,7 @@ frames are signed with a key drawn from the scenario seed and unsigned ones are 
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,6 +81,17 @@ class RadioPort(TransportAsDevice):         # also a sim:// device for the full-
         self.counters = LinkCounters()
         self._network = network
         self._inbox: deque[tuple[int, bytes]] = deque()
+        # what acts on this modem beyond the channel (a fault: deaf, late, lossy): each takes a
+        # frame's arrival time and the frame and gives its new arrival time, or None (never heard)
+        self.impairments: list[Callable[[int, bytes], int | None]] = []
+
+    def impair(self, arrival_us: int, frame: bytes) -> int | None:
+        """When ``frame``, due at ``arrival_us``, is heard by this modem (None: never)."""
+        for impairment in self.impairments:
+            arrival_us = impairment(arrival_us, frame)
+            if arrival_us is None:
+                return None
+        return arrival_us
 
     @property
     def connected(self) -> bool:
@@ -175,11 +187,15 @@ class RadioNetwork:
                 self.frames_lost[sender] = self.frames_lost.get(sender, 0) + 1
                 continue
             if self._jitter_rng is None:               # every frame due ``latency_s`` after its send
-                port._inbox.append((due_us, frame))
-                continue
-            arrival = due_us + int(round(self._jitter_rng.exponential(self.spec.jitter_s) * 1e6))
-            arrival = max(arrival, self._link_last_us.get(link, arrival))
-            self._link_last_us[link] = arrival
+                arrival = due_us
+            else:
+                arrival = due_us + int(round(self._jitter_rng.exponential(self.spec.jitter_s) * 1e6))
+                arrival = max(arrival, self._link_last_us.get(link, arrival))
+                self._link_last_us[link] = arrival
+            if port.impairments:
+                arrival = port.impair(arrival, frame)
+                if arrival is None:
+                    continue
             port._deliver(arrival, frame)             # may be due before another link's frame
 
     def inject(self, data: bytes, to: str | None = None) -> None:
@@ -187,7 +203,9 @@ class RadioNetwork:
         now, before the frames still on their way."""
         for name, port in self.ports.items():
             if to is None or name == to:
-                port._deliver(self.t_us, bytes(data))
+                arrival = port.impair(self.t_us, bytes(data)) if port.impairments else self.t_us
+                if arrival is not None:
+                    port._deliver(arrival, bytes(data))
 
     def bytes_sent(self) -> dict[str, int]:
         return {name: port.counters.bytes_out for name, port in self.ports.items()}

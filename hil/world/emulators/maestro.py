@@ -29,6 +29,7 @@ Time is injected: ``receive(data, t_us)``, ``advance_to(t_us)``. The emulator si
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from typing import Mapping
 
@@ -38,6 +39,7 @@ from firmware_py.drivers.transport import Transport
 from firmware_py.kernel.messages import DriveCommand, PulseTargets
 
 UPDATE_PERIOD_US = 10_000
+ARRIVALS_KEPT = 1024          # the times of the host's last writes, for a fault's measured effect
 
 
 class EmulatorConfigError(ValueError):
@@ -138,6 +140,8 @@ class MaestroEmulator:
         self._now_us = start_us
         self._next_tick_us = start_us + UPDATE_PERIOD_US
         self._output = bytearray()
+        self.arrivals_us: deque[int] = deque(maxlen=ARRIVALS_KEPT)    # when the host's bytes came
+        self.arrivals = 0
 
     # -- state ------------------------------------------------------------------------------
 
@@ -278,6 +282,8 @@ class MaestroEmulator:
     # -- in-process (SimDevice) and behind a pseudo-terminal ----------------------------------
 
     def device_input(self, data: bytes) -> None:
+        self.arrivals_us.append(self._now_us)
+        self.arrivals += 1
         self._output += self.receive(data, self._now_us)
 
     def device_output(self) -> bytes:
