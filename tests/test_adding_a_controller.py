@@ -4,6 +4,7 @@ a copy of the package in which ``controllers/`` holds the example module
 runs a full-stack scenario with a follower on it, lists its parameters and accepts it in a
 robot's config."""
 
+import json
 import os
 import subprocess
 import sys
@@ -52,11 +53,11 @@ def test_a_new_controller_is_one_module_and_one_registration(tmp_path):
         return subprocess.run([sys.executable, "-m", "firmware_py", *args], env=env, cwd=tmp_path,
                               capture_output=True, text=True, timeout=300)
 
-    run = firmware_py("sim", str(tmp_path / "example.toml"), "--no-progress")
+    run = firmware_py("sim", str(tmp_path / "example.toml"), "--no-progress", "--result", str(tmp_path / "r.json"))
     assert run.returncode == 0, run.stderr
-    row = next(line for line in run.stdout.splitlines() if "| example_p |" in line)
-    separation_mm = float(row.split("|")[3])
-    assert separation_mm < 500.0                  # it drives in formation (loosely: 8 s from its start error)
+    assert any("| example_p |" in line for line in run.stdout.splitlines())
+    follower = next(f for f in json.loads((tmp_path / "r.json").read_text())["followers"] if f["controller"] == "example_p")
+    assert follower["separation_error_rms_last_quarter_m"] < 0.5  # it drives in formation (loosely: 8 s from its start error)
     params = firmware_py("params")
     assert params.returncode == 0 and "| `EXP_K_POS_PER_S` |" in params.stdout and "| `FOLL_CTRL` |" in params.stdout
     assert "5=example_p" in params.stdout or "example_p" in params.stdout

@@ -62,15 +62,24 @@ def test_gps_profile_without_emulated_sensors_is_an_error():
 
 def test_wheel_slip_reaches_the_encoder_and_is_refused_where_there_is_none():
     """A slippery surface (slip stiffness 5 per unit load; kappa = tau / (r C F_z)): the drive
-    wheels turn faster than the ground goes, the encoder counts it and the robots' speed
-    estimates are off by far more than on grip. In truth mode there is no encoder: refused."""
-    def speed_errors(stiffness: float) -> list[float]:
+    wheels turn faster than the ground goes, and the distance the robots' encoders count runs
+    ahead of the ground they covered by far more than on grip. In truth mode there is no
+    encoder: refused."""
+    def overcount(stiffness: float) -> list[float]:
         sc = thesis("rtk", 20.0)
         sc = dataclasses.replace(sc, plant=dataclasses.replace(sc.plant, wheel_slip_stiffness=stiffness))
-        est = sim.run(sc).result["estimation"]
-        return [est[name]["speed_error_rms_mps"] for name in ("leader", "f1")]
-    grip, slip = speed_errors(0.0), speed_errors(5.0)
-    assert all(s > 10.0 * g for g, s in zip(grip, slip)), (grip, slip)
+        seen = {}
+        run = sim.run(sc, inject=lambda t_us, stack: seen.update(stack=stack))
+        out = []
+        for name in ("leader", "f1"):
+            rt = seen["stack"].runtimes[name]
+            counted_m = rt.speed.distance_per_count_m * rt.encoder.decoder.count
+            xy = run.positions[name][:, :2]
+            ground_m = float(np.hypot(*np.diff(xy, axis=0).T).sum())
+            out.append(counted_m / ground_m - 1.0)
+        return out
+    grip, slip = overcount(0.0), overcount(5.0)
+    assert all(s > 10.0 * abs(g) and s > 0.002 for g, s in zip(grip, slip)), (grip, slip)
     with pytest.raises(scenario.ScenarioError, match=r"\[plant\] wheel_slip_stiffness: .*full-stack"):
         scenario.from_dict({"plant": {"wheel_slip_stiffness": 5.0}, "followers": [{"name": "f1"}]}, "x.toml")
     with pytest.raises(scenario.ScenarioError, match=r"\[plant\] wheel_slip_stiffness: must not be negative"):

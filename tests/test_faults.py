@@ -83,10 +83,18 @@ def test_the_matrix_fails_a_fault_that_does_not_act(monkeypatch):
     assert any("radio_loss: the robot missed" in p for p in row["problems"]), row["problems"]
 
 
+@pytest.fixture(scope="module")
+def sdre_fault_free():
+    """The CI rows' fleet without a fault, as long as the longest of them (each row reads its part)."""
+    longest = max(fault_matrix.case_scenario(fault_matrix.SUITE[i], c).duration_s for i, c in fault_matrix.QUICK)
+    return fault_matrix.fault_free("sdre", longest)
+
+
 @pytest.mark.parametrize("case", fault_matrix.QUICK, ids=lambda c: f"{fault_matrix.SUITE[c[0]]['kind']}-"
                                                                   f"{fault_matrix.SUITE[c[0]]['duration_s']:g}s-{c[1]}")
-def test_fault_matrix_ci_rows(case):
-    row = fault_matrix.run_case(case)
+def test_fault_matrix_ci_rows(case, sdre_fault_free):
+    assert {c for _, c in fault_matrix.QUICK} == {"sdre"}
+    row = fault_matrix.run_case(case, sdre_fault_free)
     assert row["passed"], row["problems"]
     if row["behaviour"] != "continue":
         assert row["detected_after_s"] is not None and row["detected_after_s"] < 1.5
@@ -104,9 +112,13 @@ def test_the_leash_brings_a_follower_back_after_manual_override():
 
 def test_a_long_blackout_does_not_send_the_followers_chasing():
     """After 30 s without the leader it is ~150 m ahead: the followers wait (leader_far)
-    instead of flooring it (a plant run away at 57 m/s without the rejoin bound)."""
+    instead of flooring it (a plant run away at 57 m/s without the rejoin bound), resume by
+    themselves when it comes round again and are back in formation."""
     row = fault_matrix.run_case((2, "backstepping_nn"))
-    assert row["passed"], row["problems"]
+    assert row["behaviour"] == "controlled_stop" and row["resumed_by"] == "automatic"
+    assert row["resumed_after_s"] > 30.0 and row["back_after_s"] is not None          # waited for it: a lap
+    assert row["min_separation_m"] > fault_matrix.case_scenario(fault_matrix.SUITE[2], "sdre").plant.length_m
+    assert not any("ran away" in p or "collision" in p for p in row["problems"]), row["problems"]
 
 
 def test_faults_are_refused_in_realtime(tmp_path):

@@ -63,7 +63,6 @@ def test_mavproxy_lists_sets_and_switches_mode_and_mavlogdump_reads_the_tlog(tmp
 name = "live"
 duration_s = {DURATION_S}
 [radio]
-rate_hz = 20.0
 [gcs]
 url = "udpout:127.0.0.1:{port}"
 [[followers]]
@@ -150,7 +149,6 @@ def test_our_base_station_tunes_a_signed_fleet_and_an_unsigned_one_is_refused(tm
 name = "signed"
 duration_s = 14.0
 [radio]
-rate_hz = 20.0
 signing = true
 [gcs]
 url = "udpout:127.0.0.1:{port}"

@@ -204,7 +204,7 @@ def test_ftp_requests_get_a_nak_and_session_resets_an_ack():
 
 def fleet(n_followers=2, duration_s=60.0, signing=False, gcs_url=None, latency_s=0.1, loss=0.1, **followers):
     bearings = [78.8199, -78.8199, 150.0]
-    raw = {"duration_s": duration_s, "radio": {"rate_hz": 20.0, "latency_s": latency_s, "loss_fraction": loss,
+    raw = {"duration_s": duration_s, "radio": {"latency_s": latency_s, "loss_fraction": loss,
                                                "signing": signing},
            "followers": [{"name": f"f{i + 1}", "controller": "sdre", "bearing_deg": bearings[i],
                           **followers} for i in range(n_followers)]}

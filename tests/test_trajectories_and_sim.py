@@ -185,7 +185,10 @@ def test_a_plant_that_runs_away_stops_the_run_cleanly(monkeypatch):
 
 
 def test_the_steering_command_is_slew_limited():
+    """A robot whose servo is slow, and whose configuration says so (a robot is never told
+    its plant's figures: it knows its own actuators from its configuration)."""
     run = sim.run(scenario.from_dict({"duration_s": 10.0, "plant": {"steer_rate_limit_radps": 1.0},
+                                      "robot": {"vehicle": {"steer_rate_limit_radps": 1.0}},
                                       "followers": [{"name": "f1", "initial_error": {"heading_rad": 0.3}}]}))
     u = run.followers[0].array("steer_cmd_rad")
     assert np.abs(np.diff(u)).max() <= 1.0 / 50.0 + 1e-12

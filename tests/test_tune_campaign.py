@@ -192,7 +192,7 @@ def test_grid_campaign_and_errors(tmp_path):
 def test_timing_dimensions_act_in_the_full_stack_only(tmp_path):
     fullstack = ROOT / "hil" / "scenarios" / "thesis-fullstack.toml"
     timing = SMALL.replace("mass_scale = {{ uniform = [0.7, 1.3] }}",
-                           "tick_jitter_s = {{ uniform = [0.005, 0.02] }}\nactuation_delay_s = {{ uniform = [0.02, 0.06] }}")
+                           "tick_jitter_s = {{ uniform = [0.005, 0.008] }}\nactuation_delay_s = {{ uniform = [0.02, 0.06] }}")
     with pytest.raises(campaign.CampaignError, match=r"\[vary\] tick_jitter_s: .*full-stack"):
         campaign.load(small_campaign(tmp_path, timing))               # thesis-sec5: truth mode
     path = tmp_path / "timing.toml"

@@ -136,8 +136,8 @@ def _clocks_of(chosen: dict[str, tuple[int, float]]):
 
 def test_each_robot_ticks_at_its_own_local_deadlines(monkeypatch):
     """Over 10 s of world time, a +5000 ppm clock passes 10.05 s: its robot's control task
-    runs every 20 ms of that (skipping none), a -5000 ppm robot's every 20 ms of its 9.95 s;
-    the encoder's edges reach the runtime on its own clock."""
+    runs every 20 ms of that (skipping none), a -5000 ppm robot's every 20 ms of its 9.95 s,
+    from its boot in the first period; the encoder's edges reach the runtime on its own clock."""
     chosen = {"leader": (0, 0.0), "f1": (3_000_000, 5000.0), "f2": (1_500_000, -5000.0)}
     monkeypatch.setattr(fullstack, "robot_clocks", _clocks_of(chosen))
     seen = {}
@@ -148,20 +148,20 @@ def test_each_robot_ticks_at_its_own_local_deadlines(monkeypatch):
     run = sim.run(fullstack_scenario(10.0), inject=inject)
     assert run.aborted is None
     stack = seen["stack"]
-    world_last = seen["world_us"]                         # the last tick's world time
+    world_end = seen["world_us"] + 20_000                 # the last control period's end
     runs = {}
     for name, (offset_us, drift_ppm) in chosen.items():
         clock = stack.clocks[name]
         assert (clock.offset_us, clock.drift_ppm) == (offset_us, drift_ppm)
         control = run.robots[name]["runtime"]["loop"]["control"]
-        elapsed = clock.local_us(world_last) - offset_us
+        runtime = stack.runtimes[name]
+        assert runtime.started_us == clock.local_us(stack.boot_us[name])     # booted in the first period
+        elapsed = clock.local_us(world_end) - 1 - runtime.started_us
         assert control["runs"] == elapsed // 20_000 + 1 and control["skipped"] == 0
         runs[name] = control["runs"]
-        runtime = stack.runtimes[name]
-        assert runtime.started_us == offset_us
         edge = runtime.encoder.last_edge_t_us
-        assert edge is not None and 0 <= clock.local_us(world_last) - edge < 40_000
-    assert runs == {"leader": 500, "f1": 502, "f2": 497}
+        assert edge is not None and 0 <= clock.local_us(world_end) - edge < 40_000
+    assert runs["f1"] - runs["leader"] in (2, 3) and runs["leader"] - runs["f2"] in (2, 3)   # +-0.5 % of 500
 
 
 def test_default_clocks_are_the_one_shared_clock(monkeypatch):
@@ -181,6 +181,9 @@ def test_default_clocks_are_the_one_shared_clock(monkeypatch):
 
         def local_us(self, world_us):
             return world_us
+
+        def world_us_at(self, local_us):
+            return local_us
 
     monkeypatch.setattr(fullstack, "robot_clocks", lambda world, names, *a: {n: Shared(world) for n in names})
     shared = sim.run(sc)

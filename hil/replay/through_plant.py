@@ -428,7 +428,7 @@ def run(log: Log, controller: str | None = None, overrides: dict[str, float] | N
         trace = {k: [] for k in ("t", "sep", "bear", "tau", "u", "x", "y", "est_dx", "est_dy", "est_dth",
                                  "truth_dx", "truth_dy", "truth_dth")}
         wall0 = time.perf_counter()
-        t_prev = t_begin
+        t_prev = min(t_begin, t_plant)              # the plant runs from its start, the loop from its own
         n_cmd = 0
         for t in times:
             if t <= t_plant:                                  # the plant stands until it starts
@@ -438,22 +438,32 @@ def run(log: Log, controller: str | None = None, overrides: dict[str, float] | N
                 n_cmd = len(commands)
                 continue
             t_prev = max(t_prev, t_plant)
-            steps = int(round((t - t_prev) * 1e-6 / PLANT_STEP_S))
-            if steps > 0:
-                maestro.advance_to(t_prev)
-                cmd = actuators.inputs(maestro.pulses())
-                tau, u = cmd.tau_drive_n_m, cmd.steer_cmd_rad
-                last_cmd[0] = (tau, u)
-                s0 = plant.history[-1]
-                s1 = plant_model.integrate(s0, tau, u, params, (t - t_prev) * 1e-6 / steps, steps)
-                if not all(math.isfinite(c) for c in s1) or abs(s1[3]) > 50.0:
-                    return _result(log, runtime, trace, commands, time.perf_counter() - wall0,
-                                   aborted={"t_s": (t - t_plant) * 1e-6, "reason": "the simulated plant ran away"},
-                                   controller=cfg.controller.name, devices=devices, ref=ref, leader_truth=leader_truth)
-                plant.history_d.append(plant.history_d[-1] + 0.5 * (s0[3] + s1[3]) * (t - t_prev) * 1e-6)
-                plant.history_t.append(t)
-                plant.history.append(s1)
-            t_prev = t
+            # the plant from the last task time to this one, split where the servo reads a new
+            # pulse (its frames), with the pulses of each moment
+            while True:
+                frame = actuators.next_frame_us
+                t_next = frame if frame is not None and t_prev < frame < t else t
+                steps = int(round((t_next - t_prev) * 1e-6 / PLANT_STEP_S))
+                if steps > 0:
+                    maestro.advance_to(t_prev)
+                    cmd = actuators.inputs(maestro.pulses())
+                    tau, u = cmd.tau_drive_n_m, cmd.steer_cmd_rad
+                    last_cmd[0] = (tau, u)
+                    s0 = plant.history[-1]
+                    s1 = plant_model.integrate(s0, tau, u, params, (t_next - t_prev) * 1e-6 / steps, steps)
+                    if not all(math.isfinite(c) for c in s1) or abs(s1[3]) > 50.0:
+                        return _result(log, runtime, trace, commands, time.perf_counter() - wall0,
+                                       aborted={"t_s": (t - t_plant) * 1e-6, "reason": "the simulated plant ran away"},
+                                       controller=cfg.controller.name, devices=devices, ref=ref, leader_truth=leader_truth)
+                    plant.history_d.append(plant.history_d[-1] + 0.5 * (s0[3] + s1[3]) * (t_next - t_prev) * 1e-6)
+                    plant.history_t.append(t_next)
+                    plant.history.append(s1)
+                elif t_next != t:                  # a frame within a plant step: read it, integrate on
+                    maestro.advance_to(t_next)
+                    actuators.inputs(maestro.pulses())
+                t_prev = t_next
+                if t_next == t:
+                    break
             clock.set_us(t)
             runtime.loop.run_due(t)
             if len(commands) > n_cmd:

@@ -344,9 +344,9 @@ def _delta(w: Watch, lo_us: int, hi_us: int) -> float | None:
 
 
 def _rate(w: Watch) -> float:
-    """The probe's counter per second over the ``BEFORE_S`` before the fault (from 2 s into the
-    run at the earliest: the start-up's)."""
-    lo = max(w.start_us - int(BEFORE_S * 1e6), 2_000_000)
+    """The probe's counter per second over the ``BEFORE_S`` before the fault (from half a second
+    into the run at the earliest: the start-up's first reads)."""
+    lo = max(w.start_us - int(BEFORE_S * 1e6), 500_000)
     a, b = _at(w, lo), _at(w, w.start_us)
     span_s = (w.start_us - lo) * 1e-6
     if a is None or b is None or span_s <= 0.0:

@@ -376,6 +376,8 @@ class FullStack(OneProcessStack):
         return None
 
     def prepare(self, tick: Tick) -> FullStack:
+        """The world's clock at the tick, for what ``run``'s inject hook does to the fleet."""
+        self.clock.set_us(tick.t_us)
         return self
 
     def step(self, tick: Tick) -> Segments:
@@ -411,17 +413,25 @@ class FullStack(OneProcessStack):
             if best is None:
                 break
             at_us, kind, _, name = best
+            at_us = max(at_us, t_us)                  # a wake due before the tick (a runtime started late) runs now
             dev = devices[name]
             if kind == 0:
                 faults.deliver(name, at_us)
             elif kind == 2:
+                wakes = self.wakes[name]
+                loop = self.runtimes[name].loop
+                if wakes.loop is not loop:                # a runtime started anew (a restart): its own deadlines
+                    wakes.loop = loop
+                    wakes.plan()
+                    continue
                 self._edges_until(name, at_us)
                 self.clock.set_us(at_us)
                 self.network.advance(at_us)
                 dev.maestro.advance_to(at_us)
-                wakes = self.wakes[name]
-                self.runtimes[name].loop.run_due(wakes.wake())
+                loop.run_due(wakes.wake())
                 wakes.plan()
+                if wakes.pending_us <= at_us:             # a loop that does not move on (a dead runtime)
+                    wakes.pending_us = end_us
             cmd = dev.plant_inputs(at_us)
             seg = segments[name]
             if (cmd.tau_drive_n_m, cmd.steer_cmd_rad) != seg[-1][1:]:

@@ -307,7 +307,7 @@ def link(seconds: float = 30.0) -> dict[str, Any]:
     from firmware_py.hil.run import sim
 
     base = open_transport("udpin:127.0.0.1:0")
-    raw = {"duration_s": seconds, "radio": {"rate_hz": 20.0, "signing": True},
+    raw = {"duration_s": seconds, "radio": {"signing": True},
            "gcs": {"url": f"udpout:127.0.0.1:{base.local_port}"},
            "followers": [{"name": f"f{i + 1}", "controller": "sdre", "bearing_deg": b}
                          for i, b in enumerate((78.8199, -78.8199, 150.0))]}

@@ -342,21 +342,31 @@ def summarise(camp: Campaign, rows: list[dict[str, Any]]) -> list[dict[str, Any]
             "success_rate": sum(r["success"] for r in mine) / len(mine),
             "success_by_plant": {m: sum(r["success"] for r in mine if r["plant_model"] == m)
                                  / sum(1 for r in mine if r["plant_model"] == m) for m in plants},
-            "separation_rms_m_p50": float(np.percentile(seps, 50)),
-            "separation_rms_m_p90": float(np.percentile(seps, 90)),
-            "separation_rms_m_max": float(seps.max()),
+            # None: the percentile falls among the runs that did not settle
+            "separation_rms_m_p50": _percentile(seps, 50),
+            "separation_rms_m_p90": _percentile(seps, 90),
+            "separation_rms_m_max": _percentile(seps, 100),
             "aborted": sum(r["aborted"] for r in mine),
             "worst": {k: worst[k] for k in VARIABLES if k in worst},
         })
-    table.sort(key=lambda t: (-t["success_rate"], t["separation_rms_m_p50"]))
+    table.sort(key=lambda t: (-t["success_rate"], math.inf if t["separation_rms_m_p50"] is None
+                              else t["separation_rms_m_p50"]))
     for rank, t in enumerate(table, 1):
         t["rank"] = rank
     return table
 
 
+def _percentile(values: np.ndarray, q: float) -> float | None:
+    """The ``q``-th percentile as one of the values (the nearest rank), None where it is a run
+    that did not settle (infinite)."""
+    ranked = np.sort(values)
+    x = float(ranked[max(int(math.ceil(q / 100.0 * ranked.size)) - 1, 0)])
+    return x if math.isfinite(x) else None
+
+
 def markdown(camp: Campaign, summary: list[dict[str, Any]], wall_s: float, n_rows: int) -> str:
-    def mm(x: float) -> str:
-        return "not settled" if not math.isfinite(x) else f"{1000 * x:.2f}"
+    def mm(x: float | None) -> str:
+        return "not settled" if x is None else f"{1000 * x:.2f}"
     lines = [f"campaign {camp.name}: {n_rows} runs ({len(camp.samples)} {camp.mode.replace('_', ' ')} samples x "
              f"{len(camp.controllers)} controllers), seed {camp.seed}, {wall_s:.0f} s; success = every follower settled "
              f"(within 5 cm / 1 deg at least 10 s before the end) with a settled-window separation RMS <= "

@@ -81,8 +81,8 @@ def command_text(step: Step) -> str:
 
 # --- renderers: (the entry's data, every record by name) -> markdown ---------------------
 
-def _settled_mm(x: float, digits: int) -> str:
-    return "not settled" if x == float("inf") else f"{1000 * x:.{digits}f}"
+def _settled_mm(x: float | None, digits: int) -> str:
+    return "not settled" if x is None else f"{1000 * x:.{digits}f}"
 
 
 def _mm(x: float | None) -> str:
