@@ -128,10 +128,10 @@ def test_faults_are_refused_in_realtime(tmp_path):
         sim.run(sc, realtime=True, run_dir=tmp_path)
 
 
-@pytest.mark.parametrize("controller, delay_s", [("backstepping_nn", 0.04), ("sdre", 0.06)])
+@pytest.mark.parametrize("controller, delay_s", [("backstepping_nn", 0.02), ("sdre", 0.06)])
 def test_the_delay_margins_the_docs_report(controller, delay_s):
-    """firmware_py.hil.studies.delay_margin's table: a command 40 ms late (backstepping_nn, since K_wF = 0.25; with
-    1.0 it lost the formation at 20 ms) and 60 ms late (sdre) still holds the formation."""
+    """firmware_py.hil.studies.delay_margin's table (robots not told of the delay): a command 20 ms late
+    (backstepping_nn; it loses the formation at 40 ms) and 60 ms late (sdre) still holds the formation."""
     from firmware_py.hil.studies import delay_margin
     row = delay_margin.case((controller, delay_s, 40.0))
     assert row["holds"] and row["separation_error_rms_settled_m"] < 0.05, row

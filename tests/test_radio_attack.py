@@ -41,15 +41,15 @@ Checked against the same run (same seed) without the attacker, whose hook only l
   the RADIO_STATUS frames the only ones decoded, the link's sequence losses unchanged; every
   robot's modem received the fleet's bytes as without the attacker plus the attacker's, to the
   byte (so no robot answered anything);
-- the loops not starved: each robot's control task (its whole control path, the decoding of
-  the radio included) at the 99th percentile of its thread CPU time within
+- the loops not starved: each robot's sensor task (which reads the radio and decodes what it
+  heard) and its control task, each at the 99th percentile of its thread CPU time within
   ``STARVATION_FACTOR`` (3) of the run without the attacker. CPU time, not the wall clock:
   on a shared machine identical runs' wall-clock p99 differ by up to 1.8 times (the other
   processes), and ``run.tick_us`` also holds the attacker's own work. As measured the flood
-  adds about 80 us per tick to a robot's receive (a 1.15 times larger p99 of a 1.1 to 1.5 ms
-  control task); the bound is broken by a flood 40 to 50 times the modem's, or a decoder that
-  much slower per byte: ``test_the_bound_is_broken_by_a_flood_the_loop_cannot_afford`` runs
-  one 60 times the modem's, and ``test_decoding_the_flood_costs_what_the_loop_shows`` checks
+  adds about 70 us per world tick to a robot's receive (a 1.2 times larger p99 of the sensor
+  task, the control task's unchanged); a flood 60 times the modem's, or a decoder that much
+  slower per byte, makes the sensor task's p99 9 to 11 times the quiet run's:
+  ``test_the_bound_is_broken_by_a_flood_the_loop_cannot_afford`` runs that one, and ``test_decoding_the_flood_costs_what_the_loop_shows`` checks
   that the run's added cost is the decoder's on its own, linear in the bytes (k ticks of the
   flood at once cost k times one: nothing grows with what came before).
 
@@ -90,6 +90,7 @@ REPLAY_AGE_S = 1.0
 FIGURE_TOLERANCE = 1e-9            # m and deg: see the module docstring
 STARVATION_FACTOR = 3.0
 STARVE_RATE, STARVE_RUN_S = 60.0, 8.0
+LOOP_TASKS = ("sensors", "control")
 WRONG_KEY = bytes(range(100, 132))
 GCS_SYSTEM_ID = 255
 
@@ -108,19 +109,22 @@ def fleet(duration_s: float, signing: bool = True):
     return from_dict(raw, str(fault_matrix.SCENARIO))
 
 
-def cpu_timed(fn, cpu_ns: list[int]):
+def cpu_timed(fn, cpu_ns: list[int], at_us: list[int] | None = None):
     """``fn`` with the thread CPU time of each call appended to ``cpu_ns`` (CPU time, not the
-    wall clock: the other processes of a shared machine do not count)."""
+    wall clock: the other processes of a shared machine do not count), and its first argument
+    (the robot's time) to ``at_us`` if given."""
     def timed(*args):
         t0 = time.thread_time_ns()
         fn(*args)
         cpu_ns.append(time.thread_time_ns() - t0)
+        if at_us is not None:
+            at_us.append(args[0])
     return timed
 
 
 class RadioAttacker:
     """The attacker on the channel (see the module docstring), as ``sim.run``'s inject hook:
-    ``attacker(t_us, stack)`` every tick. It times each robot's control task and
+    ``attacker(t_us, stack)`` every tick. It times each robot's sensor and control tasks and
     ``LinkSession.receive`` (thread CPU time); ``active`` False: it only listens and times. ``sent`` counts the frames
     sent per kind (the garbage kinds: chunks), ``garbage_bytes`` the garbage's bytes."""
 
@@ -138,7 +142,8 @@ class RadioAttacker:
         self.garbage_bytes = 0
         self.captured: list[tuple[int, bytes]] = []       # (world t_us, frame): the leader's
         self.receive_cpu_ns: dict[str, list[int]] = {}     # per robot: each LinkSession.receive
-        self.control_cpu_ns: dict[str, list[int]] = {}     # per robot: each run of the control task
+        self.receive_at_us: dict[str, list[int]] = {}      # per robot: the robot's time of each
+        self.task_cpu_ns: dict[str, dict[str, list[int]]] = {}   # per robot, per task: each run
         self.blobs: list[tuple[int, bytes]] = []          # (t_us, what was sent at that tick)
         self._stack = None
         self._credit = 0.0
@@ -162,10 +167,11 @@ class RadioAttacker:
         network.send = listen
         for name, runtime in stack.runtimes.items():
             session = runtime.robot.session
-            session.receive = cpu_timed(session.receive, self.receive_cpu_ns.setdefault(name, []))
-            loop = runtime.loop
-            loop.tasks = [dataclasses.replace(t, fn=cpu_timed(t.fn, self.control_cpu_ns.setdefault(name, [])))
-                          if t.name == "control" else t for t in loop.tasks]
+            session.receive = cpu_timed(session.receive, self.receive_cpu_ns.setdefault(name, []),
+                                        self.receive_at_us.setdefault(name, []))
+            loop, timed = runtime.loop, self.task_cpu_ns.setdefault(name, {})
+            loop.tasks = [dataclasses.replace(t, fn=cpu_timed(t.fn, timed.setdefault(t.name, [])))
+                          if t.name in LOOP_TASKS else t for t in loop.tasks]
         self.system_ids = {name: rt.robot.spec.system_id for name, rt in stack.runtimes.items()}
         self.origin = tuple(stack.fleet.configs["leader"]["robot"]["origin"])
         params = stack.runtimes["f1"].robot.params        # a gain of f1's SDRE, set to another value
@@ -363,29 +369,33 @@ def test_every_attacking_frame_is_refused_and_counted(runs):
 
 
 def test_the_loops_are_not_starved(runs):
-    """Each robot's control task (its whole control path, the decoding of the radio included)
-    at its 99th percentile of CPU time within STARVATION_FACTOR of the run without the
-    attacker (see the module docstring)."""
+    """Each robot's sensor task (the radio's reading and decoding) and control task, each at
+    its 99th percentile of CPU time within STARVATION_FACTOR of the run without the attacker
+    (see the module docstring)."""
     base, quiet, attacked, attacker = runs
     for name in base.result["robots"]:
-        assert p99(attacker.control_cpu_ns[name]) <= STARVATION_FACTOR * p99(quiet.control_cpu_ns[name])
+        for task in LOOP_TASKS:
+            assert p99(attacker.task_cpu_ns[name][task]) <= STARVATION_FACTOR * p99(quiet.task_cpu_ns[name][task]), \
+                (name, task)
 
 
 def test_the_bound_is_broken_by_a_flood_the_loop_cannot_afford(runs):
     """The same attacker STARVE_RATE times faster than the modem (what a decoder STARVE_RATE
-    times as slow per byte would cost): every robot's control p99 past the bound."""
+    times as slow per byte would cost): every robot's sensor task, which decodes it, past the
+    bound."""
     _, quiet, _, _ = runs
     scenario = fleet(STARVE_RUN_S)
     starving = RadioAttacker(scenario, bytes_per_s=STARVE_RATE * MODEM_BYTES_PER_S)
     sim.run(scenario, inject=starving)
-    for name in quiet.control_cpu_ns:
-        assert p99(starving.control_cpu_ns[name]) > STARVATION_FACTOR * p99(quiet.control_cpu_ns[name])
+    for name in quiet.task_cpu_ns:
+        assert p99(starving.task_cpu_ns[name]["sensors"]) > STARVATION_FACTOR * p99(quiet.task_cpu_ns[name]["sensors"])
 
 
 def test_decoding_the_flood_costs_what_the_loop_shows(runs):
     """One tick of the flood through a follower's decoder on its own: its CPU time per tick is
-    what the attack added to the robots' receive in the run (0.5 to 3 times: in the run the
-    rest of the stack shares the caches; as measured 1.4 to 1.7), and k ticks of it at once
+    what the attack added to the robots' receive in the run, per tick of the flood (the robots
+    read their radios several times a tick; 0.5 to 3 times: in the run the rest of the stack
+    shares the caches), and k ticks of it at once
     cost k times one (within 1.5): nothing grows with what came before."""
     base, quiet, attacked, attacker = runs
     key = sim.fleet_key(attacked.scenario)
@@ -404,10 +414,13 @@ def test_decoding_the_flood_costs_what_the_loop_shows(runs):
     grouped = [(attacker.blobs[i + k - 1][0], b"".join(b for _, b in attacker.blobs[i:i + k]))
                for i in range(0, len(attacker.blobs) - k + 1, k)]
     assert cost_ns(grouped).mean() / k == pytest.approx(per_tick, rel=0.5)
-    start = int(ATTACK_START_S * attacked.scenario.control_rate_hz) + 50        # the robots' calls under attack
-    added = np.mean([np.mean(attacker.receive_cpu_ns[n][start:]) - np.mean(quiet.receive_cpu_ns[n][start:])
-                     for n in quiet.receive_cpu_ns])
-    assert 0.5 * per_tick <= added <= 3.0 * per_tick
+    from_us = int((ATTACK_START_S + 1.0) * 1e6)            # the robots' calls under attack
+    ticks = sum(1 for t_us, _ in attacker.blobs if t_us >= from_us)
+
+    def spent_ns(run, name: str) -> float:
+        return sum(c for c, t in zip(run.receive_cpu_ns[name], run.receive_at_us[name]) if t >= from_us)
+    added = np.mean([(spent_ns(attacker, n) - spent_ns(quiet, n)) / ticks for n in quiet.receive_cpu_ns])
+    assert 0.5 * per_tick <= added <= 3.0 * per_tick, (added, per_tick)
 
 
 def test_a_robot_refuses_its_own_frames_sent_back_to_it():

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from firmware_py.hil.run.results import FollowerTrace, SimRun, follower_errors
+from firmware_py.hil.run.results import FollowerTrace, SimRun, follower_errors, formation_cell, formation_figures
 
 # plot -> the thesis figures it corresponds to (sections 5, 7, 8; 8.17-8.25 are the same
 # plots of the U_EX = 0 ablation run)
@@ -177,14 +177,13 @@ def write_plots(sim: SimRun, out_dir: str | Path) -> list[Path]:
             save("nn_inputs", "network inputs with their noise, last 10 %")
 
         sep_err, bearing_err = follower_errors(tr)
-        tail = slice(int(0.75 * t.size), t.size)
         plt, fig, axes = _figure(2)
         _lines(axes[0], t, [("L_LF", col("separation_m"), "-"),
                             ("L_LFD", np.full(t.size, tr.setpoint.separation_m), "k--")], "separation (m)")
         _lines(axes[1], t, [("psi_LF", np.degrees(bearing_about(col("bearing_rad"), tr.setpoint.bearing_rad)), "-"),
                             ("psi_LFD", np.full(t.size, np.degrees(tr.setpoint.bearing_rad)), "k--")], "bearing (deg)")
         axes[-1].set_xlabel("t (s)")
-        save("separation_bearing", f"separation and bearing; last-25 % RMS "
-                                   f"{1000 * np.sqrt(np.mean(sep_err[tail] ** 2)):.3f} mm, "
-                                   f"{np.sqrt(np.mean(bearing_err[tail] ** 2)):.4f} deg")
+        figures = formation_figures(t, sep_err, bearing_err)
+        settled = (f"settled at {figures['settling_time_s']:.1f} s" if figures["converged"] else "not settled")
+        save("separation_bearing", f"separation and bearing; {settled}, RMS {formation_cell(figures, 2)}")
     return written
