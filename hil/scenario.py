@@ -5,7 +5,7 @@ errors naming the key and the file.
 
 Beyond the basic format: top-level ``control_rate_hz`` (50) and
 ``plant_step_s`` (0.001); ``[leader]`` ``stop_decel_mps2`` (waypoints) and ``[leader.gains]``;
-``[plant]`` ``friction_speed_eps_mps``, ``steer_rate_limit_radps``, ``actuation_delay_s``, and ``model``
+``[plant]`` ``friction_speed_eps_mps``, ``friction_viscous_n_per_mps``, ``steer_rate_limit_radps``, and ``model``
 ("thesis", the design model; "single_track", the CommonRoad model with tire slip, with its
 ``yaw_inertia_kg_m2``, ``cg_height_m``, ``friction_coefficient``, ``cornering_stiffness_per_rad``:
 ``firmware_py.hil.world.plant``; "single_track_drift" is refused until derived); ``[robot]`` (what every
@@ -15,7 +15,9 @@ ideal (the followed robot's state every tick); with one, each robot's runtime br
 state as MAVLink frames over ``firmware_py.hil.world.radio``'s channel and each follower's runtime decodes them
 into its ``firmware_py.estimator.leader_predictor``.
 ``[world]`` ``clock_offset_s``, ``clock_drift_ppm``: each robot's own monotonic clock
-(``firmware_py.hil.world.clocks``), full-stack runs (one process and real time).
+(``firmware_py.hil.world.clocks``), full-stack runs (one process and real time). ``[fleet]``:
+how each robot differs from the nominal ``[plant]`` (``firmware_py.hil.world.bodies``: mass,
+resistance, servo, actuation delay, wheel radius, GPS latency), drawn per robot from the seed.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+from collections.abc import Mapping
 from typing import Any, Literal
 
 from firmware_py.controllers import FORMATION_CONTROLLERS
@@ -42,6 +45,8 @@ from firmware_py.onboard.config import VehicleTable, vehicle_model
 from firmware_py.onboard.robot import RobotSpec
 from firmware_py.hil import SCENARIOS_DIR
 from firmware_py.hil.world.actuators import ActuatorSpread
+from firmware_py.hil.world import bodies as bodies_mod
+from firmware_py.hil.world.bodies import FleetSpread, RobotBody
 from firmware_py.hil.world import plant as plant_model
 from firmware_py.hil.world.plant import PlantParams
 from firmware_py.hil.world.radio import RadioSpec, burst_transitions
@@ -111,6 +116,18 @@ class GcsSpec:
     2, 3, ... in file order), e.g. ``url = "udpout:127.0.0.1:14550"``."""
 
     url: str = ""
+
+
+@dataclass(frozen=True)
+class CommissioningSpec:
+    """``[commissioning]``: every robot is commissioned in its world before the formation
+    flies (``firmware_py.hil.run.commission``): the area the operator declares, a circle of
+    ``radius_m`` around where each robot stands, and the speed cap. ``sim --commission`` asks
+    for it with these defaults."""
+
+    radius_m: float = 50.0
+    speed_mps: float = 5.0
+    duration_s: float = 240.0         # the commissioning run ends at the latest after this long
 
 
 @dataclass(frozen=True)
@@ -197,6 +214,20 @@ class Scenario:
     faults: tuple[FaultSpec, ...] = ()
     world: WorldSpec = WorldSpec()
     actuators: ActuatorSpread = ActuatorSpread()
+    fleet: FleetSpread = FleetSpread()
+    commissioning: CommissioningSpec | None = None
+    # set by the HIL's own steps, not by a file: per robot, configuration tables over the
+    # scenario's [robot] (e.g. its commissioning fragment), and the plants' start states
+    robot_overrides: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
+    start_states: Mapping[str, tuple[float, ...]] | None = None
+
+    def robot_names(self) -> list[str]:
+        """The leader, then the followers in file order (the system ids' order)."""
+        return ["leader"] + [f.name for f in self.followers]
+
+    def bodies(self) -> dict[str, RobotBody]:
+        """Each robot's own body in this world (``[fleet]``'s draws about ``[plant]``)."""
+        return {name: bodies_mod.draw(self.fleet, self.plant, self.seed, i) for i, name in enumerate(self.robot_names())}
 
     def controller_model(self) -> VehicleModel:
         """What every robot's controller knows of its body: its configuration's ``[vehicle]``
@@ -362,7 +393,8 @@ def from_dict(raw: dict[str, Any], source: str = "<memory>") -> Scenario:
 # tables of ROBOT_TABLES (docs/robot-config.md).
 TABLES: dict[str, type] = {
     "top": _Top, "plant": PlantParams, "leader": LeaderSpec, "followers": FollowerTable, "sensors": SensorsSpec,
-    "radio": RadioSpec, "gcs": GcsSpec, "world": WorldSpec, "actuators": ActuatorSpread, "faults": FaultSpec,
+    "radio": RadioSpec, "gcs": GcsSpec, "world": WorldSpec, "actuators": ActuatorSpread, "fleet": FleetSpread,
+    "commissioning": CommissioningSpec, "faults": FaultSpec,
 }
 
 
@@ -374,6 +406,8 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
     gcs_t = table.pop("gcs", None)
     world_t = pop_table(table, "world", source)
     actuators_t = pop_table(table, "actuators", source)
+    fleet_t = pop_table(table, "fleet", source)
+    commissioning_t = table.pop("commissioning", None)
     leader_t = pop_table(table, "leader", source)
     sensors_t = pop_table(table, "sensors", source)
     followers_raw = table.pop("followers", [])
@@ -395,12 +429,7 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
     for f in dataclasses.fields(PlantParams):
         if f.name == "model":
             continue
-        if f.name == "actuation_delay_s":
-            periods = plant.actuation_delay_s * top.control_rate_hz
-            if not (plant.actuation_delay_s >= 0.0 and abs(periods - round(periods)) < 1e-6):
-                raise ScenarioError(f"{source} [plant] actuation_delay_s: must be a whole number of control "
-                                    f"periods ({1.0 / top.control_rate_hz:g} s), got {plant.actuation_delay_s!r}")
-        elif (f.name.startswith("friction_") and f.name != "friction_speed_eps_mps") or f.name == "wheel_slip_stiffness":
+        if (f.name.startswith("friction_") and f.name != "friction_speed_eps_mps") or f.name == "wheel_slip_stiffness":
             if getattr(plant, f.name) < 0.0:
                 raise ScenarioError(f"{source} [plant] {f.name}: must not be negative")
         else:
@@ -548,8 +577,28 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
     if actuators_t and sensors.mode != "emulated":
         raise ScenarioError(f"{source} [actuators]: the ESC and servo act on the Maestro's pulses, which only the "
                             f"full stack has ([sensors] mode = \"emulated\")")
+    fleet = parse(TABLES["fleet"], fleet_t, f"{source} [fleet]")
+    try:
+        fleet.check(f"{source} [fleet]")
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
+    if fleet.gps_latency_s and sensors.mode != "emulated":
+        raise ScenarioError(f"{source} [fleet] gps_latency_s: the GPS receivers are the full stack's "
+                            f"([sensors] mode = \"emulated\")")
+    commissioning = None
+    if commissioning_t is not None:
+        if not isinstance(commissioning_t, dict):
+            raise ScenarioError(f"{source} [commissioning]: expected a table")
+        commissioning = parse(TABLES["commissioning"], commissioning_t, f"{source} [commissioning]")
+        if sensors.mode != "emulated":
+            raise ScenarioError(f"{source} [commissioning]: commissioning drives each robot's runtime against its "
+                                f"devices: the full stack's ([sensors] mode = \"emulated\")")
+        for key in ("radius_m", "speed_mps", "duration_s"):
+            if not getattr(commissioning, key) > 0.0:
+                raise ScenarioError(f"{source} [commissioning] {key}: must be positive")
     return Scenario(top.name, top.duration_s, top.seed, top.control_rate_hz, top.plant_step_s, plant,
-                    leader, tuple(followers), sensors, radio, robot, source, gcs, tuple(faults), world, actuators)
+                    leader, tuple(followers), sensors, radio, robot, source, gcs, tuple(faults), world, actuators,
+                    fleet, commissioning)
 
 
 def shipped() -> list[str]:

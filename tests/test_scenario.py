@@ -41,8 +41,12 @@ def test_defaults_are_the_thesis_values_but_k_vf():
     (minimal(plant={"mass": 7.0}), ["[plant]", "'mass'"]),
     (minimal(plant={"mass_kg": "seven"}), ["[plant] mass_kg", "number"]),
     (minimal(plant={"mass_kg": -1.0}), ["mass_kg", "positive"]),
-    (minimal(plant={"actuation_delay_s": 0.03}), ["actuation_delay_s", "whole number of control periods"]),
-    (minimal(plant={"actuation_delay_s": -0.02}), ["actuation_delay_s"]),
+    (minimal(plant={"actuation_delay_s": 0.03}), ["[plant]", "'actuation_delay_s'"]),
+    (minimal(fleet={"actuation_delay_s": [-0.02, 0.01]}), ["[fleet] actuation_delay_s", "negative"]),
+    (minimal(fleet={"actuation_delay_s": [0.05, 0.01]}), ["[fleet] actuation_delay_s", "low <= high"]),
+    (minimal(fleet={"mass_scale": [0.0, 1.2]}), ["[fleet] mass_scale", "above 0"]),
+    (minimal(fleet={"mass_scale": 1.2}), ["[fleet] mass_scale"]),
+    (minimal(fleet={"gps_latency_s": [0.05, 0.2]}), ["[fleet] gps_latency_s", "emulated"]),
     (minimal(leader={"trajectory": "spiral"}), ["[leader] trajectory", "'spiral'"]),
     (minimal(leader={"start": {"x": 1.0}}), ["start", "'x'"]),
     (minimal(leader={"radius_m": 0.5}), ["radius_m", "tighter"]),
@@ -145,13 +149,13 @@ def test_cli_sim_writes_the_result_contract_and_plots(tmp_path):
     assert "f1_control_parts.png" not in pngs      # nor backstepping_nn an extra control
 
 
-def test_actuation_delay_holds_each_command_back_whole_control_periods():
-    """[plant] actuation_delay_s = 0.1 (5 periods at 50 Hz): the follower, 2 m behind, asks for
-    drive torque from its first tick, but its wheels act on it only from the sixth."""
+def test_actuation_delay_holds_each_command_back():
+    """[fleet] actuation_delay_s = 0.1 s: the follower, 2 m behind, asks for drive torque from
+    its first tick, but its wheels act on it only 0.1 s later (from the sixth period at 50 Hz)."""
     from firmware_py.hil.run import sim
     raw = minimal(duration_s=0.4, followers=[{"name": "f1", "initial_error": {"along_m": -2.0}}])
     now = sim.run(scenario.from_dict(raw, "now.toml")).followers[0]
-    late = sim.run(scenario.from_dict({**raw, "plant": {"actuation_delay_s": 0.1}}, "late.toml")).followers[0]
+    late = sim.run(scenario.from_dict({**raw, "fleet": {"actuation_delay_s": [0.1, 0.1]}}, "late.toml")).followers[0]
     assert (now.array("tau_n_m")[:5] > 0).all()
     assert late.array("tau_n_m")[0] == pytest.approx(now.array("tau_n_m")[0])
     v_now, v_late = now.array("speed_mps"), late.array("speed_mps")
@@ -161,14 +165,29 @@ def test_actuation_delay_holds_each_command_back_whole_control_periods():
     assert np.diff(v_late[5:7])[0] > coast[0]     # and landed 0.1 s late
 
 
-@pytest.mark.parametrize("mode", ["truth", "emulated"])
-def test_actuation_delay_is_for_one_process_runs(mode, tmp_path):
-    """Refused before anything starts (with emulated sensors: before the robot processes)."""
+def test_a_delay_between_periods_acts_from_its_instant():
+    """30 ms at 50 Hz: the first command acts 10 ms into the second period, not a whole period
+    early or late: the second period's speed change lies between the undelayed one's and none."""
     from firmware_py.hil.run import sim
-    raw = minimal(duration_s=0.1, plant={"actuation_delay_s": 0.02}, sensors={"mode": mode})
-    with pytest.raises(ValueError, match="one-process"):
-        sim.run(scenario.from_dict(raw, "late.toml"), realtime=True, run_dir=tmp_path / "run")
-    assert not (tmp_path / "run").exists()
+    raw = minimal(duration_s=0.2, followers=[{"name": "f1", "initial_error": {"along_m": -2.0}}])
+    v = {d: sim.run(scenario.from_dict({**raw, "fleet": {"actuation_delay_s": [d, d]}}, "d.toml")).followers[0]
+         .array("speed_mps") for d in (0.02, 0.03, 0.04)}
+    gained = {d: v[d][2] - v[d][1] for d in v}
+    assert gained[0.04] < gained[0.03] < gained[0.02]
+
+
+def test_a_fleet_spread_gives_each_robot_its_own_body_and_no_spread_the_nominal_one():
+    raw = minimal(fleet={"mass_scale": [0.8, 1.3], "steer_tau_s": [0.1, 0.4], "actuation_delay_s": [0.0, 0.05]},
+                  followers=[{"name": "f1"}, {"name": "f2"}])
+    bodies = scenario.from_dict(raw, "x.toml").bodies()
+    assert list(bodies) == ["leader", "f1", "f2"]
+    masses = {b.plant.mass_kg for b in bodies.values()}
+    assert len(masses) == 3 and all(0.8 * 7.0 <= m <= 1.3 * 7.0 for m in masses)
+    assert all(0.0 <= b.actuation_delay_s <= 0.05 and 0.1 <= b.plant.steer_tau_s <= 0.4 for b in bodies.values())
+    again = scenario.from_dict({**raw, "followers": [{"name": "f1"}]}, "x.toml").bodies()
+    assert again["f1"] == bodies["f1"]           # a robot keeps its body whoever else is in the run
+    plain = scenario.from_dict(minimal(), "x.toml")
+    assert all(b.plant == plain.plant and b.actuation_delay_s == 0.0 for b in plain.bodies().values())
 
 
 def test_a_full_stack_scenario_runs_at_the_mnavs_frame_rate():

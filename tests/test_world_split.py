@@ -20,7 +20,10 @@ OTHER_WORLD = {
     "plant": {"mass_kg": 9.5, "length_m": 0.85, "wheel_radius_m": 0.15, "steer_tau_s": 0.4,
               "friction_rear_n": 14.0, "friction_front_n": 25.0, "friction_lateral_n": 41.0,
               "steer_limit_rad": 0.55, "drive_torque_limit_n_m": 80.0, "steer_rate_limit_radps": 5.0,
-              "actuation_delay_s": 0.04},
+              "friction_viscous_n_per_mps": 3.0},
+    "fleet": {"mass_scale": [0.8, 1.3], "resistance_scale": [0.7, 2.0], "viscous_n_per_mps": [0.0, 6.0],
+              "steer_tau_s": [0.1, 0.5], "actuation_delay_s": [0.0, 0.06], "wheel_radius_scale": [0.95, 1.05],
+              "gps_latency_s": [0.04, 0.25]},
     "radio": {"latency_s": 0.15, "loss_fraction": 0.2, "jitter_s": 0.03, "loss_burst_frames": 4.0},
     "sensors": {"mode": "emulated", "gps_profile": "standard", "gps_epochs": "own"},
     "world": {"clock_offset_s": 3.0, "clock_drift_ppm": 80.0},
@@ -65,12 +68,17 @@ def process_configs(sc: scenario.Scenario, run_dir: Path) -> dict[str, dict]:
     return {name: processes.process_config(raw, run_dir, name) for name, raw in fleet_configs(sc).items()}
 
 
+def truth_world(raw: dict) -> dict:
+    """``raw`` with robots driven by the true state: no sensors, clocks, ESC, servo or GPS receivers."""
+    raw = {k: v for k, v in raw.items() if k not in ("sensors", "world", "actuators")}
+    raw["fleet"] = {k: v for k, v in raw.get("fleet", {}).items() if k != "gps_latency_s"}
+    return raw
+
+
 def truth_specs(raw: dict) -> dict[str, dict]:
     """The truth-mode robot cores' specs (less the leader's trajectory: the scenario's path)."""
     import dataclasses
-    raw = {k: v for k, v in raw.items() if k not in ("sensors", "world", "actuators")}
-    raw["plant"] = {k: v for k, v in raw["plant"].items() if k != "actuation_delay_s"}
-    sc = scenario.from_dict(raw, "truth")
+    sc = scenario.from_dict(truth_world(raw), "truth")
     return {spec.name: {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec) if f.name != "trajectory"}
             for spec in sim.robot_specs(sc, sim.build_trajectory(sc))}
 
@@ -133,7 +141,7 @@ def test_robot_tables_reach_every_robot_and_nothing_else():
 def test_robots_start_with_what_they_know_not_the_plants_state(world, mode):
     raw = base_raw() if world == "base" else other_world(base_raw())
     if mode == "truth":
-        raw = {k: v for k, v in raw.items() if k not in ("sensors", "world", "actuators")}
+        raw = truth_world(raw)
     sc = scenario.from_dict(raw, world)
     traj = sim.build_trajectory(sc)
     states = sim.initial_states(sc, traj)

@@ -379,7 +379,7 @@ def run(log: Log, controller: str | None = None, overrides: dict[str, float] | N
                 steer_rate_limit_radps=v.steer_rate_limit_radps)
     # the world the log came from where it says (a HIL run's truth log), else the robot's body
     # from its configuration and the thesis's friction
-    params = plant_model.PlantParams(**{**body, **world.get("plant", {}), "actuation_delay_s": 0.0})
+    params = plant_model.PlantParams(**{**body, **world.get("plant", {})})
     lever = 0.5 * v.length_m
     # the runtime starts where the log does, so each of its tasks runs when it ran live (its
     # TIMESYNC requests then carry the stamps the recorded answers echo); the plant starts
@@ -393,6 +393,8 @@ def run(log: Log, controller: str | None = None, overrides: dict[str, float] | N
     plant.history_d.append(0.0)
     clock = SimClock(t_begin)
     last_cmd = [(0.0, steer0)]
+    # what the ESC and servo act on: the pulses' inputs, the world's actuation delay later
+    acting = plant_model.DelayedInputs(0.0, steer0, int(round(world.get("actuation_delay_s", 0.0) * 1e6)))
     samples, reads = _decode_streams(log)
     cal = cfg.calibration
     counts_per_m = cal.encoder_counts_per_rev / (2.0 * math.pi * v.wheel_radius_m)
@@ -406,7 +408,8 @@ def run(log: Log, controller: str | None = None, overrides: dict[str, float] | N
         if lead is not None:
             leader_truth = LeaderTruth(truth[0], lead[0])
     sims = SimDevices("plantreplay")
-    devices = {"mnav": MnavReplay(samples, ref, lever, cfg.robot.origin, cfg.estimator.gps_latency_s, clock, plant,
+    devices = {"mnav": MnavReplay(samples, ref, lever, cfg.robot.origin,
+                                  world.get("gps_latency_s", cfg.estimator.gps_latency_s), clock, plant,
                                   last_cmd),
                "encoder": EncoderReplay(reads, ref, counts_per_m, clock, plant),
                "radio": RecordedPort(log.raw_in.get("radio", []), clock),
@@ -447,10 +450,12 @@ def run(log: Log, controller: str | None = None, overrides: dict[str, float] | N
                 if steps > 0:
                     maestro.advance_to(t_prev)
                     cmd = actuators.inputs(maestro.pulses())
-                    tau, u = cmd.tau_drive_n_m, cmd.steer_cmd_rad
-                    last_cmd[0] = (tau, u)
-                    s0 = plant.history[-1]
-                    s1 = plant_model.integrate(s0, tau, u, params, (t_next - t_prev) * 1e-6 / steps, steps)
+                    acting.push(t_prev, cmd.tau_drive_n_m, cmd.steer_cmd_rad)
+                    last_cmd[0] = acting.acting(t_prev)
+                    s0 = s1 = plant.history[-1]
+                    for a_us, b_us, tau, u in acting.pieces(t_prev, t_next):
+                        n = max(1, int(round((b_us - a_us) * 1e-6 / PLANT_STEP_S)))
+                        s1 = plant_model.integrate(s1, tau, u, params, (b_us - a_us) * 1e-6 / n, n)
                     if not all(math.isfinite(c) for c in s1) or abs(s1[3]) > 50.0:
                         return _result(log, runtime, trace, commands, time.perf_counter() - wall0,
                                        aborted={"t_s": (t - t_plant) * 1e-6, "reason": "the simulated plant ran away"},

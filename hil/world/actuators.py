@@ -22,6 +22,7 @@ plant's (``[plant] steer_tau_s``, ``steer_rate_limit_radps``).
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 from dataclasses import dataclass
@@ -30,6 +31,8 @@ import numpy as np
 
 from firmware_py.drivers.pwm.actuator import ActuatorMap
 from firmware_py.kernel.messages import DriveCommand, PulseTargets
+
+FRAME_WAITS_KEPT = 20_000          # the servo's latest frame waits (400 s of 50 Hz frames)
 
 
 @dataclass(frozen=True)
@@ -61,8 +64,9 @@ class ActuatorErrors:
 class ActuatorSpread:
     """A scenario's ``[actuators]``: how far each robot's devices are from its calibration.
     Each robot draws its trim uniformly in +-``steer_trim_rad``, its gains uniformly in
-    1 +- ``steer_gain_error`` / ``drive_gain_error``; the dead bands and the servo frame are
-    the devices' (every robot's the same)."""
+    1 +- ``steer_gain_error`` / ``drive_gain_error``, its ESC's dead band uniformly in
+    ``drive_deadband`` +- ``drive_deadband_spread`` (not below 0); the servo's frame and dead
+    band are the devices' (every robot's the same)."""
 
     steer_trim_rad: float = 0.0
     steer_gain_error: float = 0.0
@@ -70,14 +74,15 @@ class ActuatorSpread:
     drive_deadband: float = 0.0
     servo_frame_s: float = 0.0
     servo_deadband_us: float = 0.0
+    drive_deadband_spread: float = 0.0
 
     def draw(self, rng: np.random.Generator) -> ActuatorErrors:
         """One robot's errors; draws nothing when there is no spread (the defaults)."""
         def spread(half_width: float) -> float:
             return float(rng.uniform(-half_width, half_width)) if half_width > 0.0 else 0.0
-        return ActuatorErrors(spread(self.steer_trim_rad), 1.0 + spread(self.steer_gain_error),
-                              1.0 + spread(self.drive_gain_error), self.drive_deadband, self.servo_frame_s,
-                              self.servo_deadband_us)
+        trim, steer, drive = spread(self.steer_trim_rad), spread(self.steer_gain_error), spread(self.drive_gain_error)
+        band = max(self.drive_deadband + spread(self.drive_deadband_spread), 0.0)
+        return ActuatorErrors(trim, 1.0 + steer, 1.0 + drive, band, self.servo_frame_s, self.servo_deadband_us)
 
 
 class Actuators:
@@ -93,6 +98,11 @@ class Actuators:
         st = actuator_map.steering
         self._band_rad = errors.servo_deadband_us * actuator_map.steer_limit_rad / (st.max_us - st.centre_us)
         self._servo_rad: float | None = None          # where the servo last moved to (its dead band)
+        # how long a new steering pulse waits for the frame that reads it (the latency the
+        # servo's frame adds, as the world has it: commissioning's truth)
+        self._unread_since_us: int | None = None
+        self._last_steer_us: float | None = None
+        self.frame_waits: collections.deque[tuple[int, int]] = collections.deque(maxlen=FRAME_WAITS_KEPT)  # (frame, wait) us
 
     @property
     def next_frame_us(self) -> int | None:
@@ -110,7 +120,16 @@ class Actuators:
                 self._servo_rad = steer
             steer = self._servo_rad
         if self._frame_us > 0:
+            width = dict(pulses.pulses_us).get(self.map.steering.channel)
+            if width != self._last_steer_us:
+                self._last_steer_us = width
+                if self._unread_since_us is None:
+                    self._unread_since_us = t_us
             if self._next_frame_us is None or t_us >= self._next_frame_us:    # a frame starts: read the pulse
+                if self._unread_since_us is not None:
+                    frame_us = t_us if self._next_frame_us is None else self._next_frame_us
+                    self.frame_waits.append((frame_us, max(frame_us - self._unread_since_us, 0)))
+                    self._unread_since_us = None
                 self._held_steer_rad = steer
                 base = t_us if self._next_frame_us is None else self._next_frame_us
                 self._next_frame_us = base + self._frame_us * ((t_us - base) // self._frame_us + 1)

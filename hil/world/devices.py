@@ -38,11 +38,11 @@ GPS_PERIOD_US = 250_000          # the MNAV's GPS: 4 Hz fixes (the emulator's de
 
 class MnavDevice:
     def __init__(self, seed: tuple[int, ...], profile: GpsProfile, shared: SharedGpsError,
-                 origin: tuple[float, float, float], gps_phase_us: int = 0) -> None:
+                 origin: tuple[float, float, float], gps_phase_us: int = 0, gps_latency_s: float = 0.1) -> None:
         rng = np.random.default_rng(seed)
         self.gps_error = GpsErrorModel(profile, shared, rng)
         self.emulator = MnavEmulator(seed=int(rng.integers(1 << 31)), packet="N", origin=origin, gps_error=self.gps_error,
-                                     gps_phase_us=gps_phase_us)
+                                     gps_phase_us=gps_phase_us, gps_latency_s=gps_latency_s)
         self._out = bytearray()
         self.silent = False
         self.withheld_frames = 0            # frames not sent while silent
@@ -152,8 +152,8 @@ class RobotDevices:
     def __init__(self, seed: tuple[int, ...], profile: GpsProfile, shared: SharedGpsError,
                  origin: tuple[float, float, float], wheel_radius_m: float, actuator_map: ActuatorMap,
                  gps_phase_us: int = 0, actuator_errors: ActuatorErrors = ActuatorErrors(),
-                 wheel_slip_per_n_m: float = 0.0) -> None:
-        self.mnav = MnavDevice(seed, profile, shared, origin, gps_phase_us)
+                 wheel_slip_per_n_m: float = 0.0, gps_latency_s: float = 0.1) -> None:
+        self.mnav = MnavDevice(seed, profile, shared, origin, gps_phase_us, gps_latency_s)
         self.wheel_slip_per_n_m = wheel_slip_per_n_m     # the drive wheels' slip per N m (PlantParams)
         self._drive_n_m = 0.0                            # the torque the ESC gives the wheels now
         self.encoder = EncoderDevice(wheel_radius_m)

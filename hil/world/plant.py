@@ -6,7 +6,8 @@ State (x, y, theta, v, phi): CG position, heading, longitudinal speed, steering 
   x' = v cos(theta) - d w sin(theta),  y' = v sin(theta) + d w cos(theta),  theta' = w,
   w = v tan(phi) / L.
 * Drive dynamics (75) with tau = r F_dr:
-  v' = tau/(r m) - s(v) (F_uR + F_uF cos(phi) + F_w |sin(phi)|)/m + d v^2 tan^2(phi) / L^2.
+  v' = tau/(r m) - (s(v) (F_uR + F_uF cos(phi) + F_w |sin(phi)|) + c_v v)/m + d v^2 tan^2(phi) / L^2,
+  c_v a viscous resistance (``friction_viscous_n_per_mps``, not in the thesis: 0 by default).
 * Steering lag (23): phi' = (u - phi)/tau_s.
 
 Two departures from the printed model, both identical to it in the thesis's runs (forward
@@ -54,6 +55,7 @@ format and refused until its tire parameters are derived.
 
 from __future__ import annotations
 
+import collections
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -82,10 +84,8 @@ class PlantParams:
     steer_limit_rad: float = thesis_robot.STEER_LIMIT_RAD
     drive_torque_limit_n_m: float = thesis_robot.DRIVE_TORQUE_LIMIT_N_M
     friction_speed_eps_mps: float = 0.05  # below this speed Coulomb friction fades linearly
+    friction_viscous_n_per_mps: float = 0.0   # c_v: a resistance growing with the speed (air, bearings)
     steer_rate_limit_radps: float = thesis_robot.STEER_RATE_LIMIT_RADPS   # slew limit of the steering command (servo, 0.13 s/60 deg)
-    # from a command to the wheels acting on it (servo frame, ESC, a late loop): whole control
-    # periods, one-process runs only (robot processes have their own)
-    actuation_delay_s: float = 0.0
     # the single-track model's (see the module docstring for where each comes from)
     yaw_inertia_kg_m2: float = 0.506
     cg_height_m: float = 0.177
@@ -139,6 +139,7 @@ def _rhs(tau_n_m: float, steer_cmd_rad: float, p: PlantParams):
     inv_m = 1.0 / p.mass_kg
     inv_eps = 1.0 / p.friction_speed_eps_mps
     f_r, f_f, f_w = p.friction_rear_n, p.friction_front_n, p.friction_lateral_n
+    c_v = p.friction_viscous_n_per_mps
     drive = tau_n_m / p.wheel_radius_m
     u = steer_cmd_rad
     inv_tau_s = 1.0 / p.steer_tau_s
@@ -151,7 +152,7 @@ def _rhs(tau_n_m: float, steer_cmd_rad: float, p: PlantParams):
         sv = v * inv_eps
         sv = 1.0 if sv > 1.0 else (-1.0 if sv < -1.0 else sv)
         sp = sin(phi)
-        friction = sv * (f_r + f_f * cos(phi) + f_w * (sp if sp >= 0.0 else -sp))
+        friction = sv * (f_r + f_f * cos(phi) + f_w * (sp if sp >= 0.0 else -sp)) + c_v * v
         return (v * c - d * w * s, v * s + d * w * c, w,
                 (drive - friction) * inv_m + d * w * w, (u - phi) * inv_tau_s)
 
@@ -186,6 +187,37 @@ def integrate(state: State, tau_n_m: float, steer_cmd_rad: float, p: PlantParams
         v += h6 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3])
         phi += h6 * (k1[4] + 2.0 * (k2[4] + k3[4]) + k4[4])
     return (x, y, th, v, phi)
+
+
+class DelayedInputs:
+    """A plant's inputs as its robot's hardware gives them, ``(from t_us, tau, u)`` in world
+    time, acting ``delay_us`` later (the path from the PWM write to the ESC and servo)."""
+
+    def __init__(self, tau_n_m: float, steer_cmd_rad: float, delay_us: int = 0) -> None:
+        self.delay_us = int(delay_us)
+        self._q: collections.deque[tuple[int, float, float]] = collections.deque([(-(1 << 62), tau_n_m, steer_cmd_rad)])
+
+    def push(self, t_us: int, tau_n_m: float, steer_cmd_rad: float) -> None:
+        self._q.append((int(t_us), tau_n_m, steer_cmd_rad))
+
+    def acting(self, t_us: int) -> tuple[float, float]:
+        """The input the ESC and servo act on at ``t_us``."""
+        return next(e for e in reversed(self._q) if e[0] + self.delay_us <= t_us)[1:]
+
+    def pieces(self, a_us: int, b_us: int, step_us: int = 1) -> list[tuple[int, int, float, float]]:
+        """``(start, end, tau, u)`` covering ``a_us``..``b_us``: each input from the first
+        multiple of ``step_us`` at or after it acts (1: from the instant it acts); inputs that
+        stopped acting by ``a_us`` are dropped."""
+        q, lag = self._q, self.delay_us
+        while len(q) > 1 and q[1][0] + lag <= a_us:
+            q.popleft()
+        out = []
+        for i, (t_in, tau, u) in enumerate(q):
+            start = a_us if i == 0 else max(a_us, -(-(t_in + lag) // step_us) * step_us)
+            end = b_us if i + 1 == len(q) else min(b_us, -(-(q[i + 1][0] + lag) // step_us) * step_us)
+            if end > start:
+                out.append((start, end, tau, u))
+        return out
 
 
 def yaw_rate(state: State, p: PlantParams) -> float:
@@ -243,13 +275,13 @@ def _single_track_rhs(tau_n_m: float, steer_cmd_rad: float, p: PlantParams):
     """The single-track model's right-hand side in our state order (module docstring)."""
     from vehiclemodels.vehicle_dynamics_st import vehicle_dynamics_st
     lib = library_parameters(p)
-    drive, rolling = tau_n_m / p.wheel_radius_m, p.friction_rear_n + p.friction_front_n
+    drive, rolling, c_v = tau_n_m / p.wheel_radius_m, p.friction_rear_n + p.friction_front_n, p.friction_viscous_n_per_mps
     inv_m, inv_eps, inv_tau_s = 1.0 / p.mass_kg, 1.0 / p.friction_speed_eps_mps, 1.0 / p.steer_tau_s
 
     def f(s: State) -> State:
         x, y, th, v, phi, w, beta = s
         sv = min(1.0, max(-1.0, v * inv_eps))
-        u = ((steer_cmd_rad - phi) * inv_tau_s, (drive - sv * rolling) * inv_m)
+        u = ((steer_cmd_rad - phi) * inv_tau_s, (drive - sv * rolling - c_v * v) * inv_m)
         state = [x, y, phi, v, th, w, beta]                              # the library's order
         d = (vehicle_dynamics_st(state, u, lib) if v > -LIBRARY_KINEMATIC_BELOW_MPS
              else _kinematic_st(state, u, lib))                           # (x, y, delta, v, psi, psi', beta)'

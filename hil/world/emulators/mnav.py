@@ -71,6 +71,17 @@ class Truth:
     yaw_accel_radps2: float = 0.0
 
 
+def _between(a: Truth, b: Truth, t_us: int) -> Truth:
+    """The truth at ``t_us``, linearly between ``a`` and ``b`` (``a`` itself at or before it)."""
+    if t_us <= a.t_us or b.t_us <= a.t_us:
+        return a
+    w = min((t_us - a.t_us) / (b.t_us - a.t_us), 1.0)
+    return Truth(int(t_us), *(x + w * (y - x) for x, y in zip(
+        (a.x_m, a.y_m, a.heading_rad, a.speed_mps, a.accel_mps2, a.yaw_rate_radps, a.vel_e_mps, a.vel_n_mps),
+        (b.x_m, b.y_m, b.heading_rad, b.speed_mps, b.accel_mps2, b.yaw_rate_radps, b.vel_e_mps, b.vel_n_mps))),
+                 a.lever_m, a.yaw_accel_radps2)
+
+
 class MnavEmulator:
     def __init__(self, seed: int = 0, packet: str = "N", gps_rate_hz: float = 4.0, gps_latency_s: float = 0.1,
                  origin: tuple[float, float, float] = (37.9514, -91.7713, 300.0),
@@ -116,10 +127,14 @@ class MnavEmulator:
         m = m + self.rng.normal(0.0, n.mag_sigma_t, 3)
         return ImuSample(truth.t_us, *a, *w, *m, 25.0, 25.0, 25.0, self.origin[2], 0.0)
 
-    def _gps_fields(self, truth: Truth, itow_ms: int) -> codec.GpsFields:
+    def _gps_fields(self, truth: Truth, itow_ms: int, sent_us: int) -> codec.GpsFields:
+        """The fix of ``truth`` (where the robot was), sent at ``sent_us``. The scenario's GPS
+        error process is asked at the sending time: the robots' receivers have latencies of
+        their own, and the process, shared by them and queried in time order, moves over tens
+        of seconds (the difference of a fraction of a second is far inside its noise)."""
         n = self.noise
         if self.gps_error is not None:
-            dx, dy = self.gps_error.error_m(truth.t_us)
+            dx, dy = self.gps_error.error_m(sent_us)
             dve, dvn = self.gps_error.velocity_error_mps()
         else:
             dx, dy = self.rng.normal(0.0, n.gps_pos_sigma_m, 2)
@@ -136,11 +151,13 @@ class MnavEmulator:
             self._gps = codec.GpsFields(0, 0, 0, 0, 0, 0, 0)
             self.no_fix_frames += 1
         elif self.packet.upper() in ("N", "I") and truth.t_us >= self._next_gps_us:
-            # the fix describes where the robot was gps_latency_s ago
+            # the fix describes where the robot was gps_latency_s ago (between two frames' truths:
+            # linearly between them)
             t_fix = truth.t_us - self.gps_latency_us
             while len(self._history) > 1 and self._history[1].t_us <= t_fix:
                 self._history.pop(0)
-            self._gps = self._gps_fields(self._history[0], (self._history[0].t_us // 1000) % (1 << 32))
+            then = _between(self._history[0], self._history[1], t_fix) if len(self._history) > 1 else self._history[0]
+            self._gps = self._gps_fields(then, (then.t_us // 1000) % (1 << 32), truth.t_us)
             self._next_gps_us += self.gps_period_us * max(1, (truth.t_us - self._next_gps_us) // self.gps_period_us + 1)
         elif len(self._history) > 4096:
             del self._history[:2048]
