@@ -64,9 +64,6 @@ class Gains:
     alpha1: float = sdre.Gains.alpha1
     lambda_per_s: float = sdre.Gains.lambda_per_s
     z0: float = sdre.Gains.z0
-    friction_rear_n: float = sdre.Gains.friction_rear_n
-    friction_front_n: float = sdre.Gains.friction_front_n
-    friction_lateral_n: float = sdre.Gains.friction_lateral_n
     rate_filter_s: float = sdre.Gains.rate_filter_s
     min_speed_mps: float = sdre.Gains.min_speed_mps
     ki_per_s: tuple[float, ...] = sdre.Gains.ki_per_s
@@ -83,7 +80,7 @@ class Gains:
         if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
             raise ValueError(f"gain max_iter must be a positive integer, got {self.max_iter!r}")
         check_signs(self, ("lambda_per_s", "z0", "eps"),
-                    ("friction_rear_n", "friction_front_n", "friction_lateral_n", "rate_filter_s", "fallback_hold_s",
+                    ("rate_filter_s", "fallback_hold_s",
                      "i_limit_n_m", "i_limit_rad"))
         sdre.check_integral(self)
 
@@ -235,8 +232,7 @@ def step(follower: VehicleState, leader: LeaderState, setpoint: FormationSetpoin
     timing = tick_timing(follower.t_us, memory.ff.t_us, params.nominal_dt_s)
     ff = sdre.feedforward(leader, setpoint, model, memory.ff, follower.t_us, timing, g.rate_filter_s, g.min_speed_mps)
     e, op, err = sdre.error_state(follower, leader, setpoint, ff, model, g.z0)
-    p = sdc.SdcParams(model.length_m, model.mass_kg, model.wheel_radius_m, model.steer_tau_s, g.friction_rear_n,
-                      g.friction_front_n, g.friction_lateral_n, g.alpha, g.alpha1, g.lambda_per_s, g.z0)
+    p = sdre.sdc_params(model, g, follower.speed_mps)
     a = sdc.a_matrix(e, op, p, True)
     b = sdc.b_matrix(p)
     problem = sdre.problem_for(p, g.q_diag, g.r_diag)

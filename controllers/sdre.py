@@ -85,9 +85,6 @@ class Gains:
     alpha1: float = 1.0
     lambda_per_s: float = 0.01
     z0: float = 1.0
-    friction_rear_n: float = 10.0        # the nominal friction the SDRE is designed with
-    friction_front_n: float = 20.0
-    friction_lateral_n: float = 30.0
     a46: Literal["corrected", "printed"] = "corrected"   # erratum 3 of the notes
     rate_filter_s: float = 0.2           # low-pass of the feed-forward's rate estimates
     fallback_hold_s: float = 0.5         # last good gain this long, then a safe stop
@@ -105,8 +102,7 @@ class Gains:
         if self.a46 not in ("corrected", "printed"):
             raise ValueError(f"a46 must be 'corrected' or 'printed', got {self.a46!r}")
         check_signs(self, ("lambda_per_s", "z0"),
-                    ("friction_rear_n", "friction_front_n", "friction_lateral_n", "rate_filter_s", "fallback_hold_s",
-                     "i_limit_n_m", "i_limit_rad"))
+                    ("rate_filter_s", "fallback_hold_s", "i_limit_n_m", "i_limit_rad"))
         check_integral(self)
 
 
@@ -163,10 +159,13 @@ def init(params: FollowerParams[Gains], seed: int | tuple[int, ...]) -> Memory:
     return Memory()
 
 
-def sdc_params(model: VehicleModel, g: Gains) -> sdc.SdcParams:
+def sdc_params(model: VehicleModel, g: Gains, speed_mps: float = 0.0) -> sdc.SdcParams:
+    """The SDC matrices' parameters: the body and the resistance the robot's configuration
+    says (``VehicleModel``, the viscous part at ``speed_mps``), the splitting gains."""
+    rear_n, front_n = model.axle_resistance_n(speed_mps)
     return sdc.SdcParams(model.length_m, model.mass_kg, model.wheel_radius_m, model.steer_tau_s,
-                         g.friction_rear_n, g.friction_front_n, g.friction_lateral_n, g.alpha, g.alpha1,
-                         g.lambda_per_s, g.z0, a46_as_printed=g.a46 == "printed")
+                         rear_n, front_n, model.lateral_resistance_n, g.alpha, g.alpha1,
+                         g.lambda_per_s, g.z0, a46_as_printed=getattr(g, "a46", "corrected") == "printed")
 
 
 def feedforward(leader: LeaderState, setpoint: FormationSetpoint, model: VehicleModel, previous: Feedforward,
@@ -293,7 +292,8 @@ def integrate(integral: tuple[float, float], signal: tuple[float, float], comman
 
 def step(follower: VehicleState, leader: LeaderState, setpoint: FormationSetpoint, params: FollowerParams[Gains],
          memory: Memory, noise: np.ndarray | None = None) -> StepResult:
-    tick, memory = solve_tick(follower, leader, setpoint, params, sdc_params(params.model, params.gains), True, memory)
+    tick, memory = solve_tick(follower, leader, setpoint, params,
+                              sdc_params(params.model, params.gains, follower.speed_mps), True, memory)
     i_tau, i_u = memory.integral
     if tick.k is None:                 # no gain: safe stop, the integrals held
         tau_opt = u_opt = tau = u = 0.0

@@ -1,7 +1,12 @@
-"""What a controller knows about the robot it drives: the nominal model and the limits.
+"""What a controller knows about the robot it drives: the nominal model, its resistance to
+motion and the limits.
 
-The friction forces are deliberately absent: they are what the thesis controllers must
-cope with without knowing them (the neural networks learn them, the baselines integrate).
+The resistance (``rolling_resistance_n``: F_uR + F_uF of (75) at straight wheels, split between
+the axles as the thesis splits its 10 and 20 N; ``lateral_resistance_n``: F_w;
+``viscous_resistance_n_per_mps``: a force growing with the speed) is what a robot's
+configuration says of it: the thesis's figures by default, what commissioning measured on a
+commissioned robot. The laws that model it (the SDRE family) take it from here; the neural
+networks learn what they are not told, the baselines integrate.
 """
 
 from __future__ import annotations
@@ -23,10 +28,20 @@ class VehicleModel:
     steer_limit_rad: float = thesis_robot.STEER_LIMIT_RAD
     drive_torque_limit_n_m: float = thesis_robot.DRIVE_TORQUE_LIMIT_N_M
     steer_rate_limit_radps: float = thesis_robot.STEER_RATE_LIMIT_RADPS   # the servo's slew (the guard's)
+    rolling_resistance_n: float = thesis_robot.FRICTION_REAR_N + thesis_robot.FRICTION_FRONT_N
+    lateral_resistance_n: float = thesis_robot.FRICTION_LATERAL_N
+    viscous_resistance_n_per_mps: float = 0.0
 
     @property
     def d_m(self) -> float:
         return 0.5 * self.length_m
+
+    def axle_resistance_n(self, speed_mps: float = 0.0) -> tuple[float, float]:
+        """(F_uR, F_uF): the rolling resistance split between the axles as the thesis's (1 : 2),
+        the viscous part at ``speed_mps`` on the rear (driven) axle."""
+        share = thesis_robot.FRICTION_REAR_N / (thesis_robot.FRICTION_REAR_N + thesis_robot.FRICTION_FRONT_N)
+        viscous = self.viscous_resistance_n_per_mps * abs(speed_mps)
+        return share * self.rolling_resistance_n + viscous, (1.0 - share) * self.rolling_resistance_n
 
 
 def clip(value: float, limit: float) -> float:

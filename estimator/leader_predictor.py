@@ -89,7 +89,7 @@ class PredictorConfig:
     jump_confirm_packets: int = 3
     latency_floor_s: float = 0.0
     synchronised_clocks: bool = False
-    timing: str = "one_way"
+    timing: str = "timesync"
 
     def __post_init__(self) -> None:
         if self.timing not in TIMINGS:

@@ -25,7 +25,8 @@ each of them is within it of the truth whatever the asymmetry, and so is their m
 their mean time); in practice the error is far smaller (with 20 ms each way plus an exponential
 5 ms jitter per direction, under 3 ms: tests/test_time_sync.py). The drift is clamped to
 ``max_drift_ppm`` (real crystals: tens of ppm); a drift error shows as ``drift x`` the time
-since the fitted samples' mean, so the window is kept to about a minute.
+since the fitted samples' mean, so the window is kept to about a minute, and an estimate whose
+newest sample is ``max_age_s`` (120 s) old is dropped: the other robot stopped answering.
 
 Refused and counted: non-finite samples and round trips that are negative or longer than
 ``max_rtt_s`` (``refused``). A sample whose offset leaves the band ``estimate +- clock_jump_s``
@@ -65,13 +66,14 @@ class TimeSyncConfig:
     max_excess_rtt_s: float = 0.025
     clock_jump_s: float = 0.5
     jump_confirm_samples: int = 3
+    max_age_s: float = 120.0        # no answer for this long: no estimate (the caller falls back)
 
     def __post_init__(self) -> None:
         for name in ("window_samples", "fit_samples", "min_samples", "jump_confirm_samples"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise TimeSyncConfigError(f"{name} must be an integer >= 1, got {value!r}")
-        for name in ("drift_span_s", "max_drift_ppm", "max_rtt_s", "max_excess_rtt_s", "clock_jump_s"):
+        for name in ("drift_span_s", "max_drift_ppm", "max_rtt_s", "max_excess_rtt_s", "clock_jump_s", "max_age_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise TimeSyncConfigError(f"{name} must be finite and > 0, got {value!r}")
@@ -171,8 +173,13 @@ def update(state: TimeSyncState, ts1_ns: float, tc1_ns: float, now_ns: float) ->
 
 
 def offset_us(state: TimeSyncState, local_now_us: float) -> float | None:
-    """The other's clock minus ours at our ``local_now_us`` (None before ``min_samples``)."""
-    return None if state.estimate is None else state.estimate.at(local_now_us)
+    """The other's clock minus ours at our ``local_now_us`` (None before ``min_samples``, and
+    once the newest sample is ``max_age_s`` old: the other has stopped answering, and the
+    drift's error grows with the time since)."""
+    e = state.estimate
+    if e is None or local_now_us - state.samples[-1].local_us > state.config.max_age_s * 1e6:
+        return None
+    return e.at(local_now_us)
 
 
 def report(state: TimeSyncState) -> dict:

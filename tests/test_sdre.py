@@ -287,8 +287,8 @@ def circle_with_trim(ki_per_s, trim_rad=0.01, duration_s=30.0):
     def rhs(x, tau, u):
         _, _, th, v, phi = x
         w = v * math.tan(phi) / length
-        friction = (gains.friction_rear_n + gains.friction_front_n * math.cos(phi)
-                    + gains.friction_lateral_n * abs(math.sin(phi)))
+        rear_n, front_n = model.axle_resistance_n(v)
+        friction = rear_n + front_n * math.cos(phi) + model.lateral_resistance_n * abs(math.sin(phi))
         return np.array((v * math.cos(th) - d * w * math.sin(th), v * math.sin(th) + d * w * math.cos(th), w,
                          tau / rm - friction / model.mass_kg + d * w * w, (u - phi) / model.steer_tau_s))
 

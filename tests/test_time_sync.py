@@ -59,6 +59,20 @@ def test_symmetric_latency_gives_the_offset_exactly():
     assert ts.offset_us(state, now_us) == pytest.approx(true_us, abs=1.0)
 
 
+def test_an_estimate_whose_newest_sample_is_too_old_is_dropped():
+    """The other robot stopped answering: the drift's error grows with the time since, and after
+    max_age_s the estimate is gone (its users fall back), until answers come again."""
+    state = ts.TimeSyncState()
+    for state, now_us, true_us in exchanges(state, np.random.default_rng(0), 40):
+        pass
+    age_us = state.config.max_age_s * 1e6
+    assert ts.offset_us(state, now_us + age_us - 1e6) is not None
+    assert ts.offset_us(state, now_us + age_us + 1e6) is None
+    for state, later_us, true_us in exchanges(state, np.random.default_rng(1), 3, start_ns=(now_us + age_us) * 1e3 + 2e9):
+        pass
+    assert ts.offset_us(state, later_us) == pytest.approx(true_us, abs=3_000.0)
+
+
 def test_a_sample_that_waited_in_a_buffer_is_not_fitted():
     """Five exchanges, the first answered 0.8 s late (the other robot was starting up): its
     offset is 0.4 s off; the estimate is the four prompt ones'."""
