@@ -53,6 +53,7 @@ nav:
   - Getting started: getting-started.md
   - Scenarios: scenarios.md
   - The robot: robot.md
+  - Commissioning: commissioning.md
   - Base station: base-station.md
   - Logs and replay: logs.md
   - Controllers: controllers.md

@@ -39,6 +39,8 @@ def test_parse_actions():
     c = actions.parse_action("--controller", "2:sdre_nn")
     assert (c.command, c.params[0]) == (31011, 2.0)
     assert len(c.params) == 7
+    k = actions.parse_action("--commission", "2:40,4.5")
+    assert (k.command, k.params[:2], k.finishes[:2]) == (31012, (40.0, 4.5), ("commissioning done", "commissioning aborted"))
 
 
 @pytest.mark.parametrize("option,text,needle", [
@@ -54,6 +56,9 @@ def test_parse_actions():
     ("--formation", "2:-1,0", "positive"),
     ("--formation", "2:1,200", "-180..180"),
     ("--controller", "2:pid", "unknown controller"),
+    ("--commission", "2:40", "SYS:RADIUS_M,SPEED_MPS"),
+    ("--commission", "2:-40,4", "positive"),
+    ("--commission", "2:40,inf", "finite"),
 ])
 def test_bad_actions_name_the_option(option, text, needle):
     with pytest.raises(actions.ActionSyntaxError) as exc:
@@ -195,7 +200,7 @@ class FakeRover(threading.Thread):
         self.sysid = sysid
         self.mode, self.armed = 4, False
         self.params = {"SEP_KP": 1.0}
-        self.formation = self.controller = None
+        self.formation = self.controller = self.commissioned = None
         self.skipped = 0
         self._pending_skips = {"first": 3, "PARAM_SET": 2, "COMMAND_LONG": 1}
         self.stop = threading.Event()
@@ -254,7 +259,12 @@ class FakeRover(threading.Thread):
                 self.formation = (msg.param1, msg.param2)
             elif msg.command == 31011:
                 self.controller = int(msg.param1)
+            elif msg.command == 31012:                 # commissioning: accepted, then done a moment later
+                self.commissioned = (msg.param1, msg.param2)
             self.conn.mav.command_ack_send(msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+            if msg.command == 31012:
+                self.stop.wait(0.5)
+                self.conn.mav.statustext_send(mav2.MAV_SEVERITY_INFO, b"f1: commissioning done")
 
     def close(self):
         self.stop.set()
@@ -313,6 +323,17 @@ def test_actions_confirmed_fleet_loss_and_tlog(tmp_path, port, rovers, capsys):
             ("PARAM_SET", 255), ("COMMAND_LONG", 255)} <= kinds
     assert all(t0 - 1 < t < time.time() + 1 for _, _, t in frames)
     assert sum(1 for kind, sysid, _ in frames if sysid == 255) == res["link"]["frames_sent"]
+
+
+def test_commissioning_waits_for_the_robot_to_say_it_is_done(tmp_path, port, rovers):
+    rover = FakeRover(port)
+    rovers.append(rover)
+    out = tmp_path / "run.json"
+    code = session.main(["--url", f"udpin:127.0.0.1:{port}", "--quiet", "--json", str(out),
+                         "--commission", "2:40,4.5"])
+    assert code == 0 and rover.commissioned == (40.0, 4.5)
+    action, = json.loads(out.read_text())["actions"]
+    assert action["ok"] is True and "commissioning done" in action["detail"], action
 
 
 def test_refused_param_and_denied_mode_fail(tmp_path, port, rovers, capsys):

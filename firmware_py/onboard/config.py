@@ -33,6 +33,7 @@ from firmware_py.onboard.link.telemetry import TelemetryRates
 from firmware_py.estimator.nav_filter import NavConfig
 from firmware_py.onboard.loop import RealtimeSettings
 from firmware_py.kernel.messages import FormationSetpoint
+from firmware_py.onboard.commissioning import CommissioningTable
 from firmware_py.onboard.modes import MODES, FailsafeConfig
 from firmware_py.onboard.robot import ORIGIN, RobotSpec
 from firmware_py.kernel.tables import TableError, load_toml, parse, pop_table
@@ -77,7 +78,11 @@ class VehicleTable:
     steer_limit_rad: float = thesis_robot.STEER_LIMIT_RAD
     drive_torque_limit_n_m: float = thesis_robot.DRIVE_TORQUE_LIMIT_N_M
     steer_rate_limit_radps: float = thesis_robot.STEER_RATE_LIMIT_RADPS
-    actuation_latency_s: float = thesis_robot.ACTUATION_LATENCY_S   # a command to the wheels, as a commissioning step test measures it
+    actuation_latency_s: float = thesis_robot.ACTUATION_LATENCY_S   # a command to the wheels, as commissioning measures it
+    # the resistance to motion the laws assume (controllers.vehicle): the thesis's by default
+    rolling_resistance_n: float = thesis_robot.FRICTION_REAR_N + thesis_robot.FRICTION_FRONT_N
+    lateral_resistance_n: float = thesis_robot.FRICTION_LATERAL_N
+    viscous_resistance_n_per_mps: float = 0.0
     # true: measure the steering's latency and servo time constant while driving and use them in
     # place of actuation_latency_s and steer_tau_s (``estimator.actuator_id``); off by default: it
     # holds the neural laws where an unmeasured latency loses them, and costs the SDRE laws
@@ -114,7 +119,9 @@ class LinkTable:
     broadcast_rate_hz: float = 20.0           # own-state FOLLOW_TARGET; 0 when nobody follows this robot
     signing_key_file: str = ""                # 64 hex characters; "": unsigned
     latency_floor_s: float = 0.01             # the modem's smallest latency (the leader predictor, one_way)
-    leader_timing: Literal["one_way", "timesync"] = "one_way"   # how the followed robot's clock maps to ours
+    # how the followed robot's clock maps to ours: TIMESYNC round trips (one-way with the latency
+    # floor until the first fit, and when the followed robot does not answer them)
+    leader_timing: Literal["one_way", "timesync"] = "timesync"
     timesync_rate_hz: float = 1.0             # TIMESYNC requests to the followed robot (leader_timing = timesync)
     tlog_dir: str = ""                        # telemetry logs; "": none
     telemetry: TelemetryRates = TelemetryRates()
@@ -161,6 +168,7 @@ class RobotConfig:
     loop: LoopTable
     recorder: RecorderTable
     params: ParamsTable
+    commissioning: CommissioningTable = CommissioningTable()
     source: str = "<memory>"
     raw: Any = None                          # the tables as read (the recorder keeps them, for replay)
 
@@ -193,7 +201,7 @@ class RobotConfig:
             leader_rate_hz=self.link.broadcast_rate_hz, timesync_rate_hz=self.link.timesync_rate_hz,
             telemetry=self.link.telemetry, signing_key=self.signing_key(),
             params_file=Path(self.params.file) if self.params.file else None, start_mode=r.start_mode,
-            start_armed=r.start_armed, failsafe=self.failsafe)
+            start_armed=r.start_armed, failsafe=self.failsafe, commissioning=self.commissioning)
         return dataclasses.replace(spec, **overrides)
 
 
@@ -235,8 +243,11 @@ TABLES: dict[str, type] = {
     "robot": RobotTable, "devices": DevicesTable, "vehicle": VehicleTable, "calibration": CalibrationTable,
     "estimator": NavConfig, "controller": ControllerTable, "leader": trajectories.TrajectorySpec,
     "leader.gains": LeaderGains, "link": LinkTable, "failsafe": FailsafeConfig, "loop": LoopTable,
-    "recorder": RecorderTable, "params": ParamsTable,
+    "recorder": RecorderTable, "params": ParamsTable, "commissioning": CommissioningTable,
 }
+
+
+RESISTANCE_KEYS = ("rolling_resistance_n", "lateral_resistance_n", "viscous_resistance_n_per_mps")
 
 
 def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
@@ -246,6 +257,7 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
     leader_t, link_t = pop_table(table, "leader", source), pop_table(table, "link", source)
     fs_t, loop_t = pop_table(table, "failsafe", source), pop_table(table, "loop", source)
     rec_t, params_t = pop_table(table, "recorder", source), pop_table(table, "params", source)
+    comm_t = pop_table(table, "commissioning", source)
     if table:
         raise ConfigError(f"{source}: unknown table or key {sorted(table)[0]!r}")
     robot = parse(TABLES["robot"], robot_t, f"{source} [robot]")
@@ -259,8 +271,12 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
     _url(devices.gcs, f"{source} [devices] gcs", required=False)
     vehicle = parse(TABLES["vehicle"], vehicle_t, f"{source} [vehicle]")
     for field in dataclasses.fields(VehicleTable):
-        if field.name not in ("actuation_latency_s", "identify_actuation"):
-            _positive(getattr(vehicle, field.name), f"{source} [vehicle] {field.name}")
+        value, where = getattr(vehicle, field.name), f"{source} [vehicle] {field.name}"
+        if field.name in RESISTANCE_KEYS:
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ConfigError(f"{where}: expected a finite value >= 0, got {value!r}")
+        elif field.name not in ("actuation_latency_s", "identify_actuation"):
+            _positive(value, where)
     if not (math.isfinite(vehicle.actuation_latency_s) and 0.0 <= vehicle.actuation_latency_s <= 0.5):
         raise ConfigError(f"{source} [vehicle] actuation_latency_s: must be in [0, 0.5] s, "
                           f"got {vehicle.actuation_latency_s!r}")
@@ -314,18 +330,59 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
         raise ConfigError(f"{source} [loop] realtime_priority: must be 0..99, got {loop.realtime_priority}")
     recorder = parse(TABLES["recorder"], rec_t, f"{source} [recorder]")
     params = parse(TABLES["params"], params_t, f"{source} [params]")
+    commissioning = parse(TABLES["commissioning"], comm_t, f"{source} [commissioning]")
+    for name in ("radius_m", "speed_mps"):
+        if not getattr(commissioning, name) >= 0.0:
+            raise ConfigError(f"{source} [commissioning] {name}: must be >= 0 (0: from the command), "
+                              f"got {getattr(commissioning, name)!r}")
+    for name in ("lateral_accel_mps2", "link_timeout_s"):
+        _positive(getattr(commissioning, name), f"{source} [commissioning] {name}")
+    if robot.start_mode == "commission" and not (commissioning.radius_m > 0.0 and commissioning.speed_mps > 0.0):
+        raise ConfigError(f"{source} [robot] start_mode: \"commission\" needs the area: [commissioning] radius_m "
+                          f"and speed_mps")
     cfg = RobotConfig(robot, devices, vehicle, calibration, estimator, controller, gains, leader, leader_gains, link,
-                      failsafe, loop, recorder, params, source)
+                      failsafe, loop, recorder, params, commissioning, source)
     if link.signing_key_file:
         cfg.signing_key()                     # readable and well formed, now rather than at the first frame
     return cfg
 
 
+# What a commissioning fragment may set: the robot's body, its channels and its filter's GPS
+FRAGMENT_TABLES = ("vehicle", "calibration", "estimator")
+
+
+def with_fragment(raw: dict[str, Any]) -> tuple[dict[str, Any], str | None]:
+    """``raw`` with its commissioning fragment (``[commissioning] fragment``) over it, when the
+    file exists (its tables' keys replace the config's), and the fragment's path (None: none).
+    A fragment that sets anything but ``FRAGMENT_TABLES`` is a ConfigError naming its file."""
+    comm_t = raw.get("commissioning", {})
+    path = comm_t.get("fragment", CommissioningTable.fragment) if isinstance(comm_t, dict) else ""
+    if not isinstance(path, str) or not path or not Path(path).is_file():
+        return raw, None
+    frag = load_toml(path, ConfigError, "commissioning fragment")
+    out = dict(raw)
+    for name, table in frag.items():
+        if name not in FRAGMENT_TABLES or not isinstance(table, dict):
+            raise ConfigError(f"{path}: [{name}] is not a commissioning table ({', '.join(FRAGMENT_TABLES)})")
+        merged = dict(out.get(name, {}))
+        for key, value in table.items():
+            if isinstance(value, dict):
+                merged[key] = {**merged.get(key, {}), **value}
+            else:
+                merged[key] = value
+        out[name] = merged
+    return out, path
+
+
 def load(path: str | Path) -> RobotConfig:
-    return from_dict(load_toml(path, ConfigError, "config"), str(path))
+    """The robot's configuration at ``path``, with its commissioning fragment over it (a
+    value the fragment gives that the tables refuse is an error naming the config and the key)."""
+    raw, fragment = with_fragment(load_toml(path, ConfigError, "config"))
+    return from_dict(raw, str(path) if fragment is None else f"{path} (with {fragment})")
 
 
 def vehicle_model(v: VehicleTable) -> VehicleModel:
     """What a robot's laws know of its body and actuators: its ``[vehicle]`` table."""
     return VehicleModel(v.mass_kg, v.length_m, v.wheel_radius_m, v.steer_tau_s, v.steer_limit_rad,
-                        v.drive_torque_limit_n_m, v.steer_rate_limit_radps)
+                        v.drive_torque_limit_n_m, v.steer_rate_limit_radps, v.rolling_resistance_n,
+                        v.lateral_resistance_n, v.viscous_resistance_n_per_mps)

@@ -12,6 +12,7 @@ drives (``update``) and when it stops (``exit``), through the robot core (``Vehi
 | manual | MANUAL (0) | nothing | no: neutral outputs (the MNAV's R/C pass-through drives the servos) |
 | leader | AUTO (10) | an own state, a trajectory | the leader law on the trajectory, whose time runs only while the mode drives (enter resumes it, exit pauses it) |
 | follower | FOLLOW (6) | an own state, a followed robot heard from | the formation controller on the followed robot's state; the leader failsafes apply |
+| commission | COMMISSION (30, ours) | an own state, a declared area | the commissioning drive (``firmware_py.onboard.commissioning``) in the area; back to stop when it ends |
 
 A mode drives while the supervisor lets it run (``run`` or ``predict``), the robot is armed
 and has an own state; otherwise the outputs are neutral (or the controlled stop).
@@ -61,6 +62,15 @@ class Vehicle(Protocol):
     def hold_formation(self, t_us: int) -> DriveCommand:
         """The formation controller's command on the followed robot's state."""
 
+    def start_commissioning(self, t_us: int) -> None:
+        """The commissioning drive starts from where the robot stands, in the declared area."""
+
+    def commission(self, t_us: int) -> DriveCommand:
+        """The commissioning drive's command."""
+
+    def stop_commissioning(self) -> None:
+        """The drive stops before its end (a failsafe, another mode): it is aborted."""
+
 
 class Mode:
     """A mode the operator can request: its name and Rover's number and name, what it needs,
@@ -74,6 +84,7 @@ class Mode:
     needs_estimate = False       # an own state: refused without one; an unhealthy estimate is a failsafe
     needs_trajectory = False     # refused without a trajectory
     needs_leader = False         # refused before the followed robot is heard; the leader failsafes apply
+    needs_area = False           # refused without a declared area (commissioning)
 
     def enter(self, vehicle: Vehicle, t_us: int) -> None:
         """It starts driving at ``t_us``."""
@@ -134,9 +145,28 @@ class Follow(Mode):
         return vehicle.hold_formation(t_us)
 
 
+class Commission(Mode):
+    """Commissioning: the robot drives its designed manoeuvres in the operator's area and
+    identifies what it is (``firmware_py.onboard.commissioning``). Rover has no such mode: its
+    number is ours, clear of Rover's."""
+
+    __slots__ = ()
+    name, rover_number, rover_name = "commission", 30, "COMMISSION"
+    drives = needs_estimate = needs_area = True
+
+    def enter(self, vehicle: Vehicle, t_us: int) -> None:
+        vehicle.start_commissioning(t_us)
+
+    def update(self, vehicle: Vehicle, t_us: int) -> DriveCommand:
+        return vehicle.commission(t_us)
+
+    def exit(self, vehicle: Vehicle) -> None:
+        vehicle.stop_commissioning()
+
+
 # The one table of modes: HOLD is our stop, MANUAL the R/C pass-through, AUTO the leader's
-# trajectory, FOLLOW the formation controller.
-MODES: dict[str, Mode] = {m.name: m for m in (Hold(), Manual(), Auto(), Follow())}
+# trajectory, FOLLOW the formation controller, COMMISSION the commissioning drive.
+MODES: dict[str, Mode] = {m.name: m for m in (Hold(), Manual(), Auto(), Follow(), Commission())}
 MODE_BY_NUMBER: dict[int, Mode] = {m.rover_number: m for m in MODES.values()}
 
 

@@ -51,6 +51,7 @@ from firmware_py.drivers.transport import Transport
 from firmware_py.estimator import leader_predictor
 from firmware_py.kernel.angles import wrap_angle
 from firmware_py.kernel.messages import DriveCommand, FormationError, FormationSetpoint, LeaderState, VehicleState
+from firmware_py.onboard import commissioning as comm
 from firmware_py.onboard import robot_params
 from firmware_py.onboard.link import commands as cmd
 from firmware_py.onboard.link import telemetry as tm
@@ -105,17 +106,18 @@ class RobotSpec:
     start_mode: str | None = None                # None: the role's mode
     start_armed: bool = True
     failsafe: FailsafeConfig = FailsafeConfig()
+    commissioning: comm.CommissioningTable = comm.CommissioningTable()
 
     @functools.cached_property
     def law_model(self) -> VehicleModel:
         """The body the laws work with: the vehicle, its drive torque limited to what the
         command guard lets through, so that the laws' anti-windup and saturation see the
         robot's real limit. The guard caps the acceleration at ``[failsafe] max_accel_mps2``:
-        the torque that gives it against the robot's nominal rolling resistance, which
-        always opposes the motion (a robot on a draggier floor keeps its speed; on a
-        slicker one it can reach at most that resistance / mass more)."""
+        the torque that gives it against the robot's rolling resistance as its configuration
+        says, which always opposes the motion (a robot on a draggier floor keeps its speed; on
+        a slicker one it can reach at most that resistance / mass more)."""
         m, a_max = self.model, self.failsafe.max_accel_mps2
-        rolling_n = thesis_robot.FRICTION_REAR_N + thesis_robot.FRICTION_FRONT_N
+        rolling_n = m.rolling_resistance_n
         cap = m.wheel_radius_m * (m.mass_kg * a_max + rolling_n)
         return dataclasses.replace(m, drive_torque_limit_n_m=cap) if cap < m.drive_torque_limit_n_m else m
 
@@ -185,6 +187,11 @@ class Robot:
         self._hold_torque_n_m: float | None = None     # what holds the speed against the friction it does not know
         self._reverts: list[tuple[str, float]] = []
         self.overspeed = 0                              # ticks whose drive torque the speed limit cut
+        # commissioning: the operator's area (radius, speed cap, who asked), the drive running,
+        # and the last one's end (the runtime identifies from it)
+        self._area_request: cmd.Commission | None = None
+        self.program: comm.Program | None = None
+        self._devices: DeviceHealth | None = None
         self.params.subscribe(self._on_param)
 
     # -- parameters ---------------------------------------------------------------------------
@@ -246,7 +253,27 @@ class Robot:
             return "no position estimate"
         if wanted.needs_leader and self._direct is None and self.predictor.last is None:
             return f"nothing heard from system {self.follows}"
+        if wanted.needs_area:
+            area = self._area(self.own) if self.own is not None else None
+            if area is None:
+                return "no area given"           # MAV_CMD_USER_3 radius, speed; or [commissioning]
+            why = area.check(self.spec.model.length_m)
+            if why is not None:
+                return why
+            if not self.armed:
+                return "disarmed"                   # the drive's phases run on its clock from the start
+            if abs(self.own.speed_mps) > 0.2:
+                return f"moving {self.own.speed_mps:.1f} m/s"          # it starts from a stand
         return None
+
+    def _area(self, own: VehicleState) -> comm.Area | None:
+        """The area commissioning may use, around ``own``: the operator's, else the config's."""
+        c, asked = self.spec.commissioning, self._area_request
+        radius = asked.radius_m if asked is not None and asked.radius_m > 0.0 else c.radius_m
+        speed = asked.speed_mps if asked is not None and asked.speed_mps > 0.0 else c.speed_mps
+        if not (radius > 0.0 and speed > 0.0):
+            return None
+        return comm.Area(own.x_m, own.y_m, own.heading_rad, radius, speed)
 
     @property
     def mode(self) -> str:
@@ -275,6 +302,12 @@ class Robot:
                 self.event("armed" if request.arm else "disarmed")
         elif isinstance(request, cmd.SetMode):
             if self.set_mode(request.mode) is not None:
+                return MAV.MAV_RESULT_DENIED
+        elif isinstance(request, cmd.Commission):
+            before = self._area_request
+            self._area_request = request
+            if self.set_mode("commission") is not None:
+                self._area_request = before
                 return MAV.MAV_RESULT_DENIED
         elif isinstance(request, cmd.SetFormation):
             self.params.set("FORM_SEP_M", request.separation_m)
@@ -350,6 +383,7 @@ class Robot:
         """The guarded drive command of what the supervisor lets run. ``devices``: the
         runtime's health of its devices and estimate (None: all well, the own state as
         observed: truth-mode HIL); the followed robot's terms are this robot's own."""
+        self._devices = devices
         if self._last_control_us is not None:
             nominal = 1.0 / self.spec.control_rate_hz
             interval = min(max((t_us - self._last_control_us) * 1e-6, 0.0), 2.5 * nominal)   # a stall is not the rate
@@ -401,6 +435,46 @@ class Robot:
                               nominal_dt_s=1.0 / self.spec.control_rate_hz)
         self._leader_memory = out.memory
         return out.command
+
+    def start_commissioning(self, t_us: int) -> None:
+        area = self._area(self.own)
+        self.program = comm.Program(area, self.spec.model, self.spec.commissioning, t_us)
+        p = self.program.plan
+        self.event(f"commissioning in {area.radius_m:g} m, cruise {p.cruise_mps:.1f} m/s "
+                   f"(cap {area.speed_mps:g})")
+
+    def commission(self, t_us: int) -> DriveCommand:
+        program = self.program
+        phase = program.phase
+        asked = self._area_request
+        if asked is not None and asked.requester:
+            heard = self.session.heartbeat_us.get(asked.requester)
+            if heard is None or (t_us - heard) * 1e-6 > self.spec.commissioning.link_timeout_s:
+                program.abort(f"system {asked.requester} unheard for {self.spec.commissioning.link_timeout_s:g} s",
+                              t_us)
+        d = self._devices
+        if d is not None and not program.finished:
+            if d.gps_age_s > comm.GPS_STALE_S:
+                program.abort(f"no GPS fix for {d.gps_age_s:.1f} s", t_us)
+            elif d.imu_age_s > comm.IMU_STALE_S:
+                program.abort(f"no IMU sample for {d.imu_age_s:.2f} s", t_us)
+        command = program.step(t_us, self.own)
+        if program.phase != phase:
+            if program.phase == "aborted":
+                self.event(f"commissioning aborted: {program.reason}", MAV.MAV_SEVERITY_WARNING)
+            else:
+                self.event(f"commissioning: {program.phase}")
+        if program.phase == "aborted" and abs(self.own.speed_mps) < 0.05 or program.phase == "done":
+            self.supervisor.request("stop")        # at a stand: the operator decides what next
+        return command
+
+    def stop_commissioning(self) -> None:
+        program = self.program
+        if program is not None and not program.finished:
+            cause = self.supervisor.decision.cause
+            program.abort(f"stopped ({cause or 'mode ' + self.supervisor.decision.mode})", self._last_control_us or 0)
+            self.event(f"commissioning aborted: {program.reason}", MAV.MAV_SEVERITY_WARNING)
+        self._area_request = None
 
     def lead_s(self) -> float:
         """How far ahead of now this tick's command acts: the actuation latency plus half the

@@ -35,12 +35,14 @@ from firmware_py.drivers.encoder.sources import EvdevSource
 from firmware_py.drivers.encoder.speed import SpeedEstimator
 from firmware_py.drivers.mnav.driver import DEFAULT_SEQUENCE, MnavDriver
 from firmware_py.drivers.pwm.actuator import ActuatorMap, ActuatorOutput
+from firmware_py.drivers.radio.mavlink import MAV
 from firmware_py.drivers.radio.tlog import TlogWriter
 from firmware_py.drivers.transport import Transport, open_transport
 from firmware_py.estimator.actuator_id import ActuatorEstimate, ActuatorIdConfig, ActuatorIdentifier
 from firmware_py.estimator.nav_filter import NavFilter, extrapolate
 from firmware_py.estimator import time_sync
 from firmware_py.kernel.clock import Clock
+from firmware_py.onboard import commissioning as comm
 from firmware_py.onboard.config import RobotConfig
 from firmware_py.onboard.loop import Loop, Samples, Task, apply_realtime, percentile
 from firmware_py.kernel.messages import DriveCommand, GpsFix, ImuSample, RcInput
@@ -198,6 +200,9 @@ class Runtime:
         self._wheel_readings = 0
         self._first_imu_us: int | None = None
         self.windows: deque[dict[str, Any]] = deque(maxlen=24 * 60)   # a day of one-minute windows
+        # commissioning: what the sensors measure while the drive runs, and its outcome
+        self._commissioning: tuple[comm.Program, comm.Record] | None = None
+        self.commissioned: dict[str, Any] | None = None      # the last drive's report
         self._window_us, self._window_runs, self._window_overruns, self._window_skipped = self.started_us, 0, 0, 0
         self._start_pose = tuple(config.robot.start_pose) if config.robot.start_pose else None
         self.first_control_us: int | None = None
@@ -220,8 +225,11 @@ class Runtime:
         origin = self.cfg.robot.origin
         # each message carries the time its frame was sent (a backlog read after a stall keeps
         # its samples' times): the filter takes them in that order, a fix as received then
+        record = self._commissioning[1] if self._commissioning is not None else None
         for msg in messages:
             if isinstance(msg, ImuSample):
+                if record is not None:
+                    record.imu_sample(msg.t_us, -msg.gyro_z_radps, msg.accel_x_mps2)
                 self._steering_acting_by(msg.t_us)
                 self.nav.imu(msg)
                 if self._start_pose is not None and self.nav.t_us is not None:
@@ -240,6 +248,8 @@ class Runtime:
                 self.nav.gps(msg.t_us, float(e), float(n), msg.vel_e_mps, msg.vel_n_mps)
                 self.last_fix_us = msg.t_us
                 self._ground_speed_mps = math.hypot(msg.vel_e_mps, msg.vel_n_mps)
+                if record is not None:
+                    record.fix(msg.t_us, float(e), float(n), self._ground_speed_mps)
         t2 = self._cost_ns()
         # the links too, as they arrive: a TIMESYNC request is answered within a sensor period
         # of its arrival, and the followed robot's states are taken then
@@ -288,6 +298,7 @@ class Runtime:
                                imu_age_s=self._age(self.last_imu_us, t_us), gps_age_s=self._age(self.last_fix_us, t_us),
                                actuator_ok=self._actuator_ok(t_us), manual_override=self.mnav.manual_override)
         command = robot.control(t_us, devices)
+        self._commissioning_tick(t_us, ticks.count, command, own)
         t3 = self._cost_ns()
         self.actuators.send(command)
         if self.on_command is not None:
@@ -329,6 +340,51 @@ class Runtime:
             self.first_control_us = t_us
             if self.notifier is not None:
                 self.notifier.ready(self.status_text())
+
+    def _commissioning_tick(self, t_us: int, counts: int, command: DriveCommand, own) -> None:
+        """Record the drive while it runs; when it has ended, identify and write the results."""
+        program = self.robot.program
+        if program is None:
+            return
+        if self._commissioning is None or self._commissioning[0] is not program:
+            self._commissioning = (program, comm.Record())
+        record = self._commissioning[1]
+        if not program.finished and own is not None:
+            record.tick(t_us, counts, command, own)
+        elif program.finished and self.robot.supervisor.decision.mode != "commission":
+            self._commissioning = None
+            self.robot.program = None
+            self.commissioned = self._identify(program, record)
+
+    def _identify(self, program: comm.Program, record: comm.Record) -> dict[str, Any]:
+        """The drive's record -> the findings, the fragment, the report (the robot stands: the
+        loop waits for the fit, about a second)."""
+        cfg = self.cfg
+        record.phases = list(program.phases)
+        report: dict[str, Any] = {"robot": cfg.robot.name, "config": cfg.source, "outcome": program.phase,
+                                  "reason": program.reason, "area": dataclasses.asdict(program.area),
+                                  "plan": dataclasses.asdict(program.plan), "phases_t_us": list(program.phases),
+                                  "configured": {k: getattr(cfg.model, k) for k in
+                                                 ("length_m", "wheel_radius_m", "mass_kg", "drive_torque_limit_n_m")}}
+        if program.phase == "done":
+            findings = comm.identify(record, cfg.model, cfg.calibration.encoder_counts_per_rev, cfg.estimator.lever_m,
+                                     cfg.estimator.gps_latency_s, cfg.estimator.gps_pos_sigma_m)
+            tables, verdict = comm.fragment(findings, cfg.vehicle, cfg.calibration.steering, cfg.calibration.drive)
+            report.update(findings.as_dict(), written=tables, verdict=verdict)
+        else:
+            tables = {}
+        if cfg.commissioning.fragment:
+            header = (f"Commissioning of {cfg.robot.name} ({cfg.source}), loaded over its configuration at start.\n"
+                      f"Written by the robot; the report beside it says how each value was found.")
+            try:
+                comm.write_results(cfg.commissioning.fragment, tables, report, record, header)
+            except OSError as exc:
+                self.robot.event(f"commissioning results not written: {exc}", MAV.MAV_SEVERITY_WARNING)
+        if program.phase == "done":
+            n_ok = sum(v == "written" or v.startswith("measured again") for v in report["verdict"].values())
+            self.robot.event(f"commissioning done: {n_ok} values written, "
+                             f"{len(report['verdict']) - n_ok} not (the report says why); in force at the next start")
+        return report
 
     def _actuators_identified(self, est: ActuatorEstimate) -> None:
         """A new measurement of the steering: taken by the robot (its laws, its prediction) and

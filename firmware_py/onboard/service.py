@@ -19,7 +19,7 @@ from pathlib import Path
 
 from firmware_py import ERROR_PREFIX
 from firmware_py.kernel.clock import Clock, MonotonicClock
-from firmware_py.onboard.config import ConfigError, load
+from firmware_py.onboard.config import ConfigError, from_dict, load
 from firmware_py.kernel.files import write_atomic
 from firmware_py.onboard.sdnotify import Notifier
 
@@ -32,13 +32,20 @@ def _line(summary: dict) -> str:
 
 
 def run(config_path: str | Path, duration_s: float | None = None, summary_path: str | Path | None = None,
-        clock: Clock | None = None) -> int:
+        clock: Clock | None = None, commission: tuple[float, float] | None = None) -> int:
     """The robot's process on ``clock`` (default the operating system's monotonic clock); the
-    exit status."""
+    exit status. ``commission``: (area radius m, speed cap m/s): start in the commissioning
+    mode, armed, and end when the drive has ended (exit 1 if it was aborted)."""
     from firmware_py.onboard.runtime import Runtime
     t_start = time.perf_counter()
     try:
         cfg = load(config_path)
+        if commission is not None:
+            raw = dict(cfg.raw)
+            raw["robot"] = {**raw.get("robot", {}), "start_mode": "commission", "start_armed": True}
+            raw["commissioning"] = {**raw.get("commissioning", {}), "radius_m": commission[0],
+                                    "speed_mps": commission[1]}
+            cfg = from_dict(raw, f"{cfg.source} (--radius {commission[0]:g} --speed {commission[1]:g})")
     except ConfigError as exc:
         print(f"{ERROR_PREFIX} {exc}", file=sys.stderr)
         return 2
@@ -61,7 +68,8 @@ def run(config_path: str | Path, duration_s: float | None = None, summary_path: 
         profiler = cProfile.Profile()
         profiler.enable()
     try:
-        runtime.run(lambda: stopping["signal"] is not None or (end_us is not None and clock.now_us() >= end_us))
+        runtime.run(lambda: stopping["signal"] is not None or (end_us is not None and clock.now_us() >= end_us)
+                    or (commission is not None and runtime.commissioned is not None))
     finally:
         if profiler is not None:
             profiler.disable()
@@ -69,10 +77,32 @@ def run(config_path: str | Path, duration_s: float | None = None, summary_path: 
         summary = runtime.summary()
         summary.update(robot=cfg.robot.name, stopped_by=stopping["signal"] or "duration",
                        process_s=time.perf_counter() - t_start, final_mode=runtime.robot.supervisor.decision.mode,
+                       commissioning=None if runtime.commissioned is None else {
+                           k: runtime.commissioned.get(k) for k in ("outcome", "reason", "files")},
                        notes=runtime.notes, max_rss_kib=_max_rss_kib(), imported=_imported())
         if summary_path:
             write_atomic(summary_path, json.dumps(summary, indent=2, default=str) + "\n")
         print(f"firmware_py: {cfg.robot.name} stopped ({summary['stopped_by']}); {_line(summary)}", file=sys.stderr)
+    if commission is not None:
+        return _commissioned(runtime.commissioned)
+    return 0
+
+
+def _commissioned(report: dict | None) -> int:
+    """What a commissioning run found, on stderr; 0 when its drive was done, else 1."""
+    if report is None:
+        print("firmware_py: commissioning did not end", file=sys.stderr)
+        return 1
+    if report["outcome"] != "done":
+        print(f"firmware_py: commissioning aborted: {report['reason']}", file=sys.stderr)
+        return 1
+    for key, verdict in report["verdict"].items():
+        e = report["estimates"].get(key, {})
+        value = "refused" if e.get("value") is None else f"{e['value']:.4g} [{e['low']:.4g}, {e['high']:.4g}]"
+        print(f"  {key:30s} {value:32s} {verdict}", file=sys.stderr)
+    files = report.get("files", {})
+    print(f"firmware_py: commissioning done: {files.get('fragment', 'nothing written')} "
+          f"(report {files.get('report', '-')}), in force at the next start", file=sys.stderr)
     return 0
 
 

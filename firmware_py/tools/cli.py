@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -67,6 +68,15 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     if record and sc.sensors.mode != "emulated":
         raise scenario.ScenarioError(f"{args.scenario}: --record needs [sensors] mode = \"emulated\" (the recorder "
                                      f"is the runtime's, which only full-stack HIL runs)")
+    from firmware_py.hil.run import commission
+    where = (Path(args.report) / "commissioning") if args.report else None
+    sc, commissioned = commission.prepare(sc, where, progress=not args.no_progress and sys.stderr.isatty(),
+                                          force=args.commission)
+    if commissioned is not None:
+        for name, r in commission.summary(commissioned).items():
+            print(f"commissioning {name}: {r['outcome']}{' (' + r['reason'] + ')' if r['reason'] else ''}, "
+                  f"{r['values_written']} values written, {len(r['not_written'])} not"
+                  f"{' (' + r['files']['report'] + ')' if r['files'].get('report') else ''}", file=sys.stderr)
     live = None
     if args.live:
         from firmware_py.hil.run.live import LiveView
@@ -81,6 +91,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     finally:
         if live is not None:
             live.close()
+    if commissioned is not None:
+        out.result["commissioning"] = commission.summary(commissioned)
     if result:                          # else the summary alone
         _write_json(result, out.result)
     if plots:
@@ -256,6 +268,32 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return service.run(args.config, args.duration, args.summary)
 
 
+def _cmd_commission(args: argparse.Namespace) -> int:
+    if args.plots:
+        report = Path(args.plots)
+        if not report.is_file():
+            print(f"{ERROR_PREFIX} --plots {report}: no such report", file=sys.stderr)
+            return 2
+        from firmware_py.tools.commission_plots import write_plots
+        try:
+            for path in write_plots(report, args.out or report.parent):
+                print(path)
+        except (OSError, ValueError, KeyError) as exc:
+            print(f"{ERROR_PREFIX} --plots {report}: {exc}", file=sys.stderr)
+            return 2
+        return 0
+    missing = [o for o, v in (("--config", args.config), ("--radius", args.radius), ("--speed", args.speed)) if v is None]
+    if missing:
+        print(f"{ERROR_PREFIX} commission needs {', '.join(missing)} (or --plots REPORT)", file=sys.stderr)
+        return 2
+    from firmware_py.onboard import service
+    for name, value in (("--radius", args.radius), ("--speed", args.speed)):
+        if not (math.isfinite(value) and value > 0):
+            print(f"{ERROR_PREFIX} {name}: must be a positive number, got {value}", file=sys.stderr)
+            return 2
+    return service.run(args.config, args.duration, args.summary, commission=(args.radius, args.speed))
+
+
 def _refused_followers(sc) -> dict[str, str]:
     """The followers whose controller refuses their formation (name -> why), with every
     follower that follows one of them."""
@@ -356,15 +394,16 @@ def _cmd_tune(args: argparse.Namespace) -> int:
 
 def _cmd_campaign(args: argparse.Namespace) -> int:
     from firmware_py.hil.studies import campaign
-    camp, rows, summary, wall = campaign.execute(args.campaign, workers=args.workers, scheduler=args.scheduler,
-                                                 progress=not args.no_progress and sys.stderr.isatty(),
-                                                 max_samples=args.max_samples, robot=args.robot or ())
+    camp, rows, summary, wall, commissioned = campaign.execute(
+        args.campaign, workers=args.workers, scheduler=args.scheduler,
+        progress=not args.no_progress and sys.stderr.isatty(), max_samples=args.max_samples, robot=args.robot or (),
+        untold=args.untold)
     print(campaign.markdown(camp, summary, wall, len(rows)))
     if args.json:
         _write_json(args.json, {"campaign": camp.name, "seed": camp.seed, "mode": camp.mode, "wall_s": wall,
-                                "duration_s": camp.base.duration_s,
+                                "duration_s": camp.base.duration_s, "commissioned": camp.commission,
                                 "engine": args.scheduler or f"process pool ({args.workers or os.cpu_count()} workers)",
-                                "summary": summary, "rows": rows})
+                                "summary": summary, "rows": rows, "commissioning": commissioned})
     if args.plots:
         campaign.plots(camp, rows, args.plots)
     return 0
@@ -496,6 +535,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--live-port", type=int, default=8765, help="with --live: the port (0: any free one)")
     p.add_argument("--live-speed", type=float, default=1.0,
                    help="with --live: the pace, times real time (1: as it happens; 0: as fast as it goes)")
+    p.add_argument("--commission", action="store_true",
+                   help="commission every robot in its world first (as the scenario's [commissioning] table asks), "
+                        "then fly the formation with what each found")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_sim)
 
@@ -505,6 +547,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: until SIGTERM/SIGINT)")
     p.add_argument("--summary", help="write the loop statistics and counters here as JSON on exit")
     p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("commission", help="commission the robot: drive its manoeuvres in an area, write what it found",
+                       description="example: python -m firmware_py commission --config /etc/firmware_py/robot.toml "
+                                   "--radius 40 --speed 4 (docs/commissioning.md)")
+    p.add_argument("--config", help="the robot's TOML")
+    p.add_argument("--radius", type=float, help="the area: a circle this many metres around the robot")
+    p.add_argument("--speed", type=float, help="the speed cap, m/s")
+    p.add_argument("--duration", type=float, help="stop after this many seconds at the latest")
+    p.add_argument("--summary", help="write the loop statistics and the outcome here as JSON on exit")
+    p.add_argument("--plots", metavar="REPORT", help="instead: plot a finished drive from its -report.json")
+    p.add_argument("--out", help="with --plots: the folder (default: the report's)")
+    p.set_defaults(func=_cmd_commission)
 
     p = sub.add_parser("replay", help="replay a recorder log through the runtime and compare its commands",
                        description="example: python -m firmware_py replay out/demo/log --robot f1 --result out/replay.json --param SDRE_ALPHA=2")
@@ -607,6 +661,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-samples", type=int, help="run only the first N samples (the same draws)")
     p.add_argument("--robot", action="append", metavar="TABLE.KEY=VALUE",
                    help="set a key of every robot's config, e.g. vehicle.identify_actuation=true (repeatable)")
+    p.add_argument("--untold", action="store_true",
+                   help="fly the robots on their shipped configuration: no commissioning, whatever the campaign says")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_campaign)
 

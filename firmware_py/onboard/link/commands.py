@@ -6,6 +6,7 @@
 | mode | COMMAND_LONG MAV_CMD_DO_SET_MODE (176), or SET_MODE (#11) | param2 / custom_mode: Rover's numbers |
 | formation setpoint | COMMAND_LONG MAV_CMD_USER_1 (31010) | param1 separation m, param2 bearing deg |
 | controller switch | COMMAND_LONG MAV_CMD_USER_2 (31011) | param1 the controller's ``WIRE_INDEX`` |
+| commissioning | COMMAND_LONG MAV_CMD_USER_3 (31012) | param1 the area's radius m, param2 the speed cap m/s (0: the config's ``[commissioning]``) |
 | capabilities | MAV_CMD_REQUEST_MESSAGE (512) for AUTOPILOT_VERSION, or MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES (520) | |
 
 Modes are numbered as ArduPilot Rover numbers its own (``firmware_py.onboard.modes.MODES``),
@@ -26,6 +27,7 @@ from firmware_py.onboard.modes import MODE_BY_NUMBER
 
 CMD_SET_FORMATION = MAV.MAV_CMD_USER_1
 CMD_SELECT_CONTROLLER = MAV.MAV_CMD_USER_2
+CMD_COMMISSION = MAV.MAV_CMD_USER_3
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,6 +52,17 @@ class SelectController:
 
 
 @dataclass(frozen=True, slots=True)
+class Commission:
+    """Start commissioning in a circle of ``radius_m`` around where the robot stands, at most
+    ``speed_mps`` (0: the config's); ``requester``: the system that asked (its heartbeats
+    must keep coming), 0 for the robot's own command line."""
+
+    radius_m: float
+    speed_mps: float
+    requester: int = 0
+
+
+@dataclass(frozen=True, slots=True)
 class RequestVersion:
     pass
 
@@ -61,7 +74,7 @@ class Invalid:
     why: str
 
 
-Request = Arm | SetMode | SetFormation | SelectController | RequestVersion | Invalid
+Request = Arm | SetMode | SetFormation | SelectController | Commission | RequestVersion | Invalid
 
 
 def for_us(msg, system_id: int, component_id: int = 1) -> bool:
@@ -90,6 +103,10 @@ def decode(msg, system_id: int, component_id: int = 1) -> Request | None:
     if c == CMD_SELECT_CONTROLLER:
         name = by_wire_index(int(p1)) if math.isfinite(p1) and p1 == int(p1) else None
         return SelectController(name) if name else Invalid(f"controller {p1}")
+    if c == CMD_COMMISSION:
+        if not (math.isfinite(p1) and math.isfinite(p2) and p1 >= 0.0 and p2 >= 0.0):
+            return Invalid(f"commissioning area {p1} m, {p2} m/s")
+        return Commission(float(p1), float(p2), msg.get_srcSystem())
     if c == MAV.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES or (
             c == MAV.MAV_CMD_REQUEST_MESSAGE and int(p1) == MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION):
         return RequestVersion()

@@ -115,6 +115,7 @@ class LinkSession:
         self._sync_peer: int | None = None
         self._sync_pending: deque[int] = deque(maxlen=SYNC_PENDING)
         self._next_sync_us = 0
+        self.heartbeat_us: dict[int, int] = {}      # each system's last HEARTBEAT, by system id
 
     # -- in -----------------------------------------------------------------------------------
 
@@ -151,6 +152,8 @@ class LinkSession:
             return
         if kind == "TIMESYNC":
             self._timesync(port, msg, t_us, unix_us)
+        elif kind == "HEARTBEAT":
+            self.heartbeat_us[msg.get_srcSystem()] = t_us
 
     def _timesync(self, port: str, msg, t_us: int, unix_us: int) -> None:
         now_ns = t_us * 1000

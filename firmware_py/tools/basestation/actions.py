@@ -8,6 +8,7 @@ what to send, and their MAVLink encodings. Pure.
 | ``--arm SYS`` / ``--disarm SYS`` | COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM | COMMAND_ACK |
 | ``--formation SYS:SEP_M,BEARING_DEG`` | COMMAND_LONG ``CMD_SET_FORMATION`` | COMMAND_ACK |
 | ``--controller SYS:NAME`` | COMMAND_LONG ``CMD_SELECT_CONTROLLER``, param1 the controller's ``WIRE_INDEX`` | COMMAND_ACK |
+| ``--commission SYS:RADIUS_M,SPEED_MPS`` | COMMAND_LONG ``CMD_COMMISSION``: commission in that area | COMMAND_ACK, then the robot's STATUSTEXT that the drive is done (or aborted) |
 
 The command numbers are the robot's own (``firmware_py.onboard.link.commands``), the
 controllers the registry's (``firmware_py.controllers``); a mode is a number, an ArduPilot
@@ -26,7 +27,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from firmware_py.controllers import CONTROLLER_NAMES, FORMATION_CONTROLLERS
-from firmware_py.onboard.link.commands import CMD_SELECT_CONTROLLER, CMD_SET_FORMATION
+from firmware_py.onboard.link.commands import CMD_COMMISSION, CMD_SELECT_CONTROLLER, CMD_SET_FORMATION
 from firmware_py.onboard.modes import MODES
 
 
@@ -85,6 +86,9 @@ class Command:
     sysid: int
     command: int
     params: tuple[float, float, float, float, float, float, float]
+    # accepted, it is done only when the robot says so: (STATUSTEXT that it succeeded, that it
+    # failed, the longest wait s); None: the COMMAND_ACK is the end
+    finishes: tuple[str, str, float] | None = None
 
     @property
     def command_name(self) -> str:
@@ -92,7 +96,8 @@ class Command:
 
 
 Action = ParamSet | Command
-ACTION_OPTIONS = ("--param", "--mode", "--arm", "--disarm", "--formation", "--controller")
+ACTION_OPTIONS = ("--param", "--mode", "--arm", "--disarm", "--formation", "--controller", "--commission")
+COMMISSION_WAIT_S = 900.0           # the longest commissioning drive, with its fit
 _PARAM_NAME = re.compile(r"[A-Za-z0-9_]{1,16}")
 
 
@@ -166,6 +171,17 @@ def parse_action(option: str, text: str) -> Action:
             raise ActionSyntaxError(f"{option} {text!r}: unknown controller {rest!r}; "
                                     f"expected one of {', '.join(CONTROLLER_NAMES)}")
         return _command(label, sysid, CMD_SELECT_CONTROLLER, float(FORMATION_CONTROLLERS[rest].WIRE_INDEX))
+    if option == "--commission":
+        sysid, rest = _split_sysid(option, text, "SYS:RADIUS_M,SPEED_MPS")
+        parts = rest.split(",")
+        if len(parts) != 2:
+            raise ActionSyntaxError(f"{option} {text!r}: expected SYS:RADIUS_M,SPEED_MPS")
+        radius_m = _finite(option, text, "the radius", parts[0].strip())
+        speed_mps = _finite(option, text, "the speed", parts[1].strip())
+        if radius_m <= 0 or speed_mps <= 0:
+            raise ActionSyntaxError(f"{option} {text!r}: the radius (m) and the speed cap (m/s) must be positive")
+        return Command(label, sysid, CMD_COMMISSION, (radius_m, speed_mps) + (0.0,) * 5,
+                       ("commissioning done", "commissioning aborted", COMMISSION_WAIT_S))
     raise ActionSyntaxError(f"{option}: not an action option ({', '.join(ACTION_OPTIONS)})")
 
 

@@ -5,6 +5,7 @@ its parameters and modes, and log the link.
             [--tlog FILE] [--duration S] [--json FILE] [--quiet]
             [--param SYS:NAME=VALUE]... [--mode SYS:MODE]... [--arm SYS]... [--disarm SYS]...
             [--formation SYS:SEP_M,BEARING_DEG]... [--controller SYS:NAME]...
+            [--commission SYS:RADIUS_M,SPEED_MPS]...
 
 Any pymavlink URL works (udpin:, udpout:, tcp:, tcpin:, or a serial device path with --baud).
 The tool is system 255, component 190 (MAV_COMP_ID_MISSIONPLANNER), sends MAVLink 2 only and a
@@ -15,8 +16,9 @@ low 2 bits of the time as MAVProxy marks it.
 
 Actions run in command-line order for each robot (robots in parallel): wait up to 10 s for the
 robot's HEARTBEAT, then send up to 5 times, 1 s apart, until the robot confirms (PARAM_VALUE
-for a parameter, COMMAND_ACK for a command); after a failure that robot's later actions are
-skipped. Exit code: 0 every action confirmed, 1 one failed,
+for a parameter, COMMAND_ACK for a command; for --commission then the robot's STATUSTEXT that
+its drive is done, the tool's heartbeats keeping it going meanwhile); after a failure that
+robot's later actions are skipped. Exit code: 0 every action confirmed, 1 one failed,
 2 the options, key file or link could not be used.
 """
 
@@ -131,6 +133,9 @@ class ActionRunner:
                 continue
             if now_s < s.next_send_s:
                 continue
+            if "accepted_s" in s.extra:
+                self._finish(s, False, f"accepted, but not done within {s.action.finishes[2]:.0f} s")
+                continue
             if s.attempts >= ATTEMPTS:
                 reply = "PARAM_VALUE" if isinstance(s.action, ParamSet) else "COMMAND_ACK"
                 self._finish(s, False, f"no {reply} after {ATTEMPTS} attempts")
@@ -159,6 +164,10 @@ class ActionRunner:
             a = s.action
             if kind == "STATUSTEXT":
                 s.statustext.append(msg.text)
+                if s.extra.get("result") == "MAV_RESULT_ACCEPTED" and isinstance(a, Command) and a.finishes:
+                    good, bad, _ = a.finishes
+                    if good in msg.text or bad in msg.text:
+                        self._finish(s, good in msg.text, msg.text)
             elif kind == "PARAM_VALUE" and isinstance(a, ParamSet) and msg.param_id == a.name:
                 reported = float(msg.param_value)
                 s.extra["value"] = reported
@@ -172,6 +181,9 @@ class ActionRunner:
                 s.extra["result"] = result
                 if msg.result == mavlink2.MAV_RESULT_IN_PROGRESS:
                     s.next_send_s = now_s + RETRY_S       # still working on it: do not resend yet
+                elif msg.result == mavlink2.MAV_RESULT_ACCEPTED and a.finishes:
+                    s.next_send_s = now_s + a.finishes[2]  # accepted: now wait for the robot to say it is done
+                    s.extra["accepted_s"] = now_s
                 else:
                     self._finish(s, msg.result == mavlink2.MAV_RESULT_ACCEPTED, f"{a.command_name}: {result}")
 
@@ -443,7 +455,10 @@ def build_parser() -> argparse.ArgumentParser:
                                       f"{m.rover_name} ({m.name})" for m in MODES.values()) + " or a number"),
                                   ("--arm", "SYS", "arm"), ("--disarm", "SYS", "disarm"),
                                   ("--formation", "SYS:SEP_M,BEARING_DEG", "set the formation setpoint"),
-                                  ("--controller", "SYS:NAME", f"select the controller: {', '.join(CONTROLLER_NAMES)}")):
+                                  ("--controller", "SYS:NAME", f"select the controller: {', '.join(CONTROLLER_NAMES)}"),
+                                  ("--commission", "SYS:RADIUS_M,SPEED_MPS",
+                                   "commission the robot in a circle of that radius around it, at most that speed; "
+                                   "waits for its drive to end")):
         p.add_argument(option, action=_InOrder, metavar=metavar, help=text + " (repeatable)")
     return p
 
