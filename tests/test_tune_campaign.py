@@ -147,9 +147,9 @@ def test_campaign_samples_are_reproducible_and_paired(tmp_path):
 
 def test_campaign_rows_match_direct_runs_and_pool_sizes(tmp_path):
     camp = campaign.load(small_campaign(tmp_path))
-    rows1 = campaign.run(camp, workers=1)
-    rows2 = campaign.run(camp, workers=2)
-    assert rows1 == rows2
+    rows1, untold = campaign.run(camp, workers=1)
+    rows2, _ = campaign.run(camp, workers=2)
+    assert rows1 == rows2 and untold is None
     direct = sim.run(campaign.build_scenario(camp, "backstepping_nn", camp.samples[1], 1)).result["followers"][0]
     assert rows1[2]["separation_rms_m"] == direct["separation_error_rms_settled_m"]
     assert rows1[2]["separation_rms_last_quarter_m"] == direct["separation_error_rms_last_quarter_m"]
@@ -163,13 +163,14 @@ def test_the_shipped_campaign_on_a_local_dask_cluster_equals_the_process_pool():
     scheduler and two worker processes on loopback, started here, give the very same rows."""
     distributed = pytest.importorskip("distributed")
     camp = campaign.load(ROOT / "hil" / "campaigns" / "robustness.toml", max_samples=3)
-    camp = dataclasses.replace(camp, base=dataclasses.replace(camp.base, duration_s=5.0))   # full stack: short
+    assert camp.commission                                  # as shipped; here its robots are flown untold, to fit CI
+    camp = dataclasses.replace(camp, base=dataclasses.replace(camp.base, duration_s=5.0), commission=False)
     assert len(camp.jobs()) == 3 * len(camp.controllers) == 18
-    local = campaign.run(camp, workers=2)
+    local, _ = campaign.run(camp, workers=2)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                                   dashboard_address=None) as cluster:
         assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
-        remote = campaign.run(camp, scheduler=cluster.scheduler_address)
+        remote, _ = campaign.run(camp, scheduler=cluster.scheduler_address)
     assert remote == local
 
 
@@ -191,8 +192,7 @@ def test_grid_campaign_and_errors(tmp_path):
 
 def test_timing_dimensions_act_in_the_full_stack_only(tmp_path):
     fullstack = ROOT / "hil" / "scenarios" / "thesis-fullstack.toml"
-    timing = SMALL.replace("mass_scale = {{ uniform = [0.7, 1.3] }}",
-                           "tick_jitter_s = {{ uniform = [0.005, 0.008] }}\nactuation_delay_s = {{ uniform = [0.02, 0.06] }}")
+    timing = SMALL.replace("mass_scale = {{ uniform = [0.7, 1.3] }}", "tick_jitter_s = {{ uniform = [0.005, 0.008] }}")
     with pytest.raises(campaign.CampaignError, match=r"\[vary\] tick_jitter_s: .*full-stack"):
         campaign.load(small_campaign(tmp_path, timing))               # thesis-sec5: truth mode
     path = tmp_path / "timing.toml"
@@ -201,8 +201,11 @@ def test_timing_dimensions_act_in_the_full_stack_only(tmp_path):
     sc = campaign.build_scenario(camp, "sdre", camp.samples[0], 0)
     kinds = {f.kind: f for f in sc.faults}
     assert kinds["tick_jitter"].jitter_s == camp.samples[0]["tick_jitter_s"]
-    assert kinds["actuation_delay"].latency_s == camp.samples[0]["actuation_delay_s"]
     assert all(f.duration_s == sc.duration_s and f.target == "" for f in kinds.values())
+    delay = SMALL.replace("mass_scale = {{ uniform = [0.7, 1.3] }}", "actuation_delay_s = {{ uniform = [0.0, 0.06] }}")
+    path.write_text(delay.format(base=fullstack))
+    with pytest.raises(campaign.CampaignError, match=r"\[vary\] 'actuation_delay_s': unknown"):
+        campaign.load(path)                                # each robot's own: the campaign's [fleet]
     noisy = SMALL.replace("mass_scale", "noise_fraction")
     path.write_text(noisy.format(base=fullstack))
     with pytest.raises(campaign.CampaignError, match=r"\[vary\] noise_fraction: .*does not act"):

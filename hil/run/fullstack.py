@@ -96,12 +96,15 @@ def robot_config(scenario: Scenario, name: str, system_id: int, urls: dict[str, 
         "failsafe": {"max_accel_mps2": MAX_ACCEL_MPS2, **own.get("failsafe", {})},
         "recorder": {"enabled": record_dir is not None, "directory": str(record_dir or ""), "flush_interval_s": 1.0},
         "params": {"file": ""},
+        "commissioning": {**own.get("commissioning", {}), "fragment": ""},
     }
     if follower is not None:
         raw["controller"] = {"name": follower.controller, "formation": follower.formation,
                              "follows_system_id": follows_system_id, "separation_m": follower.separation_m,
                              "bearing_deg": follower.bearing_deg, "leash_m": follower.leash_m,
                              "gains": _plain(follower.gains)}
+    for table, values in scenario.robot_overrides.get(name, {}).items():    # the HIL's own, per robot
+        raw[table] = {**raw.get(table, {}), **values}
     return raw
 
 
@@ -136,20 +139,23 @@ class Fleet:
         # the ESC and servo as built: the plant's limits on the shipped calibration (what a
         # robot believes of them is its config's; the difference is a calibration error)
         cal = robot_config_mod.CalibrationTable()
-        body = scenario.plant.nominal_model()
+        self.bodies = scenario.bodies()             # each robot's own plant, delay and GPS latency
         self.devices: dict[str, RobotDevices] = {}
         self.configs: dict[str, dict[str, Any]] = {}
         for idx, (name, sysid) in enumerate(system_ids.items()):
             phase_us = 0                             # "shared": every receiver fixes at the same instants
             if scenario.sensors.gps_epochs == "own":     # each receiver at its own phase of the 4 Hz period
                 phase_us = int(np.random.default_rng((scenario.seed, 9, idx)).integers(0, GPS_PERIOD_US))
+            plant = self.bodies[name].plant
+            body = plant.nominal_model()
             dev = self.devices[name] = RobotDevices((scenario.seed, 5, idx), prof, shared, origin,
                                                     body.wheel_radius_m,
                                                     ActuatorMap.for_vehicle(body, cal.drive, cal.steering),
                                                     gps_phase_us=phase_us,
                                                     actuator_errors=scenario.actuators.draw(
                                                         np.random.default_rng((scenario.seed, 10, idx))),
-                                                    wheel_slip_per_n_m=scenario.plant.wheel_slip_per_n_m())
+                                                    wheel_slip_per_n_m=plant.wheel_slip_per_n_m(),
+                                                    gps_latency_s=self.bodies[name].gps_latency_s)
             urls = {kind: connect(name, kind, device)
                     for kind, device in (("mnav", dev.mnav), ("encoder", dev.encoder), ("pwm", dev.maestro),
                                          ("radio", self.network.port(name)))}
@@ -180,7 +186,9 @@ class Fleet:
             felt = self.devices[name].truth
             rec = self._truth.get(name)
             if rec is None:
-                world = {"plant": dataclasses.asdict(self.scenario.plant),
+                body = self.bodies[name]
+                world = {"plant": dataclasses.asdict(body.plant), "actuation_delay_s": body.actuation_delay_s,
+                         "gps_latency_s": body.gps_latency_s,
                          "actuator_errors": dataclasses.asdict(self.devices[name].actuators.errors)}
                 rec = self._truth[name] = Recorder(self._record_dir, f"{name}{TRUTH_SUFFIX}", flush_interval_s=1.0,
                                                    fsync_interval_s=None, t_us=t,
@@ -347,6 +355,7 @@ class FullStack(OneProcessStack):
                                record_dir=record_dir, tlog_dir=tlog_dir)
             self.network = self.fleet.network
             for name, raw in self.fleet.configs.items():
+                raw, _ = robot_config_mod.with_fragment(raw)     # as the robot's own start loads it
                 cfg = robot_config_mod.from_dict(raw, f"<hil {name}>")
                 clock = self.clocks[name]
                 self.fleet.devices[name].encoder.reader_clock = clock

@@ -31,7 +31,6 @@ The result is ``firmware_py.hil.run.results``'s.
 
 from __future__ import annotations
 
-import collections
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -69,7 +68,9 @@ def _state(t_us: int, s: plant_model.State, p: plant_model.PlantParams) -> Vehic
 
 def initial_states(scenario: Scenario, traj: trajectories.Trajectory) -> dict[str, plant_model.State]:
     """Leader on its reference at t = 0; each follower at its desired pose plus its initial error,
-    moving with the rigid formation."""
+    moving with the rigid formation (the scenario's ``start_states`` where the HIL set them)."""
+    if scenario.start_states is not None:
+        return {n: tuple(scenario.start_states[n]) for n in scenario.robot_names()}
     p = scenario.plant
     length, d = p.length_m, 0.5 * p.length_m
     ref = traj.reference(0.0)
@@ -298,7 +299,7 @@ def make_stack(scenario: Scenario, traj: trajectories.Trajectory, *,
 def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog_dir: str | Path | None = None,
         inject: Callable[[int, Any], None] | None = None, record_dir: str | Path | None = None,
         run_dir: str | Path | None = None, launch: Mapping[str, Sequence[str]] | None = None,
-        live: Any = None) -> SimRun:
+        live: Any = None, until: Callable[[Any], bool] | None = None) -> SimRun:
     """Run the scenario. ``realtime`` paces the ticks to the wall clock (for a live base
     station); ``tlog_dir`` gets each robot's telemetry log; ``inject(t_us, target)`` is called
     every tick before the robots read their radios: in truth mode with the radio channel
@@ -310,7 +311,14 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
     a command each named robot's process is started through, its command line appended, e.g.
     one that puts it in a cgroup: ``hil/studies/small_board.py``). ``live``: a
     ``firmware_py.hil.run.live.LiveView`` given every tick's poses and formation errors (it paces
-    the run)."""
+    the run). ``until(stack)``: asked every second of the run; True ends it there. A scenario
+    with a ``[commissioning]`` table has its fleet commissioned first
+    (``firmware_py.hil.run.commission.once``: once per world in a process), its robots then
+    loading what they found; the reports' summary is the result's ``commissioning``."""
+    commissioned = None
+    if scenario.commissioning is not None:
+        from firmware_py.hil.run import commission
+        scenario, commissioned = commission.once(scenario, progress)
     p = scenario.plant
     d = p.length_m / 2.0
     dt_c = 1.0 / scenario.control_rate_hz
@@ -319,8 +327,9 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
     traj = build_trajectory(scenario)
     states = initial_states(scenario, traj)
     names = list(states)
-    if realtime and p.actuation_delay_s > 0.0:          # refused before any robot process starts
-        raise ValueError("[plant] actuation_delay_s is for one-process runs: in real time the delay is the machine's")
+    bodies = scenario.bodies()                    # each robot's own plant and delays ([fleet])
+    plants = {n: bodies[n].plant for n in names}
+    delay_us = {n: int(round(bodies[n].actuation_delay_s * 1e6)) for n in names}
     stack = make_stack(scenario, traj, realtime=realtime, tlog_dir=tlog_dir, record_dir=record_dir,
                        run_dir=run_dir, launch=launch)
     faults = stack.faults
@@ -337,9 +346,15 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
     period_us = int(round(dt_c * 1e6))
     read_us = period_us // reads
     step_us = int(round(scenario.plant_step_s * 1e6))
-    delay_ticks = int(round(p.actuation_delay_s * scenario.control_rate_hz))
-    # inputs on their way to the plants: per period, [(from us after the period's start, tau, u)]
-    in_flight = {n: collections.deque([[(0, *last_cmd[n])]] * delay_ticks) for n in names}
+    # each plant's inputs as its robot's hardware gives them, acting its actuation delay later
+    inputs = {n: plant_model.DelayedInputs(*last_cmd[n], delay_us[n]) for n in names}
+
+    def advance(n: str, state: plant_model.State, a_us: int, b_us: int) -> plant_model.State:
+        """Robot ``n``'s plant from ``a_us`` to ``b_us``, each input from the first plant step
+        that begins at or after it acts."""
+        for start, end, tau, u in inputs[n].pieces(a_us, b_us, step_us):
+            state = plant_model.integrate(state, tau, u, plants[n], scenario.plant_step_s, (end - start) // step_us)
+        return state
     bar = None
     if progress:
         from tqdm import tqdm
@@ -355,9 +370,10 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
             t_us = int(round(t_s * 1e6))
             if realtime:
                 stack.wait_until(wall0 + t_s, wall0)
-            sampled = {n: _state(t_us, states[n], p) for n in names}
+            sampled = {n: _state(t_us, states[n], plants[n]) for n in names}
             tick0 = time.perf_counter_ns()
-            rates = {n: plant_model.derivative(states[n], *plant_model.clip_inputs(*last_cmd[n], p), p) for n in names}
+            rates = {n: plant_model.derivative(states[n], *plant_model.clip_inputs(*last_cmd[n], plants[n]), plants[n])
+                     for n in names}
             tick = Tick(t_us, unix0_us + t_us, states, rates, sampled)
             target = stack.prepare(tick)
             if inject is not None and target is not None:
@@ -366,10 +382,13 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
                 faults.before_tick(t_us)
             commands = stack.step(tick)
             if segmented:                        # the period's inputs, and the command each robot wrote
-                pieces = {n: [(a - t_us, tau, u) for a, tau, u in commands[n]] for n in names}
-                commands = {n: pieces[n][-1][1:] for n in names}
+                for n in names:
+                    for t_in, tau, u in commands[n]:
+                        inputs[n].push(t_in, tau, u)
+                commands = {n: commands[n][-1][1:] for n in names}
             else:
-                pieces = {n: [(0, *commands[n])] for n in names}
+                for n in names:
+                    inputs[n].push(t_us, *commands[n])
             if faults is not None:
                 faults.after_tick(t_us)
             results.record_navigation(estimation, stack.estimates(), t_s, sampled, scenario.followers)
@@ -406,27 +425,16 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
                 live.tick(t_s, unix0_us + t_us, sampled, stack.estimates(), live_rows)
             for j in range(1, reads):                # the plants follow the inputs as they change
                 stack.wait_until(wall0 + t_s + j * read_us * 1e-6, wall0)
-                now = stack.plant_inputs(t_us + j * read_us)
+                at_us = t_us + j * read_us
+                now = stack.plant_inputs(at_us)
                 for n in names:
-                    states[n] = plant_model.integrate(states[n], *commands[n], p, scenario.plant_step_s,
-                                                      substeps // reads)
-                commands = now
+                    states[n] = advance(n, states[n], at_us - read_us, at_us)
+                    inputs[n].push(at_us, *now[n])
+            end_us = t_us + period_us
             for n in names:
-                if reads > 1:                        # the last read's inputs, for the period's rest
-                    pieces[n] = [(0, *commands[n])]
-                held = pieces[n]
-                if delay_ticks:
-                    in_flight[n].append(held)
-                    held = in_flight[n].popleft()
-                last_cmd[n] = held[-1][1:]
                 try:
-                    nxt = states[n]
-                    for i, (a_us, tau, u) in enumerate(held):
-                        # an input acts from the first plant step that begins at or after it
-                        first = -(-a_us // step_us) if i else 0
-                        last = -(-held[i + 1][0] // step_us) if i + 1 < len(held) else substeps // reads
-                        if last > first:
-                            nxt = plant_model.integrate(nxt, tau, u, p, scenario.plant_step_s, last - first)
+                    nxt = advance(n, states[n], end_us - read_us, end_us)
+                    last_cmd[n] = inputs[n].acting(end_us)
                 except (ValueError, OverflowError):
                     nxt = (math.nan,) * 5
                 spin = abs(nxt[5]) if len(nxt) > 5 else 0.0
@@ -442,6 +450,10 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
                 break
             if bar is not None and k % 50 == 49:
                 bar.update(50)
+            if until is not None and k % 50 == 49 and until(stack):
+                t_axis = t_axis[:k + 1]
+                tick_ns = tick_ns[:k + 1]
+                break
     finally:
         stack.close()
     wall = time.perf_counter() - wall0
@@ -457,4 +469,6 @@ def run(scenario: Scenario, progress: bool = False, realtime: bool = False, tlog
                  {n: {k: np.asarray(v) for k, v in e.items()} for n, e in estimation.items()}, finals)
     sim.result = results.summarise(sim)
     sim.result.update(stack.report(sim))
+    if commissioned is not None:
+        sim.result["commissioning"] = commission.summary(commissioned)
     return sim

@@ -20,13 +20,21 @@ configuration (the shipped defaults or the base's ``[robot]``) and their gains.
     ...
 
 Variables: ``plant_model`` (the plant's structure, ``[plant] model``: ``{ choice = ["thesis",
-"single_track"] }`` draws one per sample, ``{ grid = [...] }`` takes each), ``friction_scale``, ``mass_scale``, ``steer_tau_s``, ``noise_fraction`` (truth-mode
-bases: the thesis's network-input noise), ``radio_latency_s``, ``radio_loss_fraction``,
-``initial_along_m``, ``initial_across_m``, ``initial_heading_rad``, and for full-stack bases
-(``[sensors] mode = "emulated"``: every robot's whole runtime, so the radio and timing act on
-what the robots really see) ``tick_jitter_s`` (every follower's tasks late by an exponential
-draw of that mean: a ``tick_jitter`` fault for the whole run) and ``actuation_delay_s`` (every
-follower's PWM writes reach its servo and ESC that much later: ``actuation_delay``).
+"single_track"] }`` draws one per sample, ``{ grid = [...] }`` takes each), ``friction_scale``,
+``mass_scale``, ``steer_tau_s`` (the nominal plant every robot's body is drawn about: a site's
+floor, the fleet's build), ``noise_fraction`` (truth-mode bases: the thesis's network-input
+noise), ``radio_latency_s``, ``radio_loss_fraction``, ``initial_along_m``, ``initial_across_m``,
+``initial_heading_rad``, and for full-stack bases (``[sensors] mode = "emulated"``: every
+robot's whole runtime, so the radio and timing act on what the robots really see)
+``tick_jitter_s`` (every follower's tasks late by an exponential draw of that mean: a
+``tick_jitter`` fault for the whole run).
+
+How each robot differs from the others is the campaign's ``[fleet]`` (the scenario table of the
+same name, ``firmware_py.hil.world.bodies``: mass, resistance, servo, actuation delay, wheels,
+GPS latency, each robot drawn within the ranges): every sample's robots are drawn afresh (the
+sample's seed). ``commission = true``: every sample's robots are commissioned in their world
+before they fly (``firmware_py.hil.run.commission``: once per sample, whatever the controller;
+``--untold`` flies them on their shipped configuration instead).
 
 Execution: jobs (sample x controller) run in a local process pool (all cores, progress bar),
 or, given ``--scheduler tcp://host:port``, on a Dask distributed cluster, unchanged. Every
@@ -53,12 +61,13 @@ from firmware_py.kernel.tables import TableError, parse, pop_table
 from firmware_py.hil import scenario as scenario_mod
 from firmware_py.hil.run import results, sim
 from firmware_py.hil.world import plant as plant_model
+from firmware_py.hil.world.bodies import FleetSpread
 from firmware_py.hil.world.radio import RadioSpec
 
 VARIABLES: tuple[str, ...] = ("plant_model", "friction_scale", "mass_scale", "steer_tau_s", "noise_fraction", "radio_latency_s",
                               "radio_loss_fraction", "initial_along_m", "initial_across_m", "initial_heading_rad",
-                              "tick_jitter_s", "actuation_delay_s")
-FULL_STACK_ONLY = ("tick_jitter_s", "actuation_delay_s")      # they act on the robots' runtimes
+                              "tick_jitter_s")
+FULL_STACK_ONLY = ("tick_jitter_s",)                          # it acts on the robots' runtimes
 TRUTH_ONLY = ("noise_fraction",)                              # the truth-mode networks' input noise
 CATEGORICAL = ("plant_model",)                                # named choices, not numbers
 
@@ -94,6 +103,7 @@ class _Top:
     seed: int = 1
     runs: int = 20
     duration_s: float | None = None
+    commission: bool = False
 
 
 @dataclass(frozen=True)
@@ -106,6 +116,7 @@ class Campaign:
     samples: tuple[dict[str, Any], ...]
     success: Success
     source: str
+    commission: bool = False                 # every sample's robots commissioned before they fly
 
     def jobs(self) -> list[tuple[int, int, str, dict[str, Any]]]:
         """(job index, sample index, controller, sample) in a fixed order."""
@@ -159,6 +170,7 @@ def from_dict(raw: dict[str, Any], path: Path) -> Campaign:
     table = dict(raw)
     src = str(path)
     vary_t = pop_table(table, "vary", src)
+    fleet_t = pop_table(table, "fleet", src)
     success = parse(Success, pop_table(table, "success", src), f"{src} [success]")
     top = parse(_Top, table, src)
     for ctrl in top.controllers:
@@ -171,6 +183,16 @@ def from_dict(raw: dict[str, Any], path: Path) -> Campaign:
         if not top.duration_s > 0.0:
             raise CampaignError(f"{src} duration_s: must be positive")
         base = dataclasses.replace(base, duration_s=top.duration_s)
+    if fleet_t:
+        fleet = parse(FleetSpread, fleet_t, f"{src} [fleet]")
+        try:
+            fleet.check(f"{src} [fleet]")
+        except ValueError as exc:
+            raise CampaignError(str(exc)) from None
+        base = dataclasses.replace(base, fleet=fleet)
+    if top.commission and base.sensors.mode != "emulated":
+        raise CampaignError(f"{src} commission: commissioning drives each robot's runtime: the base must be a "
+                            f"full-stack scenario ([sensors] mode = \"emulated\")")
     variations: dict[str, Variation] = {}
     for name, spec in vary_t.items():
         if name not in VARIABLES:
@@ -230,7 +252,7 @@ def from_dict(raw: dict[str, Any], path: Path) -> Campaign:
             return float(rng.uniform(*v.uniform))   # type: ignore[misc]
         samples = tuple({n: draw(v) for n, v in variations.items()} for _ in range(top.runs))
         mode = "monte_carlo"
-    camp = Campaign(top.name, base, tuple(top.controllers), top.seed, mode, samples, success, src)
+    camp = Campaign(top.name, base, tuple(top.controllers), top.seed, mode, samples, success, src, top.commission)
     for _, _, ctrl, sample in camp.jobs()[:len(camp.controllers)]:
         build_scenario(camp, ctrl, sample, 0)             # refuse a bad combination before running
     return camp
@@ -263,19 +285,45 @@ def build_scenario(camp: Campaign, controller: str, sample: dict[str, Any], inde
     if sample.get("tick_jitter_s", 0.0) > 0.0:
         faults.append(scenario_mod.FaultSpec("tick_jitter", 0.0, duration_s=sc.duration_s,
                                              jitter_s=sample["tick_jitter_s"]))
-    if sample.get("actuation_delay_s", 0.0) > 0.0:
-        faults.append(scenario_mod.FaultSpec("actuation_delay", 0.0, duration_s=sc.duration_s,
-                                             latency_s=sample["actuation_delay_s"]))
     return dataclasses.replace(sc, name=f"{camp.name}#{index}", plant=plant, radio=radio,
                                followers=tuple(followers), sensors=sensors, faults=tuple(faults),
-                               seed=camp.seed * 100003 + index)
+                               seed=camp.seed * 100003 + index, commissioning=None)
 
 
-def run_job(camp: Campaign, job: tuple[int, int, str, dict[str, Any]]) -> dict[str, Any]:
-    """One row of the campaign (also what a Dask worker runs)."""
+def commission_sample(camp: Campaign, sample_index: int) -> dict[str, Any]:
+    """Sample ``sample_index``'s robots commissioned in their world (``firmware_py.hil.run.
+    commission``): each robot's fragment as text (None where nothing was written) and how its
+    drive ended. The robots' world does not depend on the controller: one per sample."""
+    import tempfile
+    from firmware_py.hil.run import commission
+    sample = camp.samples[sample_index]
+    sc = build_scenario(camp, camp.controllers[0], sample, sample_index)
+    with tempfile.TemporaryDirectory(prefix=f"{camp.name}-{sample_index}-") as run_dir:
+        reports = commission.commission(dataclasses.replace(sc, commissioning=camp.base.commissioning), run_dir)
+        fragments = {}
+        for name in sc.robot_names():
+            path = commission.fragment_path(Path(run_dir), name)
+            fragments[name] = path.read_text() if path.is_file() else None
+    return {"sample": sample_index, "fragments": fragments,
+            "outcomes": {n: {"outcome": r.get("outcome"), "reason": r.get("reason") or None}
+                         for n, r in reports.items()}}
+
+
+def run_job(camp: Campaign, job: tuple[int, int, str, dict[str, Any]],
+            fragments: dict[str, str | None] | None = None) -> dict[str, Any]:
+    """One row of the campaign (also what a Dask worker runs); ``fragments``: the sample's
+    robots' commissioning fragments (their text), loaded as each robot loads its own."""
+    import tempfile
     index, sample_index, controller, sample = job
     sc = build_scenario(camp, controller, sample, sample_index)
-    out = sim.run(sc)
+    with tempfile.TemporaryDirectory(prefix=f"{camp.name}-{index}-") as run_dir:
+        if fragments is not None:
+            from firmware_py.hil.run import commission
+            for name, text in fragments.items():
+                if text is not None:
+                    commission.fragment_path(Path(run_dir), name).write_text(text)
+            sc = commission.commissioned(sc, run_dir)
+        out = sim.run(sc)
     followers = out.result["followers"]
     worst = max(followers, key=results.worst_rms)
     sep, brg = results.formation_rms(worst)
@@ -284,6 +332,7 @@ def run_job(camp: Campaign, job: tuple[int, int, str, dict[str, Any]]) -> dict[s
                and max(f["bearing_error_rms_settled_deg"] for f in followers) <= camp.success.bearing_rms_deg)
     last = max(f["separation_error_rms_last_quarter_m"] or math.inf for f in followers)
     return {"job": index, "sample": sample_index, "controller": controller, **sample,
+            "commissioned": fragments is not None,
             "separation_rms_m": sep, "bearing_rms_deg": brg,
             "separation_rms_last_quarter_m": last if math.isfinite(last) else None,
             "settling_time_s": worst["settling_time_s"], "success": bool(success), "aborted": out.aborted is not None,
@@ -291,41 +340,62 @@ def run_job(camp: Campaign, job: tuple[int, int, str, dict[str, Any]]) -> dict[s
 
 
 class _Job:
+    def __init__(self, camp: Campaign, fragments: dict[int, dict[str, str | None]] | None = None) -> None:
+        self.camp = camp
+        self.fragments = fragments
+
+    def __call__(self, job):
+        return run_job(self.camp, job, None if self.fragments is None else self.fragments[job[1]])
+
+
+class _Commission:
     def __init__(self, camp: Campaign) -> None:
         self.camp = camp
 
-    def __call__(self, job):
-        return run_job(self.camp, job)
+    def __call__(self, sample_index: int):
+        return commission_sample(self.camp, sample_index)
 
 
-def run(camp: Campaign, workers: int | None = None, scheduler: str | None = None,
-        progress: bool = False) -> list[dict[str, Any]]:
-    """Every row, in job order, from a local process pool or a Dask scheduler."""
-    jobs = camp.jobs()
-    fn = _Job(camp)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=len(jobs), unit="run", desc=camp.name)
-    rows: list[dict[str, Any] | None] = [None] * len(jobs)
+def _map(fn, items: list, workers: int | None, scheduler: str | None, bar) -> list:
+    """``fn`` over ``items`` in a local process pool or on a Dask scheduler, in order."""
+    out: list = [None] * len(items)
     if scheduler:
         from distributed import Client, as_completed
         with Client(scheduler, timeout=30) as client:
-            futures = client.map(fn, jobs, pure=False)
+            futures = {client.submit(fn, item, pure=False): i for i, item in enumerate(items)}
             for future in as_completed(futures):
-                row = future.result()
-                rows[row["job"]] = row
+                out[futures[future]] = future.result()
                 if bar is not None:
                     bar.update(1)
     else:
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            for row in pool.map(fn, jobs, chunksize=1):
-                rows[row["job"]] = row
+            for i, row in enumerate(pool.map(fn, items, chunksize=1)):
+                out[i] = row
                 if bar is not None:
                     bar.update(1)
+    return out
+
+
+def run(camp: Campaign, workers: int | None = None, scheduler: str | None = None,
+        progress: bool = False) -> tuple[list[dict[str, Any]], list[dict[str, Any]] | None]:
+    """Every row, in job order, from a local process pool or a Dask scheduler; and with
+    ``commission``, each sample's commissioning (its robots' outcomes) first."""
+    jobs = camp.jobs()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(jobs) + (len(camp.samples) if camp.commission else 0), unit="run", desc=camp.name)
+    commissioned = None
+    fragments = None
+    if camp.commission:
+        commissioned = _map(_Commission(camp), list(range(len(camp.samples))), workers, scheduler, bar)
+        fragments = {c["sample"]: c["fragments"] for c in commissioned}
+        for c in commissioned:
+            del c["fragments"]
+    rows = _map(_Job(camp, fragments), jobs, workers, scheduler, bar)
     if bar is not None:
         bar.close()
-    return rows  # type: ignore[return-value]
+    return rows, commissioned
 
 
 def summarise(camp: Campaign, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -422,9 +492,13 @@ def plots(camp: Campaign, rows: list[dict[str, Any]], out_dir: str | Path) -> li
 
 
 def execute(path: str | Path, workers: int | None = None, scheduler: str | None = None,
-            progress: bool = False, max_samples: int | None = None, robot: Sequence[str] = (),
-            ) -> tuple[Campaign, list[dict[str, Any]], list[dict[str, Any]], float]:
+            progress: bool = False, max_samples: int | None = None, robot: Sequence[str] = (), untold: bool = False,
+            ) -> tuple[Campaign, list[dict[str, Any]], list[dict[str, Any]], float, list[dict[str, Any]] | None]:
+    """Load, run and summarise a campaign (``untold``: its robots not commissioned, whatever
+    the file says); the last value: each sample's commissioning, None without."""
     camp = load(path, max_samples, robot)
+    if untold:
+        camp = dataclasses.replace(camp, commission=False)
     t0 = time.perf_counter()
-    rows = run(camp, workers, scheduler, progress)
-    return camp, rows, summarise(camp, rows), time.perf_counter() - t0
+    rows, commissioned = run(camp, workers, scheduler, progress)
+    return camp, rows, summarise(camp, rows), time.perf_counter() - t0, commissioned

@@ -1,22 +1,21 @@
 """How much actuation delay each controller takes (a study, not CI):
 
     python -m firmware_py.hil.studies.delay_margin [--delays-ms 0,20,40,60,100] [--duration 60]
-        [--told | --identified] [--json F]
+        [--told | --identified | --commissioned] [--json F]
 
 Each case is ``hil/scenarios/thesis-fullstack.toml`` (one process, every robot's runtime at the
-bytes of its device emulators) with both followers on the controller and ``[plant]
-actuation_delay_s`` set: every command reaches the wheels that much later. The one-process
-HIL applies a command at once, the robot processes of ``--realtime`` late by their loop's
-wake lateness (p99 13-30 ms on this VM, up to 0.7 s) and a real servo after its 20 ms pulse
-frame; this asks which laws survive that. The robots are not told of the delay (their config
-at its default 10 ms of actuation latency) and keep that (``--configured``, the default), or
-measure it as they drive (``--identified``: ``[vehicle] identify_actuation``,
-``estimator.actuator_id``), or are told (``--told``: ``[robot.vehicle] actuation_latency_s``
-is the delay plus those 10 ms, as a commissioning step test would measure it). A case
-*holds* when no plant ran away and both followers settled (``firmware_py.hil.run.results``:
-within 5 cm / 1 deg from some time on, at least 10 s before the run's end); a cell is the
-worst follower's separation RMS over its settled window, or "not settled" with its RMS over
-the last quarter of the run.
+bytes of its device emulators) with both followers on the controller and the robots the
+thesis's bodies except that every command reaches the wheels ``[fleet] actuation_delay_s``
+later. A real servo adds its 20 ms pulse frame, a loaded computer its wake lateness; this asks
+which laws survive how much. The robots are not told of the delay (their config at its default
+10 ms of actuation latency) and keep that (``--configured``, the default), or measure it as they
+drive (``--identified``: ``[vehicle] identify_actuation``, ``estimator.actuator_id``), or are
+told (``--told``: ``[robot.vehicle] actuation_latency_s`` is the delay plus those 10 ms), or
+commission themselves in their world first (``--commissioned``: ``docs/commissioning.md``; the
+fleet commissioned once per delay). A case *holds* when no plant ran away and both followers
+settled (``firmware_py.hil.run.results``: within 5 cm / 1 deg from some time on, at least 10 s
+before the run's end); a cell is the worst follower's separation RMS over its settled window,
+or "not settled" with its RMS over the last quarter of the run.
 """
 
 from __future__ import annotations
@@ -37,7 +36,7 @@ SCENARIO = SCENARIOS_DIR / "thesis-fullstack.toml"
 CONTROLLERS = CONTROLLER_NAMES
 
 
-MODES = ("configured", "identified", "told")
+MODES = ("configured", "identified", "told", "commissioned")
 
 
 def case(args: tuple[str, float, float] | tuple[str, float, float, str]) -> dict[str, Any]:
@@ -50,7 +49,9 @@ def case(args: tuple[str, float, float] | tuple[str, float, float, str]) -> dict
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     raw = tomllib.loads(SCENARIO.read_text())
     raw.update(name=f"delay-{controller}-{1000 * delay_s:g}ms", duration_s=duration_s)
-    raw.setdefault("plant", {})["actuation_delay_s"] = delay_s
+    raw["fleet"] = {"actuation_delay_s": [delay_s, delay_s]}      # the thesis's bodies, this late
+    if mode != "commissioned":
+        raw.pop("commissioning", None)
     vehicle = raw.setdefault("robot", {}).setdefault("vehicle", {})
     vehicle["identify_actuation"] = mode == "identified"
     if mode == "told":
@@ -100,13 +101,17 @@ def main(argv: list[str] | None = None) -> int:
     told = ap.add_mutually_exclusive_group()
     told.add_argument("--told", action="store_true", help="the robots' config says the delay")
     told.add_argument("--identified", action="store_true", help="the robots measure their actuators as they drive")
+    told.add_argument("--commissioned", action="store_true", help="the robots commission themselves first")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     delays = [float(x) / 1000.0 for x in args.delays_ms.split(",")]
-    mode = "told" if args.told else "identified" if args.identified else "configured"
-    cases = [(c, d, args.duration, mode) for c in (args.controller or CONTROLLERS) for d in delays]
+    mode = ("told" if args.told else "identified" if args.identified else "commissioned" if args.commissioned
+            else "configured")
+    controllers = args.controller or CONTROLLERS
+    # a delay's cases in one worker: its fleet is commissioned once there
+    cases = [(c, d, args.duration, mode) for d in delays for c in controllers]
     with ProcessPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
-        rows = list(pool.map(case, cases))
+        rows = list(pool.map(case, cases, chunksize=len(controllers)))
     print(table(rows))
     print(f"\nworst follower's separation RMS over its settled window, {args.duration:g} s runs; bold: not settled "
           f"(its RMS over the last quarter) or ran away")

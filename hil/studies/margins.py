@@ -7,11 +7,15 @@ at the bytes of its device emulators, the world as the scenario makes it: own cl
 jitter and bursty loss, own GPS epochs, actuator errors) with both followers on the controller,
 under one of these conditions:
 
-* ``honest``: the scenario as shipped;
-* ``delay 100 ms``: every PWM write reaches the Maestro 100 ms late (``actuation_delay``), and
-  the robots' config says so (``[robot.vehicle] actuation_latency_s = 0.11``: the 100 ms
-  plus the servo's 10 ms, what a commissioning step test measures);
-* ``delay 100 ms, unknown``: the same delay, the robots' config at its default;
+* ``honest``: the scenario as shipped (robots that are not the thesis's, each commissioned in
+  its world first: ``docs/commissioning.md``);
+* ``delay 100 ms``: every robot's commands reach its wheels 100 ms later than its drawn body's
+  (``[fleet] actuation_delay_s`` + 0.1), found by its commissioning;
+* ``delay 100 ms, unknown``: every PWM write reaches the Maestro 100 ms late from the start of
+  the formation run (an ``actuation_delay`` fault: after the commissioning, which did not see it);
+* ``radio 50 ms, 5 % loss``: the radio's latency 50 ms (its jitter and bursts as shipped) and
+  5 % of its frames lost, the robots on their shipped defaults (the followed robot's clock found
+  by TIMESYNC, the default);
 * ``jitter 8 ms``: each wake of each follower's loop is late by a draw of mean 8 ms, up to a
   control period (``tick_jitter``: an exponential truncated at 20 ms);
 * ``stall 300 ms / 5 s``: each follower's runtime stops for 300 ms every 5 s from 5 s
@@ -41,9 +45,9 @@ CONTROLLERS = ("sdre", "backstepping_nn", "sdre_nn", "lyapunov_nn", "mpc")
 SEPARATION_M, BEARING_DEG = 0.02, 0.5
 CONDITIONS: dict[str, dict[str, Any]] = {
     "honest": {},
-    "delay 100 ms": {"faults": [{"kind": "actuation_delay", "start_s": 0.0, "latency_s": 0.1}],
-                     "robot_vehicle": {"actuation_latency_s": 0.11}},
+    "delay 100 ms": {"fleet_delay_s": 0.1},
     "delay 100 ms, unknown": {"faults": [{"kind": "actuation_delay", "start_s": 0.0, "latency_s": 0.1}]},
+    "radio 50 ms, 5 % loss": {"radio": {"latency_s": 0.05, "loss_fraction": 0.05}},
     "jitter 8 ms": {"faults": [{"kind": "tick_jitter", "start_s": 0.0, "jitter_s": 0.008}]},
     "stall 300 ms / 5 s": {"faults": [{"kind": "loop_stall", "start_s": 5.0, "duration_s": 0.3, "period_s": 5.0}]},
 }
@@ -62,8 +66,11 @@ def scenario_raw(controller: str, condition: str, duration_s: float) -> dict[str
             f["duration_s"] = duration_s - f["start_s"]
     if faults:
         raw["faults"] = faults
-    if "robot_vehicle" in cond:
-        raw.setdefault("robot", {}).setdefault("vehicle", {}).update(cond["robot_vehicle"])
+    if "radio" in cond:
+        raw.setdefault("radio", {}).update(cond["radio"])
+    if "fleet_delay_s" in cond:
+        fleet = raw.setdefault("fleet", {})
+        fleet["actuation_delay_s"] = [x + cond["fleet_delay_s"] for x in fleet.get("actuation_delay_s", [0.0, 0.0])]
     return raw
 
 

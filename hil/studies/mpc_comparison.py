@@ -60,7 +60,7 @@ def rows(data: dict[str, Any]) -> list[tuple[str, str, dict[str, float], Callabl
                         {k: statistics.median(r["drive_torque_max_abs_n_m"] for r in v) for k, v in cells.items()},
                         lambda x: f"{x:.1f} N m"))
     if "campaign" in data:
-        for key, label in (("default", "shipped configuration"), ("identified", "actuators identified while driving")):
+        for key, label in (("commissioned", "commissioned"), ("untold", "shipped configuration")):
             if key in data["campaign"]:
                 summary = {t["controller"]: t["success_rate"] for t in data["campaign"][key]["summary"]}
                 if all(k in summary for k in COMPARED):
@@ -70,11 +70,12 @@ def rows(data: dict[str, Any]) -> list[tuple[str, str, dict[str, float], Callabl
         rs = data["margins"]["rows"]
         conditions = sorted({r["condition"] for r in rs})
         if all(any(r["controller"] == k for r in rs) for k in COMPARED):
-            out.append((f"honest-world margins met (of {len(conditions)}: delay, jitter, stalls)", "higher",
+            out.append((f"honest-world margins met (of {len(conditions)}: delay, radio, jitter, stalls)", "higher",
                         {k: float(sum(r["meets"] for r in rs if r["controller"] == k)) for k in COMPARED},
                         lambda x: f"{x:.0f}"))
     if "delay-margin" in data:
-        for mode, label in (("configured", "not told"), ("told", "told"), ("identified", "identified")):
+        for mode, label in (("configured", "not told"), ("told", "told"), ("identified", "identified"),
+                            ("commissioned", "commissioned")):
             rs = data["delay-margin"].get(mode)
             if not rs or not all(any(r["controller"] == k for r in rs) for k in COMPARED):
                 continue

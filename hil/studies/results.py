@@ -137,9 +137,9 @@ def render_margins(data: dict[str, Any], _: Any) -> str:
 
 
 DELAY_MODES = (("configured", "Not told (the robots' config at its default 10 ms of actuation latency):"),
-               ("told", "Told (`[robot.vehicle] actuation_latency_s` = the delay + 10 ms, as a commissioning "
-                        "step test measures it):"),
-               ("identified", "Measured as they drive (`[robot.vehicle] identify_actuation = true`):"))
+               ("told", "Told (`[robot.vehicle] actuation_latency_s` = the delay + 10 ms):"),
+               ("commissioned", "Commissioned (each robot drives its commissioning in its world first, then flies "
+                                "with what it found: [Commissioning](commissioning.md)):"))
 
 
 def render_delay(data: dict[str, Any], _: Any) -> str:
@@ -164,9 +164,8 @@ def render_faults(data: dict[str, Any], _: Any) -> str:
 
 def render_campaign(data: dict[str, Any], _: Any) -> str:
     parts = []
-    for key, text in (("default", "The robots at their shipped configuration:"),
-                      ("identified", "Every robot measuring its steering actuator as it drives "
-                                     "(`--robot vehicle.identify_actuation=true`):")):
+    for key, text in (("commissioned", "Every robot commissioned in its world first, then flying with what it found:"),
+                      ("untold", "The same robots at their shipped configuration (`--untold`):")):
         if key not in data:
             continue
         c = data[key]
@@ -183,6 +182,11 @@ def render_campaign(data: dict[str, Any], _: Any) -> str:
                      f"(within 5 cm / 1° at least 10 s before the end) with a settled-window RMS of at most 5 cm / 1°.")
         parts.append("\n".join(lines))
     return "\n\n".join(parts)
+
+
+def render_commissioning(data: dict[str, Any], _: Any) -> str:
+    from firmware_py.hil.studies import commissioning
+    return commissioning.table(data["study"])
 
 
 def render_replay(data: dict[str, Any], _: Any) -> str:
@@ -362,17 +366,19 @@ ENTRIES: tuple[Entry, ...] = (
           (Step(_study("margins", "--json", "{json}"), "rows"),), render_margins, 3),
     Entry("delay-margin", "How late a command may be",
           tuple(Step(_study("delay_margin", *flag, "--json", "{json}"), mode)
-                for mode, flag in (("configured", ()), ("told", ("--told",)), ("identified", ("--identified",)))),
-          render_delay, 4),
+                for mode, flag in (("configured", ()), ("told", ("--told",)), ("commissioned", ("--commissioned",)))),
+          render_delay, 6),
     Entry("limits-sweep", "Every controller against tighter steering actuators, truth mode",
           (Step(_study("limits_sweep", "--json", "{json}"), "sweep"),), render_limits, 5),
+    Entry("commissioning", "What commissioning finds against the world's truth, 20 robots on each plant",
+          (Step(_study("commissioning", "--json", "{json}"), "study"),), render_commissioning, 15),
     Entry("faults", "The fault matrix", (Step(_m("faults", "--json", "{json}"), "rows"),), render_faults, 3),
-    Entry("campaign", "The robustness campaign (its first 20 samples)",
-          (Step(_m("campaign", "hil/campaigns/robustness.toml", "--max-samples", "20", "--workers", WORKERS,
-                   "--no-progress", "--json", "{json}"), "default"),
-           Step(_m("campaign", "hil/campaigns/robustness.toml", "--max-samples", "20", "--workers", WORKERS,
-                   "--no-progress", "--robot", "vehicle.identify_actuation=true", "--json", "{json}"), "identified")),
-          render_campaign, 15),
+    Entry("campaign", "The robustness campaign (its first 10 samples)",
+          (Step(_m("campaign", "hil/campaigns/robustness.toml", "--max-samples", "10", "--workers", WORKERS,
+                   "--no-progress", "--json", "{json}"), "commissioned"),
+           Step(_m("campaign", "hil/campaigns/robustness.toml", "--max-samples", "10", "--workers", WORKERS,
+                   "--no-progress", "--untold", "--json", "{json}"), "untold")),
+          render_campaign, 25),
     Entry("replay", "Closed-loop replay through the plant of real-time runs",
           (*(_realtime(f"rt{i}") for i in range(1, REALTIME_RUNS + 1)), _realtime("rt-mpc", "--controller", "mpc"),
            Step(_study("replay_fidelity", *(f"{{out}}/replay/rt{i}" for i in range(1, REALTIME_RUNS + 1)),
