@@ -456,10 +456,12 @@ def run_entry(entry: Entry, out: Path = OUT, echo: Callable[[str], None] = print
 
 
 def commit() -> str:
-    """The repository's commit, with "+changes" when the tree differs from it ("" outside a checkout)."""
+    """The repository's commit, with "+changes" when the tree differs from it outside the records
+    (docs/results: a run of several entries writes them as it goes); "" outside a checkout."""
     try:
         head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no", "--", ".",
+                                f":!{DOCS.relative_to(ROOT)}"],     # the records a run of entries writes
                                capture_output=True, text=True, check=True)
     except (OSError, subprocess.CalledProcessError):
         return ""
