@@ -37,7 +37,10 @@ def on_the_wire(msg):
     return parser.parse_buffer(frame)[0]
 
 
-@pytest.mark.parametrize("mode", sorted(MODES))
+ROVERS_OWN = sorted(m for m in MODES if m != "commission")      # commissioning has no Rover mode
+
+
+@pytest.mark.parametrize("mode", ROVERS_OWN)
 def test_qgroundcontrol_sees_an_ardupilot_rover_and_names_its_mode(mode):
     hb = on_the_wire(telemetry.heartbeat(telemetry.Status(1_000_000, mode, True, mav2.MAV_STATE_ACTIVE)))
     assert qgc_plugin(hb) == "ArduRoverFirmwarePlugin"
@@ -46,6 +49,16 @@ def test_qgroundcontrol_sees_an_ardupilot_rover_and_names_its_mode(mode):
     assert QGC_ROVER_MODES[hb.custom_mode].upper() == rover_name
     assert mavutil.mode_string_v10(hb) == rover_name                    # MAVProxy's name for it
     assert mavutil.mode_mapping_byname(hb.type)[rover_name] == hb.custom_mode   # and the number it sets
+
+
+def test_commissioning_is_a_number_no_ground_station_takes_for_a_rover_mode():
+    """Rover has no commissioning mode: its number is clear of every Rover mode's, so QGC and
+    MAVProxy show it as unknown rather than as another mode (the robot's STATUSTEXT names it)."""
+    hb = on_the_wire(telemetry.heartbeat(telemetry.Status(1_000_000, "commission", True, mav2.MAV_STATE_ACTIVE)))
+    assert qgc_plugin(hb) == "ArduRoverFirmwarePlugin"
+    assert hb.custom_mode == MODES["commission"].rover_number
+    assert hb.custom_mode not in QGC_ROVER_MODES
+    assert hb.custom_mode not in mavutil.mode_mapping_byname(hb.type).values()
 
 
 def test_the_generic_heartbeat_of_before_would_get_no_mode_names():

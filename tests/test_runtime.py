@@ -465,6 +465,7 @@ def test_the_filter_takes_each_steering_command_when_it_reaches_the_wheels():
     later), not at once."""
     raw = tomllib.loads(FULLSTACK.read_text())
     raw["duration_s"] = 4.0
+    raw.pop("commissioning")                    # the configured latency, not a measured one
     raw.setdefault("robot", {})["vehicle"] = {"actuation_latency_s": 0.1}
     sent, filtered = [], []
 

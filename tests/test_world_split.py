@@ -69,8 +69,9 @@ def process_configs(sc: scenario.Scenario, run_dir: Path) -> dict[str, dict]:
 
 
 def truth_world(raw: dict) -> dict:
-    """``raw`` with robots driven by the true state: no sensors, clocks, ESC, servo or GPS receivers."""
-    raw = {k: v for k, v in raw.items() if k not in ("sensors", "world", "actuators")}
+    """``raw`` with robots driven by the true state: no sensors, clocks, ESC, servo or GPS receivers (and so
+    no commissioning, which drives the robots' runtimes against their devices)."""
+    raw = {k: v for k, v in raw.items() if k not in ("sensors", "world", "actuators", "commissioning")}
     raw["fleet"] = {k: v for k, v in raw.get("fleet", {}).items() if k != "gps_latency_s"}
     return raw
 

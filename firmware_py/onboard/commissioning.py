@@ -414,6 +414,7 @@ STRAIGHT_RAD = 0.15           # a stretch turning less than this is straight
 STEADY = 0.1                  # ... and one whose speed varies less than this fraction is steady
 TORQUE_EDGE_S = 0.2           # drive samples this near a torque step are left out (the smoothing's reach)
 DRIVE_MIN_SPEED_MPS = 0.5     # slower, the resistance fades (the wheels' stiction): not the drive's model
+JACKKNIFE_BLOCKS = 6          # the stretches of a phase whose spread widens its intervals (the model's misfit)
 
 
 @dataclass(frozen=True)
@@ -477,6 +478,52 @@ def _widened(e: Estimate, rel: float) -> Estimate:
     lo = e.value - math.hypot(e.value - e.low, extra)
     hi = e.value + math.hypot(e.high - e.value, extra)
     return dataclasses.replace(e, low=lo, high=hi)
+
+
+def _jackknifed(fit_on, mask: np.ndarray, local=None) -> dict[str, Estimate]:
+    """``fit_on(mask)``'s estimates, each interval widened to at least the 95 % interval of a
+    delete-one-block jackknife over ``JACKKNIFE_BLOCKS`` stretches of the samples in time:
+    the spread of what the stretches say is the model's own misfit (a world that is not quite
+    the fit's model), which the residuals' statistics do not see. ``local(full)``: the fit
+    to run on the stretches, given the full fit (a narrower grid about its optimum)."""
+    full = fit_on(mask)
+    idx = np.flatnonzero(mask)
+    if idx.size < JACKKNIFE_BLOCKS * 50 or not any(e.ok for e in full.values()):
+        return full
+    part_fit = fit_on if local is None else local(full)
+    values: dict[str, list[float]] = {k: [] for k in full}
+    for block in np.array_split(idx, JACKKNIFE_BLOCKS):
+        m = mask.copy()
+        m[block] = False
+        for k, e in part_fit(m).items():
+            if e.ok:
+                values[k].append(e.value)
+    out = {}
+    for k, e in full.items():
+        vals = np.asarray(values[k], float)
+        if not e.ok or vals.size < JACKKNIFE_BLOCKS:
+            out[k] = e
+            continue
+        k_blocks = vals.size
+        half = 1.96 * math.sqrt((k_blocks - 1) / k_blocks * float(np.sum((vals - vals.mean()) ** 2)))
+        low = e.value - half
+        if e.low >= 0.0:
+            low = max(low, 0.0)
+        out[k] = dataclasses.replace(e, low=min(e.low, low), high=max(e.high, e.value + half))
+    return out
+
+
+def _steering_jackknifed(t, u, v, w, mask: np.ndarray, length_m: float) -> dict[str, Estimate]:
+    """The steering fit over ``mask``, jackknifed (the stretches on a grid about the full fit's
+    latency and time constant)."""
+    def local(full: dict[str, Estimate]):
+        d, tau = full["actuation_latency_s"], full["steer_tau_s"]
+        if not (d.ok and tau.ok):
+            return lambda m: fit.fit_steering(t[m], u[m], v[m], w[m], length_m)
+        delays = np.arange(max(d.value - 0.02, 0.0), d.value + 0.0205, 0.001)
+        taus = tau.value * np.geomspace(0.7, 1.4, 40)
+        return lambda m: fit.fit_steering(t[m], u[m], v[m], w[m], length_m, latencies_s=delays, taus_s=taus)
+    return _jackknifed(lambda m: fit.fit_steering(t[m], u[m], v[m], w[m], length_m), mask, local)
 
 
 def identify(record: Record, model: VehicleModel, counts_per_rev: int, lever_m: float, gps_latency_s: float,
@@ -554,10 +601,10 @@ def identify(record: Record, model: VehicleModel, counts_per_rev: int, lever_m: 
     v, acc = scale * v0, scale * a0
     est: dict[str, Estimate] = {"wheel_radius_m": r_est, "gps_latency_s": lat_est}
     low = _phase_mask(t_us, phases, "low")
-    steering = fit.fit_steering(t[low], u_cmd[low], v[low], w[low], model.length_m)
+    steering = _steering_jackknifed(t, u_cmd, v, w, low, model.length_m)
     est.update(steering)
     cruise = _phase_mask(t_us, phases, "cruise")
-    at_speed = fit.fit_steering(t[cruise], u_cmd[cruise], v[cruise], w[cruise], model.length_m)
+    at_speed = _steering_jackknifed(t, u_cmd, v, w, cruise, model.length_m)
     for k in ("steer_gain", "steer_tau_s", "actuation_latency_s"):
         est[f"cruise_{k}"] = at_speed[k]
     latency = est["actuation_latency_s"].value if est["actuation_latency_s"].ok else 0.0
@@ -570,8 +617,9 @@ def identify(record: Record, model: VehicleModel, counts_per_rev: int, lever_m: 
         near |= np.abs(t - tj) <= TORQUE_EDGE_S
     psi = np.arctan(w * model.length_m / np.maximum(v, 0.1))
     use = drive & ~near & (np.abs(psi) < 0.05)
-    est.update(fit.fit_drive(t[use], acting[use], v[use], acc[use], r_est.value if r_est.ok else r0,
-                             model.drive_torque_limit_n_m, min_speed_mps=DRIVE_MIN_SPEED_MPS))
+    radius_m = r_est.value if r_est.ok else r0
+    est.update(_jackknifed(lambda m: fit.fit_drive(t[m], acting[m], v[m], acc[m], radius_m, model.drive_torque_limit_n_m,
+                                                   min_speed_mps=DRIVE_MIN_SPEED_MPS), use))
     if r_est.ok:
         # every speed is scaled by the radius found: its uncertainty is theirs too (the gain and
         # trim and the resistance go as 1 / r, the mass and the viscous resistance as 1 / r^2)

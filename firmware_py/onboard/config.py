@@ -377,8 +377,13 @@ def with_fragment(raw: dict[str, Any]) -> tuple[dict[str, Any], str | None]:
 def load(path: str | Path) -> RobotConfig:
     """The robot's configuration at ``path``, with its commissioning fragment over it (a
     value the fragment gives that the tables refuse is an error naming the config and the key)."""
-    raw, fragment = with_fragment(load_toml(path, ConfigError, "config"))
-    return from_dict(raw, str(path) if fragment is None else f"{path} (with {fragment})")
+    return at_start(load_toml(path, ConfigError, "config"), str(path))
+
+
+def at_start(raw: dict[str, Any], source: str) -> RobotConfig:
+    """The configuration a robot starts with from ``raw``: its commissioning fragment over it."""
+    raw, fragment = with_fragment(raw)
+    return from_dict(raw, source if fragment is None else f"{source} (with {fragment})")
 
 
 def vehicle_model(v: VehicleTable) -> VehicleModel:

@@ -274,7 +274,7 @@ def _cmd_commission(args: argparse.Namespace) -> int:
         if not report.is_file():
             print(f"{ERROR_PREFIX} --plots {report}: no such report", file=sys.stderr)
             return 2
-        from firmware_py.tools.commission_plots import write_plots
+        from firmware_py.hil.run.commission_plots import write_plots
         try:
             for path in write_plots(report, args.out or report.parent):
                 print(path)

@@ -55,6 +55,9 @@ def run(log: Log, controller: str = "sdre", separation_m: float = 4.0774, bearin
         f.update(controller=controller, bearing_deg=sign * bearing_deg, separation_m=separation_m)
         f.pop("initial_error", None)
     sc = scenario_from_dict(raw, "<replay formation>")
+    if sc.commissioning is not None:            # the followers are the demo's robots: commissioned first
+        from firmware_py.hil.run import commission
+        sc, _ = commission.once(sc)
     lead_cfg = _runtime_config(log, None)
     if lead_cfg.link.broadcast_rate_hz <= 0:
         raise ReplayError(f"{log.robot}: its configuration broadcasts nothing ([link] broadcast_rate_hz = 0)")
@@ -78,7 +81,7 @@ def run(log: Log, controller: str = "sdre", separation_m: float = 4.0774, bearin
         vmax = max(15.0, 1.5 * float(truth["speed_mps"].max()))
         for name, cfg_raw in fleet.configs.items():
             cfg_raw.setdefault("failsafe", {})["max_speed_mps"] = vmax     # keep up with a car on a highway
-            runtimes[name] = Runtime(config_mod.from_dict(cfg_raw, f"<follower {name}>"), clock, wall)
+            runtimes[name] = Runtime(config_mod.at_start(cfg_raw, f"<follower {name}>"), clock, wall)
         p = sc.plant
         d = 0.5 * p.length_m
         t0 = int(tt[0])

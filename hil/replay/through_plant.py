@@ -21,7 +21,8 @@ were on the robot's clock, however late its loop ran:
   then stays in the replay's truth). The samples are re-encoded into the MNAV's frames and the
   encoder's evdev records, delivered at the recorded reads, and pass through the drivers.
 * The plant: a HIL log's world where its truth log says (the plant's parameters, this
-  robot's ESC and servo as they were), else the robot's body from its configuration with the
+  robot's ESC and servo as they were, the pulse widths the hardware's, whatever the robot's
+  calibration believed), else the robot's body from its configuration with the
   thesis's friction and an exact actuator map. It starts where the reference starts, from
   the reference's state then; the PWM bytes go through the Maestro emulator into it,
   integrated between the loop's task times with the pulses of the moment.
@@ -397,8 +398,15 @@ def run(log: Log, controller: str | None = None, overrides: dict[str, float] | N
     acting = plant_model.DelayedInputs(0.0, steer0, int(round(world.get("actuation_delay_s", 0.0) * 1e6)))
     samples, reads = _decode_streams(log)
     cal = cfg.calibration
-    counts_per_m = cal.encoder_counts_per_rev / (2.0 * math.pi * v.wheel_radius_m)
-    actuator_map = ActuatorMap.for_vehicle(cfg.model, cal.drive, cal.steering)
+    # the wheels turn and the pulses mean what they did in the world: its wheel radius, and the
+    # hardware's pulse widths on its body (a HIL world's); a real robot's log: what its
+    # configuration says, the best there is
+    counts_per_m = cal.encoder_counts_per_rev / (2.0 * math.pi * params.wheel_radius_m)
+    if world:
+        hardware = config_mod.CalibrationTable()
+        actuator_map = ActuatorMap.for_vehicle(params.nominal_model(), hardware.drive, hardware.steering)
+    else:
+        actuator_map = ActuatorMap.for_vehicle(cfg.model, cal.drive, cal.steering)
     maestro = MaestroEmulator(actuator_map)
     actuators = Actuators(actuator_map, ActuatorErrors(**world.get("actuator_errors", {})))
     leader_truth = None

@@ -225,7 +225,7 @@ def prepare(scenario: Scenario, run_dir: str | Path | None = None, progress: boo
         import tempfile
         run_dir = tempfile.mkdtemp(prefix=f"{scenario.name}-commissioning-")
     reports = commission(scenario, run_dir, progress)
-    from firmware_py.tools.commission_plots import write_plots
+    from firmware_py.hil.run.commission_plots import write_plots
     for r in reports.values():
         if r.get("files", {}).get("report"):
             write_plots(r["files"]["report"], Path(run_dir) / "plots")

@@ -355,8 +355,7 @@ class FullStack(OneProcessStack):
                                record_dir=record_dir, tlog_dir=tlog_dir)
             self.network = self.fleet.network
             for name, raw in self.fleet.configs.items():
-                raw, _ = robot_config_mod.with_fragment(raw)     # as the robot's own start loads it
-                cfg = robot_config_mod.from_dict(raw, f"<hil {name}>")
+                cfg = robot_config_mod.at_start(raw, f"<hil {name}>")
                 clock = self.clocks[name]
                 self.fleet.devices[name].encoder.reader_clock = clock
                 runtime = Runtime(cfg, clock, self._wall_us,
