@@ -204,8 +204,6 @@ def test_a_short_soak_writes_its_summary(short_soak, tmp_path):
     assert ok, replay_fidelity.table(rows)
 
 
-@pytest.mark.xfail(strict=True, reason="a real-time log's open-loop replay leaves the recorded commands within "
-                                       "the first second; f3 (sdre_nn, 8 m out) does not come back to its path")
 def test_the_soaks_third_follower_replays_on_its_recorded_path(short_soak):
     from firmware_py.hil.studies import replay_fidelity
     row = next(r for r in replay_fidelity.rows_of(short_soak) if r["follower"] == "f3")
