@@ -329,3 +329,27 @@ def test_commissioning_stops_when_the_base_station_that_asked_falls_silent():
     assert any("commissioning aborted" in s.text for s in poll("STATUSTEXT")), [s.text for s in poll("STATUSTEXT")]
     stop = _tick(robot, net, t + 20_000, speed_mps=3.0)
     assert stop.tau_drive_n_m <= 0.0 and stop.steer_cmd_rad == 0.0
+
+
+# -- the HIL's kept commissioning ----------------------------------------------------------------
+
+def test_a_world_is_commissioned_once_whatever_flies_in_it_and_kept_where_asked(monkeypatch, tmp_path):
+    """The commissioning of a world does not depend on the run's length, faults, radio or
+    the followers' controllers (the same robots fly every variant), but on each robot's body
+    and configuration; it is kept in $FIRMWARE_PY_CACHE ("": nowhere) under the code's digest."""
+    from firmware_py.hil import scenario as scenario_mod
+    from firmware_py.hil.run import commission
+    raw = tomllib.loads((ROOT / "hil/scenarios/thesis-fullstack.toml").read_text())
+    base = scenario_mod.from_dict(raw, "base")
+    variant = dict(raw, duration_s=10.0, radio={**raw["radio"], "latency_s": 0.2},
+                   followers=[{**f, "controller": "mpc"} for f in raw["followers"]])
+    assert commission.world_key(scenario_mod.from_dict(variant, "v")) == commission.world_key(base)
+    heavier = dict(raw, fleet={**raw["fleet"], "mass_scale": [1.3, 1.4]})
+    told = dict(raw, robot={**raw["robot"], "vehicle": {"actuation_latency_s": 0.05}})
+    for other in (heavier, told):
+        assert commission.world_key(scenario_mod.from_dict(other, "o")) != commission.world_key(base)
+    monkeypatch.setenv(commission.CACHE_ENV, "")
+    assert commission.cache_root() is None
+    monkeypatch.setenv(commission.CACHE_ENV, str(tmp_path))
+    assert commission.cache_root() == tmp_path
+    assert len(commission.code_digest()) == 64

@@ -13,7 +13,9 @@ Nothing of the world reaches a robot on the way: what it is told is what it meas
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -116,18 +118,64 @@ def world_key(scenario: Scenario) -> str:
                  scenario.commissioning, tuple(scenario.robot_names()), scenario.robot_overrides))
 
 
+CACHE_ENV = "FIRMWARE_PY_CACHE"     # where a world's commissioning is kept between runs ("": nowhere)
+
+
+def cache_root() -> Path | None:
+    """Where ``once`` keeps each world's commissioning between processes: ``$FIRMWARE_PY_CACHE``,
+    else ``~/.cache/firmware_py/commissioning``; None when that variable is empty."""
+    value = os.environ.get(CACHE_ENV)
+    if value == "":
+        return None
+    return Path(value) if value else Path.home() / ".cache" / "firmware_py" / "commissioning"
+
+
+@functools.cache
+def code_digest() -> str:
+    """A digest of the code a commissioning ran (every module of the package, Python's and
+    numpy's versions): a kept commissioning is used only by the same code."""
+    import hashlib
+    import sys
+
+    import numpy
+    import firmware_py
+    from firmware_py import controllers, drivers, estimator, hil
+    digest = hashlib.sha256(f"{sys.version} {numpy.__version__}".encode())
+    for package in (firmware_py, drivers, estimator, controllers, hil):
+        root = Path(package.__file__).parent
+        for path in sorted(p for p in root.rglob("*.py") if "__pycache__" not in p.parts):
+            digest.update(str(path.relative_to(root)).encode())
+            digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
 def once(scenario: Scenario, progress: bool = False) -> tuple[Scenario, dict[str, dict[str, Any]]]:
-    """``prepare`` for a scenario with a ``[commissioning]`` table, done once per world in this
-    process (``world_key``: studies and tests fly many runs of one commissioned fleet), into a
-    temporary directory kept for the process."""
+    """``prepare`` for a scenario with a ``[commissioning]`` table, done once per world
+    (``world_key``: studies and tests fly many runs of one commissioned fleet) and code: kept in
+    ``cache_root()`` (a deterministic run gives the same fragments every time), else in a
+    temporary directory for the process."""
     key = world_key(scenario)
     if key not in _ONCE:
-        import atexit
-        import shutil
-        import tempfile
-        run_dir = Path(tempfile.mkdtemp(prefix=f"{scenario.name}-commissioning-"))
-        atexit.register(shutil.rmtree, run_dir, True)
-        _ONCE[key] = (run_dir, commission(scenario, run_dir, progress))
+        root = cache_root()
+        if root is None:
+            import atexit
+            import shutil
+            import tempfile
+            run_dir = Path(tempfile.mkdtemp(prefix=f"{scenario.name}-commissioning-"))
+            atexit.register(shutil.rmtree, run_dir, True)
+            _ONCE[key] = (run_dir, commission(scenario, run_dir, progress))
+        else:
+            import hashlib
+            from firmware_py.kernel.files import write_atomic
+            run_dir = root / hashlib.sha256((key + code_digest()).encode()).hexdigest()[:24]
+            done = run_dir / "reports.json"
+            if done.is_file():
+                reports = json.loads(done.read_text())
+            else:
+                run_dir.mkdir(parents=True, exist_ok=True)
+                reports = commission(scenario, run_dir, progress)
+                write_atomic(done, json.dumps(reports, indent=1) + "\n")
+            _ONCE[key] = (run_dir, reports)
     run_dir, reports = _ONCE[key]
     return commissioned(scenario, run_dir), reports
 
@@ -218,12 +266,11 @@ def prepare(scenario: Scenario, run_dir: str | Path | None = None, progress: boo
     """The scenario its formation flies: commissioned first where it asks for it (its
     ``[commissioning]`` table, or ``force``), its robots then loading what they found; and the
     robots' reports (None: not commissioned). ``run_dir``: where the fragments, reports and
-    records go (default a fresh temporary directory, kept)."""
+    records go (default: ``once``'s, the kept commissioning of this world and code)."""
     if scenario.commissioning is None and not force:
         return scenario, None
     if run_dir is None:
-        import tempfile
-        run_dir = tempfile.mkdtemp(prefix=f"{scenario.name}-commissioning-")
+        return once(dataclasses.replace(scenario, commissioning=scenario.commissioning or CommissioningSpec()), progress)
     reports = commission(scenario, run_dir, progress)
     from firmware_py.hil.run.commission_plots import write_plots
     for r in reports.values():
