@@ -130,6 +130,15 @@ def _split_sysid(option: str, text: str, form: str) -> tuple[int, str]:
     return int(head), rest.strip()
 
 
+def _pair(option: str, text: str, form: str, first: str, second: str) -> tuple[int, float, float]:
+    """``SYS:A,B`` -> the system id and two finite numbers (named ``first`` and ``second`` in errors)."""
+    sysid, rest = _split_sysid(option, text, form)
+    parts = rest.split(",")
+    if len(parts) != 2:
+        raise ActionSyntaxError(f"{option} {text!r}: expected {form}")
+    return sysid, _finite(option, text, first, parts[0].strip()), _finite(option, text, second, parts[1].strip())
+
+
 def parse_action(option: str, text: str) -> Action:
     """One action option as typed (``--param``, '2:SEP_KP=1.5') -> what to send.
     ActionSyntaxError, naming the option, if it cannot be used."""
@@ -154,12 +163,7 @@ def parse_action(option: str, text: str) -> Action:
         sysid, _ = _split_sysid(option, text, "SYS")
         return _command(label, sysid, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if option == "--arm" else 0.0)
     if option == "--formation":
-        sysid, rest = _split_sysid(option, text, "SYS:SEP_M,BEARING_DEG")
-        parts = rest.split(",")
-        if len(parts) != 2:
-            raise ActionSyntaxError(f"{option} {text!r}: expected SYS:SEP_M,BEARING_DEG")
-        separation_m = _finite(option, text, "the separation", parts[0].strip())
-        bearing_deg = _finite(option, text, "the bearing", parts[1].strip())
+        sysid, separation_m, bearing_deg = _pair(option, text, "SYS:SEP_M,BEARING_DEG", "the separation", "the bearing")
         if separation_m <= 0:
             raise ActionSyntaxError(f"{option} {text!r}: the separation must be positive (m)")
         if not -180.0 <= bearing_deg <= 180.0:
@@ -172,12 +176,7 @@ def parse_action(option: str, text: str) -> Action:
                                     f"expected one of {', '.join(CONTROLLER_NAMES)}")
         return _command(label, sysid, CMD_SELECT_CONTROLLER, float(FORMATION_CONTROLLERS[rest].WIRE_INDEX))
     if option == "--commission":
-        sysid, rest = _split_sysid(option, text, "SYS:RADIUS_M,SPEED_MPS")
-        parts = rest.split(",")
-        if len(parts) != 2:
-            raise ActionSyntaxError(f"{option} {text!r}: expected SYS:RADIUS_M,SPEED_MPS")
-        radius_m = _finite(option, text, "the radius", parts[0].strip())
-        speed_mps = _finite(option, text, "the speed", parts[1].strip())
+        sysid, radius_m, speed_mps = _pair(option, text, "SYS:RADIUS_M,SPEED_MPS", "the radius", "the speed")
         if radius_m <= 0 or speed_mps <= 0:
             raise ActionSyntaxError(f"{option} {text!r}: the radius (m) and the speed cap (m/s) must be positive")
         return Command(label, sysid, CMD_COMMISSION, (radius_m, speed_mps) + (0.0,) * 5,
