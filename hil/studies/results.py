@@ -518,7 +518,8 @@ def keep(record: dict[str, Any], docs: Path = DOCS) -> Path:
     """Keep a fresh record in the repository, beside its table."""
     from firmware_py.kernel.files import write_atomic
     path = docs / f"{record['name']}.json"
-    write_atomic(path, json.dumps(kept(record), indent=1, sort_keys=True) + "\n")
+    # paths as the repository's (a checkout elsewhere renders the same table)
+    write_atomic(path, json.dumps(kept(record), indent=1, sort_keys=True).replace(f"{ROOT}/", "") + "\n")
     return path
 
 
