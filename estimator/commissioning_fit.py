@@ -35,21 +35,29 @@ or R^2 < 0.5; D or tau alone when its interval spans its whole grid.
 
 Drive (:func:`fit_drive`). Driving forward (speed >= ``min_speed_mps``),
 ``m a = dz(tau) / r - F - c v`` with ``dz(tau) = sign(tau) max(|tau| - b T, 0) / (1 - b)``, the
-ESC's dead band b a fraction of the torque limit T. Written as ``a = k dz(tau) - F/m - (c/m) v``
-with ``k = 1 / (m r)``, it is linear least squares in (k, F/m, c/m) for each dead band candidate;
-the least residual sum of squares wins, and ``m = 1 / (k r)``, ``F = (F/m) m``, ``c = (c/m) m``.
-Intervals come from the least-squares covariance at the best b, with sigma^2 = SS / (n - p) and
-p = 4 (k, F/m, c/m and b). m: the 95 % interval of k, ``k +- 1.96 sigma_k``, mapped through
-``1 / (k r)`` (asymmetric; exact as far as the interval of k is). F and c: +-1.96 standard errors
-by the delta method (their gradients in (k, F/m, c/m) through the full covariance). b: a grid
-interval. Quality: R^2 of the acceleration fit. All are refused when fewer than 50 samples drive
-forward, the torque spread is below 5 % of the limit, R^2 < 0.5, or the torque's effect is not
-resolved (``k - 1.96 sigma_k <= 0``). When the speed's spread is below 0.3 m/s the viscous term
-cannot be told from the constant one: c is refused and F is fitted with c = 0 (F then holds the
-whole resistance at the speed driven; p = 3). b is refused when its interval spans the whole grid
-or when no sample's |tau| lies within 3 grid steps (``3 * step * T``, the larger grid step next
-to b) of the dead band's edge ``b T``: the edge was never driven near, and b would rest on the
-model's form alone.
+ESC's dead band b a fraction of the torque limit T, tau the command acting then: each command
+held from its sample until the next, acting a latency D later (the ESC's own, which need not be
+the steering's: no servo frame). Written as ``a = k dz(tau) - F/m - (c/m) v`` with
+``k = 1 / (m r)``, it is linear least squares in (k, F/m, c/m) for each (D, b) candidate: D on
+its grid, b on its grid refined tenfold about each D's best b (the operating torques lie far
+above a band of a few % of the limit, so one step of b's grid moves the mass and resistances by
+more than their own intervals). The least residual sum of squares wins, and ``m = 1 / (k r)``,
+``F = (F/m) m``, ``c = (c/m) m``. Each candidate's intervals come from its least-squares
+covariance, with sigma^2 = SS / (n - p) and p = 4 (k, F/m, c/m and b; 5 with a latency grid):
+m from the 95 % interval of k, ``k +- 1.96 sigma_k``, mapped through ``1 / (k r)`` (asymmetric);
+F and c +-1.96 standard errors by the delta method (their gradients in (k, F/m, c/m) through
+the full covariance). The stated interval of each is the union of the intervals of every
+(D, b) candidate inside the profile threshold: what the data leave open of D and b widens the
+mass and resistances (a torque ramp read 10 ms late moves the mass by about 1 %). b: the
+extent of the candidates inside, widened by the fine step. Quality: R^2 of the acceleration
+fit. All are refused when fewer than 50 samples drive forward, the torque spread is below 5 % of
+the limit, R^2 < 0.5, or the torque's effect is not resolved (``k - 1.96 sigma_k <= 0``) at any
+candidate inside. When the speed's spread is below 0.3 m/s the viscous term cannot be told from
+the constant one: c is refused and F is fitted with c = 0 (F then holds the whole resistance at
+the speed driven; p = 3). b is refused when the candidates inside span its whole grid or when no
+sample's |tau| lies within 3 grid steps (``3 * step * T``, the larger grid step next to b) of
+the dead band's edge ``b T``: the edge was never driven near, and b would rest on the model's
+form alone.
 
 Wheel radius (:func:`fit_wheel_radius`). Over each stretch the radius is ``r0 * gps / wheel``
 (the configured radius times the GPS distance over the encoder's distance); the stretches are
@@ -222,6 +230,13 @@ def _grid_interval(grid: np.ndarray, inside: np.ndarray) -> tuple[float, float, 
     return low, high, lo == 0 and hi == grid.size - 1
 
 
+def _step_at(grid: np.ndarray, i: int) -> float:
+    """The larger of the grid's steps next to point i (0 for a single point)."""
+    if grid.size < 2:
+        return 0.0
+    return float(max(grid[i] - grid[i - 1] if i > 0 else 0.0, grid[i + 1] - grid[i] if i < grid.size - 1 else 0.0))
+
+
 def _r2(ss: float, ss_tot: float) -> float:
     """1 - SS / SS_tot, within [0, 1] (0 when there is no variation to explain)."""
     return min(max(1.0 - ss / ss_tot, 0.0), 1.0) if ss_tot > 0.0 else 0.0
@@ -349,22 +364,33 @@ def _dead_zone(tau: np.ndarray, band_n_m: float, b: float) -> np.ndarray:
 
 def fit_drive(t_s: np.ndarray, torque_cmd_n_m: np.ndarray, speed_mps: np.ndarray, accel_mps2: np.ndarray,
               wheel_radius_m: float, torque_limit_n_m: float, *, deadbands: np.ndarray = np.linspace(0.0, 0.1, 41),
+              latencies_s: np.ndarray = np.zeros(1), use: np.ndarray | None = None,
               min_speed_mps: float = 0.2) -> dict[str, Estimate]:
     """Effective mass, rolling and viscous resistance and the ESC's dead band (a fraction of the
     torque limit) from commanded torque, speed and acceleration driving forward (keys
     ``effective_mass_kg``, ``rolling_resistance_n``, ``viscous_resistance_n_per_mps``,
-    ``drive_deadband``); the model and intervals are in the module's docstring."""
+    ``drive_deadband``); each command acts, held, one of ``latencies_s`` after its sample (the
+    ESC's latency, profiled with the dead band); ``use``: the samples to fit (all by default).
+    The model and intervals are in the module's docstring."""
     t = _times("t_s", t_s)
-    tau = _vector("torque_cmd_n_m", torque_cmd_n_m, ("t_s", t.size))
+    cmd = _vector("torque_cmd_n_m", torque_cmd_n_m, ("t_s", t.size))
     v = _vector("speed_mps", speed_mps, ("t_s", t.size))
     a = _vector("accel_mps2", accel_mps2, ("t_s", t.size))
     r = _scalar("wheel_radius_m", wheel_radius_m, positive=True)
     limit = _scalar("torque_limit_n_m", torque_limit_n_m, positive=True)
     bands = _grid("deadbands", deadbands, below_one=True)
+    lags = _grid("latencies_s", latencies_s)
+    if lags[0] < 0.0:
+        raise ValueError("latencies_s: the grid must not be negative")
     v_min = _scalar("min_speed_mps", min_speed_mps, nonnegative=True)
     keys = ("effective_mass_kg", "rolling_resistance_n", "viscous_resistance_n_per_mps", "drive_deadband")
+    if use is None:
+        use = np.ones(t.size, bool)
+    use = np.asarray(use, bool)
+    if use.shape != t.shape:
+        raise ValueError(f"use: expected {t.size} flags (as many as t_s), got shape {use.shape}")
 
-    sel = v >= v_min
+    sel = use & (v >= v_min)
     n = int(np.count_nonzero(sel))
 
     def refuse_all(reason: str, quality: float | None = None) -> dict[str, Estimate]:
@@ -372,8 +398,11 @@ def fit_drive(t_s: np.ndarray, torque_cmd_n_m: np.ndarray, speed_mps: np.ndarray
 
     if n < _MIN_SAMPLES:
         return refuse_all(f"only {n} samples driving forward at >= {v_min:g} m/s (need {_MIN_SAMPLES})")
-    tau, v, a = tau[sel], v[sel], a[sel]
-    torque_spread = float(np.ptp(tau))
+    # the torque acting at each sample for each latency: the last command sent that long before
+    # (held; before the record's start, its first)
+    acting = [cmd[np.clip(np.searchsorted(t, t - d, side="right") - 1, 0, t.size - 1)][sel] for d in lags]
+    v, a = v[sel], a[sel]
+    torque_spread = float(np.ptp(acting[0]))
     if torque_spread < _MIN_TORQUE_SPREAD * limit:
         return refuse_all(f"the torque spans {torque_spread:.3g} N m (need {_MIN_TORQUE_SPREAD:.0%} of the "
                           f"{limit:g} N m limit): fewer than two clearly different levels")
@@ -382,65 +411,95 @@ def fit_drive(t_s: np.ndarray, torque_cmd_n_m: np.ndarray, speed_mps: np.ndarray
 
     columns = [np.zeros(n), -np.ones(n)] + ([-v] if viscous else [])
     design = np.column_stack(columns)
-    ss = np.empty(bands.size)
-    fits = []
-    for i, b in enumerate(bands):
-        design[:, 0] = _dead_zone(tau, b * limit, b)
+    a_c = a - a.mean()
+    ss_tot = float(a_c @ a_c)
+    p = design.shape[1] + 1 + (lags.size > 1)
+
+    def at(j: int, b: float) -> tuple[np.ndarray, float, np.ndarray]:
+        """The linear fit at latency j and dead band b: coefficients, residual sum of squares, residuals."""
+        design[:, 0] = _dead_zone(acting[j], b * limit, b)
         coef, *_ = np.linalg.lstsq(design, a, rcond=None)
         res = a - design @ coef
-        ss[i] = float(res @ res)
-        fits.append(coef)
+        return coef, float(res @ res), res
+
+    # every (latency, band) candidate: the band's grid, refined about each latency's best (the
+    # operating torques lie far above a band of a few % of the limit, so one step of the grid
+    # moves the mass and resistances by more than their own intervals)
+    cands: list[tuple[int, float]] = []
+    fits = []
+    for j in range(lags.size):
+        coarse = [at(j, float(b)) for b in bands]
+        i = int(np.argmin([f[1] for f in coarse]))
+        step = _step_at(bands, i)
+        fine = np.linspace(max(bands[i] - step, bands[0]), min(bands[i] + step, bands[-1]), 21)
+        extra = np.setdiff1d(fine, bands)
+        cands += [(j, float(b)) for b in bands] + [(j, float(b)) for b in extra]
+        fits += coarse + [at(j, float(b)) for b in extra]
+    ss = np.array([f[1] for f in fits])
     i_best = int(np.argmin(ss))
-    b_best = float(bands[i_best])
-    design[:, 0] = _dead_zone(tau, b_best * limit, b_best)
-    coef = fits[i_best]
-    ss_min = float(ss[i_best])
-    a_c = a - a.mean()
-    r2 = _r2(ss_min, float(a_c @ a_c))
+    j_best, b_best = cands[i_best]
+    coef, ss_min, res = fits[i_best]
+    r2 = _r2(ss_min, ss_tot)
     if not r2 >= _MIN_R2:
         return refuse_all(f"the model explains too little of the acceleration (R^2 = {r2:.3f} < {_MIN_R2})",
                           r2 if math.isfinite(r2) else None)
-    p = design.shape[1] + 1
-    inflation = _inflation(a - design @ coef)
-    try:
-        cov = ss_min / (n - p) * inflation * np.linalg.inv(design.T @ design)
-    except np.linalg.LinAlgError:
-        return refuse_all("the regressors are degenerate (torque above the dead band never varies)", r2)
-    k = float(coef[0])
-    sk = math.sqrt(max(float(cov[0, 0]), 0.0))
-    k_lo, k_hi = k - _Z95 * sk, k + _Z95 * sk
-    if not k_lo > 0.0:
-        return refuse_all(f"the torque's effect on the acceleration is not resolved (k = {k:.3g} +- "
-                          f"{_Z95 * sk:.2g} per N m s^2)", r2)
-    mass_kg = 1.0 / (k * r)
+    inflation = _inflation(res)
+    inside = ss <= max(_profile_threshold(ss_min, n, p, inflation), ss_min)
 
-    def through_mass(j: int) -> tuple[float, float]:
-        """(value, 1.96 sigma) of coef[j] * mass by the delta method."""
-        grad = np.zeros(len(coef))
-        grad[0] = -coef[j] / (k * k * r)
-        grad[j] = 1.0 / (k * r)
-        return float(coef[j]) * mass_kg, _Z95 * math.sqrt(max(float(grad @ cov @ grad), 0.0))
+    def intervals(i: int) -> dict[str, tuple[float, float, float]] | str:
+        """(value, low, high) of the mass and resistances at candidate i, or why they fail."""
+        c, ss_i, _ = fits[i]
+        j, b = cands[i]
+        design[:, 0] = _dead_zone(acting[j], b * limit, b)
+        try:
+            cov = ss_i / (n - p) * inflation * np.linalg.inv(design.T @ design)
+        except np.linalg.LinAlgError:
+            return "the regressors are degenerate (torque above the dead band never varies)"
+        k = float(c[0])
+        sk = math.sqrt(max(float(cov[0, 0]), 0.0))
+        k_lo, k_hi = k - _Z95 * sk, k + _Z95 * sk
+        if not k_lo > 0.0:
+            return (f"the torque's effect on the acceleration is not resolved (k = {k:.3g} +- "
+                    f"{_Z95 * sk:.2g} per N m s^2)")
+        mass_kg = 1.0 / (k * r)
 
-    out = {"effective_mass_kg": _estimate(mass_kg, 1.0 / (k_hi * r), 1.0 / (k_lo * r), r2, n)}
-    rolling_n, half_n = through_mass(1)
-    out["rolling_resistance_n"] = _estimate(rolling_n, rolling_n - half_n, rolling_n + half_n, r2, n)
-    if viscous:
-        viscous_n_per_mps, half_n_per_mps = through_mass(2)
-        out["viscous_resistance_n_per_mps"] = _estimate(viscous_n_per_mps, viscous_n_per_mps - half_n_per_mps,
-                                                        viscous_n_per_mps + half_n_per_mps, r2, n)
-    else:
+        def through_mass(col: int) -> tuple[float, float, float]:
+            """coef[col] * mass and its 1.96-sigma interval by the delta method."""
+            grad = np.zeros(len(c))
+            grad[0] = -c[col] / (k * k * r)
+            grad[col] = 1.0 / (k * r)
+            value, half = float(c[col]) * mass_kg, _Z95 * math.sqrt(max(float(grad @ cov @ grad), 0.0))
+            return value, value - half, value + half
+
+        found = {"effective_mass_kg": (mass_kg, 1.0 / (k_hi * r), 1.0 / (k_lo * r)),
+                 "rolling_resistance_n": through_mass(1)}
+        if viscous:
+            found["viscous_resistance_n_per_mps"] = through_mass(2)
+        return found
+
+    best = intervals(i_best)
+    if isinstance(best, str):
+        return refuse_all(best, r2)
+    spans = {key: [lo, hi] for key, (_, lo, hi) in best.items()}
+    for i in np.flatnonzero(inside):
+        other = intervals(int(i))
+        if isinstance(other, str):
+            return refuse_all(f"{other} at a latency and dead band inside their intervals", r2)
+        for key, (_, lo, hi) in other.items():
+            spans[key] = [min(spans[key][0], lo), max(spans[key][1], hi)]
+    out = {key: _estimate(best[key][0], *spans[key], r2, n) for key in best}
+    if not viscous:
         out["viscous_resistance_n_per_mps"] = _refused(
             f"the speed spans only {speed_spread:.3g} m/s (need {_MIN_SPEED_SPREAD_MPS:g} m/s): viscous and "
             "rolling resistance cannot be told apart (rolling resistance fitted with none)", n, r2)
 
-    inside = ss <= max(_profile_threshold(ss_min, n, p, inflation), ss_min)
-    low, high, both = _grid_interval(bands, inside)
-    if bands.size >= 2:
-        step = float(max(bands[i_best] - bands[i_best - 1] if i_best > 0 else 0.0,
-                         bands[i_best + 1] - bands[i_best] if i_best < bands.size - 1 else 0.0))
-    else:
-        step = 0.0
-    near_edge = int(np.count_nonzero(np.abs(np.abs(tau) - b_best * limit) <= _EDGE_STEPS * step * limit))
+    # the band's interval: the bands of every candidate inside, widened by the fine step
+    inside_b = np.array([cands[i][1] for i in np.flatnonzero(inside)])
+    step = _step_at(bands, int(np.argmin(np.abs(bands - b_best))))
+    fine_step = step / 10.0
+    low, high = max(float(inside_b.min()) - fine_step, 0.0), float(inside_b.max()) + fine_step
+    both = inside_b.min() <= bands[0] and inside_b.max() >= bands[-1]
+    near_edge = int(np.count_nonzero(np.abs(np.abs(acting[j_best]) - b_best * limit) <= _EDGE_STEPS * step * limit))
     if both:
         out["drive_deadband"] = _refused(f"not pinned down: fits within the 95 % threshold span the whole grid "
                                          f"{bands[0]:g}..{bands[-1]:g}", n, r2)

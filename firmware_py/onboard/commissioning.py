@@ -47,6 +47,7 @@ from firmware_py.estimator.commissioning_fit import Estimate
 from firmware_py.kernel.angles import wrap_angle
 from firmware_py.kernel.files import write_atomic
 from firmware_py.kernel.messages import DriveCommand, VehicleState
+from firmware_py.kernel.tables import positive, ranged
 
 LOW_SPEED_MPS = 1.0           # the low-speed steering test: slow enough for the tires to follow the wheels
 LOW_STEP_RAD = 0.05
@@ -78,13 +79,13 @@ class CommissioningTable:
     them with the command (0: none; commissioning then needs them from the command), where the
     results go, and the drive's limits."""
 
-    radius_m: float = 0.0
-    speed_mps: float = 0.0
+    radius_m: float = ranged(0.0, 0.0)
+    speed_mps: float = ranged(0.0, 0.0)
     # the configuration fragment written on success, and loaded at every start when it exists;
     # the report (JSON) and the record (.npz) beside it. "": commissioning writes nothing
     fragment: str = "/var/lib/firmware_py/commissioned.toml"
-    lateral_accel_mps2: float = 2.0     # the most the half circles may ask
-    link_timeout_s: float = 3.0         # a base station that started it, unheard this long: stop
+    lateral_accel_mps2: float = positive(2.0)     # the most the half circles may ask
+    link_timeout_s: float = positive(3.0)         # a base station that started it, unheard this long: stop
     seed: int = 0                       # the excitation's step sequence
 
 
@@ -413,6 +414,8 @@ STRETCH_S = 4.0               # wheel-radius stretches: this long, nearly straig
 STRAIGHT_RAD = 0.15           # a stretch turning less than this is straight
 STEADY = 0.1                  # ... and one whose speed varies less than this fraction is steady
 TORQUE_EDGE_S = 0.2           # drive samples this near a torque step are left out (the smoothing's reach)
+DRIVE_LATENCY_STEP_S = 0.005 # the ESC's latency grid: 0 to the steering's and this above it
+DRIVE_LATENCY_ABOVE_S = 0.04
 DRIVE_MIN_SPEED_MPS = 0.5     # slower, the resistance fades (the wheels' stiction): not the drive's model
 JACKKNIFE_BLOCKS = 6          # the stretches of a phase whose spread widens its intervals (the model's misfit)
 
@@ -610,7 +613,7 @@ def identify(record: Record, model: VehicleModel, counts_per_rev: int, lever_m: 
     latency = est["actuation_latency_s"].value if est["actuation_latency_s"].ok else 0.0
     drive = _phase_mask(t_us, phases, "drive")
     idx = np.clip(np.searchsorted(t, t - latency, side="right") - 1, 0, t.size - 1)
-    acting = tau_cmd[idx]                          # the torque the ESC held then (zero-order hold)
+    acting = tau_cmd[idx]                          # the torque the ESC held then, about (zero-order hold)
     jumps = np.abs(np.diff(acting, prepend=acting[0])) > 0.02 * model.drive_torque_limit_n_m
     near = np.zeros(t.size, bool)
     for tj in t[jumps]:
@@ -618,8 +621,11 @@ def identify(record: Record, model: VehicleModel, counts_per_rev: int, lever_m: 
     psi = np.arctan(w * model.length_m / np.maximum(v, 0.1))
     use = drive & ~near & (np.abs(psi) < 0.05)
     radius_m = r_est.value if r_est.ok else r0
-    est.update(_jackknifed(lambda m: fit.fit_drive(t[m], acting[m], v[m], acc[m], radius_m, model.drive_torque_limit_n_m,
-                                                   min_speed_mps=DRIVE_MIN_SPEED_MPS), use))
+    # the ESC's own latency (no servo frame): profiled with the dead band, up to the steering's and more
+    lags = np.arange(0.0, latency + DRIVE_LATENCY_ABOVE_S + 1e-9, DRIVE_LATENCY_STEP_S)
+    est.update(_jackknifed(lambda m: fit.fit_drive(t, tau_cmd, v, acc, radius_m, model.drive_torque_limit_n_m,
+                                                   latencies_s=lags, use=m, min_speed_mps=DRIVE_MIN_SPEED_MPS),
+                           use))
     if r_est.ok:
         # every speed is scaled by the radius found: its uncertainty is theirs too (the gain and
         # trim and the resistance go as 1 / r, the mass and the viscous resistance as 1 / r^2)
