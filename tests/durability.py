@@ -18,7 +18,9 @@ Then the killed process's log is read (the segments of its recorder's run: the h
 * every segment reads with no corrupt record (a torn tail is allowed, and must be detected:
   ``torn_tail``, ``skipped_bytes``), and
 * the newest readable record is no older than the flush interval plus ``SLACK_S`` before the
-  kill (every record before the last flush is on disk);
+  kill (every record before the last flush is on disk), and
+* every segment, rebuilt as ``log recover`` does, opens in the mcap library's default reader
+  with its summary and gives every message the project's reader reads of it (``mcap_recovered``);
 
 and ``driving`` when the log holds DriveCommand records with a non-zero drive torque, the
 newest of them non-zero, and both the newest DriveCommand and the newest ``ImuSample`` (the
@@ -49,7 +51,7 @@ sys.path.insert(0, str(ROOT))
 
 from firmware_py.hil import SCENARIOS_DIR
 from firmware_py.onboard.recorder.format import HEADER, segment_files
-from firmware_py.onboard.recorder.reader import ReadStats, read_log, read_segment
+from firmware_py.onboard.recorder.reader import ReadStats, read_log, read_segment, rebuild_segment
 
 ROBOT = "f1"
 FLUSH_S = 0.1
@@ -156,14 +158,39 @@ def check_round(paths: list[Path], killed_us: int, flush_s: float = FLUSH_S, sla
 
     def fresh(key: str) -> bool:
         return age[key] is not None and age[key] <= bound
-    ok = stats.corrupt_records == 0 and fresh("record")
+    recovered = mcap_recovered(paths)
+    ok = stats.corrupt_records == 0 and fresh("record") and recovered["matches"]
     driving = (driving_commands > 0 and last_tau is not None and abs(last_tau) > TORQUE_EPS_N_M
                and fresh("command") and fresh("sensor"))
     return {"segments": len(paths), "records": records, "commands": commands, "driving_commands": driving_commands,
             "last_torque_n_m": last_tau, "sensor_records": sensors, "corrupt": stats.corrupt_records,
             "torn_tail": stats.torn_tail, "skipped_bytes": stats.skipped_bytes,
             "newest_record_age_s": age["record"], "newest_command_age_s": age["command"],
-            "newest_sensor_age_s": age["sensor"], "ok": ok, "driving": driving}
+            "newest_sensor_age_s": age["sensor"], "mcap_recovered": recovered, "ok": ok, "driving": driving}
+
+
+def mcap_recovered(paths: list[Path]) -> dict[str, Any]:
+    """The killed run's segments rebuilt (``log recover``) and read back with the mcap library's
+    default reader, CRCs checked, through their summary: ``matches`` when every one has its
+    summary and gives as many messages as the project's reader reads of the torn original."""
+    import io
+    from mcap.reader import make_reader
+    messages = ours = 0
+    matches = True
+    for path in paths:
+        data = path.read_bytes()
+        own = sum(1 for r in read_segment(path) if r.kind != HEADER)
+        rebuilt = rebuild_segment(data)
+        if rebuilt is None:
+            matches = False
+            continue
+        reader = make_reader(io.BytesIO(rebuilt), validate_crcs=True)
+        summary = reader.get_summary()
+        n = sum(1 for _ in reader.iter_messages())
+        matches = matches and summary is not None and n == own == summary.statistics.message_count
+        messages += n
+        ours += own
+    return {"messages": messages, "reader_messages": ours, "matches": matches}
 
 
 def one_round(i: int, alive_s: float, work: Path) -> dict[str, Any]:

@@ -260,10 +260,17 @@ def test_garbage_and_empty_segments_are_counted_not_raised(tmp_path):
     assert i["read"]["skipped_bytes"] == 400 and i["segments"]["count"] == 2
     assert i["first_t_us"] is None and i["duration_s"] is None
     assert "no records" in logtool.format_info(i)
-    with pytest.raises(logtool.NothingToPlot):                  # garbage: counted, and nothing to draw
+    assert "1 empty segment" in logtool.format_info(i)          # not [clean]
+    with pytest.raises(logtool.NothingToPlot, match="no readable record"):   # garbage: counted, nothing to draw
         logtool.plot(d, None, tmp_path / "plots")
-    assert len(logtool.export_csv(d, None, tmp_path / "csv")) == 2
-    assert logtool.export_tlog(d, None, tmp_path / "j.tlog")["frames_in"] == 0
+    for export in (lambda: logtool.export_csv(d, None, tmp_path / "csv"),
+                   lambda: logtool.export_tlog(d, None, tmp_path / "j.tlog"),
+                   lambda: logtool.export_raw(d, None, "mnav", tmp_path / "m.bin")):
+        with pytest.raises(logtool.LogToolError, match=r"no readable record \(1 damaged record\(s\) skipped, "
+                                                        r"1 empty segment"):
+            export()                                            # refused: an empty export would read as whole
+    assert not (tmp_path / "csv").exists() or not list((tmp_path / "csv").iterdir())
+    assert not (tmp_path / "j.tlog").exists() and not (tmp_path / "m.bin").exists()
 
 
 def test_a_fleet_folder_is_every_robot(run, tmp_path, capsys):
@@ -351,3 +358,157 @@ def test_a_version_1_log_converts_to_mcap(tmp_path, capsys):
     # converting into a folder that has that robot's MCAP log already is refused
     assert cli.main(["log", "convert", str(old), "--out", str(tmp_path / "new")]) == 2
     assert "already holds" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("case, payload, message", [
+    ("a header that is a list", b"[1, 2]", "is a JSON list, not an object"),
+    ("a header that is not JSON", b"{nope", "is not JSON"),
+])
+def test_log_convert_refuses_a_header_it_cannot_read_naming_the_file(tmp_path, capsys, case, payload, message):
+    from firmware_py.tools import cli
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "f1.00000.fwrec").write_bytes(_v1_record(0, "header", 100, payload) + _v1_record(1, "mnav", 150, b"\x01"))
+    assert cli.main(["log", "convert", str(old), "--out", str(tmp_path / "new")]) == 2, case
+    err = capsys.readouterr().err
+    assert message in err and "f1.00000.fwrec" in err and "Traceback" not in err, err
+    assert not (tmp_path / "new").exists() or not any((tmp_path / "new").iterdir())
+
+
+def test_log_convert_refuses_garbage_and_says_what_it_skipped(tmp_path, capsys):
+    from firmware_py.tools import cli
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "f1.00000.fwrec").write_bytes(bytes(range(256)) * 4)              # no record at all
+    assert cli.main(["log", "convert", str(old), "--out", str(tmp_path / "new")]) == 2
+    assert "no readable record" in capsys.readouterr().err
+    header = json.dumps({"format": 1, "robot": "f1", "segment": 0, "first_segment": 0, "unix_us": 0,
+                         "open_t_us": 100}).encode()
+    (old / "f1.00000.fwrec").write_bytes(_v1_record(0, "header", 100, header) + _v1_record(1, "mnav", 150, b"\x01")
+                                         + _v1_record(9, "mystery", 160, b"?") + b"\x00garbage"
+                                         + _v1_record(2, "pwm", 170, b"\xff"))
+    assert cli.main(["log", "convert", str(old), "--out", str(tmp_path / "new")]) == 0
+    out = capsys.readouterr().out
+    assert "f1: 2 records" in out and "1 record(s) of unknown kind 9 skipped" in out and "1 damaged record(s)" in out
+
+
+# --- indexed segments and their recovery ---------------------------------------------------
+
+
+def _mcap_default(data: bytes) -> tuple[object, int]:
+    """(summary, messages) of a segment through the mcap library's default reader, CRCs checked."""
+    import io
+    from mcap.reader import make_reader
+    reader = make_reader(io.BytesIO(data), validate_crcs=True)
+    summary = reader.get_summary()
+    return summary, sum(1 for _ in reader.iter_messages())
+
+
+def test_every_segment_opens_with_its_summary_in_the_mcap_library(run):
+    log, _ = run
+    for name in log_names(log):
+        for path in sorted(log.glob(f"{name}.*.mcap")):
+            summary, messages = _mcap_default(path.read_bytes())
+            ours = sum(1 for r in read_log(path) if r.kind != HEADER)
+            assert summary is not None and summary.chunk_indexes, path
+            assert messages == ours == summary.statistics.message_count > 0, path
+            assert "firmware_py.log" in {m.name for m in summary.metadata_indexes}, path
+
+
+def test_a_segment_cut_in_half_is_rebuilt_by_log_recover(leader_copy, tmp_path, capsys):
+    from firmware_py.tools.cli import main
+    chunks = _chunk_records(leader_copy)
+    whole, _ = direct_counts(leader_copy)
+    data = leader_copy.read_bytes()
+    leader_copy.write_bytes(data[:len(data) // 2])                 # a power cut
+    torn = [r for r in read_log(leader_copy) if r.kind != HEADER]
+    assert torn and len(torn) < sum(whole.values())
+    out = tmp_path / "recovered"
+    assert main(["log", "recover", str(leader_copy.parent), "--out", str(out), "--json", str(tmp_path / "r.json")]) == 0
+    assert "rebuilt" in capsys.readouterr().out
+    row, = json.loads((tmp_path / "r.json").read_text())
+    assert row["torn_tail"] and not row["was_whole"] and row["messages"] == len(torn)
+    rebuilt = out / leader_copy.name
+    summary, messages = _mcap_default(rebuilt.read_bytes())
+    assert summary is not None and messages == len(torn) == summary.statistics.message_count
+    again = [r for r in read_log(rebuilt) if r.kind != HEADER]
+    assert [(r.kind, r.t_us, r.name, r.payload) for r in again] == [(r.kind, r.t_us, r.name, r.payload) for r in torn]
+    assert logtool.info(rebuilt)["read"]["torn_tail"] is False
+    # a damaged chunk is left out and said
+    bad = bytearray(data)
+    victim = sorted(chunks)[len(chunks) // 2]
+    bad[victim + 200] ^= 0xFF
+    leader_copy.write_bytes(bytes(bad))
+    rows = logtool.recover(leader_copy, tmp_path / "recovered2")
+    assert rows[0]["corrupt_records"] == 1 and rows[0]["messages"] == sum(whole.values()) - whole[("header", "header")] - len(chunks[victim])
+    summary, messages = _mcap_default((tmp_path / "recovered2" / leader_copy.name).read_bytes())
+    assert messages == rows[0]["messages"]
+    # never over the source, never over a segment already there
+    with pytest.raises(logtool.LogToolError, match="own directory"):
+        logtool.recover(leader_copy.parent, leader_copy.parent)
+    with pytest.raises(logtool.LogToolError, match="already holds"):
+        logtool.recover(leader_copy, tmp_path / "recovered2")
+
+
+@pytest.mark.parametrize("cut", [False, True])
+def test_every_export_and_plot_says_what_it_left_out(leader_copy, tmp_path, capsys, cut):
+    from firmware_py.tools.cli import main
+    data = bytearray(leader_copy.read_bytes())
+    if cut:
+        data = data[:len(data) * 2 // 3]                        # a torn tail
+        said = "a torn tail"
+    else:
+        chunks = _chunk_records(leader_copy)
+        data[sorted(chunks)[len(chunks) // 2] + 200] ^= 0xFF    # one flipped byte
+        said = "1 damaged record(s) skipped"
+    leader_copy.write_bytes(bytes(data))
+    log = str(leader_copy)
+    for argv in (["log", "export", log, "--out", str(tmp_path / "csv")],
+                 ["log", "export", log, "--to", "tlog", "--out", str(tmp_path / "x.tlog")],
+                 ["log", "export", log, "--raw", "radio", "--out", str(tmp_path / "radio.bin")],
+                 ["log", "plot", log, "--out", str(tmp_path / "plots")]):
+        assert main(argv) == 0, argv
+        err = capsys.readouterr().err
+        assert f"leader: the log is damaged: {said}" in err, (argv, err)
+    assert main(["log", "info", log]) == 0 and "DAMAGED" in capsys.readouterr().out
+
+
+def test_truth_and_robot_logs_are_on_one_timeline(run):
+    """A robot's log and its truth log: the same instant of the robot's clock (``publish_time``)
+    at the same wall-clock ``log_time``, within a millisecond (its clock's drift over the run),
+    so Foxglove overlays the estimate and the truth."""
+    import io
+    from mcap.reader import make_reader
+    from firmware_py.hil.run.fullstack import SIM_EPOCH_UNIX_US
+    log, _ = run
+
+    def offsets(name: str) -> dict[int, int]:
+        out = {}
+        for path in sorted(log.glob(f"{name}.*.mcap")):
+            for _, _, m in make_reader(io.BytesIO(path.read_bytes())).iter_messages():
+                out[m.publish_time] = m.log_time - 1000 * (m.publish_time - 2**63)      # log_time - t_us, ns
+        return out
+    for robot in ROBOTS:
+        own, truth = offsets(robot), offsets(f"{robot}{TRUTH_SUFFIX}")
+        assert own and truth
+        spread = max(max(own.values()), max(truth.values())) - min(min(own.values()), min(truth.values()))
+        assert spread < 1_000_000, (robot, spread)           # < 1 ms between any two records' offsets
+        # and the wall clock is the run's: 2026-01-01 plus the run's time
+        t_first = next(m.log_time for path in sorted(log.glob(f"{robot}{TRUTH_SUFFIX}.*.mcap"))
+                       for _, _, m in make_reader(io.BytesIO(path.read_bytes())).iter_messages())
+        assert 0 <= t_first - SIM_EPOCH_UNIX_US * 1000 < 60 * 10**9, t_first
+
+
+def test_every_segment_holds_the_parameters_in_force_at_start(run):
+    """docs/logs.md: a firmware_py.parameters Metadata record, every parameter flattened."""
+    import io
+    from mcap.reader import make_reader
+    log, _ = run
+    path = sorted(log.glob("f1.*.mcap"))[0]
+    meta = {m.name: m.metadata for m in make_reader(io.BytesIO(path.read_bytes())).iter_metadata()}
+    params = meta["firmware_py.parameters"]
+    header = json.loads(meta["firmware_py.log"]["header"])
+    in_force = header["metadata"]["parameters"]
+    assert sorted(params) == sorted(in_force) and len(params) > 100
+    assert all(json.loads(params[k]) == v for k, v in in_force.items())
+    assert in_force["FOLL_SYSID"] == header["metadata"]["config"]["controller"]["follows_system_id"]

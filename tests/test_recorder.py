@@ -272,9 +272,10 @@ def test_rotation_at_the_size_bound(tmp_path):
         size = path.stat().st_size
         # the segment's start (header, metadata, every definition: up to its first chunk),
         # one flush past the bound (a tick's messages in a chunk, 49 bytes of chunk record),
-        # and the segment's end
+        # then the segment's end (DataEnd, its summary)
         start_bytes = seg[1].offset
-        assert size < rotate + tick_bytes + 49 + start_bytes + len(fmt.segment_end()), (path, size)
+        data_end = next(p for op, p, _ in _chunk_spans(path.read_bytes()) if op == 0x0F)   # DataEnd
+        assert data_end < rotate + tick_bytes + 49 + start_bytes, (path, data_end)
         if path != rec.paths[-1]:
             assert size >= rotate
         records += seg[1:]
@@ -287,12 +288,15 @@ def test_rotation_at_the_size_bound(tmp_path):
 
 def test_a_torn_tail_at_every_offset_of_the_last_chunk(tmp_path):
     """A crash mid-write: the file ends inside the last chunk or inside the segment's end
-    (DataEnd, Footer, magic); every record before the tear is read."""
+    (DataEnd, the summary, Footer, magic); every record before the tear is read."""
     rec = write_sample(tmp_path / "log")
     data = rec.paths[0].read_bytes()
     originals = list(read_segment(rec.paths[0]))
     last = originals[-1].offset                                 # the last chunk
-    end = len(data) - len(fmt.segment_end())                    # where the segment's end begins
+    spans = _chunk_spans(data)
+    end = next(p for op, p, _ in spans if op == 0x0F)           # where the segment's end begins (DataEnd)
+    footer_end = next(e for op, _, e in spans if op == 0x02)
+    boundaries = [p for _, p, _ in spans if p >= end] + [footer_end]
     cut_file = tmp_path / "cut.mcap"
     for cut in range(last, len(data)):
         cut_file.write_bytes(data[:cut])
@@ -301,10 +305,10 @@ def test_a_torn_tail_at_every_offset_of_the_last_chunk(tmp_path):
         if cut < end:
             assert body(got) == body(originals[:-1]), cut
             assert stats.torn_tail == (cut > last) and stats.skipped_bytes == cut - last, cut
-        else:                               # in the segment's end: DataEnd (13 bytes), Footer (29)
+        else:                               # in the segment's end: each of its records whole or torn
             assert body(got) == body(originals), cut
-            boundary = max(b for b in (end, end + 13, end + 42) if b <= cut)
-            torn = boundary < end + 42 and cut > boundary          # after the footer nothing is read
+            boundary = max(b for b in boundaries if b <= cut)
+            torn = boundary < footer_end and cut > boundary        # after the footer nothing is read
             assert stats.torn_tail == torn and stats.skipped_bytes == (cut - boundary if torn else 0), cut
         assert stats.corrupt_records == 0, cut
 

@@ -73,8 +73,11 @@ class MnavDriver:
                 self._pending.pop(0)
                 self.commands_sent += 1
                 self._next_command_us = t_us + int(codec.COMMAND_SPACING_S * 1e6)
-                if cmd == codec.CMD_CHANGE_BAUD and hasattr(self.transport, "reconfigure"):
-                    self.transport.reconfigure(self.run_baud)
+                if cmd == codec.CMD_CHANGE_BAUD:
+                    # the stream starts again at the new rate, whatever carries it (a serial port
+                    # follows it; a recorded stream or a socket has no baud to change)
+                    if hasattr(self.transport, "reconfigure"):
+                        self.transport.reconfigure(self.run_baud)
                     self.clock.restart()
         frames = self.decoder.split(self.transport.read())
         # bytes skipped before a frame: that many frames' worth lost in the stream

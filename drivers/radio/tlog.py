@@ -17,6 +17,8 @@ import struct
 from pathlib import Path
 
 _STAMP = struct.Struct(">Q")
+# a robot's tlog per port: what its modem sent and received, and its base-station link apart
+TLOG_SUFFIXES = {"radio": ".tlog", "gcs": ".gcs.tlog"}
 LINK_SENT = 3           # MAVProxy's convention: the low 2 bits of the time say which link
 LINK_RECEIVED = 0
 

@@ -36,7 +36,7 @@ from firmware_py.drivers.encoder.speed import SpeedEstimator
 from firmware_py.drivers.mnav.driver import DEFAULT_SEQUENCE, MnavDriver
 from firmware_py.drivers.pwm.actuator import ActuatorMap, ActuatorOutput
 from firmware_py.drivers.radio.mavlink import MAV
-from firmware_py.drivers.radio.tlog import TlogWriter
+from firmware_py.drivers.radio.tlog import TLOG_SUFFIXES, TlogWriter
 from firmware_py.drivers.transport import Transport, open_transport
 from firmware_py.estimator.actuator_id import ActuatorEstimate, ActuatorIdConfig, ActuatorIdentifier
 from firmware_py.estimator.nav_filter import NavFilter, extrapolate
@@ -47,6 +47,7 @@ from firmware_py.onboard.config import RobotConfig
 from firmware_py.onboard.loop import Loop, Samples, Task, apply_realtime, percentile
 from firmware_py.kernel.messages import DriveCommand, GpsFix, ImuSample, RcInput
 from firmware_py.onboard.modes import DeviceHealth
+from firmware_py.onboard import robot_params
 from firmware_py.onboard.robot import Robot
 
 EVENTS_KEPT = 200               # the last transitions and notes, for the summary
@@ -149,16 +150,21 @@ class Runtime:
         self.notes: list[str] = []
         self.events: deque[tuple[int, int, str]] = deque(maxlen=EVENTS_KEPT)   # (t_us, severity, text)
         self.recorder = None
+        spec = config.robot_spec()
+        params = robot_params.load_params(spec)    # the defaults and the file's overrides: the robot's
         if config.recorder.enabled:
             from firmware_py.onboard.recorder.writer import Recorder
             r = config.recorder
+            # the parameters in force at start: the log's firmware_py.parameters record, what a
+            # third-party tool shows
+            params_at_start = params.values()
             self.recorder = Recorder(r.directory, config.robot.name, flush_interval_s=r.flush_interval_s,
                                      fsync_interval_s=r.fsync_interval_s, rotate_bytes=int(r.rotate_mb * 2 ** 20),
                                      # the wall and own clocks, together, at the loop's start
                                      unix_us=self.wall_us() + self.started_us - clock.now_us(), t_us=self.started_us,
                                      metadata={"source": config.source, "config": config.raw,
-                                                                      "loop_t0_us": self.started_us,
-                                                                      **(recorder_metadata or {})})
+                                               "parameters": params_at_start, "loop_t0_us": self.started_us,
+                                               **(recorder_metadata or {})})
         d = config.devices
 
         def port(name: str, url: str) -> RecordedTransport:
@@ -176,8 +182,10 @@ class Runtime:
         ports = {"radio": port("radio", d.radio)}
         if d.gcs:
             ports["gcs"] = port("gcs", d.gcs)
-        tlog = TlogWriter(Path(config.link.tlog_dir) / f"{config.robot.name}.tlog") if config.link.tlog_dir else None
-        self.robot = Robot(config.robot_spec(), ports, tlog)
+        # what the modem sent and received, NAME.tlog; the base station's link apart, NAME.gcs.tlog
+        tlogs = {port: TlogWriter(Path(config.link.tlog_dir) / f"{config.robot.name}{TLOG_SUFFIXES[port]}")
+                 for port in ports} if config.link.tlog_dir else {}
+        self.robot = Robot(spec, ports, tlogs, params)
         self.robot.on_event = self._on_event
         if self.recorder is not None:             # what the parameters were at start (the file's overrides)
             self.recorder.event(self.started_us, "runtime_start", loop_t0_us=self.started_us,

@@ -121,6 +121,13 @@ def _records(directory: Path, robot: str, stats: ReadStats) -> Iterator[Record]:
         raise LogToolError(f"{directory}: cannot read the log of {robot!r}: {e.strerror or e}") from e
 
 
+def _readable(directory: Path, robot: str, stats: ReadStats, error: type[LogToolError] | None = None) -> None:
+    """Refuse a log of which nothing could be read (an export of it would be empty)."""
+    if stats.records == 0:
+        raise (error or LogToolError)(f"{directory}: the log of {robot!r} has no readable record"
+                           + (f" ({stats.damage()})" if stats.damaged else ""))
+
+
 def _json(rec: Record) -> Any:
     """The record's JSON payload, or None if it is not JSON (counted by the callers)."""
     try:
@@ -262,6 +269,8 @@ def format_info(d: dict[str, Any]) -> str:
     lines.append(f"metadata   {', '.join(d['metadata_keys']) or '-'}")
     r = d["read"]
     health = "clean" if not (r["corrupt_records"] or r["skipped_bytes"] or r["torn_tail"]) else "DAMAGED"
+    if r.get("empty_segments"):
+        health += f"; {r['empty_segments']} empty segment(s)"
     lines.append(f"read       {r['records']} records, {r['corrupt_records']} corrupt, "
                  f"{r['skipped_bytes']} bytes skipped, torn tail: {'yes' if r['torn_tail'] else 'no'}  [{health}]")
     if d["bad_payloads"]:
@@ -385,7 +394,8 @@ def _topic_row(payload: Any) -> dict[str, Any]:
     return out
 
 
-def export_csv(path: str | os.PathLike[str], robot: str | None, out_dir: str | os.PathLike[str]) -> list[Path]:
+def export_csv(path: str | os.PathLike[str], robot: str | None, out_dir: str | os.PathLike[str],
+               stats: ReadStats | None = None) -> list[Path]:
     """Write the log as CSV files into ``out_dir``; returns their paths (topics in name order,
     then ``events.csv`` and ``raw.csv``).
 
@@ -407,7 +417,7 @@ def export_csv(path: str | os.PathLike[str], robot: str | None, out_dir: str | o
     """
     directory, robot = resolve(path, robot)
     columns: dict[str, dict[str, dict[str, None]]] = {}     # topic -> field -> ordered columns
-    stats = ReadStats()
+    stats = ReadStats() if stats is None else stats
     for rec in _records(directory, robot, stats):
         if rec.kind == TOPIC:
             payload = _json(rec)
@@ -419,6 +429,7 @@ def export_csv(path: str | os.PathLike[str], robot: str | None, out_dir: str | o
                 _flatten("msg.t_us" if field == "t_us" else str(field), value, cells)
                 fields.setdefault(field, {}).update(dict.fromkeys(cells))
     n_records = stats.records
+    _readable(directory, robot, stats)
     with _outputs(out_dir) as outs:
         taken = {"events.csv", "raw.csv"}
         writers: dict[str, csv.DictWriter] = {}
@@ -451,7 +462,7 @@ def export_csv(path: str | os.PathLike[str], robot: str | None, out_dir: str | o
 
 
 def export_tlog(path: str | os.PathLike[str], robot: str | None, out_file: str | os.PathLike[str],
-                ports: tuple[str, ...] = TLOG_PORTS) -> dict[str, Any]:
+                ports: tuple[str, ...] = TLOG_PORTS, stats: ReadStats | None = None) -> dict[str, Any]:
     """Write the MAVLink frames of ``ports`` (both directions) as a telemetry log.
 
     Each port and direction has its own decoder (a frame split across reads is joined; a new
@@ -473,7 +484,7 @@ def export_tlog(path: str | os.PathLike[str], robot: str | None, out_file: str |
     clock = _WallClock()
     codecs: dict[tuple[str, str], MavCodec] = {}
     seen_run = False
-    stats = ReadStats()
+    stats = ReadStats() if stats is None else stats
     with _outputs(out.parent) as outs:
         writer = TlogWriter(outs.temp_path(out.name))
         try:
@@ -500,6 +511,7 @@ def export_tlog(path: str | os.PathLike[str], robot: str | None, out_file: str |
                     messages[direction][msg.get_type()] += 1
         finally:
             writer.close()
+        _readable(directory, robot, stats)
         outs.commit()
     counts["unframed_bytes"] = counts["bytes_in"] + counts["bytes_out"] - framed
     counts["messages_in"] = dict(sorted(messages["in"].items()))
@@ -513,13 +525,13 @@ def export_tlog(path: str | os.PathLike[str], robot: str | None, out_file: str |
 
 
 def export_raw(path: str | os.PathLike[str], robot: str | None, port: str, out_file: str | os.PathLike[str],
-               direction: str = "in") -> int:
+               direction: str = "in", stats: ReadStats | None = None) -> int:
     """The bytes of one port in one direction (``in``: what the device sent the robot, what
     ``dump --device`` decodes; ``out``: what the robot sent it), in the order recorded, as one
     file. Returns the byte count; refused if the log has no such port."""
     directory, robot = resolve(path, robot)
     kind = RAW_IN if direction == "in" else RAW_OUT
-    stats = ReadStats()
+    stats = ReadStats() if stats is None else stats
     ports: set[str] = set()
     with _outputs(Path(out_file).parent) as outs:
         n = 0
@@ -530,6 +542,7 @@ def export_raw(path: str | os.PathLike[str], robot: str | None, port: str, out_f
                     if rec.kind == kind and rec.name == port:
                         fh.write(rec.payload)
                         n += len(rec.payload)
+        _readable(directory, robot, stats)
         if port not in ports:
             outs.discard()
             raise LogToolError(f"{directory}: robot {robot!r} recorded no port {port!r} "
@@ -551,7 +564,7 @@ _PLOTTED = {"VehicleState": ("x_m", "y_m", "speed_mps"), "LeaderState": ("x_m", 
             TRUTH: ("x_m", "y_m", "speed_mps")}
 
 
-def _plot_data(directory: Path, robot: str) -> tuple[dict[str, dict[str, list[float]]], list[float], str | None]:
+def _plot_data(directory: Path, robot: str, stats: ReadStats) -> tuple[dict[str, dict[str, list[float]]], list[float], str | None]:
     """Per plotted topic, its time (``t_s``, from the log's first record) and fields; the
     event times; the scenario name."""
     data: dict[str, dict[str, list[float]]] = {}
@@ -559,7 +572,7 @@ def _plot_data(directory: Path, robot: str) -> tuple[dict[str, dict[str, list[fl
     events: list[int] = []
     first: int | None = None
     scenario = None
-    for rec in _records(directory, robot, ReadStats()):
+    for rec in _records(directory, robot, stats):
         first = rec.t_us if first is None else min(first, rec.t_us)
         if rec.kind == HEADER and scenario is None:
             h = _json(rec)
@@ -588,7 +601,8 @@ def _finite(*series: list[float]) -> bool:
     return any(math.isfinite(v) for s in series for v in s)
 
 
-def plot(path: str | os.PathLike[str], robot: str | None, out_dir: str | os.PathLike[str]) -> list[Path]:
+def plot(path: str | os.PathLike[str], robot: str | None, out_dir: str | os.PathLike[str],
+         stats: ReadStats | None = None) -> list[Path]:
     """Write ``<robot>_track.png`` (the estimated x/y, VehicleState, and the followed robot's
     LeaderState when recorded), ``<robot>_commands.png`` (drive torque and steering command
     against time, events as vertical lines) and ``<robot>_speed.png`` (the estimated speed,
@@ -602,7 +616,9 @@ def plot(path: str | os.PathLike[str], robot: str | None, out_dir: str | os.Path
     from matplotlib.figure import Figure
 
     directory, robot = resolve(path, robot)
-    data, events, scenario = _plot_data(directory, robot)
+    stats = ReadStats() if stats is None else stats
+    data, events, scenario = _plot_data(directory, robot, stats)
+    _readable(directory, robot, stats, NothingToPlot)
     title = robot + (f" - {scenario}" if scenario else "")
     figures: list[tuple[str, Figure]] = []
 
@@ -687,12 +703,16 @@ def plot(path: str | os.PathLike[str], robot: str | None, out_dir: str | os.Path
     return written
 
 
-def convert(src: str | os.PathLike[str], out_dir: str | os.PathLike[str]) -> dict[str, dict[str, int]]:
+def convert(src: str | os.PathLike[str], out_dir: str | os.PathLike[str]) -> dict[str, dict[str, Any]]:
     """Every robot's log in ``src`` written before the recorder moved to MCAP (version-1
     ``NAME.NNNNN.fwrec`` segments) as an MCAP log in ``out_dir``: each run (the segments from
     one header whose ``first_segment`` is itself) a recorder's run with its header's clocks and
     metadata, every record with its time. Topics of ``firmware_py.kernel.messages`` keep their
-    schemas; others are written from their JSON. Counts per robot: records, damaged ones."""
+    schemas; others are written from their JSON. Counts per robot: ``records`` written,
+    ``corrupt_records`` (damaged, torn or unreadable: skipped), ``skipped_bytes``,
+    ``unknown_kinds`` (records of a kind the format does not define: skipped, by kind),
+    ``runs``. A header that is not a JSON object is refused, naming its file and offset; a
+    log with no readable record is refused (nothing would be written)."""
     from firmware_py.onboard.recorder import legacy
     from firmware_py.onboard.recorder.writer import Recorder
     src = Path(src)
@@ -704,14 +724,42 @@ def convert(src: str | os.PathLike[str], out_dir: str | os.PathLike[str]) -> dic
     out = Path(out_dir)
     if out.is_dir() and any(n in log_names(out) for n in logs):
         raise LogToolError(f"{out}: already holds an MCAP log of {', '.join(n for n in logs if n in log_names(out))}")
-    counts: dict[str, dict[str, int]] = {}
+    # read everything first: a log that cannot convert writes nothing
+    parsed: dict[str, list[tuple[Path, list[Any], Any]]] = {}
     for robot, files in logs.items():
-        c = counts[robot] = {"records": 0, "corrupt_records": 0, "runs": 0}
+        parsed[robot] = []
+        for path in files:
+            stats = legacy.LegacyStats()
+            try:
+                records = list(legacy.parse_segment(path.read_bytes(), stats))
+            except OSError as e:
+                raise LogToolError(f"{path}: cannot read: {e.strerror or e}") from e
+            for r in records:
+                if r.kind == HEADER:
+                    try:
+                        h = json.loads(r.payload)
+                    except (ValueError, UnicodeDecodeError) as e:
+                        raise LogToolError(f"{path}: the header record at t_us {r.t_us} is not JSON ({e})") from None
+                    if not isinstance(h, dict):
+                        raise LogToolError(f"{path}: the header record at t_us {r.t_us} is a JSON "
+                                           f"{type(h).__name__}, not an object")
+            parsed[robot].append((path, records, stats))
+        if not any(r.kind != HEADER for _, records, _ in parsed[robot] for r in records):
+            damaged = sum(st.corrupt_records + int(st.torn_tail) for _, _, st in parsed[robot])
+            raise LogToolError(f"{src}: the version-1 log of {robot!r} has no readable record "
+                               f"({damaged} damaged, {sum(st.skipped_bytes for _, _, st in parsed[robot])} bytes "
+                               f"skipped): nothing to convert")
+    known = {HEADER, RAW_IN, RAW_OUT, TOPIC, EVENT}
+    counts: dict[str, dict[str, Any]] = {}
+    for robot, segs in parsed.items():
+        c = counts[robot] = {"records": 0, "corrupt_records": 0, "skipped_bytes": 0, "unknown_kinds": {}, "runs": 0}
         rec: Recorder | None = None
         try:
-            for path in files:
-                stats = legacy.LegacyStats()
-                for r in legacy.parse_segment(path.read_bytes(), stats):
+            for path, records, stats in segs:
+                for r in records:
+                    if r.kind not in known:
+                        c["unknown_kinds"][str(r.kind)] = c["unknown_kinds"].get(str(r.kind), 0) + 1
+                        continue
                     if r.kind == HEADER:
                         h = json.loads(r.payload)
                         if rec is None or h.get("first_segment") == h.get("segment"):
@@ -724,7 +772,6 @@ def convert(src: str | os.PathLike[str], out_dir: str | os.PathLike[str]) -> dic
                     if rec is None:             # records before any header: a run of their own
                         rec = Recorder(out, robot, t_us=r.t_us, flush_interval_s=1.0, fsync_interval_s=None)
                         c["runs"] += 1
-                    c["records"] += 1
                     if r.kind == RAW_IN:
                         rec.raw_in(r.t_us, r.name, r.payload)
                     elif r.kind == RAW_OUT:
@@ -735,15 +782,71 @@ def convert(src: str | os.PathLike[str], out_dir: str | os.PathLike[str]) -> dic
                             rec.topic(r.t_us, msg)
                         else:
                             rec.topic_json(r.t_us, r.name, r.payload)
-                    elif r.kind == EVENT:
-                        fields = json.loads(r.payload)
+                    else:
+                        try:
+                            fields = json.loads(r.payload)
+                        except (ValueError, UnicodeDecodeError):
+                            c["corrupt_records"] += 1       # an event whose fields are not JSON: skipped
+                            continue
                         rec.event(r.t_us, r.name, **(fields if isinstance(fields, dict) else {"value": fields}))
+                    c["records"] += 1
                     rec.poll(r.t_us)
                 c["corrupt_records"] += stats.corrupt_records + int(stats.torn_tail)
-        except OSError as e:
-            raise LogToolError(f"{out}: cannot write the converted log of {robot!r}: {e.strerror or e}") from e
+                c["skipped_bytes"] += stats.skipped_bytes
+        except (OSError, ValueError, TypeError) as e:
+            raise LogToolError(f"{out}: cannot write the converted log of {robot!r}: {getattr(e, 'strerror', None) or e}") from e
         finally:
             if rec is not None:
                 rec.close()
     return counts
 
+
+def recover(src: str | os.PathLike[str], out_dir: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    """Every segment of the log at ``src`` (a directory: every robot's; or one segment file)
+    rebuilt whole and indexed in ``out_dir`` under its own name (as ``mcap recover`` does):
+    each complete record kept byte for byte up to a tear, a damaged chunk left out, a new end
+    with the summary written (``reader.rebuild_segment``). One row per segment: its name, the
+    messages kept, the damaged records and bytes left out, whether its tail was torn, whether it
+    was already whole (a clean end with its summary). The source is never written."""
+    from firmware_py.onboard.recorder.reader import rebuild_segment
+    src = Path(src)
+    if src.is_dir():
+        files = [p for name in log_names(src) for _, p in segment_files(src, name)]
+        if not files:
+            raise LogToolError(f"{src}: no recorder segment here (NAME.NNNNN{SUFFIX})")
+    elif src.is_file():
+        if segment_name(src) is None:
+            raise LogToolError(f"{src}: not a recorder segment (NAME.NNNNN{SUFFIX})")
+        files = [src]
+    else:
+        raise LogToolError(f"no recorder log at {src}")
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise LogToolError(f"{out}: not a directory")
+    if out.resolve() == (src if src.is_dir() else src.parent).resolve():
+        raise LogToolError(f"{out}: the log's own directory (recover writes its segments elsewhere)")
+    taken = [p.name for p in files if (out / p.name).exists()]
+    if taken:
+        raise LogToolError(f"{out}: already holds {', '.join(taken[:3])}{' ...' if len(taken) > 3 else ''}")
+    rows = []
+    for path in files:
+        data = path.read_bytes()
+        stats = ReadStats()
+        rebuilt = rebuild_segment(data, stats)
+        row = {"segment": path.name, "messages": stats.records, "corrupt_records": stats.corrupt_records,
+               "skipped_bytes": stats.skipped_bytes, "torn_tail": stats.torn_tail, "written": rebuilt is not None,
+               "was_whole": rebuilt is not None and _has_summary(data)}
+        if rebuilt is not None:
+            with _outputs(out) as outs:
+                outs.open(path.name, "wb").write(rebuilt)
+                outs.commit()
+        rows.append(row)
+    return rows
+
+
+def _has_summary(data: bytes) -> bool:
+    """Whether a segment ends cleanly with a Footer that points at a summary."""
+    from firmware_py.onboard.recorder.format import MAGIC
+    if len(data) < 37 or data[-8:] != MAGIC or data[-37] != 0x02:
+        return False
+    return int.from_bytes(data[-28:-20], "little") != 0

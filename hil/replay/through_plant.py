@@ -296,7 +296,8 @@ def _decode_streams(log: Log, itow_bytes: int = 2):
     return samples, reads
 
 
-def recorded_truth(log: Log, robot: str | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]] | None:
+def recorded_truth(log: Log, robot: str | None = None,
+                   stats: ReadStats | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]] | None:
     """``robot``'s truth (default the log's): the log's own ``Truth`` topic (the importers'),
     or the real-time HIL's ``ROBOT.truth`` log beside it, with that log's metadata (the
     world's plant and actuators); None when there is none (a real robot's log)."""
@@ -317,7 +318,7 @@ def recorded_truth(log: Log, robot: str | None = None) -> tuple[list[dict[str, A
     meta: dict[str, Any] = {}
     header: dict[str, Any] = {}
     truth = []
-    for rec in read_log(log.directory, f"{robot}{TRUTH_SUFFIX}", ReadStats()):
+    for rec in read_log(log.directory, f"{robot}{TRUTH_SUFFIX}", ReadStats() if stats is None else stats):
         if rec.kind == HEADER:
             header = rec.json().get("metadata") or {}
         elif rec.kind == TOPIC and rec.name.rsplit(".", 1)[-1] == "Truth":
@@ -357,8 +358,32 @@ class LeaderTruth:
         return self.track.pose_at(float(np.interp(t_us, self.own_t, self.own_world)))
 
 
+class DamagedLog(ReplayError):
+    """A log whose damage (a record or chunk left out, not only a torn tail) would change what
+    the replay through the plant finds (the command line's exit status 4)."""
+
+    exit_status = 4
+
+
+def damage_of(log: Log, truth_stats: ReadStats) -> dict[str, Any]:
+    """What the reader left out of the robot's log and of its truth log."""
+    return {"log": {**log.stats.as_dict(), "damage": log.stats.damage()},
+            "truth": {**truth_stats.as_dict(), "damage": truth_stats.damage()}}
+
+
+def _check_damage(log: Log, truth_stats: ReadStats, accept: bool) -> None:
+    """Refuse (``DamagedLog``) a log with records left out in its middle: the replay would run
+    on data with a gap and print figures as if it were whole. A torn tail only shortens it."""
+    gaps = [f"{what}: {st.damage()}" for what, st in ((f"{log.robot}'s log", log.stats),
+                                                       (f"{log.robot}'s truth log", truth_stats))
+            if st.corrupt_records or st.empty_segments]
+    if gaps and not accept:
+        raise DamagedLog(f"{'; '.join(gaps)}: the replay would run on data with gaps; "
+                         "`log recover` shows what is left, --accept-damage replays it anyway")
+
+
 def run(log: Log, controller: str | None = None, overrides: dict[str, float] | None = None,
-        key_file: str | None = None) -> dict[str, Any]:
+        key_file: str | None = None, accept_damage: bool = False) -> dict[str, Any]:
     from firmware_py.onboard.runtime import Runtime
     raw = copy.deepcopy(log.config_raw)
     if raw.get("robot", {}).get("role", "follower") != "follower":
@@ -371,7 +396,10 @@ def run(log: Log, controller: str | None = None, overrides: dict[str, float] | N
     if "VehicleState" not in log.topics:
         raise ReplayError(f"{log.robot}: the log holds no own estimates (VehicleState topics)")
     est = Track.from_estimates(log.topics["VehicleState"])
-    truth = recorded_truth(log)
+    truth_stats = ReadStats()
+    truth = recorded_truth(log, stats=truth_stats)
+    _check_damage(log, truth_stats, accept_damage)
+    damage = {"log_damage": damage_of(log, truth_stats)}
     ref = Track.from_truth(truth[0]) if truth is not None else est
     world = truth[1].get("world", {}) if truth is not None else {}
     v = cfg.vehicle
@@ -461,12 +489,17 @@ def run(log: Log, controller: str | None = None, overrides: dict[str, float] | N
                     acting.push(t_prev, cmd.tau_drive_n_m, cmd.steer_cmd_rad)
                     last_cmd[0] = acting.acting(t_prev)
                     s0 = s1 = plant.history[-1]
-                    for a_us, b_us, tau, u in acting.pieces(t_prev, t_next):
-                        n = max(1, int(round((b_us - a_us) * 1e-6 / PLANT_STEP_S)))
-                        s1 = plant_model.integrate(s1, tau, u, params, (b_us - a_us) * 1e-6 / n, n)
-                    if not all(math.isfinite(c) for c in s1) or abs(s1[3]) > 50.0:
-                        return _result(log, runtime, trace, commands, time.perf_counter() - wall0,
-                                       aborted={"t_s": (t - t_plant) * 1e-6, "reason": "the simulated plant ran away"},
+                    failed = None
+                    try:
+                        for a_us, b_us, tau, u in acting.pieces(t_prev, t_next):
+                            n = max(1, int(round((b_us - a_us) * 1e-6 / PLANT_STEP_S)))
+                            s1 = plant_model.integrate(s1, tau, u, params, (b_us - a_us) * 1e-6 / n, n)
+                    except (ValueError, OverflowError, ZeroDivisionError) as exc:     # its arithmetic failed
+                        failed = f" ({exc})"
+                    if failed is not None or not all(math.isfinite(c) for c in s1) or abs(s1[3]) > 50.0:
+                        return damage | _result(log, runtime, trace, commands, time.perf_counter() - wall0,
+                                       aborted={"t_s": (t - t_plant) * 1e-6,
+                                                "reason": f"the simulated plant ran away{failed or ''}"},
                                        controller=cfg.controller.name, devices=devices, ref=ref, leader_truth=leader_truth)
                     plant.history_d.append(plant.history_d[-1] + 0.5 * (s0[3] + s1[3]) * (t_next - t_prev) * 1e-6)
                     plant.history_t.append(t_next)
@@ -510,7 +543,7 @@ def run(log: Log, controller: str | None = None, overrides: dict[str, float] | N
                         trace["truth_dx"].append(own[0] - tx)
                         trace["truth_dy"].append(own[1] - ty)
                         trace["truth_dth"].append(wrap_angle(own[2] - tth))
-        return _result(log, runtime, trace, commands, time.perf_counter() - wall0, None, cfg.controller.name, devices,
+        return damage | _result(log, runtime, trace, commands, time.perf_counter() - wall0, None, cfg.controller.name, devices,
                        ref=ref, leader_truth=leader_truth)
     finally:
         sims.close()

@@ -170,14 +170,16 @@ class Fleet:
         self._record_dir = record_dir
         self._truth: dict[str, Recorder] = {}
 
-    def record_truth(self, t_us: int, states: dict[str, tuple], local_us: dict[str, int]) -> None:
+    def record_truth(self, t_us: int, states: dict[str, tuple], local_us: dict[str, int], unix_us: int) -> None:
         """With a record directory: each robot's truth at the plant tick ``t_us``, a ``Truth``
         topic (pose, speed, steering, ``t_us`` as the world's time and what the devices sensed
         of the plant's motion at ``t_us``: after ``sense``) stamped ``local_us``,
         the tick's instant on that robot's clock (the clock its log is on), into
         ``NAME.truth`` beside its log. Its metadata: the world's plant and this robot's ESC
         and servo as they are. A replay of the robot's log is scored against it and rebuilds
-        that world (``firmware_py.hil.replay.through_plant``)."""
+        that world (``firmware_py.hil.replay.through_plant``). ``unix_us``: the tick's instant
+        on the run's wall clock, the one the robots' logs are on (each truth log's ``log_time``
+        from it: truth and estimate on one timeline)."""
         if self._record_dir is None:
             return
         for name, state in states.items():
@@ -191,7 +193,7 @@ class Fleet:
                          "gps_latency_s": body.gps_latency_s,
                          "actuator_errors": dataclasses.asdict(self.devices[name].actuators.errors)}
                 rec = self._truth[name] = Recorder(self._record_dir, f"{name}{TRUTH_SUFFIX}", flush_interval_s=1.0,
-                                                   fsync_interval_s=None, t_us=t,
+                                                   fsync_interval_s=None, t_us=t, unix_us=unix_us,
                                                    metadata={"truth_of": name, "world": world})
             rec.topic(t, Truth(t, x, y, heading, speed, t_us, steer, felt.accel_mps2, felt.yaw_rate_radps,
                                felt.yaw_accel_radps2, state[6] if len(state) > 6 else 0.0))
@@ -395,7 +397,8 @@ class FullStack(OneProcessStack):
         self.clock.set_us(t_us)
         fleet, devices = self.fleet, self.fleet.devices
         fleet.sense(t_us, tick.states, tick.rates, self._lever_m)
-        fleet.record_truth(t_us, tick.states, {n: c.local_us(t_us) for n, c in self.clocks.items()})
+        fleet.record_truth(t_us, tick.states, {n: c.local_us(t_us) for n, c in self.clocks.items()},
+                           SIM_EPOCH_UNIX_US + t_us)
         self._motion = {n: (t_us, tick.states[n][3], tick.rates[n][3]) for n in tick.states}
         faults = None if self.faults is None else self.faults.injector
         if faults is not None:

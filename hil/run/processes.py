@@ -335,7 +335,10 @@ class ProcessStack:
                 dev.encoder.epoch_us = self._epoch_us
         self.fleet.sense(t_us, states, rates, self._lever_m)
         self._motion = {n: (t_us, states[n][3], rates[n][3]) for n in states}
-        self.fleet.record_truth(t_us, states, {n: c.local_us(self._epoch_us + t_us) for n, c in self.clocks.items()})
+        # the tick on the host's wall clock (the robots' processes log on it)
+        unix_us = time.time_ns() // 1000 - (time.monotonic_ns() // 1000 - self._epoch_us - t_us)
+        self.fleet.record_truth(t_us, states, {n: c.local_us(self._epoch_us + t_us) for n, c in self.clocks.items()},
+                                unix_us)
         self.pump()
         return self.fleet.plant_inputs(t_us)
 

@@ -45,7 +45,7 @@ from firmware_py.controllers.api import FollowerParams
 from firmware_py.controllers.geometry import desired_pose, formation_errors, rear_point
 from firmware_py.kernel.angles import wrap_angle
 from firmware_py.estimator import leader_predictor
-from firmware_py.drivers.radio.tlog import TlogWriter
+from firmware_py.drivers.radio.tlog import TLOG_SUFFIXES, TlogWriter
 from firmware_py.kernel.messages import FormationSetpoint, LeaderState, VehicleState
 from firmware_py.onboard.robot import Robot, RobotSpec
 from firmware_py.hil.world import plant as plant_model
@@ -226,8 +226,9 @@ class TruthStack(OneProcessStack):
                 ports["radio"] = self.network.port(spec.name)
             if self._bridge is not None:
                 ports["gcs"] = self._bridge.port(spec.name)
-            tlog = TlogWriter(Path(tlog_dir) / f"{spec.name}.tlog") if tlog_dir is not None else None
-            self.robots[spec.name] = Robot(spec, ports, tlog)
+            tlogs = {port: TlogWriter(Path(tlog_dir) / f"{spec.name}{TLOG_SUFFIXES[port]}")
+                     for port in ports} if tlog_dir is not None else {}
+            self.robots[spec.name] = Robot(spec, ports, tlogs)
 
 
     def prepare(self, tick: Tick) -> RadioNetwork | None:

@@ -4,7 +4,8 @@ what goes out. What the messages mean to the robot is the application's (the rob
 
 In (``receive``): every port is read and every frame decoded (one codec per port each way:
 framing buffers, sequence numbers and signing are per link), written to the tlog, and
-dispatched:
+dispatched (each port's frames, both ways, into that port's tlog when it has one: the radio's
+apart from the base station's link):
 
 | message | from | goes to |
 |---|---|---|
@@ -93,13 +94,13 @@ class LinkSession:
     def __init__(self, system_id: int, ports: dict[str, Transport], params: ParamRegistry, *,
                  origin: tuple[float, float, float], length_m: float, lever_m: float,
                  signing_key: bytes | None = None, telemetry: tm.TelemetryRates = tm.TelemetryRates(),
-                 tlog: TlogWriter | None = None, persist: Callable[[], None] | None = None,
+                 tlogs: dict[str, TlogWriter] | None = None, persist: Callable[[], None] | None = None,
                  time_sync_config: time_sync.TimeSyncConfig = time_sync.TimeSyncConfig()) -> None:
         self.system_id = system_id
         self.ports = dict(ports)
         self.origin = origin
         self.lever_m = lever_m
-        self.tlog = tlog
+        self.tlogs = {name: w for name, w in (tlogs or {}).items() if name in self.ports}   # a tlog per port
         self.encoders = {name: MavCodec(system_id, key=signing_key) for name in self.ports}
         self.decoders = {name: MavCodec(system_id, key=signing_key) for name in self.ports}
         self.param_protocol = ParamProtocol(params, system_id, persist=persist)
@@ -127,9 +128,10 @@ class LinkSession:
                 continue
             decoder = self.decoders[name]
             decoder.set_time(unix_us)
+            tlog = self.tlogs.get(name)
             for msg in decoder.feed(data, t_us):
-                if self.tlog is not None:
-                    self.tlog.write(unix_us, bytes(msg.get_msgbuf()))
+                if tlog is not None:
+                    tlog.write(unix_us, bytes(msg.get_msgbuf()))
                 self._dispatch(name, msg, t_us, unix_us, app)
 
     def _dispatch(self, port: str, msg, t_us: int, unix_us: int, app: Application) -> None:
@@ -268,10 +270,11 @@ class LinkSession:
             self.unencodable[msg.get_type()] = self.unencodable.get(msg.get_type(), 0) + 1
             return
         self.ports[port].write(frame)
-        if self.tlog is not None:
-            self.tlog.write(unix_us, frame)
+        tlog = self.tlogs.get(port)
+        if tlog is not None:
+            tlog.write(unix_us, frame)
 
     def close(self) -> None:
-        """Close the tlog (the ports are their opener's)."""
-        if self.tlog is not None:
-            self.tlog.close()
+        """Close the tlogs (the ports are their opener's)."""
+        for tlog in self.tlogs.values():
+            tlog.close()

@@ -26,8 +26,12 @@ Magic; a Header record (profile ``firmware_py``); Metadata records:
 then the Schema and Channel records of every channel known so far (again in each segment),
 and one Chunk per flush (uncompressed, its CRC-32 set: a damaged chunk is detected and
 skipped), the Schema and Channel records of channels first used in that flush just before
-it. A segment closed cleanly ends with DataEnd, a Footer without a summary section and the
-magic; a crash leaves it without them: readers read it as a stream up to the tear.
+it. A segment closed cleanly (rotated or at the recorder's close) ends with DataEnd, the
+summary (every Schema and Channel again, a ChunkIndex per chunk, a MetadataIndex per Metadata
+record, the Statistics, their SummaryOffsets), a Footer pointing at it with its CRC, and the
+magic: an indexed MCAP file that any reader seeks in. A crash leaves it without them: readers
+read it as a stream up to the tear, and ``reader.rebuild_segment`` (``log recover``) writes it
+again whole and indexed.
 
 Channels (the channel's metadata ``firmware_py.kind`` and ``firmware_py.name`` say which),
 each under ``/NAME`` (the robot's name: the logs of a fleet opened together keep apart):
@@ -72,7 +76,8 @@ from typing import Any
 
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Metadata, Schema
+from mcap.records import (Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, Metadata, MetadataIndex, Schema, Statistics,
+                          SummaryOffset)
 
 FORMAT_VERSION = 2
 SUFFIX = ".mcap"
@@ -375,14 +380,20 @@ def _flatten(obj: Any, prefix: str = "") -> dict[str, str]:
     return out
 
 
-def segment_start(header: dict[str, Any], library: str) -> bytes:
-    """The magic, the Header and the Metadata records of a segment."""
+def segment_start(header: dict[str, Any], library: str) -> tuple[bytes, list[tuple[int, int, str]]]:
+    """The magic, the Header and the Metadata records of a segment; and each Metadata record's
+    (offset, length, name) in the file (the summary's index of them)."""
     records: list[Any] = [Header(profile=PROFILE, library=library),
                           Metadata(name=LOG_METADATA, metadata={"header": to_json(header).decode()})]
     for key, value in (header.get("metadata") or {}).items():
         if isinstance(value, dict) and value:
             records.append(Metadata(name=f"firmware_py.{key}", metadata=_flatten(value)))
-    return MAGIC + _build(*records)
+    parts = [_build(r) for r in records]
+    index, at = [], len(MAGIC) + len(parts[0])
+    for r, b in zip(records[1:], parts[1:]):
+        index.append((at, len(b), r.name))
+        at += len(b)
+    return MAGIC + b"".join(parts), index
 
 
 def definitions(schema_id: int, channel_id: int, spec: ChannelSpec, robot: str) -> bytes:
@@ -405,10 +416,67 @@ def chunk(messages: list[bytes]) -> bytes:
                         uncompressed_crc=_crc32(data), compression="", data=data))
 
 
-def segment_end() -> bytes:
-    """DataEnd (no data-section CRC: each chunk carries its own), a Footer without a summary,
-    the magic."""
-    return _build(DataEnd(data_section_crc=0), Footer(summary_start=0, summary_offset_start=0, summary_crc=0)) + MAGIC
+def chunk_entry(offset: int, record: bytes) -> tuple[int, int, int, int, int]:
+    """(offset, length, first and last log time, records' bytes) of a Chunk record made by
+    ``chunk`` that starts at ``offset`` of its segment: its line in the summary."""
+    start_ns, end_ns, size = struct.unpack_from("<QQQ", record, 9)
+    return offset, len(record), start_ns, end_ns, size
+
+
+def message_channel(record: bytes) -> int:
+    """The channel id of a record made by ``message_record``."""
+    return struct.unpack_from("<H", record, 9)[0]
+
+
+def segment_end(offset: int = 0, definitions: bytes = b"", metadata: list[tuple[int, int, str]] = (),
+                chunks: list[tuple[int, int, int, int, int]] = (), counts: dict[int, int] | None = None) -> bytes:
+    """A segment's end when its data section ends at ``offset``: DataEnd (no data-section CRC:
+    each chunk carries its own), the summary (every Schema and Channel, a ChunkIndex per chunk,
+    a MetadataIndex per Metadata record, the Statistics, their SummaryOffsets), the Footer
+    pointing at it with its CRC, the magic."""
+    counts = counts or {}
+    head = _build(DataEnd(data_section_crc=0))
+    start = offset + len(head)
+    groups: list[tuple[int, bytes]] = []
+    if definitions:
+        groups.append((0, definitions))     # Schemas and Channels interleaved: no one group
+    if chunks:
+        groups.append((Opcode.CHUNK_INDEX, _build(*(ChunkIndex(
+            message_start_time=c[2], message_end_time=c[3], chunk_start_offset=c[0], chunk_length=c[1],
+            message_index_offsets={}, message_index_length=0, compression="", compressed_size=c[4],
+            uncompressed_size=c[4]) for c in chunks))))
+    if metadata:
+        groups.append((Opcode.METADATA_INDEX, _build(*(MetadataIndex(offset=o, length=n, name=name)
+                                                       for o, n, name in metadata))))
+    schemas = sum(1 for _ in _opcodes(definitions, Opcode.SCHEMA))
+    channels = sum(1 for _ in _opcodes(definitions, Opcode.CHANNEL))
+    groups.append((Opcode.STATISTICS, _build(Statistics(
+        message_count=sum(counts.values()), schema_count=schemas, channel_count=channels, attachment_count=0,
+        metadata_count=len(metadata), chunk_count=len(chunks), message_start_time=min((c[2] for c in chunks), default=0),
+        message_end_time=max((c[3] for c in chunks), default=0), channel_message_counts=dict(counts)))))
+    summary, offsets, at = b"", [], start
+    for opcode, data in groups:
+        if opcode:
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=at, group_length=len(data)))
+        summary += data
+        at += len(data)
+    offset_bytes = _build(*offsets)
+    footer_head = _OPLEN.pack(Opcode.FOOTER, 20) + struct.pack("<QQ", start, at)
+    crc = zlib.crc32(summary + offset_bytes + footer_head)
+    return head + summary + offset_bytes + footer_head + struct.pack("<I", crc) + MAGIC
+
+
+_OPLEN = struct.Struct("<BQ")
+
+
+def _opcodes(data: bytes, opcode: int):
+    """The records of ``opcode`` among the records in ``data`` (their starts)."""
+    p = 0
+    while p + 9 <= len(data):
+        op, length = _OPLEN.unpack_from(data, p)
+        if op == opcode:
+            yield p
+        p += 9 + length
 
 
 # -- files --------------------------------------------------------------------------------

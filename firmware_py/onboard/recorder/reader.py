@@ -106,9 +106,28 @@ class ReadStats:
     skipped_bytes: int = 0      # bytes not in a valid record (corrupt or torn)
     torn_tail: bool = False     # some segment ended inside a record
     segments: int = 0
+    empty_segments: int = 0     # segment files of 0 bytes (a crash between creating one and its first write)
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    @property
+    def damaged(self) -> bool:
+        """Whether anything was left out: a damaged record, a torn tail, an empty segment."""
+        return bool(self.corrupt_records or self.skipped_bytes or self.torn_tail or self.empty_segments)
+
+    def damage(self) -> str | None:
+        """What was left out, as a phrase (None: nothing)."""
+        parts = []
+        if self.corrupt_records:
+            parts.append(f"{self.corrupt_records} damaged record(s) skipped")
+        if self.torn_tail:
+            parts.append("a torn tail")
+        if self.empty_segments:
+            parts.append(f"{self.empty_segments} empty segment(s)")
+        if not parts and not self.skipped_bytes:
+            return None
+        return ", ".join(parts or ["bytes outside any record"]) + f" ({self.skipped_bytes} bytes skipped)"
 
 
 def _strip_foxglove(payload: bytes) -> bytes:
@@ -147,9 +166,9 @@ class _Segment:
         self.stats.records += 1
         return Record(kind, publish - T_OFFSET, name, data, self.segment, offset)
 
-    def records(self, data: bytes, start: int, end: int, offset: int | None) -> Iterator[Record]:
-        """The records in ``data[start:end]`` (a segment's or a chunk's); ``offset``: the
-        chunk's offset for the messages in it (None: each record's own)."""
+    def spans(self, data: bytes, start: int, end: int) -> Iterator[tuple[int, int, int, int]]:
+        """(start, opcode, body start, body length) of each whole record in ``data[start:end]``;
+        a record the data ends inside is a torn tail (counted) and ends them."""
         p = start
         while p < end:
             if end - p < _OPLEN.size:
@@ -160,6 +179,13 @@ class _Segment:
             if length > end - body_start:
                 self._torn(end - p)
                 return
+            yield p, opcode, body_start, length
+            p = body_start + length
+
+    def records(self, data: bytes, start: int, end: int, offset: int | None) -> Iterator[Record]:
+        """The records in ``data[start:end]`` (a segment's or a chunk's); ``offset``: the
+        chunk's offset for the messages in it (None: each record's own)."""
+        for p, opcode, body_start, length in self.spans(data, start, end):
             body = memoryview(data)[body_start:body_start + length]
             at = p if offset is None else offset
             try:
@@ -183,7 +209,6 @@ class _Segment:
             except Exception:                   # noqa: BLE001 - any damage: counted, skipped by its length
                 self.stats.corrupt_records += 1
                 self.stats.skipped_bytes += _OPLEN.size + length
-            p = body_start + length
 
     def chunk(self, body: bytes, offset: int) -> Iterator[Record]:
         c = Chunk.read(ReadDataStream(BytesIO(body)))
@@ -211,15 +236,23 @@ class _Segment:
         self.stats.skipped_bytes += n
 
 
+def _has_magic(data: bytes, stats: ReadStats) -> bool:
+    """Whether the bytes start as a segment does; if not, all of them counted as skipped (a
+    start of the magic alone: a torn tail; anything else: one corrupt record)."""
+    if data[:len(MAGIC)] == MAGIC:
+        return True
+    if len(data) < len(MAGIC) and MAGIC.startswith(data):
+        stats.torn_tail = bool(data)
+    else:
+        stats.corrupt_records += 1
+    stats.skipped_bytes += len(data)
+    return False
+
+
 def parse_segment(data: bytes, segment: str = "<bytes>", stats: ReadStats | None = None) -> Iterator[Record]:
     """The valid records in a segment's bytes, in order; ``segment`` names it in each Record."""
     stats = ReadStats() if stats is None else stats
-    if data[:len(MAGIC)] != MAGIC:
-        if len(data) < len(MAGIC) and MAGIC.startswith(data):
-            stats.torn_tail = bool(data)
-        else:
-            stats.corrupt_records += 1
-        stats.skipped_bytes += len(data)
+    if not _has_magic(data, stats):
         return iter(())
     return _Segment(segment, stats).records(data, len(MAGIC), len(data), None)
 
@@ -229,6 +262,7 @@ def read_segment(path: str | os.PathLike[str], stats: ReadStats | None = None) -
     data = Path(path).read_bytes()
     stats = ReadStats() if stats is None else stats
     stats.segments += 1
+    stats.empty_segments += not data
     return parse_segment(data, str(path), stats)
 
 
@@ -255,3 +289,52 @@ def read_log(directory_or_file: str | os.PathLike[str], name: str | None = None,
         for f in files:
             yield from read_segment(f, stats)
     return chain()
+
+
+def rebuild_segment(data: bytes, stats: ReadStats | None = None) -> bytes | None:
+    """A segment's bytes made whole and indexed again (``log recover``): every complete record
+    up to a tear or the segment's end kept byte for byte (its header and metadata, the channel
+    definitions, each chunk whose CRC holds), a damaged chunk left out, and a new end written
+    after them (DataEnd, the summary indexing what was kept, Footer, magic). None when the
+    bytes are not a segment (no MCAP magic). ``stats`` counts what was left out as the reader
+    does."""
+    from firmware_py.onboard.recorder import format as fmt
+    stats = ReadStats() if stats is None else stats
+    if not _has_magic(data, stats):
+        return None
+    kept = bytearray(MAGIC)
+    definitions = bytearray()
+    metadata: list[tuple[int, int, str]] = []
+    chunks: list[tuple[int, int, int, int, int]] = []
+    counts: dict[int, int] = {}
+    reader = _Segment("<rebuild>", stats)
+    for p, opcode, body_start, length in reader.spans(data, len(MAGIC), len(data)):
+        if opcode in (Opcode.DATA_END, Opcode.FOOTER):
+            break
+        record, body = data[p:body_start + length], bytes(data[body_start:body_start + length])
+        try:
+            if opcode == Opcode.CHUNK:
+                for _ in reader.chunk(body, p):      # raises on a damaged chunk (counts its messages)
+                    pass
+                chunks.append(fmt.chunk_entry(len(kept), record))
+                inner = Chunk.read(ReadDataStream(BytesIO(body))).data
+                for q, op, _, _ in _Segment("<chunk>", ReadStats()).spans(inner, 0, len(inner)):
+                    if op == Opcode.MESSAGE:
+                        cid = int.from_bytes(inner[q + 9:q + 11], "little")
+                        counts[cid] = counts.get(cid, 0) + 1
+            elif opcode == Opcode.CHANNEL:
+                reader.channel(body)
+                definitions += record
+            elif opcode == Opcode.SCHEMA:
+                Schema.read(ReadDataStream(BytesIO(body)))
+                definitions += record
+            elif opcode == Opcode.METADATA:
+                metadata.append((len(kept), len(record), Metadata.read(ReadDataStream(BytesIO(body))).name))
+            elif opcode != Opcode.HEADER:
+                continue                    # not a record of ours: left out
+        except Exception:                   # noqa: BLE001 - damage: counted, left out
+            stats.corrupt_records += 1
+            stats.skipped_bytes += len(record)
+            continue
+        kept += record
+    return bytes(kept) + fmt.segment_end(len(kept), bytes(definitions), metadata, chunks, counts)

@@ -58,6 +58,7 @@ from firmware_py.onboard.recorder.format import (EVENT_CHANNEL, FORMAT_VERSION, 
 
 _os_write = os.write                    # every write goes through this name (tests make it fail)
 _message_record = fmt.message_record
+_message_channel = fmt.message_channel
 _fdatasync = getattr(os, "fdatasync", os.fsync)
 
 
@@ -334,8 +335,11 @@ class Recorder:
                   "first_segment": self._first_segment, "unix_us": self._unix_us,
                   "open_t_us": self._open_t_us, "t_us": int(self._now_us), "metadata": self._metadata}
         # every channel known so far is defined again: each segment is a file on its own
-        self._head = fmt.segment_start(header, self._library) + b"".join(self._defs)
+        start, self._seg_metadata = fmt.segment_start(header, self._library)
+        self._head = start + b"".join(self._defs)
         self._new_defs = []
+        self._seg_chunks: list[tuple[int, int, int, int, int]] = []     # the summary's index of the segment
+        self._seg_counts: dict[int, int] = {}
         try:                                    # make the new directory entry durable
             dir_fd = os.open(self.directory, os.O_RDONLY)
             try:
@@ -358,7 +362,8 @@ class Recorder:
             self._drop_oldest()
             return
         fd = self._fd
-        data = b"".join((self._head, *self._new_defs, fmt.chunk(list(pending)) if pending else b""))
+        chunk = fmt.chunk(list(pending)) if pending else b""
+        data = b"".join((self._head, *self._new_defs, chunk))
         view = memoryview(data)
         done = 0
         try:
@@ -367,6 +372,12 @@ class Recorder:
         except OSError:
             pass
         if done == len(data):
+            if chunk:
+                self._seg_chunks.append(fmt.chunk_entry(self._segment_bytes + len(data) - len(chunk), chunk))
+                counts = self._seg_counts
+                for record in pending:
+                    cid = _message_channel(record)
+                    counts[cid] = counts.get(cid, 0) + 1
             self._segment_bytes += done
             self.counters.bytes_written += done
             self._unsynced = True
@@ -438,10 +449,12 @@ class Recorder:
             self._syncing = None
 
     def _close_segment(self) -> None:
-        """End the segment as a complete MCAP file (DataEnd, Footer, magic), sync, close."""
+        """End the segment as a complete, indexed MCAP file (DataEnd, the summary, Footer,
+        magic), sync, close."""
         if self._fd is None:
             return
-        end = fmt.segment_end()
+        end = fmt.segment_end(self._segment_bytes, b"".join(self._defs), self._seg_metadata, self._seg_chunks,
+                              self._seg_counts)
         try:
             self._write_all(self._fd, end)
             self._segment_bytes += len(end)
