@@ -31,6 +31,7 @@ from typing import Literal, Protocol, Sequence
 import numpy as np
 
 from firmware_py.kernel.angles import wrap_angle
+from firmware_py.kernel.tables import positive, ranged
 
 TRAJECTORIES: tuple[str, ...] = ("circle", "line", "figure8", "lane_change", "waypoints")
 
@@ -270,14 +271,14 @@ class TrajectorySpec:
     (``[leader]``) both declare it: one table, one way to build it."""
 
     trajectory: Literal["circle", "line", "figure8", "lane_change", "waypoints"] = "circle"
-    speed_mps: float = 5.0
-    radius_m: float = 60.0
+    speed_mps: float = positive(5.0, 50.0)
+    radius_m: float = positive(60.0, 1e6)
     turn: Literal["left", "right"] = "left"
     start: StartPose = StartPose()
     waypoints: tuple[tuple[float, float], ...] = ()
-    amplitude_m: float = 2.0
-    period_s: float = 20.0
-    stop_decel_mps2: float = 0.5
+    amplitude_m: float = ranged(2.0, 0.0, 1e4)
+    period_s: float = positive(20.0, 1e6)
+    stop_decel_mps2: float = positive(0.5, 50.0)
 
     def build(self, length_m: float) -> Trajectory:
         """The trajectory of the rear axle of a robot ``length_m`` long whose CG starts at

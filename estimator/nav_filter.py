@@ -88,6 +88,7 @@ import numpy as np
 from firmware_py.kernel.angles import wrap_angle
 from firmware_py.kernel.messages import ImuSample, VehicleState
 from firmware_py.kernel import thesis_robot
+from firmware_py.kernel.tables import positive, ranged
 
 PX, PY, TH, V, PHI, BG, BA, KW = range(8)
 MIN_HORIZONTAL_FIELD_T = 5e-6     # the Earth's is 1e-5..4e-5 T but at the magnetic poles: below, no magnetometer
@@ -97,46 +98,46 @@ CHI2_999 = {1: 10.828, 2: 13.816}
 
 @dataclass(frozen=True)
 class NavConfig:
-    wheelbase_m: float = thesis_robot.LENGTH_M
+    wheelbase_m: float = positive(thesis_robot.LENGTH_M)
     lever_m: float = 0.395         # reference point ahead of the rear axle (the CG: L/2)
-    steer_tau_s: float = thesis_robot.STEER_TAU_S
-    steer_limit_rad: float = thesis_robot.STEER_LIMIT_RAD
-    gyro_sigma_radps: float = 0.003          # white noise density x sqrt(rate)
-    accel_sigma_mps2: float = 0.2
-    gyro_bias_walk_radps2: float = 2e-5
-    accel_bias_walk_mps3: float = 2e-3
-    wheel_scale_walk_per_s: float = 1e-5
-    steer_model_sigma_radps: float = 0.05
-    gps_latency_s: float = 0.1
-    gps_pos_sigma_m: float = 1.5
-    gps_vel_sigma_mps: float = 0.15
-    wheel_speed_sigma_mps: float = 0.05
-    carlike_sigma_radps: float = 0.02
-    carlike_min_speed_mps: float = 0.5
-    stationary_speed_mps: float = 0.02        # wheels this slow ...
-    stationary_hold_s: float = 0.0            # ... for this long (0: at once): the robot stands still
-    stationary_rate_sigma_radps: float = 0.002
-    heading_sigma_rad: float = 0.05
-    course_min_speed_mps: float = 1.0         # the GPS velocity gives the heading from this speed
-    mag_heading_sigma_rad: float = math.radians(8.0)
+    steer_tau_s: float = positive(thesis_robot.STEER_TAU_S)
+    steer_limit_rad: float = positive(thesis_robot.STEER_LIMIT_RAD)
+    gyro_sigma_radps: float = positive(0.003)          # white noise density x sqrt(rate)
+    accel_sigma_mps2: float = positive(0.2)
+    gyro_bias_walk_radps2: float = ranged(2e-5, 0.0)
+    accel_bias_walk_mps3: float = ranged(2e-3, 0.0)
+    wheel_scale_walk_per_s: float = ranged(1e-5, 0.0)
+    steer_model_sigma_radps: float = positive(0.05)
+    gps_latency_s: float = ranged(0.1, 0.0)
+    gps_pos_sigma_m: float = positive(1.5)
+    gps_vel_sigma_mps: float = positive(0.15)
+    wheel_speed_sigma_mps: float = positive(0.05)
+    carlike_sigma_radps: float = positive(0.02)
+    carlike_min_speed_mps: float = ranged(0.5, 0.0)
+    stationary_speed_mps: float = ranged(0.02, 0.0)        # wheels this slow ...
+    stationary_hold_s: float = ranged(0.0, 0.0)            # ... for this long (0: at once): the robot stands still
+    stationary_rate_sigma_radps: float = positive(0.002)
+    heading_sigma_rad: float = positive(0.05)
+    course_min_speed_mps: float = ranged(1.0, 0.0)         # the GPS velocity gives the heading from this speed
+    mag_heading_sigma_rad: float = positive(math.radians(8.0))
     mag_declination_rad: float = 0.0          # the local declination (east positive): the robot's config
     gate: bool = True
-    max_imu_gap_s: float = 2.0     # a longer gap is bridged only this far (the IMU is lost)
-    imu_gap_count_s: float = 0.2   # gaps longer than this are counted
-    max_delay_s: float = 1.0
-    reacquire_s: float = 5.0
-    speed_reacquire_s: float = 1.0     # math.inf: never (a sliding car's wheels may disagree that long)
-    accel_full_scale_mps2: float = 19.6      # the MNAV100CA: +-2 g, +-200 deg/s
-    gyro_full_scale_radps: float = 3.49
-    saturated_accel_sigma_mps2: float = 30.0  # what a saturated accelerometer may be hiding
-    saturated_gyro_sigma_radps: float = 0.3   # the car-like model's yaw rate replaces a saturated gyro
-    position_sigma_ok_m: float = 3.0
-    heading_sigma_ok_rad: float = math.radians(10.0)
-    dead_reckoning_limit_s: float = 15.0     # a 10 s outage (a tunnel) is ridden through
-    initial_position_sigma_m: float = 3.0
-    initial_heading_sigma_rad: float = math.pi
-    initial_speed_sigma_mps: float = 1.0
-    initial_gyro_bias_sigma_radps: float = 0.01
+    max_imu_gap_s: float = ranged(2.0, 0.0)     # a longer gap is bridged only this far (the IMU is lost)
+    imu_gap_count_s: float = ranged(0.2, 0.0)   # gaps longer than this are counted
+    max_delay_s: float = ranged(1.0, 0.0)
+    reacquire_s: float = ranged(5.0, 0.0)
+    speed_reacquire_s: float = ranged(1.0, 0.0)     # math.inf: never (a sliding car's wheels may disagree that long)
+    accel_full_scale_mps2: float = positive(19.6)      # the MNAV100CA: +-2 g, +-200 deg/s
+    gyro_full_scale_radps: float = positive(3.49)
+    saturated_accel_sigma_mps2: float = positive(30.0)  # what a saturated accelerometer may be hiding
+    saturated_gyro_sigma_radps: float = positive(0.3)   # the car-like model's yaw rate replaces a saturated gyro
+    position_sigma_ok_m: float = positive(3.0)
+    heading_sigma_ok_rad: float = positive(math.radians(10.0))
+    dead_reckoning_limit_s: float = ranged(15.0, 0.0)     # a 10 s outage (a tunnel) is ridden through
+    initial_position_sigma_m: float = positive(3.0)
+    initial_heading_sigma_rad: float = positive(math.pi)
+    initial_speed_sigma_mps: float = positive(1.0)
+    initial_gyro_bias_sigma_radps: float = positive(0.01)
     initial_accel_bias_sigma_mps2: float = 0.2
     initial_wheel_scale_sigma: float = 0.05
 

@@ -39,7 +39,7 @@ from firmware_py.controllers.vehicle import VehicleModel
 from firmware_py.drivers.mnav import codec as mnav_codec
 from firmware_py.kernel import thesis_robot
 from firmware_py.kernel.messages import FormationSetpoint
-from firmware_py.kernel.tables import TableError, load_toml, parse, pop_table
+from firmware_py.kernel.tables import TableError, load_toml, name_field, parse, pop_table, positive, ranged
 from firmware_py.onboard import config as robot_config_mod
 from firmware_py.onboard.config import VehicleTable, vehicle_model
 from firmware_py.onboard.robot import RobotSpec
@@ -75,7 +75,7 @@ class InitialError:
 class FollowerTable:
     """A ``[[followers]]`` table as written (gains are parsed per controller afterwards)."""
 
-    name: str
+    name: str = name_field()
     controller: str = "backstepping_nn"
     follows: str = "leader"
     separation_m: float = math.sqrt(4.0 ** 2 + thesis_robot.LENGTH_M ** 2)
@@ -103,7 +103,7 @@ class FollowerSpec:
 @dataclass(frozen=True)
 class SensorsSpec:
     mode: Literal["truth", "emulated"] = "truth"
-    noise_fraction: float = 0.01
+    noise_fraction: float = ranged(0.01, 0.0, 1.0)
     gps_profile: Literal["standard", "rtk"] = "standard"
     # "own": each robot's receiver fixes at its own epochs (a phase drawn from the seed within
     # the 4 Hz period); "shared": every receiver at the same instants
@@ -125,9 +125,9 @@ class CommissioningSpec:
     ``radius_m`` around where each robot stands, and the speed cap. ``sim --commission`` asks
     for it with these defaults."""
 
-    radius_m: float = 50.0
-    speed_mps: float = 5.0
-    duration_s: float = 240.0         # the commissioning run ends at the latest after this long
+    radius_m: float = positive(50.0, 1e4)
+    speed_mps: float = positive(5.0, 50.0)
+    duration_s: float = positive(240.0, 1e6)         # the commissioning run ends at the latest after this long
 
 
 @dataclass(frozen=True)
@@ -139,8 +139,8 @@ class WorldSpec:
     time each robot process runs on the host's CLOCK_MONOTONIC with its offset and drift); the
     defaults are one clock shared by every robot."""
 
-    clock_offset_s: float = 0.0
-    clock_drift_ppm: float = 0.0
+    clock_offset_s: float = ranged(0.0, 0.0, 1e9)
+    clock_drift_ppm: float = ranged(0.0, 0.0, 1e6, high_open=True)
 
     def clock_keys(self) -> list[str]:
         """The clock keys set to something other than their defaults."""
@@ -352,11 +352,11 @@ def _check_fault(fault: FaultSpec, given: dict[str, Any], where: str, control_pe
 
 @dataclass(frozen=True)
 class _Top:
-    name: str = "scenario"
-    duration_s: float = 120.0
+    name: str = name_field("scenario")
+    duration_s: float = positive(120.0, 1e7)
     seed: int = 1
-    control_rate_hz: float = 50.0
-    plant_step_s: float = 0.001
+    control_rate_hz: float = positive(50.0, 1000.0)
+    plant_step_s: float = positive(0.001, 0.001)
 
 
 def _gains_file(name: str, source: str, where: str) -> dict[str, Any]:
@@ -369,11 +369,6 @@ def _gains_file(name: str, source: str, where: str) -> dict[str, Any]:
         raise ScenarioError(f"{where} gains_file: no such file {path}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{where} gains_file: {path} is not valid TOML: {exc}") from None
-
-
-def _positive(value: float, where: str) -> None:
-    if not value > 0.0:
-        raise ScenarioError(f"{where}: must be positive, got {value!r}")
 
 
 def from_dict(raw: dict[str, Any], source: str = "<memory>") -> Scenario:
@@ -413,10 +408,6 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
     followers_raw = table.pop("followers", [])
     faults_raw = table.pop("faults", [])
     top = parse(TABLES["top"], table, source)
-    _positive(top.duration_s, f"{source} duration_s")
-    _positive(top.control_rate_hz, f"{source} control_rate_hz")
-    if not 0.0 < top.plant_step_s <= 0.001:
-        raise ScenarioError(f"{source} plant_step_s: must be in (0, 0.001] s, got {top.plant_step_s!r}")
     ratio = (1.0 / top.control_rate_hz) / top.plant_step_s
     if abs(ratio - round(ratio)) > 1e-6:
         raise ScenarioError(f"{source}: the control period 1/{top.control_rate_hz} s must be a whole "
@@ -426,17 +417,8 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
     if plant.model not in plant_model.SUPPORTED_MODELS:
         raise ScenarioError(f"{source} [plant] model: {plant.model!r} is not supported yet (its tire and wheel "
                             f"parameters are not derived for the thesis robot); one of {plant_model.SUPPORTED_MODELS}")
-    for f in dataclasses.fields(PlantParams):
-        if f.name == "model":
-            continue
-        if (f.name.startswith("friction_") and f.name != "friction_speed_eps_mps") or f.name == "wheel_slip_stiffness":
-            if getattr(plant, f.name) < 0.0:
-                raise ScenarioError(f"{source} [plant] {f.name}: must not be negative")
-        else:
-            _positive(getattr(plant, f.name), f"{source} [plant] {f.name}")
 
     leader = parse(TABLES["leader"], leader_t, f"{source} [leader]")
-    _positive(leader.speed_mps, f"{source} [leader] speed_mps")
     if leader.trajectory == "waypoints" and not leader.waypoints:
         raise ScenarioError(f"{source} [leader] waypoints: trajectory 'waypoints' needs [[x_m, y_m], ...]")
     min_radius = plant.length_m / math.tan(plant.steer_limit_rad)
@@ -450,14 +432,6 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         if not isinstance(radio_t, dict):
             raise ScenarioError(f"{source} radio: expected a table")
         radio = parse(TABLES["radio"], radio_t, f"{source} [radio]")
-        if radio.latency_s < 0.0:
-            raise ScenarioError(f"{source} [radio] latency_s: must not be negative")
-        if not 0.0 <= radio.loss_fraction < 1.0:
-            raise ScenarioError(f"{source} [radio] loss_fraction: must be in [0, 1)")
-        if not radio.jitter_s >= 0.0:
-            raise ScenarioError(f"{source} [radio] jitter_s: must not be negative")
-        if not radio.loss_burst_frames >= 1.0:
-            raise ScenarioError(f"{source} [radio] loss_burst_frames: must be at least 1 (frames)")
         if radio.loss_burst_frames > 1.0:
             try:
                 burst_transitions(radio.loss_fraction, radio.loss_burst_frames)
@@ -480,8 +454,6 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         raise ScenarioError(f"{source} control_rate_hz: the emulated MNAV100CA sends a frame per control tick, "
                             f"at its {mnav_codec.FRAME_RATE_HZ:g} Hz: a full-stack scenario runs at that rate, "
                             f"got {top.control_rate_hz:g}")
-    if not 0.0 <= sensors.noise_fraction <= 1.0:
-        raise ScenarioError(f"{source} [sensors] noise_fraction: must be in [0, 1]")
     if sensors.mode == "emulated" and "noise_fraction" in sensors_t:
         raise ScenarioError(f"{source} [sensors] noise_fraction: applies to mode = 'truth' only (the emulated "
                             f"sensors' errors are the GPS profile's and the devices' own)")
@@ -560,20 +532,10 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         raise ScenarioError(f"{source} [[faults]]: fault injection needs [sensors] mode = \"emulated\" "
                             f"(the faults act on the devices and the radio of the full stack)")
     world = parse(TABLES["world"], world_t, f"{source} [world]")
-    if not (math.isfinite(world.clock_offset_s) and world.clock_offset_s >= 0.0):
-        raise ScenarioError(f"{source} [world] clock_offset_s: must be a finite number of seconds >= 0, "
-                            f"got {world.clock_offset_s!r}")
-    if not (math.isfinite(world.clock_drift_ppm) and 0.0 <= world.clock_drift_ppm < 1e6):
-        raise ScenarioError(f"{source} [world] clock_drift_ppm: must be in [0, 1e6) ppm, got {world.clock_drift_ppm!r}")
     if sensors.mode != "emulated" and world.clock_keys():
         raise ScenarioError(f"{source} [world] {', '.join(world.clock_keys())}: the robots' own clocks act only in "
                             f"full-stack runs ([sensors] mode = \"emulated\")")
     actuators = parse(TABLES["actuators"], actuators_t, f"{source} [actuators]")
-    for key in (f.name for f in dataclasses.fields(ActuatorSpread)):
-        value = getattr(actuators, key)
-        if not 0.0 <= value < (1.0 if key.endswith(("error", "deadband")) else math.inf):
-            raise ScenarioError(f"{source} [actuators] {key}: must be >= 0"
-                                + (" and < 1" if key.endswith(("error", "deadband")) else "") + f", got {value!r}")
     if actuators_t and sensors.mode != "emulated":
         raise ScenarioError(f"{source} [actuators]: the ESC and servo act on the Maestro's pulses, which only the "
                             f"full stack has ([sensors] mode = \"emulated\")")
@@ -593,9 +555,6 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         if sensors.mode != "emulated":
             raise ScenarioError(f"{source} [commissioning]: commissioning drives each robot's runtime against its "
                                 f"devices: the full stack's ([sensors] mode = \"emulated\")")
-        for key in ("radius_m", "speed_mps", "duration_s"):
-            if not getattr(commissioning, key) > 0.0:
-                raise ScenarioError(f"{source} [commissioning] {key}: must be positive")
     return Scenario(top.name, top.duration_s, top.seed, top.control_rate_hz, top.plant_step_s, plant,
                     leader, tuple(followers), sensors, radio, robot, source, gcs, tuple(faults), world, actuators,
                     fleet, commissioning)

@@ -125,3 +125,49 @@ def test_every_verbs_help_shows_an_example(capsys):
             assert action.help, (verb, action.option_strings or action.dest)
         assert "``" not in parser.format_help(), verb    # no reST markup in what users read
     assert "``" not in build_parser().format_help()
+
+
+def _robot_toml(tmp_path, **tables) -> Path:
+    import tomli_w
+    raw = {"robot": {"name": "r1", "system_id": 2},
+           "devices": {k: "sim://x" for k in ("mnav", "encoder", "pwm", "radio")},
+           "params": {"file": ""}, "recorder": {"enabled": False}, **tables}
+    path = tmp_path / "robot.toml"
+    path.write_text(tomli_w.dumps(raw))
+    return path
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["run", "--config", "{cfg}", "--duration", "-1"], ["--duration", "above 0"]),
+    (["run", "--config", "{cfg}", "--duration", "nan"], ["--duration", "above 0"]),
+    (["run", "--config", "{cfg}", "--duration", "1", "--summary", "{tmp}/no/such/s.json"], ["--summary", "no such directory"]),
+    (["commission", "--config", "{cfg}", "--radius", "40", "--speed", "3", "--duration", "0"], ["--duration", "above 0"]),
+])
+def test_a_run_refuses_what_it_cannot_do_before_it_starts(tmp_path, argv, words):
+    """Exit 2 naming the option at once: a run that would do nothing, or whose summary could be
+    written nowhere, does not run first."""
+    cfg = _robot_toml(tmp_path)
+    argv = [a.replace("{cfg}", str(cfg)).replace("{tmp}", str(tmp_path)) for a in argv]
+    proc = subprocess.run([sys.executable, "-m", "firmware_py", *argv], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and all(w in proc.stderr for w in words) and "Traceback" not in proc.stderr, proc.stderr
+
+
+def test_cpus_the_machine_does_not_have_are_refused_at_start(tmp_path):
+    cfg = _robot_toml(tmp_path, loop={"cpus": [4096]})
+    proc = subprocess.run([sys.executable, "-m", "firmware_py", "run", "--config", str(cfg), "--duration", "1"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "[loop] cpus = [4096]: this machine has no CPU 4096" in proc.stderr, proc.stderr
+
+
+@pytest.mark.parametrize("name", ["../evil", "a b", ".hidden", "x" * 65, "f1/f2"])
+def test_a_name_that_is_no_file_name_is_refused_naming_the_key(tmp_path, capsys, name):
+    import tomli_w
+    path = tmp_path / "s.toml"
+    path.write_text(tomli_w.dumps({"name": "x", "followers": [{"name": name}]}))
+    assert main(["sim", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "[[followers]] #1 name" in err and "a name is" in err, err
+    cfg = _robot_toml(tmp_path, robot={"name": name, "system_id": 2})
+    proc = subprocess.run([sys.executable, "-m", "firmware_py", "run", "--config", str(cfg), "--duration", "1"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "[robot] name" in proc.stderr, proc.stderr

@@ -82,7 +82,7 @@ def test_wheel_slip_reaches_the_encoder_and_is_refused_where_there_is_none():
     assert all(s > 10.0 * abs(g) and s > 0.002 for g, s in zip(grip, slip)), (grip, slip)
     with pytest.raises(scenario.ScenarioError, match=r"\[plant\] wheel_slip_stiffness: .*full-stack"):
         scenario.from_dict({"plant": {"wheel_slip_stiffness": 5.0}, "followers": [{"name": "f1"}]}, "x.toml")
-    with pytest.raises(scenario.ScenarioError, match=r"\[plant\] wheel_slip_stiffness: must not be negative"):
+    with pytest.raises(scenario.ScenarioError, match=r"\[plant\] wheel_slip_stiffness = -1.0: out of range \(must be >= 0"):
         raw = tomllib.loads(THESIS.read_text())
         raw.update(sensors={"mode": "emulated"}, plant={"wheel_slip_stiffness": -1.0})
         scenario.from_dict(raw, "x.toml")

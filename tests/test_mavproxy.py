@@ -30,6 +30,23 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+def gcs_scenario(tmp_path: Path, name: str, duration_s: float, port: int, signing: bool = False) -> Path:
+    """A scenario of the leader and f1 (sdre) whose base-station link goes to ``port`` on loopback."""
+    path = tmp_path / f"{name}.toml"
+    path.write_text(f"""
+name = "{name}"
+duration_s = {duration_s}
+[radio]
+{"signing = true" if signing else ""}
+[gcs]
+url = "udpout:127.0.0.1:{port}"
+[[followers]]
+name = "f1"
+controller = "sdre"
+""")
+    return path
+
+
 class Lines:
     """A child's stdout, line by line, waited on with a deadline."""
 
@@ -58,17 +75,7 @@ class Lines:
 
 def test_mavproxy_lists_sets_and_switches_mode_and_mavlogdump_reads_the_tlog(tmp_path):
     port = free_udp_port()
-    scenario_file = tmp_path / "live.toml"
-    scenario_file.write_text(f"""
-name = "live"
-duration_s = {DURATION_S}
-[radio]
-[gcs]
-url = "udpout:127.0.0.1:{port}"
-[[followers]]
-name = "f1"
-controller = "sdre"
-""")
+    scenario_file = gcs_scenario(tmp_path, "live", DURATION_S, port)
     registry = build_params(RobotSpec("f1", 2, "follower", VehicleModel(), controller="sdre"))
     n_params = len(registry)
     # the shipped defaults file (deploy/robot.toml's): every name one this robot has
@@ -127,7 +134,7 @@ controller = "sdre"
     for name, value in changed.items():
         assert abs(value - shipped[name]) <= 1e-6 * max(1.0, abs(shipped[name])), name
     dump = subprocess.run([str(BIN / "mavlogdump.py"), "--types", "PARAM_SET,PARAM_VALUE,COMMAND_LONG,COMMAND_ACK,"
-                           "FILE_TRANSFER_PROTOCOL,HEARTBEAT", str(tmp_path / "tlogs" / "f1.tlog")],
+                           "FILE_TRANSFER_PROTOCOL,HEARTBEAT", str(tmp_path / "tlogs" / "f1.gcs.tlog")],
                           capture_output=True, text=True, timeout=60)
     assert dump.returncode == 0, dump.stderr
     text = dump.stdout
@@ -136,6 +143,10 @@ controller = "sdre"
     assert len(re.findall(r"PARAM_SET \{", text)) == 1 + len(sets)     # the set, then the load's
     assert re.search(r"COMMAND_ACK \{command : 176, result : 0", text)
     assert "FILE_TRANSFER_PROTOCOL" in text and "HEARTBEAT" in text
+    # the robot's radio tlog holds what its modem carried (the leader's states), not the base station's link
+    radio = subprocess.run([str(BIN / "mavlogdump.py"), "--types", "PARAM_SET,FOLLOW_TARGET",
+                            str(tmp_path / "tlogs" / "f1.tlog")], capture_output=True, text=True, timeout=60)
+    assert radio.returncode == 0 and "FOLLOW_TARGET" in radio.stdout and "PARAM_SET" not in radio.stdout
 
 
 def test_our_base_station_tunes_a_signed_fleet_and_an_unsigned_one_is_refused(tmp_path):
@@ -144,18 +155,7 @@ def test_our_base_station_tunes_a_signed_fleet_and_an_unsigned_one_is_refused(tm
     from firmware_py.hil.run import sim
 
     port = free_udp_port()
-    scenario_file = tmp_path / "signed.toml"
-    scenario_file.write_text(f"""
-name = "signed"
-duration_s = 14.0
-[radio]
-signing = true
-[gcs]
-url = "udpout:127.0.0.1:{port}"
-[[followers]]
-name = "f1"
-controller = "sdre"
-""")
+    scenario_file = gcs_scenario(tmp_path, "signed", 14.0, port, signing=True)
     key_file = tmp_path / "fleet.key"
     key_file.write_text(sim.fleet_key(scenario.load(scenario_file)).hex() + "\n")
     result = tmp_path / "result.json"
@@ -181,3 +181,44 @@ controller = "sdre"
     final = json.loads(result.read_text())["robots"]["f1"]
     assert final["params_changed"] == {"FORM_SEP_M": 5.0, "FORM_BEAR_DEG": 60.0, "SDRE_ALPHA": 3.0}
     assert final["mode"] == "stop"
+
+
+def test_a_robot_told_over_mavlink_to_follow_itself_refuses_and_keeps_its_value(tmp_path):
+    """The file's rule on the radio's door: PARAM_SET FOLL_SYSID = the robot's own id is refused
+    with a STATUSTEXT naming the rule and a PARAM_VALUE of the value in force (a real pymavlink
+    peer against the runtime paced to real time)."""
+    from pymavlink import mavutil
+    port = free_udp_port()
+    scenario_file = gcs_scenario(tmp_path, "self", 12.0, port)
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
+    result = tmp_path / "result.json"
+    runtime = subprocess.Popen([sys.executable, "-m", "firmware_py", "sim", str(scenario_file), "--result", str(result),
+                                "--realtime", "--no-progress"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=1)
+            if hb is not None and hb.get_srcSystem() == 2:
+                break
+        else:
+            raise AssertionError("no HEARTBEAT from f1 (system 2)")
+        gcs.mav.param_set_send(2, 1, b"FOLL_SYSID", 2.0, mavutil.mavlink.MAV_PARAM_TYPE_INT32)
+        value = text = None
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and (value is None or text is None):
+            m = gcs.recv_match(type=["PARAM_VALUE", "STATUSTEXT"], blocking=True, timeout=1)
+            if m is None or m.get_srcSystem() != 2:
+                continue
+            if m.get_type() == "PARAM_VALUE" and m.param_id == "FOLL_SYSID":
+                value = m.param_value
+            elif m.get_type() == "STATUSTEXT" and "FOLL_SYSID" in m.text:
+                text = m.text
+        assert value == 1.0, value                                  # the value in force: the leader's id
+        assert text == "PARAM_SET FOLL_SYSID refused: would follow itself", text
+        assert runtime.wait(timeout=60) == 0, runtime.stderr.read().decode(errors="replace")[-2000:]
+    finally:
+        if runtime.poll() is None:
+            runtime.kill()
+        gcs.close()
+    follower = next(f for f in json.loads(result.read_text())["followers"] if f["name"] == "f1")
+    assert follower["separation_error_rms_last_quarter_m"] < 0.5    # it kept following the leader

@@ -131,3 +131,33 @@ def test_the_trajectory_time_runs_only_while_the_leader_mode_drives():
         r.armed = armed
         r.control(1_000_000 + 20_000 * k)
     assert r._trajectory_us == 3 * 20_000              # two steps, then paused, then one step again
+
+
+def test_arming_is_refused_while_a_failsafe_or_a_health_check_fails_and_says_why():
+    """ArduPilot's pre-arm checks: ARMING_CHECK = 1 (the default) refuses to arm during the IMU
+    failsafe, with the reason as a STATUSTEXT; once healthy, or with ARMING_CHECK = 0, it arms."""
+    from firmware_py.drivers.radio.mavlink import MAV
+    from firmware_py.onboard.link import commands as cmd
+    r = robot(start_armed=False)
+    r.observe(VehicleState(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    r.hear_direct(LeaderState(0, 5.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    assert r.request(cmd.Arm(True)) == MAV.MAV_RESULT_DENIED and not r.armed       # no health seen yet
+    r.control(0, DeviceHealth(imu_age_s=1.0))                                       # the IMU failsafe
+    assert r.request(cmd.Arm(True)) == MAV.MAV_RESULT_DENIED and not r.armed
+    assert any(text.endswith("PreArm: IMU stale") for _, text in r.session.events)
+    r.control(20_000, DeviceHealth(manual_override=True))
+    assert r.request(cmd.Arm(True)) == MAV.MAV_RESULT_DENIED
+    assert any(text.endswith("PreArm: R/C override active") for _, text in r.session.events)
+    r.control(40_000, DeviceHealth(own_ok=False, gps_age_s=5.0))
+    assert r.request(cmd.Arm(True)) == MAV.MAV_RESULT_DENIED
+    r.control(60_000, DeviceHealth())
+    assert r.request(cmd.Arm(True)) == MAV.MAV_RESULT_ACCEPTED and r.armed
+    # ARMING_CHECK = 0: arms whatever the health
+    r2 = robot(start_armed=False)
+    r2.params.set("ARMING_CHECK", 0)
+    r2.control(0, DeviceHealth(imu_age_s=1.0))
+    assert r2.request(cmd.Arm(True)) == MAV.MAV_RESULT_ACCEPTED and r2.armed
+    # disarming is never refused
+    r2.control(20_000, DeviceHealth(imu_age_s=1.0))
+    r2.params.set("ARMING_CHECK", 1)
+    assert r2.request(cmd.Arm(False)) == MAV.MAV_RESULT_ACCEPTED and not r2.armed

@@ -466,7 +466,9 @@ def test_without_signing_the_same_attack_takes_the_fleet():
     run = sim.run(scenario, inject=attacker)
     for name, robot in run.result["robots"].items():
         changed = set(robot["params_changed"])
-        assert {"FORM_SEP_M", "FOLL_SYSID"} <= changed, (name, changed)
+        # FOLL_SYSID = 3 for everyone: f2 (system 3) refuses to follow itself, whoever asks
+        assert ({"FORM_SEP_M", "FOLL_SYSID"} if name != "f2" else {"FORM_SEP_M"}) <= changed, (name, changed)
+        assert name != "f2" or "FOLL_SYSID" not in changed, (name, changed)
         assert not robot["armed"] or robot["mode"] in ("stop", "manual"), (name, robot["mode"], robot["armed"])
     assert "BCAST_RATE_HZ" in run.result["robots"]["leader"]["params_changed"]     # the followers' is 0 already
     assert attacker.gain[0] in run.result["robots"]["f1"]["params_changed"]

@@ -178,9 +178,9 @@ def test_the_keys_parse_and_reach_the_network():
 
 
 @pytest.mark.parametrize("table, words", [
-    ({"jitter_s": -0.01}, ["[radio] jitter_s", "negative"]),
+    ({"jitter_s": -0.01}, ["[radio] jitter_s", "out of range (must be >= 0"]),
     ({"jitter_s": float("nan")}, ["[radio] jitter_s"]),
-    ({"loss_burst_frames": 0.5}, ["[radio] loss_burst_frames", "at least 1"]),
+    ({"loss_burst_frames": 0.5}, ["[radio] loss_burst_frames", "must be >= 1"]),
     ({"loss_burst_frames": "long"}, ["[radio] loss_burst_frames"]),
     ({"loss_fraction": -0.1, "loss_burst_frames": 3.0}, ["[radio] loss_fraction"]),
     ({"loss_fraction": 1.0, "loss_burst_frames": 3.0}, ["[radio] loss_fraction"]),

@@ -40,7 +40,7 @@ def test_defaults_are_the_thesis_values_but_k_vf():
     (minimal(duraton_s=3.0), ["unknown key", "'duraton_s'"]),
     (minimal(plant={"mass": 7.0}), ["[plant]", "'mass'"]),
     (minimal(plant={"mass_kg": "seven"}), ["[plant] mass_kg", "number"]),
-    (minimal(plant={"mass_kg": -1.0}), ["mass_kg", "positive"]),
+    (minimal(plant={"mass_kg": -1.0}), ["[plant] mass_kg", "must be > 0"]),
     (minimal(plant={"actuation_delay_s": 0.03}), ["[plant]", "'actuation_delay_s'"]),
     (minimal(fleet={"actuation_delay_s": [-0.02, 0.01]}), ["[fleet] actuation_delay_s", "negative"]),
     (minimal(fleet={"actuation_delay_s": [0.05, 0.01]}), ["[fleet] actuation_delay_s", "low <= high"]),

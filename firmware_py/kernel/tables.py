@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 import tomllib
 import types
 import typing
@@ -28,6 +29,62 @@ T = TypeVar("T")
 
 class TableError(ValueError):
     """A configuration or scenario value that cannot be used; the message names where."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """The values a number (or each number of an array) may take: ``low <= v <= high``, or
+    ``low < v`` / ``v < high`` where open; None: no bound that side."""
+
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+
+    def holds(self, v: float) -> bool:
+        if self.low is not None and (v <= self.low if self.low_open else v < self.low):
+            return False
+        if self.high is not None and (v >= self.high if self.high_open else v > self.high):
+            return False
+        return True
+
+    def text(self) -> str:
+        lo = None if self.low is None else f"{'>' if self.low_open else '>='} {self.low:g}"
+        hi = None if self.high is None else f"{'<' if self.high_open else '<='} {self.high:g}"
+        return " and ".join(b for b in (lo, hi) if b) or "any"
+
+
+def ranged(default: Any, low: float | None = None, high: float | None = None, *, low_open: bool = False,
+           high_open: bool = False) -> Any:
+    """A table field with its default and its range, declared once: ``parse`` refuses a value
+    outside it naming the file, table, key, value and range; the references show it."""
+    return dataclasses.field(default=default, metadata={"range": Range(low, high, low_open, high_open)})
+
+
+def positive(default: Any, high: float | None = None) -> Any:
+    """A field that must be > 0 (and <= ``high``)."""
+    return ranged(default, 0.0, high, low_open=True)
+
+
+NAME_PATTERN = r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,63}"    # a robot's, a follower's, a scenario's name: a file's too
+
+
+def name_field(default: Any = dataclasses.MISSING) -> Any:
+    """A name field: 1 to 64 letters, digits, ``_``, ``-`` or ``.`` (not first): it names files
+    and logs too (the recorder's segment names)."""
+    return dataclasses.field(default=default, metadata={"pattern": NAME_PATTERN})
+
+
+def field_range(f: dataclasses.Field) -> Range | None:
+    """The declared range of a table field (None: none declared)."""
+    return f.metadata.get("range") if f.metadata else None
+
+
+def _check_range(value: Any, rng: Range, where: str) -> None:
+    numbers = value if isinstance(value, tuple) else (value,)
+    for v in numbers:
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and not rng.holds(v):
+            raise TableError(f"{where} = {value!r}: out of range (must be {rng.text()})")
 
 
 def _describe(value: Any) -> str:
@@ -91,6 +148,13 @@ def parse(cls: type[T], table: dict[str, Any], where: str) -> T:
     values = {}
     for name, value in table.items():
         values[name] = _convert(value, hints[name], f"{where} {name}")
+        rng = field_range(fields[name])
+        if rng is not None and values[name] is not None:
+            _check_range(values[name], rng, f"{where} {name}")
+        pattern = fields[name].metadata.get("pattern") if fields[name].metadata else None
+        if pattern is not None and not re.fullmatch(pattern, values[name]):
+            raise TableError(f"{where} {name} = {values[name]!r}: a name is 1 to 64 letters, digits, '_', '-' "
+                             f"or '.' (not first)")
     try:
         return cls(**values)
     except TypeError as exc:   # a required key is missing

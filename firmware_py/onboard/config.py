@@ -17,7 +17,6 @@ persisted in ``[params] file`` and loaded over the config at the next start.
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -33,10 +32,11 @@ from firmware_py.onboard.link.telemetry import TelemetryRates
 from firmware_py.estimator.nav_filter import NavConfig
 from firmware_py.onboard.loop import RealtimeSettings
 from firmware_py.kernel.messages import FormationSetpoint
+from firmware_py.onboard import robot_params
 from firmware_py.onboard.commissioning import CommissioningTable
 from firmware_py.onboard.modes import MODES, FailsafeConfig
 from firmware_py.onboard.robot import ORIGIN, RobotSpec
-from firmware_py.kernel.tables import TableError, load_toml, parse, pop_table
+from firmware_py.kernel.tables import TableError, load_toml, name_field, parse, pop_table, positive, ranged
 from firmware_py.kernel import files, thesis_robot
 
 SCHEMES = ("serial", "pty", "sim", "replay", "evdev", "udpout", "udpin")
@@ -48,8 +48,8 @@ class ConfigError(TableError):
 
 @dataclass(frozen=True)
 class RobotTable:
-    name: str = "robot"
-    system_id: int = 1
+    name: str = name_field("robot")
+    system_id: int = ranged(1, 1, 254)        # 255 is the base station's
     role: Literal["leader", "follower"] = "follower"
     origin: tuple[float, float, float] = ORIGIN       # the fleet's local frame: lat deg, lon deg, alt m
     start_mode: Literal[tuple(MODES)] = "stop"   # type: ignore[misc]  # a mode of the modes table
@@ -60,7 +60,7 @@ class RobotTable:
 @dataclass(frozen=True)
 class DevicesTable:
     mnav: str = "serial:///dev/mnav?baud=38400"
-    mnav_run_baud: int = 57600
+    mnav_run_baud: int = positive(57600)
     mnav_startup: bool = True                 # send scaled mode, sample rate and the baud switch
     encoder: str = "evdev:///dev/input/wheel_encoder"
     pwm: str = "serial:///dev/maestro?baud=115200"
@@ -71,18 +71,18 @@ class DevicesTable:
 
 @dataclass(frozen=True)
 class VehicleTable:
-    mass_kg: float = thesis_robot.MASS_KG
-    length_m: float = thesis_robot.LENGTH_M
-    wheel_radius_m: float = thesis_robot.WHEEL_RADIUS_M
-    steer_tau_s: float = thesis_robot.STEER_TAU_S
-    steer_limit_rad: float = thesis_robot.STEER_LIMIT_RAD
-    drive_torque_limit_n_m: float = thesis_robot.DRIVE_TORQUE_LIMIT_N_M
-    steer_rate_limit_radps: float = thesis_robot.STEER_RATE_LIMIT_RADPS
-    actuation_latency_s: float = thesis_robot.ACTUATION_LATENCY_S   # a command to the wheels, as commissioning measures it
+    mass_kg: float = positive(thesis_robot.MASS_KG, 1e5)
+    length_m: float = positive(thesis_robot.LENGTH_M, 50.0)
+    wheel_radius_m: float = positive(thesis_robot.WHEEL_RADIUS_M, 5.0)
+    steer_tau_s: float = positive(thesis_robot.STEER_TAU_S, 5.0)
+    steer_limit_rad: float = positive(thesis_robot.STEER_LIMIT_RAD, 1.5)
+    drive_torque_limit_n_m: float = positive(thesis_robot.DRIVE_TORQUE_LIMIT_N_M, 1e6)
+    steer_rate_limit_radps: float = positive(thesis_robot.STEER_RATE_LIMIT_RADPS, 100.0)
+    actuation_latency_s: float = ranged(thesis_robot.ACTUATION_LATENCY_S, 0.0, 0.5)   # a command to the wheels, as commissioning measures it
     # the resistance to motion the laws assume (controllers.vehicle): the thesis's by default
-    rolling_resistance_n: float = thesis_robot.FRICTION_REAR_N + thesis_robot.FRICTION_FRONT_N
-    lateral_resistance_n: float = thesis_robot.FRICTION_LATERAL_N
-    viscous_resistance_n_per_mps: float = 0.0
+    rolling_resistance_n: float = ranged(thesis_robot.FRICTION_REAR_N + thesis_robot.FRICTION_FRONT_N, 0.0, 1e6)
+    lateral_resistance_n: float = ranged(thesis_robot.FRICTION_LATERAL_N, 0.0, 1e6)
+    viscous_resistance_n_per_mps: float = ranged(0.0, 0.0, 1e6)
     # true: measure the steering's latency and servo time constant while driving and use them in
     # place of actuation_latency_s and steer_tau_s (``estimator.actuator_id``); off by default: it
     # holds the neural laws where an unmeasured latency loses them, and costs the SDRE laws
@@ -99,41 +99,41 @@ class CalibrationTable:
 
     drive: ChannelCalibration = ChannelCalibration(0, 1500.0, 1000.0, 2000.0, 1, 25.0)
     steering: ChannelCalibration = ChannelCalibration(1, 1500.0, 1100.0, 1900.0, 1, 0.0)
-    encoder_counts_per_rev: int = 2000
-    speed_window_s: float = 0.02
-    encoder_edge_latency_s: float = 0.001     # an edge reaches the reader at least this late (the rest is measured)
+    encoder_counts_per_rev: int = ranged(2000, 1, 10_000_000)
+    speed_window_s: float = positive(0.02, 10.0)
+    encoder_edge_latency_s: float = ranged(0.001, 0.0, 1.0)     # an edge reaches the reader at least this late (the rest is measured)
 
 
 @dataclass(frozen=True)
 class ControllerTable:
     name: Literal[CONTROLLER_NAMES] = "sdre"   # type: ignore[valid-type]  # one of the registry's names
     formation: Literal[FORMATIONS] = "thesis"   # type: ignore[valid-type]
-    follows_system_id: int = 1
-    separation_m: float = 4.0774
-    bearing_deg: float = 78.8199
-    leash_m: float = RobotSpec.leash_m        # FORM_LEASH_M: the farthest point the laws are asked to reach; 0: off
+    follows_system_id: int = ranged(1, 1, 255)
+    separation_m: float = ranged(4.0774, *FormationSetpoint.SEPARATION_RANGE_M)
+    bearing_deg: float = ranged(78.8199, *FormationSetpoint.BEARING_RANGE_DEG)
+    leash_m: float = ranged(RobotSpec.leash_m, 0.0, 100.0)        # FORM_LEASH_M: the farthest point the laws are asked to reach; 0: off
 
 
 @dataclass(frozen=True)
 class LinkTable:
-    broadcast_rate_hz: float = 20.0           # own-state FOLLOW_TARGET; 0 when nobody follows this robot
+    broadcast_rate_hz: float = ranged(20.0, 0.0, 50.0)           # own-state FOLLOW_TARGET; 0 when nobody follows this robot
     signing_key_file: str = ""                # 64 hex characters; "": unsigned
-    latency_floor_s: float = 0.01             # the modem's smallest latency (the leader predictor, one_way)
+    latency_floor_s: float = ranged(0.01, 0.0, 1.0)             # the modem's smallest latency (the leader predictor, one_way)
     # how the followed robot's clock maps to ours: TIMESYNC round trips (one-way with the latency
     # floor until the first fit, and when the followed robot does not answer them)
     leader_timing: Literal["one_way", "timesync"] = "timesync"
-    timesync_rate_hz: float = 1.0             # TIMESYNC requests to the followed robot (leader_timing = timesync)
+    timesync_rate_hz: float = ranged(1.0, 0.0, 10.0)             # TIMESYNC requests to the followed robot (leader_timing = timesync)
     tlog_dir: str = ""                        # telemetry logs; "": none
     telemetry: TelemetryRates = TelemetryRates()
 
 
 @dataclass(frozen=True)
 class LoopTable:
-    control_rate_hz: float = 50.0
+    control_rate_hz: float = positive(50.0, 1000.0)
     # the MNAV and the links are read this often: off any multiple of the MNAV's 50 Hz, so that
     # the reads sweep the frame period and the frames' send times are found (drivers.mnav.timing)
-    sensor_rate_hz: float = 210.0
-    realtime_priority: int = 0                # SCHED_FIFO 1..99; 0: normal
+    sensor_rate_hz: float = positive(210.0, 5000.0)
+    realtime_priority: int = ranged(0, 0, 99)                # SCHED_FIFO 1..99; 0: normal
     cpus: tuple[int, ...] = ()
     lock_memory: bool = False
 
@@ -142,9 +142,9 @@ class LoopTable:
 class RecorderTable:
     enabled: bool = True
     directory: str = "/var/lib/firmware_py/log"
-    flush_interval_s: float = 0.5
-    fsync_interval_s: float = 5.0
-    rotate_mb: float = 64.0
+    flush_interval_s: float = ranged(0.5, 0.0, 3600.0)
+    fsync_interval_s: float = ranged(5.0, 0.0, 86400.0)
+    rotate_mb: float = positive(64.0, 1_000_000.0)
 
 
 @dataclass(frozen=True)
@@ -222,11 +222,6 @@ def _url(url: str, where: str, required: bool = True) -> None:
         raise ConfigError(f"{where}: {url!r} is not a transport URL ({', '.join(s + ':' for s in SCHEMES)})")
 
 
-def _positive(value: float, where: str) -> None:
-    if not (math.isfinite(value) and value > 0):
-        raise ConfigError(f"{where}: must be a positive number, got {value!r}")
-
-
 def from_dict(raw: dict[str, Any], source: str = "<memory>") -> RobotConfig:
     try:
         return dataclasses.replace(_from_dict(dict(raw), source), raw=raw)
@@ -247,7 +242,6 @@ TABLES: dict[str, type] = {
 }
 
 
-RESISTANCE_KEYS = ("rolling_resistance_n", "lateral_resistance_n", "viscous_resistance_n_per_mps")
 
 
 def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
@@ -263,23 +257,11 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
     robot = parse(TABLES["robot"], robot_t, f"{source} [robot]")
     if robot.start_pose and len(robot.start_pose) != 3:
         raise ConfigError(f"{source} [robot] start_pose: [x_m, y_m, heading_rad], got {list(robot.start_pose)}")
-    if not 1 <= robot.system_id <= 254:
-        raise ConfigError(f"{source} [robot] system_id: must be 1..254, got {robot.system_id}")
     devices = parse(TABLES["devices"], devices_t, f"{source} [devices]")
     for key in ("mnav", "encoder", "pwm", "radio"):
         _url(getattr(devices, key), f"{source} [devices] {key}")
     _url(devices.gcs, f"{source} [devices] gcs", required=False)
     vehicle = parse(TABLES["vehicle"], vehicle_t, f"{source} [vehicle]")
-    for field in dataclasses.fields(VehicleTable):
-        value, where = getattr(vehicle, field.name), f"{source} [vehicle] {field.name}"
-        if field.name in RESISTANCE_KEYS:
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ConfigError(f"{where}: expected a finite value >= 0, got {value!r}")
-        elif field.name not in ("actuation_latency_s", "identify_actuation"):
-            _positive(value, where)
-    if not (math.isfinite(vehicle.actuation_latency_s) and 0.0 <= vehicle.actuation_latency_s <= 0.5):
-        raise ConfigError(f"{source} [vehicle] actuation_latency_s: must be in [0, 0.5] s, "
-                          f"got {vehicle.actuation_latency_s!r}")
     try:
         calibration = parse(TABLES["calibration"], cal_t, f"{source} [calibration]")
     except CalibrationError as exc:
@@ -294,9 +276,6 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
                                   "steer_limit_rad": v.steer_limit_rad, **est_t}, f"{source} [estimator]")
     gains_t = pop_table(ctrl_t, "gains", f"{source} [controller]")
     controller = parse(TABLES["controller"], ctrl_t, f"{source} [controller]")
-    bad = FormationSetpoint.range_error(controller.separation_m, controller.bearing_deg)
-    if bad:
-        raise ConfigError(f"{source} [controller] {bad}")
     if not controller.leash_m >= 0.0:
         raise ConfigError(f"{source} [controller] leash_m: expected >= 0 (0: no leash), got {controller.leash_m!r}")
     module = FORMATION_CONTROLLERS[controller.name]
@@ -307,36 +286,21 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
     except ValueError as exc:
         raise ConfigError(f"{source} [controller]: {exc}") from None
     if robot.role == "follower" and controller.follows_system_id == robot.system_id:
-        raise ConfigError(f"{source} [controller] follows_system_id: a robot cannot follow itself")
+        raise ConfigError(f"{source} [controller] follows_system_id = {controller.follows_system_id}: the robot "
+                          f"{robot_params.FOLLOW_ITSELF} (its [robot] system_id)")
     lgains_t = pop_table(leader_t, "gains", f"{source} [leader]")
     leader = parse(TABLES["leader"], leader_t, f"{source} [leader]")
     if leader.trajectory == "waypoints" and not leader.waypoints:
         raise ConfigError(f"{source} [leader] waypoints: needed by trajectory = 'waypoints'")
     leader_gains = parse(TABLES["leader.gains"], lgains_t, f"{source} [leader.gains]")
     link = parse(TABLES["link"], link_t, f"{source} [link]")
-    if not 0.0 <= link.broadcast_rate_hz <= 50.0:
-        raise ConfigError(f"{source} [link] broadcast_rate_hz: must be in [0, 50], got {link.broadcast_rate_hz}")
-    if not 0.0 <= link.timesync_rate_hz <= 10.0:
-        raise ConfigError(f"{source} [link] timesync_rate_hz: must be in [0, 10], got {link.timesync_rate_hz}")
     failsafe = parse(TABLES["failsafe"], fs_t, f"{source} [failsafe]")
-    for name in ("imu_timeout_s", "gps_timeout_s", "leader_stale_s", "leader_timeout_s", "stop_decel_mps2"):
-        _positive(getattr(failsafe, name), f"{source} [failsafe] {name}")
     if failsafe.leader_timeout_s < failsafe.leader_stale_s:
         raise ConfigError(f"{source} [failsafe] leader_timeout_s: shorter than leader_stale_s")
     loop = parse(TABLES["loop"], loop_t, f"{source} [loop]")
-    _positive(loop.control_rate_hz, f"{source} [loop] control_rate_hz")
-    _positive(loop.sensor_rate_hz, f"{source} [loop] sensor_rate_hz")
-    if not 0 <= loop.realtime_priority <= 99:
-        raise ConfigError(f"{source} [loop] realtime_priority: must be 0..99, got {loop.realtime_priority}")
     recorder = parse(TABLES["recorder"], rec_t, f"{source} [recorder]")
     params = parse(TABLES["params"], params_t, f"{source} [params]")
     commissioning = parse(TABLES["commissioning"], comm_t, f"{source} [commissioning]")
-    for name in ("radius_m", "speed_mps"):
-        if not getattr(commissioning, name) >= 0.0:
-            raise ConfigError(f"{source} [commissioning] {name}: must be >= 0 (0: from the command), "
-                              f"got {getattr(commissioning, name)!r}")
-    for name in ("lateral_accel_mps2", "link_timeout_s"):
-        _positive(getattr(commissioning, name), f"{source} [commissioning] {name}")
     if robot.start_mode == "commission" and not (commissioning.radius_m > 0.0 and commissioning.speed_mps > 0.0):
         raise ConfigError(f"{source} [robot] start_mode: \"commission\" needs the area: [commissioning] radius_m "
                           f"and speed_mps")

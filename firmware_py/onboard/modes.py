@@ -44,6 +44,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from firmware_py.kernel.messages import DriveCommand
+from firmware_py.kernel.tables import positive
 from firmware_py.onboard.safety import SAFE_STOP
 
 
@@ -180,11 +181,11 @@ def mode_named(name: str) -> Mode:
 
 @dataclass(frozen=True)
 class FailsafeConfig:
-    imu_timeout_s: float = 0.25
-    gps_timeout_s: float = 1.0
-    leader_stale_s: float = 1.0
-    leader_timeout_s: float = 3.0
-    stop_decel_mps2: float = 1.0
+    imu_timeout_s: float = positive(0.25)
+    gps_timeout_s: float = positive(1.0)
+    leader_stale_s: float = positive(1.0)
+    leader_timeout_s: float = positive(3.0)
+    stop_decel_mps2: float = positive(1.0)
     resume_leader: bool = True
     resume_gps: bool = False
     resume_imu: bool = False
@@ -244,6 +245,24 @@ class Supervisor:
     def request(self, mode: str) -> None:
         self.requested = mode_named(mode).name
         self.latched = None
+
+    def prearm(self, h: Health | None) -> str | None:
+        """Why the robot may not arm now (ArduPilot's pre-arm checks), or None: an R/C override,
+        a failsafe in force or latched, a device or the estimate not healthy. ``h``: the last
+        health the supervisor was given (None: none yet)."""
+        if h is None:
+            return "no health check yet"
+        if h.manual_override:
+            return "R/C override active"
+        if self.latched is not None:
+            return f"failsafe {self.latched} latched"
+        if h.imu_age_s > self.cfg.imu_timeout_s:
+            return "IMU stale" if math.isfinite(h.imu_age_s) else "no IMU data"
+        if not h.actuator_ok:
+            return "actuator fault"
+        if not h.own_ok:
+            return "no GPS fix" if h.gps_age_s > self.cfg.gps_timeout_s else "no position estimate"
+        return None
 
     def _hard_cause(self, h: Health, mode: Mode) -> str | None:
         if h.imu_age_s > self.cfg.imu_timeout_s:

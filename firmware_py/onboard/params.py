@@ -97,6 +97,8 @@ class ParamSpec:
     description: str = ""
     integer: bool = False   # sent as MAV_PARAM_TYPE_INT32, the value carried as a float
     live: bool = True       # False: stored and persisted now, takes effect at the next start
+    excluded: tuple[float, ...] = ()    # values inside the range that are still refused ...
+    excluded_why: str = ""              # ... and why (a rule tying it to another value)
 
 
 def _check_name(name: str) -> None:
@@ -185,6 +187,8 @@ class ParamRegistry:
             value = float(round(value))
         if not spec.min <= value <= spec.max:
             raise ParamError(where, f"range {spec.min:g}..{spec.max:g}")
+        if value in spec.excluded:
+            raise ParamError(where, spec.excluded_why or f"{value:g} is not allowed")
         return value
 
     def set(self, name: str, value: float) -> float:

@@ -53,6 +53,7 @@ from firmware_py.kernel.angles import wrap_angle
 from firmware_py.kernel.messages import DriveCommand, FormationError, FormationSetpoint, LeaderState, VehicleState
 from firmware_py.onboard import commissioning as comm
 from firmware_py.onboard import robot_params
+from firmware_py.onboard.params import ParamRegistry
 from firmware_py.onboard.link import commands as cmd
 from firmware_py.onboard.link import telemetry as tm
 from firmware_py.onboard.link.session import LinkSession
@@ -133,7 +134,7 @@ class LeaderTerms:
 
 class Robot:
     def __init__(self, spec: RobotSpec, ports: dict[str, Transport] | None = None,
-                 tlog: TlogWriter | None = None) -> None:
+                 tlogs: dict[str, TlogWriter] | None = None, params: ParamRegistry | None = None) -> None:
         if spec.role not in ("leader", "follower"):
             raise ValueError(f"{spec.name}: role must be leader or follower, got {spec.role!r}")
         if spec.role == "leader" and spec.trajectory is None:
@@ -141,14 +142,15 @@ class Robot:
         self.spec = spec
         self.name = spec.name
         # everything tunable is taken from the parameters (the spec's values and the overrides)
-        self.params = p = robot_params.load_params(spec)
+        self.params = p = params if params is not None else robot_params.load_params(spec)   # (the spec's, loaded)
         self.session = LinkSession(spec.system_id, ports or {}, p, origin=spec.origin, length_m=spec.model.length_m,
                                    lever_m=spec.model.d_m, signing_key=spec.signing_key, telemetry=spec.telemetry,
-                                   tlog=tlog, persist=self._persist)
+                                   tlogs=tlogs, persist=self._persist)
         self.on_event: Callable[[int, str], None] | None = None
         self.nonfinite = 0
         self.supervisor = Supervisor(spec.failsafe, spec.start_mode or spec.role)
         self.armed = spec.start_armed
+        self._health = None                 # what the supervisor was last told (the pre-arm checks')
         self.out_of_range = 0
         # the formation controller
         self.controller = ""
@@ -297,6 +299,11 @@ class Robot:
             self.event(f"command refused: {request.why}", MAV.MAV_SEVERITY_WARNING)
             return MAV.MAV_RESULT_DENIED
         if isinstance(request, cmd.Arm):
+            if request.arm and not self.armed and self.params.get("ARMING_CHECK") >= 1:
+                why = self.supervisor.prearm(self._health)
+                if why is not None:
+                    self.event(f"PreArm: {why}", MAV.MAV_SEVERITY_WARNING)
+                    return MAV.MAV_RESULT_DENIED
             if request.arm != self.armed:
                 self.armed = request.arm
                 self.event("armed" if request.arm else "disarmed")
@@ -391,7 +398,8 @@ class Robot:
         self._leader = leader = self._leader_terms(t_us)
         if devices is None:
             devices = DeviceHealth(own_ok=self.own is not None)
-        decision = self.supervisor.update(devices.with_leader(leader.age_s, leader.distance_m))
+        self._health = devices.with_leader(leader.age_s, leader.distance_m)
+        decision = self.supervisor.update(self._health)
         for text in self.supervisor.events:
             self.event(text, MAV.MAV_SEVERITY_WARNING if text.startswith("failsafe") else MAV.MAV_SEVERITY_INFO)
         self.supervisor.events.clear()

@@ -9,6 +9,7 @@ config; the scenario in HIL), with the parameters file's overrides on top.
 | ``FORM_LEASH_M`` | how far from the follower the point it is asked to reach may be (0: no leash) |
 | ``FOLL_CTRL`` | the formation controller, its index in ``controllers.CONTROLLER_NAMES`` |
 | ``FOLL_SYSID`` | the system id of the robot followed |
+| ``ARMING_CHECK`` | the pre-arm checks: 1 refuses to arm during a failsafe or a failing health check |
 | ``BCAST_RATE_HZ`` | the own-state broadcast rate |
 
 A gain's parameters start from the spec's gains for the spec's controller, from the
@@ -29,6 +30,7 @@ if TYPE_CHECKING:
     from firmware_py.onboard.robot import RobotSpec
 
 LEADER_PREFIX = leader_law.PARAM_PREFIX
+FOLLOW_ITSELF = "would follow itself"     # the rule of FOLL_SYSID and of the config's follows_system_id (fits a STATUSTEXT)
 
 
 def gains_template(spec: RobotSpec, controller: str) -> Any:
@@ -55,7 +57,10 @@ def build_params(spec: RobotSpec) -> ParamRegistry:
                   "formation controller: " + ", ".join(f"{i}={n}" for i, n in enumerate(CONTROLLER_NAMES)),
                   integer=True),
         ParamSpec("FOLL_SYSID", float(spec.follows_system_id), 1, 255, "", "system id of the robot followed",
-                  integer=True),
+                  integer=True, excluded=(float(spec.system_id),), excluded_why=FOLLOW_ITSELF),
+        ParamSpec("ARMING_CHECK", 1, 0, 1, "",
+                  "pre-arm checks: 1 refuses to arm during a failsafe or a failing health check (the reason "
+                  "as STATUSTEXT, PreArm: ...); 0 arms regardless", integer=True),
         ParamSpec("BCAST_RATE_HZ", spec.leader_rate_hz, 0.0, 50.0, "Hz",
                   "own-state broadcast rate (FOLLOW_TARGET); 0: off (nobody follows this robot)"),
     ]

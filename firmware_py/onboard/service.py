@@ -31,6 +31,14 @@ def _line(summary: dict) -> str:
             f"wake lateness p99 {c['late_us_p99'] or 0:.0f} us")
 
 
+def _cpus() -> set[int]:
+    """The CPUs this process may run on."""
+    try:
+        return set(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return set(range(os.cpu_count() or 1))
+
+
 def run(config_path: str | Path, duration_s: float | None = None, summary_path: str | Path | None = None,
         clock: Clock | None = None, commission: tuple[float, float] | None = None) -> int:
     """The robot's process on ``clock`` (default the operating system's monotonic clock); the
@@ -48,6 +56,11 @@ def run(config_path: str | Path, duration_s: float | None = None, summary_path: 
             cfg = from_dict(raw, f"{cfg.source} (--radius {commission[0]:g} --speed {commission[1]:g})")
     except ConfigError as exc:
         print(f"{ERROR_PREFIX} {exc}", file=sys.stderr)
+        return 2
+    missing = sorted(set(cfg.loop.cpus) - _cpus())
+    if missing:                         # an affinity this machine cannot give: refused, not a warning
+        print(f"{ERROR_PREFIX} {cfg.source} [loop] cpus = {list(cfg.loop.cpus)}: this machine has no CPU "
+              f"{', '.join(map(str, missing))} (it has {', '.join(map(str, sorted(_cpus())))})", file=sys.stderr)
         return 2
     clock = clock or MonotonicClock()
     stopping = {"signal": None}

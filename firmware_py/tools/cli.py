@@ -6,8 +6,11 @@
   run --config robot.toml [--duration S] [--summary J]   the robot's runtime (what systemd starts)
   replay LOG --result R.json [--robot NAME] [--run N] [--param NAME=V]...   a recorded log through the runtime
   replay LOG --through-plant [--controller C] --result R.json      ... closed loop through a simulated plant
+                                                      (exit 3: the plant ran away; 4: the log is damaged)
   replay LOG --lead [--controller C,C] --result R.json             ... a recorded vehicle leads two followers
   log info|export|plot LOG [--robot NAME] [--to csv|tlog] [--out P]  inspect, export, plot a log
+  log recover LOG --out DIR                          torn or damaged segments rebuilt whole and indexed
+  log convert OLD_LOG --out DIR                      a version-1 (.fwrec) log as MCAP
   import comma2k19|f1tenth OUT_DIR [--dataset DS1]   a real recording as a log (MNAV, encoder bytes)
   faults [--controller C]... [--quick] [--json F]    the fault matrix (exit 1 on any failed case)
   gcs --url udpin:0.0.0.0:14550 [...]                 the base-station tool (python -m firmware_py gcs -h)
@@ -141,13 +144,18 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         return 0
     if args.through_plant:
         from firmware_py.hil.replay import through_plant as replay_plant
-        result = replay_plant.run(log, args.controller, overrides, args.key_file)
+        result = replay_plant.run(log, args.controller, overrides, args.key_file, args.accept_damage)
         trace = result.pop("trace")
         _write_json(args.result, result)
         if args.plots:
             replay_plant.plot(trace, result, args.plots)
         settle = result["settling_time_s"]
         settle_text = "never" if settle is None else f"at {settle:.1f} s"
+        for what, d in result["log_damage"].items():
+            if d["damage"]:
+                print(f"{log.robot}: its {'truth ' if what == 'truth' else ''}log is damaged: {d['damage']}"
+                      + (" (the replay ends where it does)" if not d["corrupt_records"] else " (replayed anyway)"),
+                      file=sys.stderr)
         print(f"{log.robot} through a simulated plant with {result['controller']}: separation / bearing RMS "
               f"{formation_cell(result, 2)} over the settled window against {result['formation_scored_against']}, "
               f"settled {settle_text}, non-finite {result['nonfinite_commands']}; "
@@ -167,6 +175,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         bar.close()
     result = replay.report(out)
     _write_json(args.result, result)
+    _say_damage(log.robot, log.stats)
     first = result.get("first_divergence")
     where = "none" if first is None else f"at {first['t_s']:.3f} s (tick {first['tick']})"
     speed = f"{log.duration_s:.1f} s replayed in {out.wall_s:.2f} s ({result['realtime_factor'] or 0:.0f}x real time)"
@@ -185,13 +194,33 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 def _cmd_log(args: argparse.Namespace) -> int:
     """One robot's log, or each robot's of a fleet's folder (``--out`` then a folder for all)."""
+    from firmware_py.onboard.recorder.reader import ReadStats
     from firmware_py.tools import logtool
+    if args.action == "recover":
+        if not args.out:
+            raise logtool.LogToolError("log recover LOG --out DIR: say where the rebuilt segments go")
+        rows = logtool.recover(args.log, args.out)
+        for r in rows:
+            state = ("whole" if r["was_whole"] else "rebuilt") if r["written"] else "nothing to rebuild (not MCAP)"
+            damage = [f"{r['corrupt_records']} damaged record(s) left out"] if r["corrupt_records"] else []
+            if r["torn_tail"]:
+                damage.append("a torn tail")
+            print(f"{r['segment']}: {state}, {r['messages']} messages"
+                  + (f"; {', '.join(damage)} ({r['skipped_bytes']} bytes)" if damage else "") + f" -> {args.out}")
+        if args.json:
+            _write_json(args.json, rows)
+        return 0
     if args.action == "convert":
         if not args.out:
             raise logtool.LogToolError("log convert OLD_LOG --out NEW_LOG: say where the MCAP log goes")
         for robot, c in logtool.convert(args.log, args.out).items():
+            skipped = []
+            if c["corrupt_records"]:
+                skipped.append(f"{c['corrupt_records']} damaged record(s) skipped ({c['skipped_bytes']} bytes)")
+            for kind, n in c["unknown_kinds"].items():
+                skipped.append(f"{n} record(s) of unknown kind {kind} skipped")
             print(f"{robot}: {c['records']} records in {c['runs']} run(s) -> {args.out}"
-                  + (f" ({c['corrupt_records']} damaged, skipped)" if c["corrupt_records"] else ""))
+                  + (f" ({'; '.join(skipped)})" if skipped else ""))
         return 0
     logs = logtool.robots(args.log, args.robot)
     fleet = len(logs) > 1
@@ -201,24 +230,26 @@ def _cmd_log(args: argparse.Namespace) -> int:
     for directory, robot in logs:
         if fleet:
             print(f"== {robot} ==")
+        stats = ReadStats()
         if args.action == "info":
             infos[robot] = logtool.info(directory, robot)
             print(logtool.format_info(infos[robot]))
-        elif args.action == "export" and args.raw:
+            continue                            # info says the damage itself
+        if args.action == "export" and args.raw:
             out = _fleet_out(args.out, fleet, f"{robot}-{args.raw}.bin")
-            n = logtool.export_raw(directory, robot, args.raw, out, args.direction)
+            n = logtool.export_raw(directory, robot, args.raw, out, args.direction, stats)
             print(f"{out}: {n} bytes the {'device sent' if args.direction == 'in' else 'robot sent'} on {args.raw}")
         elif args.action == "export" and args.to == "tlog":
             out = _fleet_out(args.out, fleet, f"{robot}.tlog")
-            counts = logtool.export_tlog(directory, robot, out)
+            counts = logtool.export_tlog(directory, robot, out, stats=stats)
             print(f"{out}: {counts['frames_in']} frames in, {counts['frames_out']} out, "
                   f"{counts['unframed_bytes']} bytes outside frames")
         elif args.action == "export":
-            paths = logtool.export_csv(directory, robot, _fleet_out(args.out, fleet, f"{robot}-csv", robot))
+            paths = logtool.export_csv(directory, robot, _fleet_out(args.out, fleet, f"{robot}-csv", robot), stats)
             print("\n".join(str(p) for p in paths))
         else:
             try:
-                paths = logtool.plot(directory, robot, args.out or f"{robot}-plots")
+                paths = logtool.plot(directory, robot, args.out or f"{robot}-plots", stats)
             except logtool.NothingToPlot as exc:
                 if not fleet:
                     raise
@@ -226,11 +257,19 @@ def _cmd_log(args: argparse.Namespace) -> int:
                 continue
             plotted += len(paths)
             print("\n".join(str(p) for p in paths))
+        _say_damage(robot, stats)
     if args.action == "plot" and fleet and not plotted:
         raise logtool.LogToolError(f"{args.log}: no robot's log in it has anything to plot")
     if args.json and args.action == "info":
         _write_json(args.json, infos if fleet else next(iter(infos.values())))
     return 0
+
+
+def _say_damage(robot: str, stats: Any) -> None:
+    """A reader path's word on what it left out of a damaged log (stderr), nothing when whole."""
+    if stats.damaged:
+        print(f"{robot}: the log is damaged: {stats.damage()}; the output holds what was readable "
+              f"({stats.records} records)", file=sys.stderr)
 
 
 def _fleet_out(out: str | None, fleet: bool, default: str, sub: str | None = None) -> Path:
@@ -263,8 +302,37 @@ def _cmd_import(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_seconds(text: str) -> float:
+    """An option's duration: a finite number of seconds above 0 (argparse: exit 2 naming it)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f"must be a finite number of seconds above 0, got {text!r}")
+    return value
+
+
+def _writable(option: str, path: str | None) -> str | None:
+    """Why an output named on the command line cannot be written (checked before a run, not after it)."""
+    if path is None:
+        return None
+    parent = Path(path).resolve().parent
+    if Path(path).is_dir():
+        return f"{option} {path}: is a directory"
+    if not parent.is_dir():
+        return f"{option} {path}: no such directory {parent}"
+    if not os.access(parent, os.W_OK):
+        return f"{option} {path}: cannot write in {parent}"
+    return None
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from firmware_py.onboard import service
+    why = _writable("--summary", args.summary)
+    if why is not None:
+        print(f"{ERROR_PREFIX} {why}", file=sys.stderr)
+        return 2
     return service.run(args.config, args.duration, args.summary)
 
 
@@ -287,6 +355,10 @@ def _cmd_commission(args: argparse.Namespace) -> int:
         print(f"{ERROR_PREFIX} commission needs {', '.join(missing)} (or --plots REPORT)", file=sys.stderr)
         return 2
     from firmware_py.onboard import service
+    why = _writable("--summary", args.summary)
+    if why is not None:
+        print(f"{ERROR_PREFIX} {why}", file=sys.stderr)
+        return 2
     for name, value in (("--radius", args.radius), ("--speed", args.speed)):
         if not (math.isfinite(value) and value > 0):
             print(f"{ERROR_PREFIX} {name}: must be a positive number, got {value}", file=sys.stderr)
@@ -525,7 +597,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plots", help="directory for the thesis-figure plots")
     p.add_argument("--realtime", action="store_true",
                    help="pace the run to the wall clock (watch and tune it live from a base station)")
-    p.add_argument("--tlogs", metavar="DIR", help="write each robot's MAVLink telemetry log (DIR/NAME.tlog)")
+    p.add_argument("--tlogs", metavar="DIR", help="write each robot's MAVLink telemetry log (DIR/NAME.tlog, the base-station link DIR/NAME.gcs.tlog)")
     p.add_argument("--record", metavar="DIR", help="write each robot's recorder log (full-stack HIL)")
     p.add_argument("--run-dir", metavar="DIR",
                    help="realtime full-stack HIL: the robots' configs, ptys, logs and summaries (default: a temp dir)")
@@ -544,7 +616,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="the robot's runtime (what the systemd unit starts)",
                        description="example: python -m firmware_py run --config /etc/firmware_py/robot.toml")
     p.add_argument("--config", required=True, help="the robot's TOML (deploy/robot.toml is the thesis robot's)")
-    p.add_argument("--duration", type=float, help="stop after this many seconds (default: until SIGTERM/SIGINT)")
+    p.add_argument("--duration", type=_positive_seconds, help="stop after this many seconds (default: until SIGTERM/SIGINT)")
     p.add_argument("--summary", help="write the loop statistics and counters here as JSON on exit")
     p.set_defaults(func=_cmd_run)
 
@@ -554,7 +626,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="the robot's TOML")
     p.add_argument("--radius", type=float, help="the area: a circle this many metres around the robot")
     p.add_argument("--speed", type=float, help="the speed cap, m/s")
-    p.add_argument("--duration", type=float, help="stop after this many seconds at the latest")
+    p.add_argument("--duration", type=_positive_seconds, help="stop after this many seconds at the latest")
     p.add_argument("--summary", help="write the loop statistics and the outcome here as JSON on exit")
     p.add_argument("--plots", metavar="REPORT", help="instead: plot a finished drive from its -report.json")
     p.add_argument("--out", help="with --plots: the folder (default: the report's)")
@@ -577,16 +649,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lead", action="store_true",
                    help="the log's vehicle (an imported recording) leads two simulated full-stack followers")
     p.add_argument("--plots", help="with --through-plant: plots of the replayed formation")
+    p.add_argument("--accept-damage", action="store_true",
+                   help="with --through-plant: replay a log with records left out in its middle (refused by "
+                        "default, exit 4: its figures would be read as a whole log's)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_replay)
 
-    p = sub.add_parser("log", help="a recorder log: info, export (csv, tlog, raw bytes), plot, convert",
+    p = sub.add_parser("log", help="a recorder log: info, export (csv, tlog, raw bytes), plot, convert, recover",
                        description="examples: python -m firmware_py log info out/thesis-fullstack/log; "
                                    "python -m firmware_py log export LOG --robot f1 --raw mnav --out mnav.bin "
                                    "(then: dump mnav.bin --device mnav); "
                                    "python -m firmware_py log convert OLD_LOG --out NEW_LOG (a log of the "
-                                   "version-1 format, .fwrec, to MCAP)")
-    p.add_argument("action", choices=["info", "export", "plot", "convert"], help="what to do with the log")
+                                   "version-1 format, .fwrec, to MCAP); python -m firmware_py log recover LOG --out DIR "
+                                   "(torn or damaged segments rebuilt whole and indexed)")
+    p.add_argument("action", choices=["info", "export", "plot", "convert", "recover"], help="what to do with the log")
     p.add_argument("log", help="a log directory (a fleet's: every robot in it) or one of its segment files")
     p.add_argument("--robot", help="only this robot's log, when the directory holds several")
     p.add_argument("--to", choices=["csv", "tlog"], default="csv", help="export: CSV per topic, or the MAVLink tlog")
@@ -594,8 +670,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--direction", choices=["in", "out"], default="in",
                    help="with --raw: what the device sent (in, default: what dump decodes) or the robot sent")
     p.add_argument("--out", help="export/plot: output directory (csv, plot) or file (tlog, raw); "
-                                 "for a fleet's folder a directory for every robot's; convert: the new log's directory")
-    p.add_argument("--json", help="info: also write it as JSON")
+                                 "for a fleet's folder a directory for every robot's; convert: the new log's directory; "
+                                 "recover: where the rebuilt segments go")
+    p.add_argument("--json", help="info, recover: also write it as JSON")
     p.set_defaults(func=_cmd_log)
 
     p = sub.add_parser("faults", help="the fault matrix: every shipped fault for every controller",
@@ -729,7 +806,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return args.func(args)
     except (TableError, ValueError) as exc:
         print(f"{ERROR_PREFIX} {exc}", file=sys.stderr)
-        return 2
+        return getattr(exc, "exit_status", 2)          # a refusal with its own status (a damaged log: 4)
     except BrokenPipeError:
         # the reader went away (``dump ... | head``): what it did not read is not an error; the
         # interpreter's own flush of stdout at exit must not raise again

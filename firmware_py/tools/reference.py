@@ -4,10 +4,10 @@ tables so they cannot drift: ``python -m firmware_py reference [--out docs]`` wr
 ``scenario-format.md`` (a scenario: ``firmware_py.hil.scenario.TABLES``).
 
 Each table is its dataclass: every key with its type, its default (or "required") and the
-comment its declaration carries in the source; the table's description is the first
-paragraph of the class's docstring. Ranges and cross-key rules are checked in code
-(``from_dict``) and not listed here: a value out of range is refused with an error naming the
-file, table and key. ``tests/test_paramdoc.py`` regenerates both and compares them with the
+comment its declaration carries in the source, and its range where the table declares one
+(``kernel.tables.ranged``: the same declaration ``parse`` enforces); the table's description is
+the first paragraph of the class's docstring. Rules that tie keys together are checked in code
+(``from_dict``): a value that breaks one is refused with an error naming the file, table and key. ``tests/test_paramdoc.py`` regenerates both and compares them with the
 shipped files.
 """
 
@@ -20,6 +20,8 @@ import types
 import typing
 from pathlib import Path
 from typing import Any
+
+from firmware_py.kernel.tables import field_range
 
 UNITS = ("Units are in the key's name: `_m` metres, `_s` seconds, `_ms` milliseconds, `_hz` hertz, "
          "`_mps` m/s, `_mps2` m/s², `_rad` radians, `_radps` rad/s, `_deg` degrees, `_kg`, `_n_m` "
@@ -84,7 +86,7 @@ def table(name: str, cls: type, heading: str) -> list[str]:
     doc = inspect.getdoc(cls) or ""
     first = doc.split("\n\n")[0].replace("\n", " ") if doc and not doc.startswith(cls.__name__ + "(") else ""
     lines = [f"## {heading}", ""] + ([first, ""] if first else [])
-    lines += ["| key | type | default | description |", "|---|---|---|---|"]
+    lines += ["| key | type | default | range | description |", "|---|---|---|---|---|"]
     comments = _comments(cls)
     for f in dataclasses.fields(cls):
         if not f.init:
@@ -96,7 +98,11 @@ def table(name: str, cls: type, heading: str) -> list[str]:
         else:
             default = "required"
         text = comments.get(f.name, "").replace("|", "\\|")
-        lines.append(f"| `{f.name}` | {_type_text(hints[f.name])} | `{default}` | {text} |")
+        rng = field_range(f)
+        allowed = rng.text().replace(">", "&gt;").replace("<", "&lt;") if rng is not None else ""
+        if f.metadata.get("pattern"):
+            allowed = "a name: 1-64 of `A-Z a-z 0-9 _ - .`, not `.` first"
+        lines.append(f"| `{f.name}` | {_type_text(hints[f.name])} | `{default}` | {allowed} | {text} |")
     return lines + [""]
 
 

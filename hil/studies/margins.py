@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 import tomllib
 from concurrent.futures import ProcessPoolExecutor
@@ -57,7 +58,7 @@ def scenario_raw(controller: str, condition: str, duration_s: float) -> dict[str
     """The case's scenario, as a TOML document."""
     raw = tomllib.loads(SCENARIO.read_text())
     cond = CONDITIONS[condition]
-    raw.update(name=f"margins-{controller}-{condition}", duration_s=duration_s)
+    raw.update(name=re.sub(r"[^A-Za-z0-9_.-]+", "_", f"margins-{controller}-{condition}"), duration_s=duration_s)
     for f in raw["followers"]:
         f["controller"] = controller
     faults = [dict(f) for f in cond.get("faults", [])]

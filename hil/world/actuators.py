@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_py.drivers.pwm.actuator import ActuatorMap
+from firmware_py.kernel.tables import ranged
 from firmware_py.kernel.messages import DriveCommand, PulseTargets
 
 FRAME_WAITS_KEPT = 20_000          # the servo's latest frame waits (400 s of 50 Hz frames)
@@ -68,13 +69,13 @@ class ActuatorSpread:
     ``drive_deadband`` +- ``drive_deadband_spread`` (not below 0); the servo's frame and dead
     band are the devices' (every robot's the same)."""
 
-    steer_trim_rad: float = 0.0
-    steer_gain_error: float = 0.0
-    drive_gain_error: float = 0.0
-    drive_deadband: float = 0.0
-    servo_frame_s: float = 0.0
-    servo_deadband_us: float = 0.0
-    drive_deadband_spread: float = 0.0
+    steer_trim_rad: float = ranged(0.0, 0.0, 1.5)
+    steer_gain_error: float = ranged(0.0, 0.0, 1.0, high_open=True)
+    drive_gain_error: float = ranged(0.0, 0.0, 1.0, high_open=True)
+    drive_deadband: float = ranged(0.0, 0.0, 1.0, high_open=True)
+    servo_frame_s: float = ranged(0.0, 0.0, 1.0)
+    servo_deadband_us: float = ranged(0.0, 0.0, 500.0)
+    drive_deadband_spread: float = ranged(0.0, 0.0, 1.0, high_open=True)
 
     def draw(self, rng: np.random.Generator) -> ActuatorErrors:
         """One robot's errors; draws nothing when there is no spread (the defaults)."""

@@ -63,6 +63,7 @@ from typing import Literal, get_args
 
 from firmware_py.controllers.vehicle import VehicleModel
 from firmware_py.kernel import thesis_robot
+from firmware_py.kernel.tables import positive, ranged
 
 PlantModel = Literal["thesis", "single_track", "single_track_drift"]
 PLANT_MODELS: tuple[str, ...] = get_args(PlantModel)
@@ -74,26 +75,26 @@ KINEMATIC_BELOW_MPS = 0.1          # the library's st switches to its kinematic 
 @dataclass(frozen=True, slots=True)
 class PlantParams:
     model: PlantModel = "thesis"
-    mass_kg: float = thesis_robot.MASS_KG
-    length_m: float = thesis_robot.LENGTH_M
-    wheel_radius_m: float = thesis_robot.WHEEL_RADIUS_M
-    steer_tau_s: float = thesis_robot.STEER_TAU_S
-    friction_rear_n: float = thesis_robot.FRICTION_REAR_N       # F_uR
-    friction_front_n: float = thesis_robot.FRICTION_FRONT_N      # F_uF
-    friction_lateral_n: float = thesis_robot.FRICTION_LATERAL_N    # F_w
-    steer_limit_rad: float = thesis_robot.STEER_LIMIT_RAD
-    drive_torque_limit_n_m: float = thesis_robot.DRIVE_TORQUE_LIMIT_N_M
-    friction_speed_eps_mps: float = 0.05  # below this speed Coulomb friction fades linearly
-    friction_viscous_n_per_mps: float = 0.0   # c_v: a resistance growing with the speed (air, bearings)
-    steer_rate_limit_radps: float = thesis_robot.STEER_RATE_LIMIT_RADPS   # slew limit of the steering command (servo, 0.13 s/60 deg)
+    mass_kg: float = positive(thesis_robot.MASS_KG, 1e5)
+    length_m: float = positive(thesis_robot.LENGTH_M, 50.0)
+    wheel_radius_m: float = positive(thesis_robot.WHEEL_RADIUS_M, 5.0)
+    steer_tau_s: float = positive(thesis_robot.STEER_TAU_S, 5.0)
+    friction_rear_n: float = ranged(thesis_robot.FRICTION_REAR_N, 0.0, 1e6)       # F_uR
+    friction_front_n: float = ranged(thesis_robot.FRICTION_FRONT_N, 0.0, 1e6)      # F_uF
+    friction_lateral_n: float = ranged(thesis_robot.FRICTION_LATERAL_N, 0.0, 1e6)    # F_w
+    steer_limit_rad: float = positive(thesis_robot.STEER_LIMIT_RAD, 1.5)
+    drive_torque_limit_n_m: float = positive(thesis_robot.DRIVE_TORQUE_LIMIT_N_M, 1e6)
+    friction_speed_eps_mps: float = positive(0.05, 10.0)  # below this speed Coulomb friction fades linearly
+    friction_viscous_n_per_mps: float = ranged(0.0, 0.0, 1e6)   # c_v: a resistance growing with the speed (air, bearings)
+    steer_rate_limit_radps: float = positive(thesis_robot.STEER_RATE_LIMIT_RADPS, 100.0)   # slew limit of the steering command (servo, 0.13 s/60 deg)
     # the single-track model's (see the module docstring for where each comes from)
-    yaw_inertia_kg_m2: float = 0.506
-    cg_height_m: float = 0.177
-    friction_coefficient: float = 1.0489
-    cornering_stiffness_per_rad: float = 5.09
+    yaw_inertia_kg_m2: float = positive(0.506, 1e6)
+    cg_height_m: float = positive(0.177, 10.0)
+    friction_coefficient: float = positive(1.0489, 5.0)
+    cornering_stiffness_per_rad: float = positive(5.09, 100.0)
     # the drive wheels' longitudinal slip stiffness per unit load (F_x = C kappa F_z): what the
     # encoder sees (the wheel turns at v (1 + kappa)); 0: the wheels roll at the body's speed
-    wheel_slip_stiffness: float = 0.0
+    wheel_slip_stiffness: float = ranged(0.0, 0.0, 1000.0)
 
     def wheel_slip_per_n_m(self) -> float:
         """kappa per newton-metre of drive torque: 1 / (r C F_z), F_z the rear axle's load

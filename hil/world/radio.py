@@ -22,6 +22,7 @@ import numpy as np
 
 from firmware_py.drivers.counters import LinkCounters
 from firmware_py.drivers.transport import TransportAsDevice
+from firmware_py.kernel.tables import ranged
 
 
 @dataclass(frozen=True)
@@ -49,11 +50,11 @@ class RadioSpec:
     - ``signing`` (off): sign the fleet's frames with a key drawn from the scenario seed.
     """
 
-    latency_s: float = 0.0
-    loss_fraction: float = 0.0
+    latency_s: float = ranged(0.0, 0.0, 10.0)
+    loss_fraction: float = ranged(0.0, 0.0, 1.0, high_open=True)
     signing: bool = False
-    jitter_s: float = 0.0
-    loss_burst_frames: float = 1.0
+    jitter_s: float = ranged(0.0, 0.0, 10.0)
+    loss_burst_frames: float = ranged(1.0, 1.0, 1e6)
 
 
 def burst_transitions(loss_fraction: float, loss_burst_frames: float) -> tuple[float, float]:
