@@ -63,6 +63,7 @@ from firmware_py.controllers import nn
 from firmware_py.controllers.api import FollowerParams, StepResult, check_signs, tick_timing
 from firmware_py.controllers.geometry import FormationErrors, formation_errors, front_point_velocity
 from firmware_py.controllers.vehicle import steering_for_yaw_rate
+from firmware_py.kernel.tables import ranged
 from firmware_py.kernel.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
 
 NAME = "backstepping_nn"
@@ -94,7 +95,7 @@ class Gains:
     sched_mps: float = 6.0       # above this leader speed K_wF grows as v_L / sched (see above)
     ki_per_s: float = 0.5        # integral of e2 in (68), 1/s (see above; 0: none)
     i_limit_m_s: float = 0.5     # the integral's clip, m s
-    ki_v_per_s: float = 0.0      # integral of e_v in the torque channel, 1/s (0: none; see above)
+    ki_v_per_s: float = ranged(0.0, 0.0, 10.0)   # integral of e_v in the torque channel, 1/s (0: none; see above)
     iv_max_mps2: float = 15.0    # that integral's clip, m/s^2
 
     def validate(self) -> None:

@@ -59,6 +59,7 @@ from firmware_py.controllers import nn
 from firmware_py.controllers import sdre as sdre_core
 from firmware_py.controllers.api import FollowerParams, StepResult, check_signs, tick_timing
 from firmware_py.controllers.geometry import formation_errors
+from firmware_py.kernel.tables import ranged
 from firmware_py.kernel.messages import DriveCommand, FormationSetpoint, LeaderState, VehicleState
 
 NAME = "lyapunov_nn"
@@ -87,7 +88,7 @@ class Gains:
     k5_small: float = 6.48105
     composite: float = 0.643672  # corrected: weight c of K e1 in the drive network's signal
     nn_gain1: float = 0.783788   # L1 of (336)
-    nn_k_new1: float = 0.231876
+    nn_k_new1: float = ranged(0.231876, 0.0, 1000.0)   # the thesis's k_NEW1 = 100 inside
     nn_gain2: float = 1.0       # L2 of (337)
     nn_k_new2: float = 100.0
     nn_neurons: int = 20

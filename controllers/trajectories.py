@@ -26,12 +26,12 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass
-from typing import Literal, Protocol, Sequence
+from typing import ClassVar, Literal, Protocol, Sequence
 
 import numpy as np
 
 from firmware_py.kernel.angles import wrap_angle
-from firmware_py.kernel.tables import positive, ranged
+from firmware_py.kernel.tables import Rule, positive, ranged
 
 TRAJECTORIES: tuple[str, ...] = ("circle", "line", "figure8", "lane_change", "waypoints")
 
@@ -279,6 +279,10 @@ class TrajectorySpec:
     amplitude_m: float = ranged(2.0, 0.0, 1e4)
     period_s: float = positive(20.0, 1e6)
     stop_decel_mps2: float = positive(0.5, 50.0)
+
+    RULES: ClassVar[tuple[Rule, ...]] = (
+        Rule("waypoints", "trajectory = 'waypoints' needs them: [[x_m, y_m], ...]",
+             lambda t: t.trajectory != "waypoints" or bool(t.waypoints)),)
 
     def build(self, length_m: float) -> Trajectory:
         """The trajectory of the rear axle of a robot ``length_m`` long whose CG starts at

@@ -24,11 +24,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from collections.abc import Mapping
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 from firmware_py.controllers import FORMATION_CONTROLLERS
 from firmware_py.controllers.api import FollowerParams
@@ -39,8 +40,9 @@ from firmware_py.controllers.vehicle import VehicleModel
 from firmware_py.drivers.mnav import codec as mnav_codec
 from firmware_py.kernel import thesis_robot
 from firmware_py.kernel.messages import FormationSetpoint
-from firmware_py.kernel.tables import TableError, load_toml, name_field, parse, pop_table, positive, ranged
-from firmware_py.onboard import config as robot_config_mod
+from firmware_py.kernel.tables import NAME_PATTERN, Rule, TableError, load_toml, name_field, parse, pop_table, positive, ranged
+from firmware_py.onboard import config as robot_config_mod, robot_params
+from firmware_py.onboard.params import parse_gains
 from firmware_py.onboard.config import VehicleTable, vehicle_model
 from firmware_py.onboard.robot import RobotSpec
 from firmware_py.hil import SCENARIOS_DIR
@@ -78,13 +80,13 @@ class FollowerTable:
     name: str = name_field()
     controller: str = "backstepping_nn"
     follows: str = "leader"
-    separation_m: float = math.sqrt(4.0 ** 2 + thesis_robot.LENGTH_M ** 2)
-    bearing_deg: float = math.degrees(math.atan2(4.0, thesis_robot.LENGTH_M))
+    separation_m: float = ranged(math.sqrt(4.0 ** 2 + thesis_robot.LENGTH_M ** 2), *FormationSetpoint.SEPARATION_RANGE_M)
+    bearing_deg: float = ranged(math.degrees(math.atan2(4.0, thesis_robot.LENGTH_M)), *FormationSetpoint.BEARING_RANGE_DEG)
     initial_error: InitialError = InitialError()
     formation: Formation = "thesis"
     extra_control: bool = True
     gains_file: str = ""        # a TOML of gains (e.g. the tuner's), relative to this file
-    leash_m: float = RobotSpec.leash_m   # FORM_LEASH_M (0: off)
+    leash_m: float = ranged(RobotSpec.leash_m, *robot_params.LEASH_RANGE_M)   # FORM_LEASH_M (0: off)
 
 
 @dataclass(frozen=True)
@@ -284,15 +286,27 @@ class FaultSpec:
                   "encoder_stuck", "encoder_glitch", "actuator_link_loss", "mnav_garbage", "manual_override",
                   "process_kill",              # process_kill: kill -9 and restart the target's process (--realtime)
                   "loop_stall", "tick_jitter", "sensor_latency", "actuation_delay"]
-    start_s: float
-    duration_s: float = 1.0
+    start_s: float = ranged(dataclasses.MISSING, 0.0, 1e6)
+    duration_s: float = positive(1.0, 1e6)
     target: str = ""                   # a robot's name; "": every follower
-    loss_fraction: float = 0.3         # radio_loss
-    latency_s: float = 0.5             # latency_spike: the extra delay; sensor_latency, actuation_delay: the fixed delay
-    rate_hz: float = 20.0              # leader_spoof, encoder_glitch, mnav_garbage: events per second
-    jitter_s: float = 0.0              # tick_jitter: mean lateness; sensor_latency, actuation_delay: mean extra delay
-    period_s: float = 0.0              # loop_stall: a stall every period_s (0: one stall)
-    until_s: float | None = None       # loop_stall with period_s: no stall starts at or after it (None: the run's end)
+    loss_fraction: float = ranged(0.3, 0.0, 1.0, low_open=True)   # radio_loss
+    latency_s: float = ranged(0.5, 0.0, 60.0)   # latency_spike: the extra delay; sensor_latency, actuation_delay: the fixed delay
+    rate_hz: float = positive(20.0, 10_000.0)   # leader_spoof, encoder_glitch, mnav_garbage: events per second
+    jitter_s: float = ranged(0.0, 0.0, 60.0)    # tick_jitter: mean lateness; sensor_latency, actuation_delay: mean extra delay
+    period_s: float = ranged(0.0, 0.0, 1e6)     # loop_stall: a stall every period_s (0: one stall)
+    until_s: float | None = ranged(None, 0.0, 1e6)   # loop_stall with period_s: no stall starts at or after it (None: the run's end)
+
+    # what a fault needs to act at all (a value that would leave it inert is refused)
+    RULES: ClassVar[tuple[Rule, ...]] = (
+        Rule("latency_s", "a latency_spike needs latency_s > 0", lambda f: f.kind != "latency_spike" or f.latency_s > 0.0),
+        Rule("jitter_s", "a tick_jitter needs jitter_s > 0", lambda f: f.kind != "tick_jitter" or f.jitter_s > 0.0),
+        Rule("latency_s", "a sensor_latency or actuation_delay needs a delay (latency_s or jitter_s > 0)",
+             lambda f: f.kind not in ("sensor_latency", "actuation_delay") or f.latency_s + f.jitter_s > 0.0),
+        Rule("period_s", "must be 0 (one stall) or longer than duration_s",
+             lambda f: f.period_s == 0.0 or f.period_s > f.duration_s),
+        Rule("until_s", "applies to a repeating loop_stall (period_s > 0)", lambda f: f.until_s is None or f.period_s > 0.0),
+        Rule("until_s", "must be after start_s", lambda f: f.until_s is None or f.until_s > f.start_s),
+    )
 
     def windows_s(self, run_s: float) -> list[tuple[float, float]]:
         """The intervals ``[from, to)`` the fault acts in, s, in a run of ``run_s``: one, or a
@@ -322,32 +336,9 @@ def _check_fault(fault: FaultSpec, given: dict[str, Any], where: str, control_pe
     for key in FAULT_REQUIRED_KEYS.get(k, ()):
         if key not in given:
             raise ScenarioError(f"{where} {key}: required for kind {k!r}")
-    if fault.start_s < 0.0 or not fault.duration_s > 0.0:
-        raise ScenarioError(f"{where}: start_s must be >= 0 and duration_s > 0")
-    if not 0.0 < fault.loss_fraction <= 1.0:
-        raise ScenarioError(f"{where} loss_fraction: must be in (0, 1], got {fault.loss_fraction!r}")
-    if fault.latency_s < 0.0 or (k == "latency_spike" and fault.latency_s == 0.0):
-        raise ScenarioError(f"{where} latency_s: must be {'> 0' if k == 'latency_spike' else '>= 0'} s, "
-                            f"got {fault.latency_s!r}")
-    if not fault.rate_hz > 0.0:
-        raise ScenarioError(f"{where} rate_hz: must be positive, got {fault.rate_hz!r}")
-    if fault.jitter_s < 0.0 or (k == "tick_jitter" and fault.jitter_s == 0.0):
-        raise ScenarioError(f"{where} jitter_s: must be {'> 0' if k == 'tick_jitter' else '>= 0'} s, "
-                            f"got {fault.jitter_s!r}")
     if k == "tick_jitter" and not fault.jitter_s < 0.5 * control_period_s:
         raise ScenarioError(f"{where} jitter_s: the mean lateness must be below half a control period "
                             f"({0.5 * control_period_s:g} s: each draw is at most one period), got {fault.jitter_s!r}")
-    if k in ("sensor_latency", "actuation_delay") and fault.latency_s + fault.jitter_s == 0.0:
-        raise ScenarioError(f"{where} latency_s: a {k} needs a delay (latency_s or jitter_s > 0)")
-    if fault.period_s < 0.0 or (fault.period_s > 0.0 and not fault.period_s > fault.duration_s):
-        raise ScenarioError(f"{where} period_s: must be 0 (one stall) or longer than duration_s "
-                            f"({fault.duration_s!r} s), got {fault.period_s!r}")
-    if fault.until_s is not None:
-        if fault.period_s == 0.0:
-            raise ScenarioError(f"{where} until_s: applies to a repeating loop_stall (period_s > 0)")
-        if not fault.until_s > fault.start_s:
-            raise ScenarioError(f"{where} until_s: must be after start_s ({fault.start_s!r} s), "
-                                f"got {fault.until_s!r}")
 
 
 @dataclass(frozen=True)
@@ -418,9 +409,9 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         raise ScenarioError(f"{source} [plant] model: {plant.model!r} is not supported yet (its tire and wheel "
                             f"parameters are not derived for the thesis robot); one of {plant_model.SUPPORTED_MODELS}")
 
-    leader = parse(TABLES["leader"], leader_t, f"{source} [leader]")
-    if leader.trajectory == "waypoints" and not leader.waypoints:
-        raise ScenarioError(f"{source} [leader] waypoints: trajectory 'waypoints' needs [[x_m, y_m], ...]")
+    lgains_t = pop_table(leader_t, "gains", f"{source} [leader]")
+    leader = dataclasses.replace(parse(TABLES["leader"], leader_t, f"{source} [leader]"),
+                                 gains=parse_gains(LeaderGains, lgains_t, f"{source} [leader.gains]"))
     min_radius = plant.length_m / math.tan(plant.steer_limit_rad)
     if leader.trajectory in ("circle", "figure8", "waypoints") and leader.radius_m < min_radius:
         raise ScenarioError(f"{source} [leader] radius_m: {leader.radius_m} m is tighter than the robot can "
@@ -470,6 +461,8 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         if not isinstance(ft, dict):
             raise ScenarioError(f"{where}: expected a table")
         ft = dict(ft)
+        if isinstance(ft.get("name"), str) and re.fullmatch(NAME_PATTERN, ft["name"]):
+            where = f"{source} [[followers]] {ft['name']!r}"      # named as it is written
         gains_t = pop_table(ft, "gains", where)
         spec = parse(TABLES["followers"], ft, where)
         where = f"{source} [[followers]] {spec.name!r}"
@@ -485,15 +478,10 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
                                 f"extra_control = {str(gains_t['extra_control']).lower()}")
         if spec.follows not in names:
             raise ScenarioError(f"{where} follows: {spec.follows!r} is not the leader or an earlier follower")
-        bad = FormationSetpoint.range_error(spec.separation_m, spec.bearing_deg)
-        if bad:
-            raise ScenarioError(f"{where} {bad}")
-        if not spec.leash_m >= 0.0:
-            raise ScenarioError(f"{where} leash_m: expected >= 0 (0: no leash), got {spec.leash_m!r}")
         module = FORMATION_CONTROLLERS[spec.controller]
         if spec.gains_file:
             gains_t = {**_gains_file(spec.gains_file, source, where), **gains_t}
-        gains = parse(module.Gains, gains_t, f"{where} [followers.gains]")
+        gains = parse_gains(module.Gains, gains_t, f"{where} [followers.gains]")
         if spec.controller == "sdre_nn":
             gains = dataclasses.replace(gains, extra_control=spec.extra_control)
         try:
@@ -540,10 +528,6 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         raise ScenarioError(f"{source} [actuators]: the ESC and servo act on the Maestro's pulses, which only the "
                             f"full stack has ([sensors] mode = \"emulated\")")
     fleet = parse(TABLES["fleet"], fleet_t, f"{source} [fleet]")
-    try:
-        fleet.check(f"{source} [fleet]")
-    except ValueError as exc:
-        raise ScenarioError(str(exc)) from None
     if fleet.gps_latency_s and sensors.mode != "emulated":
         raise ScenarioError(f"{source} [fleet] gps_latency_s: the GPS receivers are the full stack's "
                             f"([sensors] mode = \"emulated\")")

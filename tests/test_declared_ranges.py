@@ -111,10 +111,12 @@ def scenario_with(table: str, key: str, value) -> dict:
     raw = {"name": "x", "followers": [{"name": "f1"}]}
     if table == "top":
         raw[key] = value
+    elif table == "fleet":
+        raw[table] = {key: [value, value]}
     elif table == "followers":
         raw["followers"][0][key] = value
     elif table == "faults":
-        raw["faults"] = [{"kind": "gps_outage", "robot": "f1", key: value}]
+        raw["faults"] = [{"kind": "loop_stall", "target": "f1", "start_s": 1.0, key: value}]
     else:
         raw[table] = {key: value}
     return raw
@@ -128,5 +130,198 @@ def test_a_scenario_value_outside_a_declared_range_is_refused_naming_the_key(tab
     value = data.draw(outside(rng, kind))
     with pytest.raises(scenario.ScenarioError) as e:
         scenario.from_dict(scenario_with(table, key, value), "s.toml")
-    where = f"s.toml {key}" if table == "top" else f"[{table}] {key}"
+    where = {"top": f"s.toml {key}", "followers": f"[[followers]] 'f1' {key}",
+             "faults": f"[[faults]] #1 {key}"}.get(table, f"[{table}] {key}")
     assert where in str(e.value) and "out of range" in str(e.value), str(e.value)
+
+
+def test_a_fleet_range_outside_its_declared_range_is_refused_naming_the_key():
+    from firmware_py.hil import scenario
+    from firmware_py.hil.world.bodies import FleetSpread
+    for f in dataclasses.fields(FleetSpread):
+        rng = field_range(f)
+        bad = rng.low - 1.0 if rng.low is not None else rng.high + 1.0
+        with pytest.raises(scenario.ScenarioError, match=rf"s.toml \[fleet\] {f.name} = .*out of range"):
+            scenario.from_dict({"name": "x", "followers": [{"name": "f1"}], "fleet": {f.name: [bad, bad]}}, "s.toml")
+
+
+# -- the rules that tie keys together: one case that breaks each declared rule -----------------
+
+def _all_rules() -> set[tuple[str, str]]:
+    """(class, rule text) of every rule a configuration or scenario table declares (nested too)."""
+    from firmware_py.hil.scenario import TABLES as SCENARIO_TABLES
+    from firmware_py.kernel.tables import rules
+    seen, out = set(), set()
+
+    def walk(cls):
+        if cls in seen or not dataclasses.is_dataclass(cls):
+            return
+        seen.add(cls)
+        out.update((cls.__name__, r.text) for r in rules(cls))
+        for f in dataclasses.fields(cls):
+            if isinstance(f.default, object) and dataclasses.is_dataclass(f.default):
+                walk(type(f.default))
+        for base in cls.__mro__[1:]:
+            walk(base)
+
+    for cls in [*config_mod.TABLES.values(), *SCENARIO_TABLES.values()]:
+        walk(cls)
+    return out
+
+
+FAULT = {"kind": "loop_stall", "start_s": 10.0, "target": "f1"}
+RULE_CASES = [   # (door, the document, the key the error names, the class and text of the rule it breaks)
+    ("config", {"failsafe": {"leader_stale_s": 5.0, "leader_timeout_s": 2.0}}, "[failsafe] leader_timeout_s = 2.0"),
+    ("config", {"leader": {"trajectory": "waypoints"}}, "[leader] waypoints = ()"),
+    ("scenario", {"leader": {"trajectory": "waypoints"}}, "[leader] waypoints = ()"),
+    ("scenario", {"fleet": {"mass_scale": [1.2, 0.9]}}, "[fleet] mass_scale = (1.2, 0.9)"),
+    ("scenario", {"fleet": {"actuation_delay_s": [0.01]}}, "[fleet] actuation_delay_s = (0.01,)"),
+    ("scenario", {"faults": [{"kind": "latency_spike", "start_s": 1.0, "latency_s": 0.0}]}, "latency_s = 0.0"),
+    ("scenario", {"faults": [{"kind": "tick_jitter", "start_s": 1.0, "jitter_s": 0.0}]}, "jitter_s = 0.0"),
+    ("scenario", {"faults": [{"kind": "sensor_latency", "start_s": 1.0, "latency_s": 0.0}]}, "latency_s = 0.0"),
+    ("scenario", {"faults": [{**FAULT, "period_s": 0.5}]}, "period_s = 0.5"),
+    ("scenario", {"faults": [{**FAULT, "until_s": 20.0}]}, "until_s = 20.0"),
+    ("scenario", {"faults": [{**FAULT, "period_s": 2.0, "until_s": 5.0}]}, "until_s = 5.0"),
+]
+
+
+def _refusal(door: str, doc: dict) -> str:
+    from firmware_py.hil import scenario
+    if door == "config":
+        raw = {k: dict(v) for k, v in BASE.items()}
+        raw.update(doc)
+        with pytest.raises(config_mod.ConfigError) as e:
+            config_mod.from_dict(raw, "robot.toml")
+    else:
+        with pytest.raises(scenario.ScenarioError) as e:
+            scenario.from_dict({"name": "x", "followers": [{"name": "f1"}], **doc}, "s.toml")
+    return str(e.value)
+
+
+def test_every_declared_rule_is_enforced_naming_the_key_and_its_value():
+    texts = {text for _, text in _all_rules()}
+    broken = set()
+    for door, doc, where in RULE_CASES:
+        message = _refusal(door, doc)
+        assert where in message, (doc, message)
+        hit = [t for t in texts if t in message]
+        assert len(hit) == 1, (doc, message)
+        broken |= set(hit)
+    assert broken == texts, texts - broken          # a new rule needs its case here
+
+
+def test_the_references_list_every_rule_under_its_table():
+    from firmware_py.tools import reference
+    text = reference.robot_config() + reference.scenario_format()
+    for _, rule in _all_rules():
+        assert rule in text, rule
+
+
+# -- gains: the parameter table's range on the files' doors -----------------------------------
+
+def _scalar_gains() -> list[tuple[str, str, float]]:
+    """(controller, gain, the top of its declared range) of every float gain at a table's top level."""
+    from firmware_py.controllers import FORMATION_CONTROLLERS
+    from firmware_py.onboard.params import gains_params
+    out = []
+    for name, module in FORMATION_CONTROLLERS.items():
+        hints = {f.name: f.type for f in dataclasses.fields(module.Gains)}
+        for spec in gains_params("X_", module.Gains()):
+            key = spec.description.split(":")[0].split(" (")[0]
+            if hints.get(key) in (float, "float"):
+                out.append((name, key, spec.max))
+    return out
+
+
+GAINS = _scalar_gains()
+
+
+@pytest.mark.parametrize("controller, key, top", GAINS[::3], ids=[f"{c}.{k}" for c, k, _ in GAINS[::3]])
+@settings(max_examples=4, deadline=None)
+@given(excess=st.floats(min_value=1e-6, max_value=1e6, allow_nan=False))
+def test_a_gain_above_its_declared_range_is_refused_by_the_config_and_the_scenario(controller, key, top, excess):
+    from firmware_py.hil import scenario
+    value = top * (1.0 + excess) + excess
+    raw = {k: dict(v) for k, v in BASE.items()}
+    raw["controller"] = {"name": controller, "gains": {key: value}}
+    with pytest.raises(config_mod.ConfigError, match=rf"robot.toml \[controller.gains\] {key} = .*out of range"):
+        config_mod.from_dict(raw, "robot.toml")
+    with pytest.raises(scenario.ScenarioError, match=rf"\[followers.gains\] {key} = .*out of range"):
+        scenario.from_dict({"name": "x", "followers": [{"name": "f1", "controller": controller,
+                                                         "gains": {key: value}}]}, "s.toml")
+
+
+def test_the_tuners_search_spaces_lie_inside_the_declared_ranges():
+    from firmware_py.controllers import FORMATION_CONTROLLERS
+    from firmware_py.hil.studies.tune import SPACES
+    from firmware_py.onboard.params import gains_params
+    for controller, space in SPACES.items():
+        specs = {s.description.split(":")[0].split(" (")[0]: s for s in gains_params("X_", FORMATION_CONTROLLERS[controller].Gains())}
+        for p in space:
+            assert specs[p.name].min <= p.lo and p.hi <= specs[p.name].max, (controller, p, specs[p.name])
+
+
+def test_a_gain_the_law_cannot_run_with_is_refused_over_mavlink_with_the_rule_and_the_value_in_force():
+    """PARAM_SET of a gain inside its range that the law refuses on this robot (backstepping's
+    K4 must exceed 1/tau_s): PARAM_VALUE of the value in force and a STATUSTEXT of the rule."""
+    import numpy as np
+    from firmware_py.controllers import PARAM_PREFIXES
+    from firmware_py.controllers.vehicle import VehicleModel
+    from firmware_py.drivers.radio.mavlink import MAV, MavCodec
+    from firmware_py.hil.world.radio import RadioNetwork, RadioSpec
+    from firmware_py.kernel.messages import VehicleState
+    from firmware_py.onboard.robot import Robot, RobotSpec
+    net = RadioNetwork(RadioSpec(), np.random.default_rng(0))
+    robot = Robot(RobotSpec("f1", 2, "follower", VehicleModel(), follows_system_id=1, controller="backstepping_nn"),
+                  {"radio": net.port("f1")})
+    gcs, codec = net.port("gcs"), MavCodec(255, 190)
+    name = PARAM_PREFIXES["backstepping_nn"] + "K4"
+    before = robot.params.get(name)
+    assert robot.params.spec(name).min <= 1.0 <= robot.params.spec(name).max        # inside its range
+    gcs.write(codec.encode(MAV.MAVLink_param_set_message(2, 1, name.encode(), 1.0, MAV.MAV_PARAM_TYPE_REAL32)))
+    net.advance(0)
+    robot.observe(VehicleState(0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0))
+    robot.receive(0, 0)
+    robot.control(0)
+    robot.report(0, 0)
+    net.advance(50_000)
+    heard = codec.feed(gcs.read())
+    values = [m.param_value for m in heard if m.get_type() == "PARAM_VALUE" and m.param_id == name]
+    texts = [m.text for m in heard if m.get_type() == "STATUSTEXT"]
+    assert values == [before] and robot.params.get(name) == before and robot._follower_params.gains.k4 == before
+    assert any(t.startswith(f"PARAM_SET {name} refused: k4 = 1.0 must exceed") for t in texts), texts
+
+
+# -- whatever it is given, the robot never commands a NaN or an unbounded actuator value -------
+
+ANY_FLOAT = st.one_of(st.floats(allow_nan=True, allow_infinity=True),
+                      st.floats(min_value=-1e3, max_value=1e3, allow_nan=False))
+
+
+@pytest.mark.parametrize("controller", ["backstepping_nn", "sdre", "sdre_nn", "lyapunov_nn", "offset_p", "mpc"])
+@settings(max_examples=15, deadline=None)
+@given(states=st.lists(st.tuples(*(ANY_FLOAT,) * 6), min_size=1, max_size=4),
+       leaders=st.lists(st.tuples(*(ANY_FLOAT,) * 6), min_size=1, max_size=4))
+def test_the_robot_commands_finite_bounded_values_and_pulses_whatever_it_observes(controller, states, leaders):
+    """Own states and followed-robot states of any float (NaN, infinities, 1e308) through the
+    robot core and the PWM map: every command finite and within the body's limits, every
+    pulse within the channel's calibration."""
+    from firmware_py.controllers.vehicle import VehicleModel
+    from firmware_py.drivers.pwm.actuator import ActuatorMap, ChannelCalibration
+    from firmware_py.kernel.messages import LeaderState, VehicleState
+    from firmware_py.onboard.robot import Robot, RobotSpec
+    model = VehicleModel()
+    robot = Robot(RobotSpec("f1", 2, "follower", model, follows_system_id=1, controller=controller, start_armed=True))
+    drive, steer = ChannelCalibration(0, 1500.0, 1000.0, 2000.0, 1, 25.0), ChannelCalibration(1, 1500.0, 1100.0, 1900.0, 1, 0.0)
+    amap = ActuatorMap.for_vehicle(model, drive, steer)
+    for i, (own, lead) in enumerate(zip(states * 2, leaders * 2)):
+        t_us = 20_000 * (i + 1)
+        robot.hear_direct(LeaderState(t_us, *lead))
+        robot.observe(VehicleState(t_us, *own))
+        command = robot.control(t_us)
+        assert math.isfinite(command.tau_drive_n_m) and math.isfinite(command.steer_cmd_rad), command
+        assert abs(command.tau_drive_n_m) <= model.drive_torque_limit_n_m, command
+        assert abs(command.steer_cmd_rad) <= model.steer_limit_rad, command
+        for channel, width in amap.to_pulses(command).pulses_us:
+            cal = drive if channel == drive.channel else steer
+            assert math.isfinite(width) and cal.min_us <= width <= cal.max_us, (channel, width)

@@ -246,10 +246,17 @@ def test_the_mapping_of_each_kind_of_field():
     from firmware_py.controllers import backstepping_nn, offset_p, sdre, sdre_nn
     g = sdre.Gains()
     specs = {s.name: s for s in gains_params("SDRE_", g)}
-    assert specs["SDRE_ALPHA"] == ParamSpec("SDRE_ALPHA", 1.0, 0.01, 100.0, description="alpha")
+    assert specs["SDRE_ALPHA"] == ParamSpec("SDRE_ALPHA", 1.0, 0.0, 100.0, description="alpha")
+    # the range is the class default's, whatever value a file gave the gain
+    assert \
+        {s.name: (s.default, s.min, s.max) for s in gains_params("SDRE_", dataclasses.replace(g, alpha=50.0))}[
+            "SDRE_ALPHA"] == (50.0, 0.0, 100.0)
     assert specs["SDRE_A46"] == ParamSpec("SDRE_A46", 0.0, 0.0, 1.0, description="a46: 0=corrected, 1=printed",
                                           integer=True)
-    assert (specs["SDRE_Q_DIAG0"].min, specs["SDRE_Q_DIAG0"].max) == (14.0, 140000.0)
+    assert (specs["SDRE_Q_DIAG0"].min, specs["SDRE_Q_DIAG0"].max) == (0.0, 140000.0)
+    from firmware_py.controllers import lyapunov_nn        # a gain that declares its own range
+    lyap = {x.name: x for x in gains_params("LYNN_", lyapunov_nn.Gains())}
+    assert (lyap["LYNN_NN_K_NEW1"].min, lyap["LYNN_NN_K_NEW1"].max) == (0.0, 1000.0)
     assert specs["SDRE_LAMBDA"].description == "lambda_per_s"
     r = ParamRegistry(specs.values())
     r.set("SDRE_A46", 1)
@@ -285,7 +292,7 @@ def test_negative_and_zero_defaults_get_ranges_of_their_sign():
         bias: float = -2.0
         offset: float = 0.0
     specs = {s.name: s for s in gains_params("T_", G())}
-    assert (specs["T_BIAS"].min, specs["T_BIAS"].max) == (-200.0, -0.02)
+    assert (specs["T_BIAS"].min, specs["T_BIAS"].max) == (-200.0, 0.0)
     assert (specs["T_OFFSET"].min, specs["T_OFFSET"].max) == (0.0, 1.0)
 
 
@@ -418,7 +425,7 @@ def test_a_refused_set_echoes_the_old_value_and_says_why():
     assert [m.get_type() for m in reply] == ["PARAM_VALUE", "STATUSTEXT"]
     assert (reply[0].param_id, reply[0].param_value) == ("SDRE_ALPHA", 1.0)
     assert reply[1].severity == mavlink2.MAV_SEVERITY_WARNING
-    assert reply[1].text == "PARAM_SET SDRE_ALPHA refused: range 0.01..100"
+    assert reply[1].text == "PARAM_SET SDRE_ALPHA refused: range 0..100"
     assert calls == [] and p.registry.get("SDRE_ALPHA") == 1.0
     assert p.counters.sets_rejected == 1 and p.counters.sets_accepted == 0
 

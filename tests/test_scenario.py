@@ -42,9 +42,9 @@ def test_defaults_are_the_thesis_values_but_k_vf():
     (minimal(plant={"mass_kg": "seven"}), ["[plant] mass_kg", "number"]),
     (minimal(plant={"mass_kg": -1.0}), ["[plant] mass_kg", "must be > 0"]),
     (minimal(plant={"actuation_delay_s": 0.03}), ["[plant]", "'actuation_delay_s'"]),
-    (minimal(fleet={"actuation_delay_s": [-0.02, 0.01]}), ["[fleet] actuation_delay_s", "negative"]),
+    (minimal(fleet={"actuation_delay_s": [-0.02, 0.01]}), ["[fleet] actuation_delay_s", "out of range (must be >= 0"]),
     (minimal(fleet={"actuation_delay_s": [0.05, 0.01]}), ["[fleet] actuation_delay_s", "low <= high"]),
-    (minimal(fleet={"mass_scale": [0.0, 1.2]}), ["[fleet] mass_scale", "above 0"]),
+    (minimal(fleet={"mass_scale": [0.0, 1.2]}), ["[fleet] mass_scale", "out of range (must be > 0"]),
     (minimal(fleet={"mass_scale": 1.2}), ["[fleet] mass_scale"]),
     (minimal(fleet={"gps_latency_s": [0.05, 0.2]}), ["[fleet] gps_latency_s", "emulated"]),
     (minimal(leader={"trajectory": "spiral"}), ["[leader] trajectory", "'spiral'"]),
@@ -79,8 +79,8 @@ def test_defaults_are_the_thesis_values_but_k_vf():
     (minimal(gcs={"uri": "udpout:127.0.0.1:14550"}), ["[gcs]", "'uri'"]),
     (minimal(sensors={"mode": "emulated", "gps_profile": "good"}), ["gps_profile", "'good'"]),
     ({"followers": [{"name": "f1", "gains_file": "nope.toml"}]}, ["gains_file", "no such file"]),
-    ({"followers": [{"name": "f1", "bearing_deg": 400.0}]}, ["'f1' bearing_deg", "[-180, 180]"]),
-    ({"followers": [{"name": "f1", "separation_m": 0.2}]}, ["'f1' separation_m", "[0.5, 100]"]),
+    ({"followers": [{"name": "f1", "bearing_deg": 400.0}]}, ["'f1' bearing_deg", "must be >= -180 and <= 180"]),
+    ({"followers": [{"name": "f1", "separation_m": 0.2}]}, ["'f1' separation_m", "must be >= 0.5 and <= 100"]),
 ])
 def test_mistakes_are_errors_that_name_the_key_and_file(raw, words):
     with pytest.raises(scenario.ScenarioError) as exc:

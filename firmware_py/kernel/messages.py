@@ -57,15 +57,6 @@ class FormationSetpoint:
     def from_degrees(cls, separation_m: float, bearing_deg: float) -> "FormationSetpoint":
         return cls(separation_m, math.radians(bearing_deg))
 
-    @classmethod
-    def range_error(cls, separation_m: float, bearing_deg: float) -> str | None:
-        """What is out of range in a setpoint as a configuration writes it (None: nothing)."""
-        for key, value, (lo, hi), unit in (("separation_m", separation_m, cls.SEPARATION_RANGE_M, "m"),
-                                           ("bearing_deg", bearing_deg, cls.BEARING_RANGE_DEG, "deg")):
-            if not lo <= value <= hi:
-                return f"{key}: must be in [{lo:g}, {hi:g}] {unit}, got {value!r}"
-        return None
-
 
 @dataclass(frozen=True, slots=True)
 class DriveCommand:

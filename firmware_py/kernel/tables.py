@@ -22,7 +22,7 @@ import re
 import tomllib
 import types
 import typing
-from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
+from typing import Any, Callable, Literal, TypeVar, get_args, get_origin, get_type_hints
 
 T = TypeVar("T")
 
@@ -73,6 +73,22 @@ def name_field(default: Any = dataclasses.MISSING) -> Any:
     """A name field: 1 to 64 letters, digits, ``_``, ``-`` or ``.`` (not first): it names files
     and logs too (the recorder's segment names)."""
     return dataclasses.field(default=default, metadata={"pattern": NAME_PATTERN})
+
+
+@dataclasses.dataclass(frozen=True)
+class Rule:
+    """A rule tying a table's keys together (a minimum below its maximum, a stale time below its
+    timeout), declared on the table's class in ``RULES``: ``parse`` refuses a table that breaks
+    it, naming ``key`` and its value; the references list it under the table."""
+
+    key: str                              # the key the error names
+    text: str                             # what must hold, in the file's words
+    holds: Callable[[Any], bool]          # of the parsed table
+
+
+def rules(cls: type) -> tuple[Rule, ...]:
+    """The rules a table's class declares (``RULES``; none: ())."""
+    return tuple(getattr(cls, "RULES", ()))
 
 
 def field_range(f: dataclasses.Field) -> Range | None:
@@ -156,9 +172,13 @@ def parse(cls: type[T], table: dict[str, Any], where: str) -> T:
             raise TableError(f"{where} {name} = {values[name]!r}: a name is 1 to 64 letters, digits, '_', '-' "
                              f"or '.' (not first)")
     try:
-        return cls(**values)
+        obj = cls(**values)
     except TypeError as exc:   # a required key is missing
         raise TableError(f"{where}: {exc}") from None
+    for rule in rules(cls):
+        if not rule.holds(obj):
+            raise TableError(f"{where} {rule.key} = {getattr(obj, rule.key)!r}: {rule.text}")
+    return obj
 
 
 def load_toml(path: str | os.PathLike[str], error: type[TableError], what: str) -> dict[str, Any]:
@@ -180,8 +200,9 @@ def load_toml(path: str | os.PathLike[str], error: type[TableError], what: str) 
 
 
 def pop_table(table: dict[str, Any], key: str, where: str) -> dict[str, Any]:
-    """Remove and return a sub-table (empty if absent); refuse anything that is not a table."""
+    """Remove and return a sub-table (empty if absent), a copy: popping its own sub-tables
+    leaves the caller's document whole; refuse anything that is not a table."""
     value = table.pop(key, {})
     if not isinstance(value, dict):
         raise TableError(f"{where} {key}: expected a table, got {_describe(value)}")
-    return value
+    return dict(value)

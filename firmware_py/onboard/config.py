@@ -33,6 +33,7 @@ from firmware_py.estimator.nav_filter import NavConfig
 from firmware_py.onboard.loop import RealtimeSettings
 from firmware_py.kernel.messages import FormationSetpoint
 from firmware_py.onboard import robot_params
+from firmware_py.onboard.params import parse_gains
 from firmware_py.onboard.commissioning import CommissioningTable
 from firmware_py.onboard.modes import MODES, FailsafeConfig
 from firmware_py.onboard.robot import ORIGIN, RobotSpec
@@ -108,15 +109,15 @@ class CalibrationTable:
 class ControllerTable:
     name: Literal[CONTROLLER_NAMES] = "sdre"   # type: ignore[valid-type]  # one of the registry's names
     formation: Literal[FORMATIONS] = "thesis"   # type: ignore[valid-type]
-    follows_system_id: int = ranged(1, 1, 255)
+    follows_system_id: int = ranged(1, *robot_params.SYSTEM_ID_RANGE)
     separation_m: float = ranged(4.0774, *FormationSetpoint.SEPARATION_RANGE_M)
     bearing_deg: float = ranged(78.8199, *FormationSetpoint.BEARING_RANGE_DEG)
-    leash_m: float = ranged(RobotSpec.leash_m, 0.0, 100.0)        # FORM_LEASH_M: the farthest point the laws are asked to reach; 0: off
+    leash_m: float = ranged(RobotSpec.leash_m, *robot_params.LEASH_RANGE_M)        # FORM_LEASH_M: the farthest point the laws are asked to reach; 0: off
 
 
 @dataclass(frozen=True)
 class LinkTable:
-    broadcast_rate_hz: float = ranged(20.0, 0.0, 50.0)           # own-state FOLLOW_TARGET; 0 when nobody follows this robot
+    broadcast_rate_hz: float = ranged(20.0, *robot_params.BROADCAST_RANGE_HZ)           # own-state FOLLOW_TARGET; 0 when nobody follows this robot
     signing_key_file: str = ""                # 64 hex characters; "": unsigned
     latency_floor_s: float = ranged(0.01, 0.0, 1.0)             # the modem's smallest latency (the leader predictor, one_way)
     # how the followed robot's clock maps to ours: TIMESYNC round trips (one-way with the latency
@@ -276,10 +277,8 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
                                   "steer_limit_rad": v.steer_limit_rad, **est_t}, f"{source} [estimator]")
     gains_t = pop_table(ctrl_t, "gains", f"{source} [controller]")
     controller = parse(TABLES["controller"], ctrl_t, f"{source} [controller]")
-    if not controller.leash_m >= 0.0:
-        raise ConfigError(f"{source} [controller] leash_m: expected >= 0 (0: no leash), got {controller.leash_m!r}")
     module = FORMATION_CONTROLLERS[controller.name]
-    gains = parse(module.Gains, gains_t, f"{source} [controller.gains]")
+    gains = parse_gains(module.Gains, gains_t, f"{source} [controller.gains]")
     model = vehicle_model(v)
     try:
         module.check(FollowerParams.configured(model, gains, controller.formation))
@@ -290,13 +289,9 @@ def _from_dict(table: dict[str, Any], source: str) -> RobotConfig:
                           f"{robot_params.FOLLOW_ITSELF} (its [robot] system_id)")
     lgains_t = pop_table(leader_t, "gains", f"{source} [leader]")
     leader = parse(TABLES["leader"], leader_t, f"{source} [leader]")
-    if leader.trajectory == "waypoints" and not leader.waypoints:
-        raise ConfigError(f"{source} [leader] waypoints: needed by trajectory = 'waypoints'")
-    leader_gains = parse(TABLES["leader.gains"], lgains_t, f"{source} [leader.gains]")
+    leader_gains = parse_gains(TABLES["leader.gains"], lgains_t, f"{source} [leader.gains]")
     link = parse(TABLES["link"], link_t, f"{source} [link]")
     failsafe = parse(TABLES["failsafe"], fs_t, f"{source} [failsafe]")
-    if failsafe.leader_timeout_s < failsafe.leader_stale_s:
-        raise ConfigError(f"{source} [failsafe] leader_timeout_s: shorter than leader_stale_s")
     loop = parse(TABLES["loop"], loop_t, f"{source} [loop]")
     recorder = parse(TABLES["recorder"], rec_t, f"{source} [recorder]")
     params = parse(TABLES["params"], params_t, f"{source} [params]")

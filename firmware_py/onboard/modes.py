@@ -41,10 +41,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
+from typing import ClassVar, Protocol
 
 from firmware_py.kernel.messages import DriveCommand
-from firmware_py.kernel.tables import positive
+from firmware_py.kernel.tables import Rule, positive, ranged
 from firmware_py.onboard.safety import SAFE_STOP
 
 
@@ -191,10 +191,14 @@ class FailsafeConfig:
     resume_imu: bool = False
     resume_actuator: bool = False
     resume_estimator: bool = False
-    command_sanity_factor: float = 10.0     # a command beyond this times its limit is a fault, not saturation
-    max_speed_mps: float = 15.0             # no drive torque beyond it (3x the thesis's 5 m/s)
-    rejoin_distance_m: float = 25.0         # a followed robot farther than this: wait, do not chase it
-    max_accel_mps2: float = math.inf        # drive torque capped at r (m a_max + rolling resistance): no faster than the IMU can see
+    command_sanity_factor: float = ranged(10.0, 1.0)     # a command beyond this times its limit is a fault, not saturation
+    max_speed_mps: float = positive(15.0)             # no drive torque beyond it (3x the thesis's 5 m/s)
+    rejoin_distance_m: float = positive(25.0)         # a followed robot farther than this: wait, do not chase it
+    max_accel_mps2: float = positive(math.inf)        # drive torque capped at r (m a_max + rolling resistance): no faster than the IMU can see
+
+    RULES: ClassVar[tuple[Rule, ...]] = (
+        Rule("leader_timeout_s", "must be at least leader_stale_s (a leader goes stale before it times out)",
+             lambda c: c.leader_timeout_s >= c.leader_stale_s),)
 
 
 @dataclass(frozen=True)

@@ -12,10 +12,14 @@ float32 on the wire, and integer parameters as a float holding the integer ("C c
 ArduPilot does). Ranges must therefore lie within float32's range.
 
 Controller gains as parameters (``gains_params``, ``gains_from_params``), one parameter per
-scalar of a ``Gains`` dataclass instance, whose current values become the defaults:
+scalar of a ``Gains`` dataclass instance, whose current values become the parameters'
+defaults. A gain's range is declared by its class's default d (not by the value a file
+gives it), and the same range is enforced on a configuration's or a scenario's gains
+(``parse_gains``) as on PARAM_SET:
 
-* ``float`` -> float parameter; range from the default d: d > 0: [d/100, 100 d]; d == 0:
-  [0, 1]; d < 0: [100 d, d/100]. Units are left empty (gains have mixed units); the
+* ``float`` -> float parameter; range d > 0: [0, 100 d]; d == 0: [0, 1]; d < 0:
+  [100 d, 0] (a law refuses, in its ``check``, a 0 it cannot run with), unless the field
+  declares its own (``kernel.tables.ranged``, both bounds). Units are left empty (gains have mixed units); the
   description is the field's path, which carries the unit suffix.
 * ``int`` -> integer parameter, range [1, max(10 d, 1)], not live (e.g. the network's neuron
   count sets the shape of the controller's memory, so it takes effect at the next start).
@@ -45,6 +49,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Literal
 
 from firmware_py.kernel.files import write_atomic
+from firmware_py.kernel.tables import TableError, field_range, parse
 
 NAME_LENGTH = 16                      # MAVLink param_id is char[16]
 FLOAT32_MAX = 3.4028234663852886e38
@@ -132,6 +137,7 @@ class ParamRegistry:
         self._index = {name: i for i, name in enumerate(self._names)}
         self._values = {name: float(spec.default) for name, spec in self._specs.items()}
         self._subscribers: list[tuple[str, Callable[[str, float], None]]] = []
+        self._rules: list[tuple[str, Callable[[str, float], str | None]]] = []
         self.dirty = False   # a value changed since the last save_overrides()
 
     def __len__(self) -> int:
@@ -189,7 +195,21 @@ class ParamRegistry:
             raise ParamError(where, f"range {spec.min:g}..{spec.max:g}")
         if value in spec.excluded:
             raise ParamError(where, spec.excluded_why or f"{value:g} is not allowed")
+        for prefix, rule in self._rules:
+            why = rule(name, value) if name.startswith(prefix) else None
+            if why is not None:
+                raise ParamError(where, why)
         return value
+
+    def add_rule(self, prefix: str, rule: Callable[[str, float], str | None]) -> None:
+        """A rule ``set`` checks a value of a name starting with ``prefix`` against, after its
+        range: ``rule(name, value)`` returns why it is refused (None: accepted), a reason
+        short enough for a STATUSTEXT (e.g. a controller's check of its gains)."""
+        self._rules.append((prefix, rule))
+
+    def proposed(self, name: str, value: float) -> "ProposedValues":
+        """The registry's values as they would be with ``name`` = ``value`` (read-only)."""
+        return ProposedValues(self, name, value)
 
     def set(self, name: str, value: float) -> float:
         """Store ``value`` (an integer parameter's rounded) and return what was stored;
@@ -244,6 +264,16 @@ class ParamRegistry:
         self.dirty = False
 
 
+class ProposedValues:
+    """A registry's values with one changed, for a rule to judge before it is stored."""
+
+    def __init__(self, registry: ParamRegistry, name: str, value: float) -> None:
+        self._registry, self._name, self._value = registry, name, value
+
+    def get(self, name: str) -> float:
+        return self._value if name == self._name else self._registry.get(name)
+
+
 # --- controller gains ----------------------------------------------------------------------
 
 def _abbreviate(body: str) -> str:
@@ -263,10 +293,12 @@ def _name(prefix: str, body: str, longest_suffix: str = "") -> str:
 
 
 def _float_range(d: float) -> tuple[float, float]:
-    """[d/100, 100 d] (mirrored for d < 0), to 12 digits: 28.0, not 28.000000000000004."""
+    """[0, 100 d] (mirrored for d < 0; [0, 1] for d = 0), to 12 digits: 28.0, not
+    28.000000000000004. 0 is in every range: a gain of 0 is "off" where a law allows it, and
+    the law's own check (its ``check``) refuses it where it does not."""
     if d == 0:
         return 0.0, 1.0
-    lo, hi = sorted((d / 100, d * 100))
+    lo, hi = sorted((0.0, d * 100))
     return float(f"{lo:.12g}"), float(f"{hi:.12g}")
 
 
@@ -278,16 +310,18 @@ def _fields(gains: Any) -> Iterator[tuple[dataclasses.Field, Any, Any]]:
             yield f, hints[f.name], getattr(gains, f.name)
 
 
-def _specs(prefix: str, sub: str, where: str, gains: Any) -> Iterator[ParamSpec]:
-    """``sub``: the name's sub-prefix of a nested dataclass; ``where``: its dotted path."""
+def _specs(prefix: str, sub: str, where: str, gains: Any, defaults: Any) -> Iterator[ParamSpec]:
+    """``sub``: the name's sub-prefix of a nested dataclass; ``where``: its dotted path;
+    ``defaults``: the class's defaults, which declare each gain's range."""
     for f, hint, value in _fields(gains):
-        body, path = sub + f.name.upper(), where + f.name
+        body, path, d = sub + f.name.upper(), where + f.name, getattr(defaults, f.name)
         if dataclasses.is_dataclass(hint):
-            yield from _specs(prefix, body + "_", path + ".", value)
+            yield from _specs(prefix, body + "_", path + ".", value, d)
         elif typing.get_origin(hint) is tuple:
             name = _name(prefix, body, str(len(value) - 1))
             for i, v in enumerate(value):
-                yield ParamSpec(f"{name}{i}", float(v), *_float_range(v), description=f"{path}[{i}]")
+                yield ParamSpec(f"{name}{i}", float(v), *_float_range(d[min(i, len(d) - 1)] if d else v),
+                                description=f"{path}[{i}]")
         elif typing.get_origin(hint) is Literal:
             choices = typing.get_args(hint)
             listing = ", ".join(f"{i}={c}" for i, c in enumerate(choices))
@@ -297,18 +331,40 @@ def _specs(prefix: str, sub: str, where: str, gains: Any) -> Iterator[ParamSpec]
             yield ParamSpec(_name(prefix, body), float(value), 0.0, 1.0,
                             description=f"{path}: 0=false, 1=true", integer=True)
         elif hint is int:
-            yield ParamSpec(_name(prefix, body), float(value), 1.0, float(max(10 * value, 1)),
+            yield ParamSpec(_name(prefix, body), float(value), 1.0, float(max(10 * d, 1)),
                             description=f"{path} (takes effect at restart)", integer=True, live=False)
         elif hint is float:
-            yield ParamSpec(_name(prefix, body), float(value), *_float_range(value), description=path)
+            declared = field_range(f)          # a gain whose law needs another range declares it (ranged)
+            bounds = (declared.low, declared.high) if declared is not None else _float_range(d)
+            yield ParamSpec(_name(prefix, body), float(value), *bounds, description=path)
         else:
             raise TypeError(f"{path}: unsupported gain type {hint!r}")   # a programming error
+
+
+def gains_range_error(gains: Any) -> str | None:
+    """What of a Gains instance lies outside its declared ranges, as a file's key would say it
+    (``path = value: out of range (...)``); None: nothing."""
+    for spec in _specs("", "", "", gains, type(gains)()):
+        if not spec.min <= spec.default <= spec.max:
+            return (f"{spec.description.split(':')[0]} = {spec.default:g}: out of range (must be >= {spec.min:g} "
+                    f"and <= {spec.max:g})")
+    return None
+
+
+def parse_gains(cls: type, table: dict[str, Any], where: str) -> Any:
+    """A Gains table (``kernel.tables.parse``) within its declared ranges; TableError naming
+    ``where``, the gain, its value and its range."""
+    gains = parse(cls, table, where)
+    error = gains_range_error(gains)
+    if error is not None:
+        raise TableError(f"{where} {error}")
+    return gains
 
 
 def gains_params(prefix: str, gains: Any) -> list[ParamSpec]:
     """One ParamSpec per scalar of the Gains dataclass instance ``gains`` (its values are the
     defaults), named ``prefix + FIELD``; see the module docstring for the mapping."""
-    return list(_specs(prefix, "", "", gains))
+    return list(_specs(prefix, "", "", gains, type(gains)()))
 
 
 def _from_params(registry: ParamRegistry, prefix: str, sub: str, gains: Any) -> Any:
@@ -327,7 +383,7 @@ def _from_params(registry: ParamRegistry, prefix: str, sub: str, gains: Any) -> 
     return dataclasses.replace(gains, **changes)
 
 
-def gains_from_params(registry: ParamRegistry, prefix: str, gains: Any) -> Any:
+def gains_from_params(registry: ParamRegistry | ProposedValues, prefix: str, gains: Any) -> Any:
     """A new instance of ``gains``'s class (nested dataclasses too) with the registry's
     values of the parameters ``gains_params(prefix, gains)`` declared."""
     return _from_params(registry, prefix, "", gains)

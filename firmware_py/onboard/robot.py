@@ -37,7 +37,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from firmware_py.controllers import FORMATION_CONTROLLERS, leader as leader_law
+from firmware_py.controllers import FORMATION_CONTROLLERS, PARAM_PREFIXES, leader as leader_law
 from firmware_py.controllers.api import FollowerParams
 from firmware_py.kernel import thesis_robot
 from firmware_py.controllers import geometry
@@ -132,6 +132,11 @@ class LeaderTerms:
     distance_m: float | None = None             # followers with an own state: to ``state``
 
 
+# the most any field of a robot's state may be (a state beyond: no robot's, taken as none)
+PLAUSIBLE = (("x_m", 1e7), ("y_m", 1e7), ("heading_rad", 1e6), ("speed_mps", 1e3), ("steer_rad", math.pi / 2),
+             ("yaw_rate_radps", 1e3))
+
+
 class Robot:
     def __init__(self, spec: RobotSpec, ports: dict[str, Transport] | None = None,
                  tlogs: dict[str, TlogWriter] | None = None, params: ParamRegistry | None = None) -> None:
@@ -148,6 +153,8 @@ class Robot:
                                    tlogs=tlogs, persist=self._persist)
         self.on_event: Callable[[int, str], None] | None = None
         self.nonfinite = 0
+        self.nonfinite_states = 0           # own or followed states no robot can be in (non-finite, ...): used as none
+        self.law_errors = 0                 # law steps that raised (a math domain error): the safe stop instead
         self.supervisor = Supervisor(spec.failsafe, spec.start_mode or spec.role)
         self.armed = spec.start_armed
         self._health = None                 # what the supervisor was last told (the pre-arm checks')
@@ -195,6 +202,9 @@ class Robot:
         self.program: comm.Program | None = None
         self._devices: DeviceHealth | None = None
         self.params.subscribe(self._on_param)
+        for name in FORMATION_CONTROLLERS:             # a gain a law cannot run with is refused before it is stored
+            self.params.add_rule(PARAM_PREFIXES[name],
+                                 lambda param, value, name=name: self._gains_refusal(name, param, value))
 
     # -- parameters ---------------------------------------------------------------------------
 
@@ -221,6 +231,17 @@ class Robot:
             self.follows = int(value)
             self.predictor = leader_predictor.PredictorState(self._predictor_config)
             self.event(f"following system {self.follows}")
+
+    def _gains_refusal(self, controller: str, name: str, value: float) -> str | None:
+        """Why ``controller``'s law cannot run with its parameter ``name`` = ``value`` (its
+        ``check`` on this robot's body, on the thesis formation: whether it flies this robot's is
+        the switch's to say; None: it can)."""
+        gains = robot_params.controller_gains(self.params.proposed(name, value), self.spec, controller)
+        try:
+            FORMATION_CONTROLLERS[controller].check(FollowerParams.configured(self.spec.law_model, gains, "thesis"))
+        except ValueError as exc:
+            return str(exc)
+        return None
 
     def _select(self, controller: str) -> bool:
         """Switch the formation controller (fresh memory); False if it cannot run here."""
@@ -339,7 +360,7 @@ class Robot:
 
     def hear_direct(self, followed: LeaderState | None) -> None:
         """The followed robot's state without a radio (HIL's ideal link)."""
-        self._direct = followed
+        self._direct = self._finite(followed)
 
     def leader_heard(self, state: LeaderState, t_us: int) -> None:
         """The followed robot's state from the link, arrived at ``t_us``: to the predictor."""
@@ -371,9 +392,15 @@ class Robot:
     def observe(self, own: VehicleState | None, ground_speed_mps: float | None = None) -> None:
         """This robot's estimate, and a fresh GPS ground speed if there is one: the speed
         limit's second opinion, independent of the filter (which a long run of bad wheel or
-        IMU data can fool)."""
-        self.own = own
-        self.ground_speed_mps = ground_speed_mps
+        IMU data can fool). A state no robot can be in (``PLAUSIBLE``) is counted and taken as none."""
+        self.own = self._finite(own)
+        self.ground_speed_mps = ground_speed_mps if ground_speed_mps is None or math.isfinite(ground_speed_mps) else None
+
+    def _finite(self, state: VehicleState | None) -> VehicleState | None:
+        if state is None or all(abs(getattr(state, key)) <= bound for key, bound in PLAUSIBLE):   # (NaN fails too)
+            return state
+        self.nonfinite_states += 1
+        return None
 
     def broadcast(self, t_us: int, unix_us: int) -> None:
         self.session.broadcast(t_us, unix_us, self.own, self.params.get("BCAST_RATE_HZ"))
@@ -557,7 +584,13 @@ class Robot:
                 setpoint.separation_m, setpoint.bearing_rad, self.spec.model.d_m, leash))
         if self.spec.formation == "virtual_leader":
             followed, setpoint = self._virtual_leader(t_us, followed, setpoint)
-        step = module.step(own, followed, setpoint, self._follower_params, self._memory, noise)
+        try:
+            step = module.step(own, followed, setpoint, self._follower_params, self._memory, noise)
+        except ValueError as exc:             # a math domain error, a singular solve: never the loop's end
+            self.law_errors += 1
+            if self.law_errors == 1 or self.law_errors % 100 == 0:
+                self.event(f"{self.controller} failed ({exc}): safe stop", MAV.MAV_SEVERITY_WARNING)
+            return DriveCommand(t_us, *SAFE_STOP)
         if step.command.is_finite():
             self._memory = step.memory     # a non-finite step must not poison what was learned
         self.internals = dict(step.internals)

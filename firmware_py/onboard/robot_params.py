@@ -31,6 +31,10 @@ if TYPE_CHECKING:
 
 LEADER_PREFIX = leader_law.PARAM_PREFIX
 FOLLOW_ITSELF = "would follow itself"     # the rule of FOLL_SYSID and of the config's follows_system_id (fits a STATUSTEXT)
+# the ranges of the values a configuration, a scenario and a parameter all set: declared here once
+LEASH_RANGE_M = (0.0, 100.0)              # FORM_LEASH_M, [controller] leash_m, a follower's leash_m
+BROADCAST_RANGE_HZ = (0.0, 50.0)          # BCAST_RATE_HZ, [link] broadcast_rate_hz
+SYSTEM_ID_RANGE = (1, 255)                # FOLL_SYSID, [controller] follows_system_id
 
 
 def gains_template(spec: RobotSpec, controller: str) -> Any:
@@ -51,17 +55,17 @@ def build_params(spec: RobotSpec) -> ParamRegistry:
                   "desired separation L_LFD"),
         ParamSpec("FORM_BEAR_DEG", math.degrees(spec.setpoint.bearing_rad), *FormationSetpoint.BEARING_RANGE_DEG, "deg",
                   "desired bearing psi_LFD, counter-clockwise from the followed robot's heading"),
-        ParamSpec("FORM_LEASH_M", spec.leash_m, 0.0, 100.0, "m",
+        ParamSpec("FORM_LEASH_M", spec.leash_m, *LEASH_RANGE_M, "m",
                   "a follower farther than this from its place chases the point this far on the way; 0: off"),
         ParamSpec("FOLL_CTRL", controller_index(spec.controller), 0, len(CONTROLLER_NAMES) - 1, "",
                   "formation controller: " + ", ".join(f"{i}={n}" for i, n in enumerate(CONTROLLER_NAMES)),
                   integer=True),
-        ParamSpec("FOLL_SYSID", float(spec.follows_system_id), 1, 255, "", "system id of the robot followed",
+        ParamSpec("FOLL_SYSID", float(spec.follows_system_id), *SYSTEM_ID_RANGE, "", "system id of the robot followed",
                   integer=True, excluded=(float(spec.system_id),), excluded_why=FOLLOW_ITSELF),
         ParamSpec("ARMING_CHECK", 1, 0, 1, "",
                   "pre-arm checks: 1 refuses to arm during a failsafe or a failing health check (the reason "
                   "as STATUSTEXT, PreArm: ...); 0 arms regardless", integer=True),
-        ParamSpec("BCAST_RATE_HZ", spec.leader_rate_hz, 0.0, 50.0, "Hz",
+        ParamSpec("BCAST_RATE_HZ", spec.leader_rate_hz, *BROADCAST_RANGE_HZ, "Hz",
                   "own-state broadcast rate (FOLLOW_TARGET); 0: off (nobody follows this robot)"),
     ]
     return ParamRegistry(specs)

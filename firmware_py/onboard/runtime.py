@@ -530,7 +530,8 @@ class Runtime:
                            for t, sev, text in self.events],
                 "startup_to_first_control_s": None if self.first_control_us is None
                 else (self.first_control_us - self.started_us) * 1e-6,
-                "nonfinite_commands": self.robot.nonfinite, "out_of_range_commands": self.robot.out_of_range,
+                "nonfinite_commands": self.robot.nonfinite, "nonfinite_states": self.robot.nonfinite_states,
+                "law_errors": self.robot.law_errors, "out_of_range_commands": self.robot.out_of_range,
                 # the followed robot's clock minus this one's, as TIMESYNC finds it (None: not synced)
                 "clock_us": now_us, "followed_clock_offset_us": self.robot.session.peer_offset_us(now_us),
                 "followed_clock": time_sync.report(self.robot.session.time_sync),

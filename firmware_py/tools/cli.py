@@ -313,6 +313,9 @@ def _positive_seconds(text: str) -> float:
     return value
 
 
+OUTPUT_FILES = ("summary", "result", "json")     # the options that name a file a command writes
+
+
 def _writable(option: str, path: str | None) -> str | None:
     """Why an output named on the command line cannot be written (checked before a run, not after it)."""
     if path is None:
@@ -329,10 +332,6 @@ def _writable(option: str, path: str | None) -> str | None:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from firmware_py.onboard import service
-    why = _writable("--summary", args.summary)
-    if why is not None:
-        print(f"{ERROR_PREFIX} {why}", file=sys.stderr)
-        return 2
     return service.run(args.config, args.duration, args.summary)
 
 
@@ -355,10 +354,6 @@ def _cmd_commission(args: argparse.Namespace) -> int:
         print(f"{ERROR_PREFIX} commission needs {', '.join(missing)} (or --plots REPORT)", file=sys.stderr)
         return 2
     from firmware_py.onboard import service
-    why = _writable("--summary", args.summary)
-    if why is not None:
-        print(f"{ERROR_PREFIX} {why}", file=sys.stderr)
-        return 2
     for name, value in (("--radius", args.radius), ("--speed", args.speed)):
         if not (math.isfinite(value) and value > 0):
             print(f"{ERROR_PREFIX} {name}: must be a positive number, got {value}", file=sys.stderr)
@@ -802,6 +797,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv[:1] == ["gcs"]:                      # the base-station tool parses its own options
         return _cmd_gcs(argv[1:])
     args = build_parser().parse_args(argv)
+    for option in OUTPUT_FILES:                 # every file a command writes: checked before it runs
+        why = _writable(f"--{option}", getattr(args, option, None))
+        if why is not None:
+            print(f"{ERROR_PREFIX} {why}", file=sys.stderr)
+            return 2
     try:
         return args.func(args)
     except (TableError, ValueError) as exc:

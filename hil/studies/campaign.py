@@ -57,7 +57,7 @@ from typing import Any, Literal, Sequence
 import numpy as np
 
 from firmware_py.controllers import FORMATION_CONTROLLERS
-from firmware_py.kernel.tables import TableError, parse, pop_table
+from firmware_py.kernel.tables import TableError, name_field, parse, pop_table, positive, ranged
 from firmware_py.hil import scenario as scenario_mod
 from firmware_py.hil.run import results, sim
 from firmware_py.hil.world import plant as plant_model
@@ -91,18 +91,18 @@ class _Categorical:
 
 @dataclass(frozen=True)
 class Success:
-    separation_rms_m: float = 0.05
-    bearing_rms_deg: float = 1.0
+    separation_rms_m: float = positive(0.05)
+    bearing_rms_deg: float = positive(1.0)
 
 
 @dataclass(frozen=True)
 class _Top:
-    name: str
+    name: str = name_field()
     base: str
     controllers: tuple[str, ...]
     seed: int = 1
-    runs: int = 20
-    duration_s: float | None = None
+    runs: int = ranged(20, 1, 100_000)
+    duration_s: float | None = positive(None, 86400.0)
     commission: bool = False
 
 
@@ -180,15 +180,9 @@ def from_dict(raw: dict[str, Any], path: Path) -> Campaign:
         raise CampaignError(f"{src} controllers: name at least one")
     base = scenario_mod.load((path.parent / top.base).resolve())
     if top.duration_s is not None:
-        if not top.duration_s > 0.0:
-            raise CampaignError(f"{src} duration_s: must be positive")
         base = dataclasses.replace(base, duration_s=top.duration_s)
     if fleet_t:
         fleet = parse(FleetSpread, fleet_t, f"{src} [fleet]")
-        try:
-            fleet.check(f"{src} [fleet]")
-        except ValueError as exc:
-            raise CampaignError(str(exc)) from None
         base = dataclasses.replace(base, fleet=fleet)
     if top.commission and base.sensors.mode != "emulated":
         raise CampaignError(f"{src} commission: commissioning drives each robot's runtime: the base must be a "
@@ -243,8 +237,6 @@ def from_dict(raw: dict[str, Any], path: Path) -> Campaign:
                         for values in itertools.product(*(variations[n].grid for n in names)))
         mode = "grid"
     else:
-        if top.runs < 1:
-            raise CampaignError(f"{src} runs: must be at least 1")
         rng = np.random.default_rng(top.seed)
         def draw(v: Variation) -> float | str:
             if v.choice is not None:

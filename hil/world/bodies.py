@@ -26,10 +26,12 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
 from firmware_py.hil.world.plant import PlantParams
+from firmware_py.kernel.tables import Rule, positive, ranged
 
 NOMINAL_GPS_LATENCY_S = 0.1        # the MNAV100CA's fix, as its emulator sends it without a [fleet] range
 
@@ -38,31 +40,22 @@ NOMINAL_GPS_LATENCY_S = 0.1        # the MNAV100CA's fix, as its emulator sends 
 class FleetSpread:
     """The ``[fleet]`` table: each key a ``[low, high]`` range (empty: the nominal value)."""
 
-    mass_scale: tuple[float, ...] = ()
-    resistance_scale: tuple[float, ...] = ()
-    viscous_n_per_mps: tuple[float, ...] = ()
-    steer_tau_s: tuple[float, ...] = ()
-    actuation_delay_s: tuple[float, ...] = ()
-    wheel_radius_scale: tuple[float, ...] = ()
-    gps_latency_s: tuple[float, ...] = ()
+    mass_scale: tuple[float, ...] = positive((), 10.0)
+    resistance_scale: tuple[float, ...] = positive((), 10.0)
+    viscous_n_per_mps: tuple[float, ...] = ranged((), 0.0, 1e6)
+    steer_tau_s: tuple[float, ...] = positive((), 5.0)
+    actuation_delay_s: tuple[float, ...] = ranged((), 0.0, 0.5)
+    wheel_radius_scale: tuple[float, ...] = positive((), 2.0)
+    gps_latency_s: tuple[float, ...] = ranged((), 0.0, 1.0)
+
+    RULES: ClassVar[tuple[Rule, ...]] = tuple(
+        Rule(key, "expected [low, high] with low <= high",
+             lambda s, key=key: len(getattr(s, key)) in (0, 2) and tuple(sorted(getattr(s, key))) == getattr(s, key))
+        for key in ("mass_scale", "resistance_scale", "viscous_n_per_mps", "steer_tau_s", "actuation_delay_s",
+                    "wheel_radius_scale", "gps_latency_s"))
 
     def keys_set(self) -> list[str]:
         return [f.name for f in dataclasses.fields(self) if getattr(self, f.name)]
-
-    def check(self, where: str) -> None:
-        """Each range is two finite numbers, low <= high, and physical; ValueError naming the key."""
-        lowest = {"mass_scale": 0.0, "resistance_scale": 0.0, "wheel_radius_scale": 0.0, "steer_tau_s": 0.0}
-        for f in dataclasses.fields(self):
-            r = getattr(self, f.name)
-            if not r:
-                continue
-            if len(r) != 2 or not all(np.isfinite(r)) or r[0] > r[1]:
-                raise ValueError(f"{where} {f.name}: expected [low, high] with low <= high, got {list(r)!r}")
-            floor = lowest.get(f.name)
-            if floor is not None and not r[0] > floor:
-                raise ValueError(f"{where} {f.name}: must be above {floor:g}, got {list(r)!r}")
-            if floor is None and r[0] < 0.0:
-                raise ValueError(f"{where} {f.name}: must not be negative, got {list(r)!r}")
 
 
 @dataclass(frozen=True)

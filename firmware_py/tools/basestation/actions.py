@@ -27,6 +27,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from firmware_py.controllers import CONTROLLER_NAMES, FORMATION_CONTROLLERS
+from firmware_py.kernel.messages import FormationSetpoint
 from firmware_py.onboard.link.commands import CMD_COMMISSION, CMD_SELECT_CONTROLLER, CMD_SET_FORMATION
 from firmware_py.onboard.modes import MODES
 
@@ -164,10 +165,12 @@ def parse_action(option: str, text: str) -> Action:
         return _command(label, sysid, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if option == "--arm" else 0.0)
     if option == "--formation":
         sysid, separation_m, bearing_deg = _pair(option, text, "SYS:SEP_M,BEARING_DEG", "the separation", "the bearing")
-        if separation_m <= 0:
-            raise ActionSyntaxError(f"{option} {text!r}: the separation must be positive (m)")
-        if not -180.0 <= bearing_deg <= 180.0:
-            raise ActionSyntaxError(f"{option} {text!r}: the bearing must be within -180..180 deg")
+        # the robot's own ranges (its FORM_SEP_M and FORM_BEAR_DEG): refused here rather than by it
+        for what, value, (lo, hi), unit in (("separation", separation_m, FormationSetpoint.SEPARATION_RANGE_M, "m"),
+                                            ("bearing", bearing_deg, FormationSetpoint.BEARING_RANGE_DEG, "deg")):
+            if not lo <= value <= hi:
+                raise ActionSyntaxError(f"{option} {text!r}: the {what} {value:g} {unit} is out of range "
+                                        f"(must be >= {lo:g} and <= {hi:g})")
         return _command(label, sysid, CMD_SET_FORMATION, separation_m, bearing_deg)
     if option == "--controller":
         sysid, rest = _split_sysid(option, text, "SYS:NAME")
