@@ -324,18 +324,25 @@ class FaultSpec:
         return self.windows_s(run_s)[-1][1]
 
 
-def _check_fault(fault: FaultSpec, given: dict[str, Any], where: str, control_period_s: float) -> None:
-    """The keys ``given`` for ``fault`` apply to its kind and hold values it can act with
-    (a value that would leave the fault inert is refused)."""
-    k = fault.kind
-    own = FAULT_KEYS.get(k, ())
+def _check_fault_keys(kind: Any, given: dict[str, Any], where: str) -> None:
+    """The keys ``given`` apply to the fault's ``kind``, and it has the ones it needs (checked
+    before the values: a key of another kind is named as such, not by a rule it breaks)."""
+    if not isinstance(kind, str) or kind not in FAULT_KINDS:
+        return                                   # (the table's parse names a wrong kind)
+    own = FAULT_KEYS.get(kind, ())
     for key in given:
         if key not in ("kind", "start_s", "duration_s", "target") + own:
-            raise ScenarioError(f"{where} {key}: does not apply to kind {k!r} (it takes "
+            raise ScenarioError(f"{where} {key}: does not apply to kind {kind!r} (it takes "
                                 f"{', '.join(('start_s', 'duration_s', 'target') + own)})")
-    for key in FAULT_REQUIRED_KEYS.get(k, ()):
+    for key in FAULT_REQUIRED_KEYS.get(kind, ()):
         if key not in given:
-            raise ScenarioError(f"{where} {key}: required for kind {k!r}")
+            raise ScenarioError(f"{where} {key}: required for kind {kind!r}")
+
+
+def _check_fault(fault: FaultSpec, where: str, control_period_s: float) -> None:
+    """What a fault's values need beyond its table's ranges and rules: a jitter that fits the
+    control period."""
+    k = fault.kind
     if k == "tick_jitter" and not fault.jitter_s < 0.5 * control_period_s:
         raise ScenarioError(f"{where} jitter_s: the mean lateness must be below half a control period "
                             f"({0.5 * control_period_s:g} s: each draw is at most one period), got {fault.jitter_s!r}")
@@ -500,8 +507,9 @@ def _from_dict(raw: dict[str, Any], source: str) -> Scenario:
         where = f"{source} [[faults]] #{i + 1}"
         if not isinstance(ft, dict):
             raise ScenarioError(f"{where}: expected a table")
+        _check_fault_keys(ft.get("kind"), ft, where)
         fault = parse(TABLES["faults"], dict(ft), where)
-        _check_fault(fault, ft, where, 1.0 / top.control_rate_hz)
+        _check_fault(fault, where, 1.0 / top.control_rate_hz)
         if fault.target and fault.target not in names:
             raise ScenarioError(f"{where} target: no robot {fault.target!r}")
         if fault.kind == "process_kill" and not fault.target:

@@ -116,7 +116,9 @@ def scenario_with(table: str, key: str, value) -> dict:
     elif table == "followers":
         raw["followers"][0][key] = value
     elif table == "faults":
-        raw["faults"] = [{"kind": "loop_stall", "target": "f1", "start_s": 1.0, key: value}]
+        kind = {"loss_fraction": "radio_loss", "latency_s": "latency_spike", "rate_hz": "leader_spoof",
+                "jitter_s": "tick_jitter"}.get(key, "loop_stall")          # a kind the key applies to
+        raw["faults"] = [{"kind": kind, "target": "f1", "start_s": 1.0, key: value}]
     else:
         raw[table] = {key: value}
     return raw
@@ -173,6 +175,7 @@ FAULT = {"kind": "loop_stall", "start_s": 10.0, "target": "f1"}
 RULE_CASES = [   # (door, the document, the key the error names, the class and text of the rule it breaks)
     ("config", {"failsafe": {"leader_stale_s": 5.0, "leader_timeout_s": 2.0}}, "[failsafe] leader_timeout_s = 2.0"),
     ("config", {"leader": {"trajectory": "waypoints"}}, "[leader] waypoints = ()"),
+    ("config", {"link": {"telemetry_budget_bytes_per_s": 100.0}}, "[link] telemetry_budget_bytes_per_s = 100.0"),
     ("scenario", {"leader": {"trajectory": "waypoints"}}, "[leader] waypoints = ()"),
     ("scenario", {"fleet": {"mass_scale": [1.2, 0.9]}}, "[fleet] mass_scale = (1.2, 0.9)"),
     ("scenario", {"fleet": {"actuation_delay_s": [0.01]}}, "[fleet] actuation_delay_s = (0.01,)"),
@@ -325,3 +328,29 @@ def test_the_robot_commands_finite_bounded_values_and_pulses_whatever_it_observe
         for channel, width in amap.to_pulses(command).pulses_us:
             cal = drive if channel == drive.channel else steer
             assert math.isfinite(width) and cal.min_us <= width <= cal.max_us, (channel, width)
+
+
+@pytest.mark.parametrize("separation_m, bearing_deg", [(0.2, 30.0), (150.0, 30.0), (5.0, 190.0), (math.nan, 0.0)])
+def test_a_formation_command_outside_the_setpoints_range_is_denied_and_changes_nothing(separation_m, bearing_deg):
+    """MAV_CMD_USER_1 over MAVLink meets FORM_SEP_M's and FORM_BEAR_DEG's ranges: DENIED, a
+    STATUSTEXT that says why, the setpoint as it was."""
+    import numpy as np
+    from firmware_py.controllers.vehicle import VehicleModel
+    from firmware_py.drivers.radio.mavlink import MAV, MavCodec
+    from firmware_py.hil.world.radio import RadioNetwork, RadioSpec
+    from firmware_py.onboard.link.commands import CMD_SET_FORMATION
+    from firmware_py.onboard.robot import Robot, RobotSpec
+    net = RadioNetwork(RadioSpec(), np.random.default_rng(0))
+    robot = Robot(RobotSpec("f1", 2, "follower", VehicleModel(), follows_system_id=1), {"radio": net.port("f1")})
+    gcs, codec = net.port("gcs"), MavCodec(255, 190)
+    before = robot.params.get("FORM_SEP_M"), robot.params.get("FORM_BEAR_DEG")
+    gcs.write(codec.encode(MAV.MAVLink_command_long_message(2, 1, CMD_SET_FORMATION, 0, separation_m, bearing_deg,
+                                                            0, 0, 0, 0, 0)))
+    net.advance(0)
+    robot.receive(0, 0)
+    robot.report(0, 0)
+    net.advance(50_000)
+    heard = codec.feed(gcs.read())
+    assert [m.result for m in heard if m.get_type() == "COMMAND_ACK"] == [MAV.MAV_RESULT_DENIED]
+    assert any("out of range" in m.text for m in heard if m.get_type() == "STATUSTEXT"), heard
+    assert (robot.params.get("FORM_SEP_M"), robot.params.get("FORM_BEAR_DEG")) == before

@@ -12,6 +12,7 @@ import subprocess
 import sys
 import threading
 import time
+import tomllib
 from pathlib import Path
 
 from firmware_py.onboard.robot import RobotSpec
@@ -222,3 +223,63 @@ def test_a_robot_told_over_mavlink_to_follow_itself_refuses_and_keeps_its_value(
         gcs.close()
     follower = next(f for f in json.loads(result.read_text())["followers"] if f["name"] == "f1")
     assert follower["separation_error_rms_last_quarter_m"] < 0.5    # it kept following the leader
+
+
+def test_mavproxy_sees_gps_home_and_no_false_alarm_and_the_tlog_gives_the_track(tmp_path):
+    """A full-stack robot (its emulated MNAV's GPS) under MAVProxy: GPS_RAW_INT with a 3D fix
+    and HOME_POSITION (the first fix's) reach it, the fence is never reported breached, a
+    re-arm once the parameters are in raises no "Arming checks disabled" (ARMING_CHECK = 1);
+    ``mavflighttime.py`` and ``mavtogpx.py`` read the robot's distance and track from its
+    tlog. (Connected to a robot already armed, MAVProxy asks ARMING_CHECK before it has the
+    parameters and says "Arming checks disabled" once: its own check, before the fetch.)"""
+    import tomli_w
+    from firmware_py.hil import SCENARIOS_DIR
+    port = free_udp_port()
+    raw = tomllib.loads((SCENARIOS_DIR / "thesis-fullstack.toml").read_text())     # the demo's fleet
+    raw.update(name="gps", duration_s=30.0, gcs={"url": f"udpout:127.0.0.1:{port}"})
+    path = tmp_path / "gps.toml"
+    path.write_text(tomli_w.dumps(raw))
+    result = tmp_path / "result.json"
+    runtime = subprocess.Popen([sys.executable, "-m", "firmware_py", "sim", str(path), "--result", str(result),
+                                "--realtime", "--tlogs", str(tmp_path / "tlogs"), "--no-progress"],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    gcs = subprocess.Popen([str(BIN / "mavproxy.py"), f"--master=udpin:127.0.0.1:{port}", "--target-system=2",
+                            "--no-state", "--nowait"],
+                           stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                           cwd=tmp_path)
+    try:
+        out = Lines(gcs)
+        out.wait_for(r"Received \d+ parameters", 40)
+        time.sleep(4.0)                                  # MAVProxy asks for the home every 2 s
+        rearm_from = len(out.seen)
+        for line in ("disarm force", "arm throttle"):
+            gcs.stdin.write(line + "\n")
+            gcs.stdin.flush()
+            time.sleep(1.5)
+        out.wait_for(r"ARM_DISARM: ACCEPTED", 10)
+        time.sleep(3.0)
+        while not out.q.empty():                         # what MAVProxy printed since
+            out.seen.append(out.q.get())
+        gcs.stdin.write("exit\n")
+        gcs.stdin.flush()
+        assert runtime.wait(timeout=90) == 0, runtime.stdout.read()
+    finally:
+        for proc in (gcs, runtime):
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert not [ln for ln in out.seen if "fence breach" in ln.lower()], out.seen
+    assert not [ln for ln in out.seen[rearm_from:] if "Arming checks disabled" in ln], out.seen[rearm_from:]
+    tlog = tmp_path / "tlogs" / "f1.gcs.tlog"
+    dump = subprocess.run([str(BIN / "mavlogdump.py"), "--types", "GPS_RAW_INT,HOME_POSITION", str(tlog)],
+                          capture_output=True, text=True, timeout=60)
+    assert dump.returncode == 0, dump.stderr
+    assert re.search(r"GPS_RAW_INT \{time_usec : \d+, fix_type : 3,", dump.stdout), dump.stdout[:2000]
+    assert "HOME_POSITION" in dump.stdout
+    flight = subprocess.run([str(BIN / "mavflighttime.py"), str(tlog)], capture_output=True, text=True, timeout=60)
+    travelled = re.search(r"Total distance travelled: ([\d.]+) meters", flight.stdout)
+    assert flight.returncode == 0 and travelled and float(travelled.group(1)) > 50.0, flight.stdout
+    gpx = subprocess.run([str(BIN / "mavtogpx.py"), str(tlog)], capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    track = Path(str(tlog) + ".gpx")
+    assert gpx.returncode == 0 and track.exists(), gpx.stdout + gpx.stderr
+    assert track.read_text().count("<trkpt") > 10

@@ -588,3 +588,23 @@ def test_the_periodic_fsync_does_not_block_the_loop(tmp_path, monkeypatch):
     rec.close()                         # waits for it, then syncs the rest itself
     assert rec.counters.fsyncs == before + 2 and rec.counters.write_errors == 0
     assert [r.payload for r in read_log(tmp_path, "car") if r.kind == RAW_IN] == [b"x" * 100, b"y" * 100]
+
+
+def test_an_events_foxglove_level_is_its_statustext_severity(tmp_path):
+    """A robot's event carries its MAVLink severity: Foxglove's log panel shows a failsafe (a
+    WARNING) as a warning and a mode change (INFO) as info, read back with the mcap library."""
+    import json
+    from mcap.reader import make_reader
+    rec = Recorder(tmp_path, "r1", t_us=0, unix_us=1_700_000_000_000_000)
+    rec.event(1_000, "event", severity=4, text="failsafe imu: stop")
+    rec.event(2_000, "event", severity=6, text="mode stop -> follower")
+    rec.event(3_000, "runtime_start")
+    rec.close()
+    levels = []
+    for path in sorted(tmp_path.glob("r1.*.mcap")):
+        with open(path, "rb") as f:
+            for schema, channel, message in make_reader(f).iter_messages():
+                if schema.name == "foxglove.Log":
+                    body = json.loads(message.data)
+                    levels.append((body["fields"].get("text", body["name"]), body["level"]))
+    assert levels == [("failsafe imu: stop", 3), ("mode stop -> follower", 2), ("runtime_start", 2)], levels

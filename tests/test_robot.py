@@ -270,3 +270,72 @@ def test_the_formation_law_is_given_both_robots_as_they_will_be_when_its_command
     assert followed1.t_us == 59 * 20_000 + 110_000
     assert followed1.x_m == pytest.approx(followed0.x_m + 5.0 * 0.11, abs=0.01)
     assert len(sent) <= 7                                               # only the commands still on their way
+
+
+def test_a_command_that_changes_parameters_sends_their_values_and_an_event_is_one_statustext():
+    """The formation and controller commands change FORM_SEP_M, FORM_BEAR_DEG and FOLL_CTRL:
+    their PARAM_VALUEs follow unasked; a mode change is one STATUSTEXT, not two."""
+    robot, gcs, net = follower(start_mode="stop")
+    robot.hear_direct(LeaderState.from_vehicle(own()))
+    tick(robot, net, 0)
+    gcs.send(command(2, cmd.CMD_SET_FORMATION, 6.0, -45.0))
+    gcs.send(command(2, cmd.CMD_SELECT_CONTROLLER, FORMATION_CONTROLLERS["lyapunov_nn"].WIRE_INDEX))
+    gcs.send(command(2, MAV.MAV_CMD_DO_SET_MODE, 1, MODES["follower"].rover_number))
+    for i in range(1, 4):
+        tick(robot, net, 20_000 * i)
+    values = {m.param_id: m.param_value for m in gcs.of("PARAM_VALUE")}
+    assert values == {"FORM_SEP_M": 6.0, "FORM_BEAR_DEG": -45.0,
+                      "FOLL_CTRL": float(FORMATION_CONTROLLERS["lyapunov_nn"].WIRE_INDEX)}, values
+    texts = [t.text for t in gcs.of("STATUSTEXT")]
+    assert texts.count("f1: mode stop -> follower") == 1, texts
+
+
+def test_gps_raw_int_and_the_home_from_the_first_fix_and_on_request():
+    from firmware_py.kernel.messages import GpsFix
+    robot, gcs, net = follower()
+    gcs.send(command(2, MAV.MAV_CMD_GET_HOME_POSITION))
+    tick(robot, net, 0)
+    assert [a.result for a in gcs.of("COMMAND_ACK")] == [MAV.MAV_RESULT_FAILED]        # no fix yet
+    robot.gps_fix(GpsFix(10_000, 30.61, -96.34, 100.0, 3.0, 4.0, 0.0, 1000, True))
+    tick(robot, net, 1_000_000)
+    homes = gcs.of("HOME_POSITION")
+    assert len(homes) == 1 and (homes[0].latitude, homes[0].longitude) == (306100000, -963400000)
+    gps = gcs.of("GPS_RAW_INT")
+    assert gps and gps[-1].lat == 306100000 and gps[-1].vel == 500 and gps[-1].cog == 5313     # 3 m/s north, 4 east
+    gcs.send(command(2, MAV.MAV_CMD_REQUEST_MESSAGE, MAV.MAVLINK_MSG_ID_HOME_POSITION))
+    gcs.send(MAV.MAVLink_command_long_message(2, 1, MAV.MAV_CMD_DO_SET_HOME, 0, 0, 0, 0, 0, 30.5, -96.3, 90.0))
+    tick(robot, net, 1_020_000)
+    assert [a.result for a in gcs.of("COMMAND_ACK")][-2:] == [MAV.MAV_RESULT_ACCEPTED] * 2
+    homes = gcs.of("HOME_POSITION")
+    assert len(homes) == 3 and homes[-1].latitude == 305000000 and robot.home == pytest.approx((30.5, -96.3, 90.0), abs=1e-5)
+
+
+def test_message_rates_are_set_within_the_telemetry_budget():
+    """SET_MESSAGE_INTERVAL ATTITUDE at 10 Hz: accepted, SR0_ATTITUDE follows (its PARAM_VALUE
+    unasked) and ATTITUDE comes at 10 Hz; GET_MESSAGE_INTERVAL says so; a rate beyond the
+    budget is DENIED with the reason; REQUEST_DATA_STREAM of every stream at 20 Hz is refused
+    once (a ground station repeats it), at 2 Hz it is taken."""
+    robot, gcs, net = follower()
+    att = MAV.MAVLINK_MSG_ID_ATTITUDE
+    gcs.send(command(2, MAV.MAV_CMD_SET_MESSAGE_INTERVAL, att, 100_000))
+    gcs.send(command(2, MAV.MAV_CMD_GET_MESSAGE_INTERVAL, att))
+    for i in range(50):
+        tick(robot, net, 20_000 * i)
+    acks = [a.result for a in gcs.of("COMMAND_ACK")]
+    assert acks == [MAV.MAV_RESULT_ACCEPTED] * 2
+    assert robot.params.get("SR0_ATTITUDE") == 10.0
+    assert [(m.message_id, m.interval_us) for m in gcs.of("MESSAGE_INTERVAL")] == [(att, 100_000)]
+    assert {m.param_id: m.param_value for m in gcs.of("PARAM_VALUE")}.get("SR0_ATTITUDE") == 10.0
+    assert 9 <= len(gcs.of("ATTITUDE")) <= 11                       # 1 s of ticks at 10 Hz
+    gcs.send(command(2, MAV.MAV_CMD_SET_MESSAGE_INTERVAL, MAV.MAVLINK_MSG_ID_GPS_RAW_INT, 20_000))     # 50 Hz
+    for _ in range(2):
+        gcs.send(MAV.MAVLink_request_data_stream_message(2, 1, MAV.MAV_DATA_STREAM_ALL, 20, 1))
+    tick(robot, net, 1_000_000)
+    assert [a.result for a in gcs.of("COMMAND_ACK")][-1] == MAV.MAV_RESULT_DENIED
+    texts = [t.text for t in gcs.of("STATUSTEXT")]
+    assert any(t.startswith("MSG_INTERVAL refused: over budget") for t in texts), texts
+    assert sum(t == "STREAM 0 @20Hz refused: over budget 11134>1500 B/s" for t in texts) == 1, texts
+    assert robot.params.get("SR0_GPS_RAW") == 1.0 and robot.params.get("SR0_POSITION") == 2.0
+    gcs.send(MAV.MAVLink_request_data_stream_message(2, 1, MAV.MAV_DATA_STREAM_POSITION, 4, 1))
+    tick(robot, net, 1_020_000)
+    assert robot.params.get("SR0_POSITION") == 4.0 and robot.params.get("SR0_LOCAL_POS") == 4.0

@@ -340,15 +340,15 @@ def test_an_idle_timing_fault_changes_nothing():
     ({"kind": "tick_jitter"}, "jitter_s", "required"),
     ({"kind": "sensor_latency", "jitter_s": 0.01}, "latency_s", "required"),
     ({"kind": "actuation_delay"}, "latency_s", "required"),
-    ({"kind": "tick_jitter", "jitter_s": 0.0}, "jitter_s", "must be > 0"),
-    ({"kind": "sensor_latency", "latency_s": 0.1, "jitter_s": -0.01}, "jitter_s", "must be >= 0"),
-    ({"kind": "actuation_delay", "latency_s": -0.1}, "latency_s", "must be >= 0"),
+    ({"kind": "tick_jitter", "jitter_s": 0.0}, "jitter_s", "a tick_jitter needs jitter_s > 0"),
+    ({"kind": "sensor_latency", "latency_s": 0.1, "jitter_s": -0.01}, "jitter_s", "out of range (must be >= 0"),
+    ({"kind": "actuation_delay", "latency_s": -0.1}, "latency_s", "out of range (must be >= 0"),
     ({"kind": "sensor_latency", "latency_s": 0.0}, "latency_s", "needs a delay"),
     ({"kind": "loop_stall", "period_s": 0.5}, "period_s", "longer than duration_s"),
-    ({"kind": "loop_stall", "period_s": -1.0}, "period_s", "must be 0"),
+    ({"kind": "loop_stall", "period_s": -1.0}, "period_s", "out of range (must be >= 0"),
     ({"kind": "loop_stall", "until_s": 9.0}, "until_s", "applies to a repeating loop_stall"),
     ({"kind": "loop_stall", "period_s": 2.0, "until_s": 1.0}, "until_s", "must be after start_s"),
-    ({"kind": "radio_loss", "loss_fraction": 1.5}, "loss_fraction", "(0, 1]"),
+    ({"kind": "radio_loss", "loss_fraction": 1.5}, "loss_fraction", "out of range (must be > 0 and <= 1)"),
 ])
 def test_timing_fault_entries_are_checked(entry, key, words):
     raw = fullstack_raw(5.0, [{"kind": "gps_loss", "start_s": 1.0, "duration_s": 1.0, "target": "f1"},
@@ -356,7 +356,7 @@ def test_timing_fault_entries_are_checked(entry, key, words):
     with pytest.raises(scenario.ScenarioError) as exc:
         scenario.from_dict(raw, "my.toml")
     message = str(exc.value)
-    assert message.startswith(f"my.toml [[faults]] #2 {key}: ") and words in message, message
+    assert message.startswith(f"my.toml [[faults]] #2 {key}") and words in message, message
 
 
 @pytest.mark.parametrize("kind, keys", [("tick_jitter", {"jitter_s": 0.005}), ("sensor_latency", {"latency_s": 0.05}),

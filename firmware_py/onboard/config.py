@@ -19,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 from urllib.parse import urlparse
 
 from firmware_py.controllers import CONTROLLER_NAMES, FORMATION_CONTROLLERS, trajectories
@@ -28,7 +28,7 @@ from firmware_py.controllers.geometry import FORMATIONS
 from firmware_py.controllers.leader import LeaderGains
 from firmware_py.controllers.vehicle import VehicleModel
 from firmware_py.drivers.pwm.actuator import CalibrationError, ChannelCalibration
-from firmware_py.onboard.link.telemetry import TelemetryRates
+from firmware_py.onboard.link.telemetry import TELEMETRY_BUDGET_BYTES_PER_S, TelemetryRates, load_bytes_per_s
 from firmware_py.estimator.nav_filter import NavConfig
 from firmware_py.onboard.loop import RealtimeSettings
 from firmware_py.kernel.messages import FormationSetpoint
@@ -37,7 +37,7 @@ from firmware_py.onboard.params import parse_gains
 from firmware_py.onboard.commissioning import CommissioningTable
 from firmware_py.onboard.modes import MODES, FailsafeConfig
 from firmware_py.onboard.robot import ORIGIN, RobotSpec
-from firmware_py.kernel.tables import TableError, load_toml, name_field, parse, pop_table, positive, ranged
+from firmware_py.kernel.tables import Rule, TableError, load_toml, name_field, parse, pop_table, positive, ranged
 from firmware_py.kernel import files, thesis_robot
 
 SCHEMES = ("serial", "pty", "sim", "replay", "evdev", "udpout", "udpin")
@@ -126,6 +126,13 @@ class LinkTable:
     timesync_rate_hz: float = ranged(1.0, 0.0, 10.0)             # TIMESYNC requests to the followed robot (leader_timing = timesync)
     tlog_dir: str = ""                        # telemetry logs; "": none
     telemetry: TelemetryRates = TelemetryRates()
+    # the most the telemetry streams may send a second (signed frames, full payloads): what
+    # SET_MESSAGE_INTERVAL and REQUEST_DATA_STREAM may raise them to
+    telemetry_budget_bytes_per_s: float = positive(TELEMETRY_BUDGET_BYTES_PER_S, 100_000.0)
+
+    RULES: ClassVar[tuple[Rule, ...]] = (
+        Rule("telemetry_budget_bytes_per_s", "the [link.telemetry] rates must fit in it",
+             lambda t: load_bytes_per_s(dataclasses.asdict(t.telemetry), True) <= t.telemetry_budget_bytes_per_s),)
 
 
 @dataclass(frozen=True)
@@ -200,7 +207,8 @@ class RobotConfig:
                                       timing=self.link.leader_timing),
             trajectory=self.trajectory() if r.role == "leader" else None, leader_gains=self.leader_gains,
             leader_rate_hz=self.link.broadcast_rate_hz, timesync_rate_hz=self.link.timesync_rate_hz,
-            telemetry=self.link.telemetry, signing_key=self.signing_key(),
+            telemetry=self.link.telemetry, telemetry_budget_bytes_per_s=self.link.telemetry_budget_bytes_per_s,
+            signing_key=self.signing_key(),
             params_file=Path(self.params.file) if self.params.file else None, start_mode=r.start_mode,
             start_armed=r.start_armed, failsafe=self.failsafe, commissioning=self.commissioning)
         return dataclasses.replace(spec, **overrides)

@@ -50,7 +50,7 @@ from firmware_py.drivers.radio.tlog import TlogWriter
 from firmware_py.drivers.transport import Transport
 from firmware_py.estimator import leader_predictor
 from firmware_py.kernel.angles import wrap_angle
-from firmware_py.kernel.messages import DriveCommand, FormationError, FormationSetpoint, LeaderState, VehicleState
+from firmware_py.kernel.messages import DriveCommand, FormationError, FormationSetpoint, GpsFix, LeaderState, VehicleState
 from firmware_py.onboard import commissioning as comm
 from firmware_py.onboard import robot_params
 from firmware_py.onboard.params import ParamRegistry
@@ -102,6 +102,7 @@ class RobotSpec:
     leader_rate_hz: float = 20.0
     timesync_rate_hz: float = 1.0                # TIMESYNC requests to the followed robot (predictor timing "timesync")
     telemetry: tm.TelemetryRates = tm.TelemetryRates()
+    telemetry_budget_bytes_per_s: float = tm.TELEMETRY_BUDGET_BYTES_PER_S
     signing_key: bytes | None = None
     params_file: Path | None = None
     start_mode: str | None = None                # None: the role's mode
@@ -150,6 +151,7 @@ class Robot:
         self.params = p = params if params is not None else robot_params.load_params(spec)   # (the spec's, loaded)
         self.session = LinkSession(spec.system_id, ports or {}, p, origin=spec.origin, length_m=spec.model.length_m,
                                    lever_m=spec.model.d_m, signing_key=spec.signing_key, telemetry=spec.telemetry,
+                                   telemetry_budget_bytes_per_s=spec.telemetry_budget_bytes_per_s,
                                    tlogs=tlogs, persist=self._persist)
         self.on_event: Callable[[int, str], None] | None = None
         self.nonfinite = 0
@@ -201,6 +203,8 @@ class Robot:
         self._area_request: cmd.Commission | None = None
         self.program: comm.Program | None = None
         self._devices: DeviceHealth | None = None
+        self.gps: GpsFix | None = None                  # the receiver's last fresh fix (GPS_RAW_INT)
+        self.home: tuple[float, float, float] | None = None   # lat deg, lon deg, alt m: the first fix's, or set
         self.params.subscribe(self._on_param)
         for name in FORMATION_CONTROLLERS:             # a gain a law cannot run with is refused before it is stored
             self.params.add_rule(PARAM_PREFIXES[name],
@@ -309,9 +313,7 @@ class Robot:
         if why is not None:
             self.event(f"mode {mode} refused: {why}", MAV.MAV_SEVERITY_WARNING)
             return why
-        if mode != self.mode:
-            self.event(f"mode {self.mode} -> {mode}")
-        self.supervisor.request(mode)
+        self.supervisor.request(mode)         # (the supervisor announces the change when it runs: one event)
         return None
 
     def request(self, request: cmd.Request) -> int:
@@ -319,6 +321,16 @@ class Robot:
         if isinstance(request, cmd.Invalid):
             self.event(f"command refused: {request.why}", MAV.MAV_SEVERITY_WARNING)
             return MAV.MAV_RESULT_DENIED
+        if isinstance(request, cmd.SetHome):
+            if request.current:
+                if self.gps is None:
+                    self.event("command refused: set home: no GPS fix", MAV.MAV_SEVERITY_WARNING)
+                    return MAV.MAV_RESULT_FAILED
+                self._set_home((self.gps.lat_deg, self.gps.lon_deg, self.gps.alt_m))
+            else:
+                self._set_home((request.lat_deg, request.lon_deg, request.alt_m))
+            self.session.home_changed = None          # the link answers with it
+            return MAV.MAV_RESULT_ACCEPTED
         if isinstance(request, cmd.Arm):
             if request.arm and not self.armed and self.params.get("ARMING_CHECK") >= 1:
                 why = self.supervisor.prearm(self._health)
@@ -357,6 +369,18 @@ class Robot:
             self.on_event(severity, text)
 
     # -- the followed robot -------------------------------------------------------------------
+
+    def gps_fix(self, fix: GpsFix) -> None:
+        """A fresh fix of the robot's receiver: reported as GPS_RAW_INT; the first one sets the
+        home (as a Rover's first 3D fix does)."""
+        self.gps = fix
+        if self.home is None and all(math.isfinite(v) for v in (fix.lat_deg, fix.lon_deg, fix.alt_m)):
+            self._set_home((fix.lat_deg, fix.lon_deg, fix.alt_m))
+
+    def _set_home(self, home: tuple[float, float, float]) -> None:
+        self.home = home
+        self.session.home_changed = home
+        self.event(f"home {home[0]:.7f} {home[1]:.7f}")
 
     def hear_direct(self, followed: LeaderState | None) -> None:
         """The followed robot's state without a radio (HIL's ideal link)."""
@@ -710,11 +734,34 @@ class Robot:
             state = MAV.MAV_STATE_ACTIVE
         else:
             state = MAV.MAV_STATE_STANDBY
-        sensors = tm.SENSOR_GYRO | tm.SENSOR_ACCEL | tm.SENSOR_GPS | tm.SENSOR_MOTORS | tm.SENSOR_AHRS | tm.SENSOR_XY_CONTROL
-        healthy = sensors if own is not None else sensors & ~(tm.SENSOR_GPS | tm.SENSOR_AHRS)
+        sensors, healthy = self._sensor_bits()
+        gps_ok = self.gps is not None and self._devices is not None and \
+            self._devices.gps_age_s <= self.spec.failsafe.gps_timeout_s
         return tm.Status(t_us, decision.mode, self.armed, state,
                          sensors, sensors, healthy, state=own, formation=formation, command=self.command,
-                         internal=self.internals.get("w_norm", math.nan), leader_link=link)
+                         internal=self.internals.get("w_norm", math.nan), leader_link=link, gps=self.gps,
+                         gps_ok=gps_ok)
+
+    def _sensor_bits(self) -> tuple[int, int]:
+        """SYS_STATUS's present (= enabled) and healthy bits: each device as the supervisor was
+        last told of it; no fence (healthy, never breached); the pre-arm checks (with
+        ARMING_CHECK) healthy when arming would be accepted."""
+        fs, d = self.spec.failsafe, self._devices
+        sensors = tm.SENSOR_GYRO | tm.SENSOR_ACCEL | tm.SENSOR_GPS | tm.SENSOR_MOTORS | tm.SENSOR_AHRS | tm.SENSOR_XY_CONTROL
+        healthy = tm.SENSOR_GEOFENCE
+        if d is None or d.imu_age_s <= fs.imu_timeout_s:
+            healthy |= tm.SENSOR_GYRO | tm.SENSOR_ACCEL
+        if d is None or d.gps_age_s <= fs.gps_timeout_s:
+            healthy |= tm.SENSOR_GPS
+        if d is None or d.actuator_ok:
+            healthy |= tm.SENSOR_MOTORS
+        if self.own is not None:
+            healthy |= tm.SENSOR_AHRS | tm.SENSOR_XY_CONTROL
+        if self.params.get("ARMING_CHECK") >= 1:
+            sensors |= tm.SENSOR_PREARM
+            if self.supervisor.prearm(self._health) is None:
+                healthy |= tm.SENSOR_PREARM
+        return sensors, healthy
 
     def report(self, t_us: int, unix_us: int) -> None:
         self.session.report(t_us, unix_us, self.status)

@@ -11,6 +11,7 @@ config; the scenario in HIL), with the parameters file's overrides on top.
 | ``FOLL_SYSID`` | the system id of the robot followed |
 | ``ARMING_CHECK`` | the pre-arm checks: 1 refuses to arm during a failsafe or a failing health check |
 | ``BCAST_RATE_HZ`` | the own-state broadcast rate |
+| ``SR0_<STREAM>`` | each telemetry stream's rate to the base station (``link.telemetry.STREAMS``) |
 
 A gain's parameters start from the spec's gains for the spec's controller, from the
 controller's defaults for every other one. What a change of a parameter does to the running
@@ -24,6 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 from firmware_py.controllers import CONTROLLER_NAMES, FORMATION_CONTROLLERS, PARAM_PREFIXES, leader as leader_law
 from firmware_py.kernel.messages import FormationSetpoint
+from firmware_py.onboard.link import telemetry as tm
 from firmware_py.onboard.params import ParamRegistry, ParamSpec, gains_from_params, gains_params
 
 if TYPE_CHECKING:
@@ -68,6 +70,10 @@ def build_params(spec: RobotSpec) -> ParamRegistry:
         ParamSpec("BCAST_RATE_HZ", spec.leader_rate_hz, *BROADCAST_RANGE_HZ, "Hz",
                   "own-state broadcast rate (FOLLOW_TARGET); 0: off (nobody follows this robot)"),
     ]
+    specs += [ParamSpec(tm.stream_param(stream), getattr(spec.telemetry, stream), 0.0, tm.MAX_RATE_HZ, "Hz",
+                        f"telemetry to the base station: the {stream} stream's rate; 0: off (SET_MESSAGE_INTERVAL "
+                        f"and REQUEST_DATA_STREAM set it too, within [link] telemetry_budget_bytes_per_s)")
+              for stream in tm.STREAMS]
     return ParamRegistry(specs)
 
 

@@ -255,6 +255,7 @@ class Runtime:
                 e, n, _ = geodesy.geodetic2enu(msg.lat_deg, msg.lon_deg, msg.alt_m, *origin)
                 self.nav.gps(msg.t_us, float(e), float(n), msg.vel_e_mps, msg.vel_n_mps)
                 self.last_fix_us = msg.t_us
+                self.robot.gps_fix(msg)
                 self._ground_speed_mps = math.hypot(msg.vel_e_mps, msg.vel_n_mps)
                 if record is not None:
                     record.fix(msg.t_us, float(e), float(n), self._ground_speed_mps)

@@ -57,6 +57,14 @@ PTY_BAUD = {"mnav": 38400, "encoder": 115200, "pwm": 115200, "radio": 115200, "g
 PLANT_READS = 4                 # per control period: the plant reads the pulses every 5 ms at 50 Hz
 # the devices that send on their own (the Maestro only answers the robot's requests)
 STREAMING_KINDS = ("mnav", "encoder", "radio", "gcs")
+PR_SET_PDEATHSIG = 1                # prctl(2)
+
+
+def _die_with_parent() -> None:
+    """In a robot's child process before it runs: SIGTERM when the orchestrator ends, however it
+    ends (killed with SIGKILL, no robot process is left running at real-time priority)."""
+    import ctypes
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
 class ProcessFaults:
@@ -244,13 +252,13 @@ class ProcessStack:
             [*self._launch.get(name, ()), sys.executable, "-m", "firmware_py.hil.run.robot_process", "--config", str(config),
              "--summary", str(self.run_dir / f"{name}-summary.json"),
              "--offset-us", str(self.clocks[name].offset_us), "--drift-ppm", repr(self.clocks[name].drift_ppm)],
-            stdout=log, stderr=subprocess.STDOUT, env=env)
+            stdout=log, stderr=subprocess.STDOUT, env=env, preexec_fn=_die_with_parent)
         log.close()
 
     def _start_baseline(self) -> None:
         """A bare loop beside the robots (``firmware_py.hil.run.bare_loop``): the machine's own timing."""
         self._baseline = subprocess.Popen([sys.executable, "-m", "firmware_py.hil.run.bare_loop", str(self.run_dir / "baseline.json"),
-                                           str(ROBOT_PRIORITY)], env=self._env(None))
+                                           str(ROBOT_PRIORITY)], env=self._env(None), preexec_fn=_die_with_parent)
 
     def _env(self, notify: Path | None) -> dict[str, str]:
         env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from firmware_py import __version__
 from firmware_py.controllers import by_wire_index
 from firmware_py.drivers.radio.mavlink import MAV
+from firmware_py.kernel.messages import FormationSetpoint
 from firmware_py.onboard.modes import MODE_BY_NUMBER
 
 CMD_SET_FORMATION = MAV.MAV_CMD_USER_1
@@ -68,13 +69,42 @@ class RequestVersion:
 
 
 @dataclass(frozen=True, slots=True)
+class SetMessageInterval:
+    """MAV_CMD_SET_MESSAGE_INTERVAL: ``interval_us`` -1 off, 0 the configured rate."""
+
+    message_id: int
+    interval_us: float
+
+
+@dataclass(frozen=True, slots=True)
+class GetMessageInterval:
+    message_id: int
+
+
+@dataclass(frozen=True, slots=True)
+class RequestHome:
+    """MAV_CMD_GET_HOME_POSITION, or MAV_CMD_REQUEST_MESSAGE of HOME_POSITION."""
+
+
+@dataclass(frozen=True, slots=True)
+class SetHome:
+    """MAV_CMD_DO_SET_HOME: where the robot stands (``current``), or the position given."""
+
+    current: bool
+    lat_deg: float = 0.0
+    lon_deg: float = 0.0
+    alt_m: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
 class Invalid:
     """A known command with impossible arguments (answered DENIED)."""
 
     why: str
 
 
-Request = Arm | SetMode | SetFormation | SelectController | Commission | RequestVersion | Invalid
+Request = (Arm | SetMode | SetFormation | SelectController | Commission | RequestVersion | RequestHome | SetHome |
+           SetMessageInterval | GetMessageInterval | Invalid)
 
 
 def for_us(msg, system_id: int, component_id: int = 1) -> bool:
@@ -97,8 +127,9 @@ def decode(msg, system_id: int, component_id: int = 1) -> Request | None:
     if c == MAV.MAV_CMD_DO_SET_MODE:
         return _mode(p2)
     if c == CMD_SET_FORMATION:
-        if not (math.isfinite(p1) and math.isfinite(p2) and p1 > 0.0 and -180.0 <= p2 <= 180.0):
-            return Invalid(f"formation {p1} m, {p2} deg")
+        (s_lo, s_hi), (b_lo, b_hi) = FormationSetpoint.SEPARATION_RANGE_M, FormationSetpoint.BEARING_RANGE_DEG
+        if not (s_lo <= p1 <= s_hi and b_lo <= p2 <= b_hi):          # (NaN fails too)
+            return Invalid(f"out of range: {p1:g} m {p2:g} deg")       # (a STATUSTEXT's 50 characters)
         return SetFormation(float(p1), float(p2))
     if c == CMD_SELECT_CONTROLLER:
         name = by_wire_index(int(p1)) if math.isfinite(p1) and p1 == int(p1) else None
@@ -110,6 +141,24 @@ def decode(msg, system_id: int, component_id: int = 1) -> Request | None:
     if c == MAV.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES or (
             c == MAV.MAV_CMD_REQUEST_MESSAGE and int(p1) == MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION):
         return RequestVersion()
+    if c in (MAV.MAV_CMD_SET_MESSAGE_INTERVAL, MAV.MAV_CMD_GET_MESSAGE_INTERVAL):
+        if not (math.isfinite(p1) and p1 == int(p1) and p1 >= 0):
+            return Invalid(f"message id {p1:g}")
+        if c == MAV.MAV_CMD_GET_MESSAGE_INTERVAL:
+            return GetMessageInterval(int(p1))
+        if not (math.isfinite(p2) and (p2 in (-1.0, 0.0) or p2 > 0.0)):
+            return Invalid(f"interval {p2:g} us")
+        return SetMessageInterval(int(p1), float(p2))
+    if c == MAV.MAV_CMD_GET_HOME_POSITION or (
+            c == MAV.MAV_CMD_REQUEST_MESSAGE and int(p1) == MAV.MAVLINK_MSG_ID_HOME_POSITION):
+        return RequestHome()
+    if c == MAV.MAV_CMD_DO_SET_HOME:
+        if p1 >= 0.5:
+            return SetHome(True)
+        lat, lon, alt = msg.param5, msg.param6, msg.param7
+        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and math.isfinite(alt)):
+            return Invalid(f"home {lat:g}, {lon:g}, {alt:g}")
+        return SetHome(False, float(lat), float(lon), float(alt))
     return None
 
 

@@ -8,6 +8,8 @@ Nothing here packs bytes or does I/O: the link packs (sequence numbers, signing)
   in index order.
 * PARAM_REQUEST_READ: by ``param_index`` if >= 0, else by ``param_id``; an unknown one gets
   no answer (as ArduPilot), only a count.
+* a parameter the robot changes itself (the formation and controller commands, a refused
+  change reverted): its PARAM_VALUE at the next report, unasked.
 * PARAM_SET: the stored value comes back as PARAM_VALUE, after ``persist()`` when there are
   unsaved changes. A refused value gets the *current* value (so the client sees the set did
   not take) and a STATUSTEXT warning with the reason; an unknown name only the STATUSTEXT. A
@@ -78,6 +80,13 @@ class ParamProtocol:
         self._persist = persist
         self.counters = ParamCounters()
         self._next = len(registry)   # index of the next streamed PARAM_VALUE; len: no stream
+        self._answering: str | None = None    # the name a PARAM_SET is being answered for
+        self._changed: dict[str, None] = {}   # changed by the robot (a command, a revert): to announce
+        registry.subscribe(self._on_change)
+
+    def _on_change(self, name: str, value: float) -> None:
+        if name != self._answering:
+            self._changed[name] = None
 
     def _for_us(self, msg: Any, broadcast: bool = False) -> bool:
         system_ok = msg.target_system == self.system_id or (broadcast and msg.target_system == 0)
@@ -96,8 +105,14 @@ class ParamProtocol:
         return []
 
     def pending(self, budget: int) -> list:
-        """Up to ``budget`` PARAM_VALUEs of the ongoing PARAM_REQUEST_LIST stream."""
+        """Up to ``budget`` PARAM_VALUEs: first of the parameters the robot changed itself (a
+        command's, a mode's, a refused change reverted: a ground station stays in step without
+        a fetch), then of the ongoing PARAM_REQUEST_LIST stream."""
         out = []
+        while self._changed and len(out) < budget:
+            name = next(iter(self._changed))
+            del self._changed[name]
+            out.append(self._value(self.registry.index(name)))
         while self._next < len(self.registry) and len(out) < budget:
             out.append(self._value(self._next))
             self._next += 1
@@ -126,12 +141,15 @@ class ParamProtocol:
             self.counters.sets_rejected += 1
             return [statustext(f"PARAM_SET {name} refused: unknown", mavlink2.MAV_SEVERITY_WARNING)]
         spec, index = self.registry.spec(name), self.registry.index(name)
+        self._answering = name
         try:
             self.registry.set(name, from_wire(msg.param_value, spec, self.registry.get(name)))
         except ParamError as exc:
             self.counters.sets_rejected += 1
             return [self._value(index),
                     statustext(f"PARAM_SET {name} refused: {exc.reason}", mavlink2.MAV_SEVERITY_WARNING)]
+        finally:
+            self._answering = None
         self.counters.sets_accepted += 1
         out = [self._value(index)]
         if self._persist is not None and self.registry.dirty:

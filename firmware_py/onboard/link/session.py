@@ -11,7 +11,7 @@ apart from the base station's link):
 |---|---|---|
 | FOLLOW_TARGET, GLOBAL_POSITION_INT | the followed system (``Application.follows``) | its state to ``Application.leader_heard`` (``leader_unusable`` if it cannot be used); once a FOLLOW_TARGET was heard, GLOBAL_POSITION_INT is not used (our robots send both) |
 | PARAM_* | anyone | the parameter protocol (``link.params``), its answers sent at once |
-| COMMAND_LONG, SET_MODE | to this system | the typed request (``link.commands``) to ``Application.request``, its result as COMMAND_ACK; AUTOPILOT_VERSION answered here |
+| COMMAND_LONG, SET_MODE | to this system | the typed request (``link.commands``) to ``Application.request``, its result as COMMAND_ACK; AUTOPILOT_VERSION and HOME_POSITION (``Application.home``) answered here, HOME_POSITION after a DO_SET_HOME too |
 | TIMESYNC request (``tc1 = 0``) | to this system, or broadcast | answered at once on the port it came by: ``tc1`` = our clock (ns), ``ts1`` echoed |
 | TIMESYNC answer | the system we sync with | if its ``ts1`` is one of our pending requests: a sample for the clock-offset estimate (``estimator.time_sync``) |
 | FILE_TRANSFER_PROTOCOL | | refused |
@@ -73,6 +73,7 @@ class Application(Protocol):
     """What the link serves."""
 
     follows: int                         # the system id whose states are the followed robot's
+    home: tuple[float, float, float] | None   # lat deg, lon deg, alt m (None: not set yet)
 
     def leader_heard(self, state: LeaderState, t_us: int) -> None:
         """The followed robot's state, arrived at ``t_us``."""
@@ -94,7 +95,7 @@ class LinkSession:
     def __init__(self, system_id: int, ports: dict[str, Transport], params: ParamRegistry, *,
                  origin: tuple[float, float, float], length_m: float, lever_m: float,
                  signing_key: bytes | None = None, telemetry: tm.TelemetryRates = tm.TelemetryRates(),
-                 tlogs: dict[str, TlogWriter] | None = None, persist: Callable[[], None] | None = None,
+                 telemetry_budget_bytes_per_s: float = tm.TELEMETRY_BUDGET_BYTES_PER_S, tlogs: dict[str, TlogWriter] | None = None, persist: Callable[[], None] | None = None,
                  time_sync_config: time_sync.TimeSyncConfig = time_sync.TimeSyncConfig()) -> None:
         self.system_id = system_id
         self.ports = dict(ports)
@@ -105,7 +106,18 @@ class LinkSession:
         self.decoders = {name: MavCodec(system_id, key=signing_key) for name in self.ports}
         self.param_protocol = ParamProtocol(params, system_id, persist=persist)
         self.schedule = tm.Schedule(telemetry)
+        # each stream's rate is its SR0_ parameter (the file's overrides too); a change that would
+        # take the streams over the budget is refused by the parameters' rule
+        self.params = params
+        self.telemetry_budget_bytes_per_s = telemetry_budget_bytes_per_s
+        self._refused_streams: set[tuple[int, float]] = set()   # REQUEST_DATA_STREAMs already refused
+        for stream in tm.STREAMS:
+            if tm.stream_param(stream) in params:
+                self.schedule.set_rate(stream, params.get(tm.stream_param(stream)))
+        params.add_rule(tm.RATE_PARAM_PREFIX, self._rate_refusal)
+        params.subscribe(lambda name, value: self.schedule.set_rate(tm.param_stream(name), value), tm.RATE_PARAM_PREFIX)
         self.events: deque[tuple[int, str]] = deque()   # (severity, text) to go out as STATUSTEXT
+        self.home_changed: tuple[float, float, float] | None = None   # a new home to announce (HOME_POSITION)
         self.unencodable: dict[str, int] = {}          # messages dropped: a field out of its type's range
         self._length_m = length_m
         self._gpi = leader_msgs.GlobalPositionTracker(origin, length_m)
@@ -144,13 +156,16 @@ class LinkSession:
             for reply in self.param_protocol.handle(msg):
                 self._send(port, reply, unix_us)
             return
+        if kind == "REQUEST_DATA_STREAM":
+            self._data_stream(port, msg, unix_us)
+            return
         if kind == "FILE_TRANSFER_PROTOCOL":
             reply = cmd.ftp_refusal(msg, self.system_id)
             if reply is not None:
                 self._send(port, reply, unix_us)
             return
         if kind in ("COMMAND_LONG", "SET_MODE"):
-            self._command(port, msg, unix_us, app)
+            self._command(port, msg, t_us, unix_us, app)
             return
         if kind == "TIMESYNC":
             self._timesync(port, msg, t_us, unix_us)
@@ -171,6 +186,62 @@ class LinkSession:
         self._sync_pending.remove(msg.ts1)
         self.time_sync = time_sync.update(self.time_sync, msg.ts1, msg.tc1, now_ns)
 
+    # -- telemetry rates ------------------------------------------------------------------------
+
+    def _rates(self, **changes: float) -> dict[str, float]:
+        rates = {n: self.schedule.rate_hz(n) for n in tm.STREAMS}
+        rates.update(changes)
+        return rates
+
+    def _over_budget(self, rates: dict[str, float]) -> str | None:
+        load = tm.load_bytes_per_s(rates, signed=True)
+        if load <= self.telemetry_budget_bytes_per_s + 1e-9:
+            return None
+        return f"over budget {load:.0f}>{self.telemetry_budget_bytes_per_s:.0f} B/s"     # (a STATUSTEXT's 50)
+
+    def _rate_refusal(self, name: str, value: float) -> str | None:
+        return self._over_budget(self._rates(**{tm.param_stream(name): value}))
+
+    def _apply_rates(self, rates: dict[str, float]) -> None:
+        """Set the streams' parameters to ``rates`` (lowered ones first: every step within the budget)."""
+        for stream in sorted(rates, key=lambda n: rates[n] - self.schedule.rate_hz(n)):
+            self.params.set(tm.stream_param(stream), rates[stream])
+
+    def _set_interval(self, port: str, request: cmd.SetMessageInterval, unix_us: int) -> int:
+        streams = tm.streams_of(request.message_id)
+        if not streams:
+            self._send(port, tm.statustext(f"MSG_INTERVAL {request.message_id}: not sent here",
+                                           MAV.MAV_SEVERITY_WARNING), unix_us)
+            return MAV.MAV_RESULT_DENIED
+        if request.interval_us == 0:               # the configured default
+            hz = {n: self.params.spec(tm.stream_param(n)).default for n in streams}
+        else:
+            hz = dict.fromkeys(streams, 0.0 if request.interval_us < 0 else 1e6 / request.interval_us)
+        why = "above %g Hz" % tm.MAX_RATE_HZ if max(hz.values()) > tm.MAX_RATE_HZ else self._over_budget(self._rates(**hz))
+        if why is not None:
+            self._send(port, tm.statustext(f"MSG_INTERVAL refused: {why}", MAV.MAV_SEVERITY_WARNING), unix_us)
+            return MAV.MAV_RESULT_DENIED
+        self._apply_rates(hz)
+        return MAV.MAV_RESULT_ACCEPTED
+
+    def _data_stream(self, port: str, msg, unix_us: int) -> None:
+        """REQUEST_DATA_STREAM: a group of streams (``tm.DATA_STREAMS``) to a rate, or off; one
+        that would go over the budget is refused, said once per distinct request."""
+        if msg.target_system != self.system_id or msg.target_component not in (0, 1):
+            return
+        streams = tm.DATA_STREAMS.get(msg.req_stream_id, ())
+        hz = float(min(msg.req_message_rate, tm.MAX_RATE_HZ)) if msg.start_stop else 0.0
+        if not streams:
+            return
+        rates = dict.fromkeys(streams, hz)
+        why = self._over_budget(self._rates(**rates))
+        if why is None:
+            self._apply_rates(rates)
+        elif (msg.req_stream_id, hz) not in self._refused_streams:
+            self._refused_streams.add((msg.req_stream_id, hz))
+            self._send(port, tm.statustext(f"STREAM {msg.req_stream_id} @{hz:g}Hz refused: {why}",
+                                           MAV.MAV_SEVERITY_WARNING), unix_us)
+
     def _leader(self, kind: str, msg, t_us: int, app: Application) -> None:
         state = (leader_msgs.from_follow_target(msg, self.origin, self._length_m)
                  if kind == "FOLLOW_TARGET" else self._gpi.update(msg))
@@ -183,7 +254,7 @@ class LinkSession:
             return                   # our robots send both: FOLLOW_TARGET is the one to use
         app.leader_heard(state, t_us)
 
-    def _command(self, port: str, msg, unix_us: int, app: Application) -> None:
+    def _command(self, port: str, msg, t_us: int, unix_us: int, app: Application) -> None:
         request = cmd.decode(msg, self.system_id)
         if request is None:
             if msg.get_type() == "COMMAND_LONG" and cmd.for_us(msg, self.system_id):
@@ -192,11 +263,24 @@ class LinkSession:
         if isinstance(request, cmd.RequestVersion):
             self._send(port, cmd.autopilot_version(), unix_us)
             result = MAV.MAV_RESULT_ACCEPTED
+        elif isinstance(request, cmd.SetMessageInterval):
+            result = self._set_interval(port, request, unix_us)
+        elif isinstance(request, cmd.GetMessageInterval):
+            streams = tm.streams_of(request.message_id)
+            hz = max((self.schedule.rate_hz(n) for n in streams), default=0.0)
+            interval = (int(round(1e6 / hz)) if hz > 0.0 else -1) if streams else 0     # -1 off, 0 not available
+            self._send(port, MAV.MAVLink_message_interval_message(request.message_id, interval), unix_us)
+            result = MAV.MAV_RESULT_ACCEPTED
+        elif isinstance(request, cmd.RequestHome):
+            result = MAV.MAV_RESULT_ACCEPTED if app.home is not None else MAV.MAV_RESULT_FAILED   # no fix yet
         else:
             result = app.request(request)
         reply = cmd.ack(msg, result)
         if reply is not None:
             self._send(port, reply, unix_us)
+        if isinstance(request, (cmd.RequestHome, cmd.SetHome)) and result == MAV.MAV_RESULT_ACCEPTED:
+            self._send(port, tm.home_position(t_us, app.home, self.origin), unix_us)
+            self.home_changed = None
 
     def stream(self, port: str, system_id: int, component_id: int = 1) -> StreamStats | None:
         """What ``port`` received from (``system_id``, ``component_id``): frames and gaps."""
@@ -251,6 +335,9 @@ class LinkSession:
                     self._send(port, msg, unix_us)
         for msg in self.param_protocol.pending(PARAMS_PER_TICK):
             self._send(port, msg, unix_us)
+        if self.home_changed is not None:
+            self._send(port, tm.home_position(t_us, self.home_changed, self.origin), unix_us)
+            self.home_changed = None
         while self.events:
             severity, text = self.events.popleft()
             self._send(port, tm.statustext(text, severity), unix_us)

@@ -48,7 +48,8 @@ each under ``/NAME`` (the robot's name: the logs of a fleet opened together keep
   (``lat_deg``, ``lon_deg``, ``alt_m``: GPS fixes) a ``foxglove.LocationFix``; their JSON has
   the Foxglove fields beside ours (``timestamp``, ``frame_id``, ``pose`` or ``latitude``...);
 * events: ``/NAME/events``, a ``foxglove.Log`` (``name`` the event's kind, ``message`` a line of
-  text, ``fields`` its fields).
+  text, ``fields`` its fields, ``level`` its MAVLink severity's where it has one: a failsafe
+  a warning, as its STATUSTEXT says it; else the kind's, ``event_level``).
 
 Times. A message's ``log_time`` is wall-clock nanoseconds (``unix_us`` at open plus the
 monotonic time since, what Foxglove's timeline shows); its ``publish_time`` the robot's
@@ -335,12 +336,22 @@ def fix_fields(message: Any, log_ns: int) -> dict[str, Any]:
 
 
 EVENT_LEVELS = {"failsafe": 4, "fault": 4, "error": 4, "warning": 3}      # others: 2, info
+# a MAVLink severity (MAV_SEVERITY_*: 0 emergency .. 7 debug) as a foxglove.Log level
+SEVERITY_LEVELS = {0: 5, 1: 5, 2: 5, 3: 4, 4: 3, 5: 2, 6: 2, 7: 1}
 
 
-def event_payload(kind: str, fields_json: bytes, log_ns: int) -> bytes:
+def event_level(kind: str, severity: int | None = None) -> int:
+    """The ``foxglove.Log`` level of an event: its MAVLink severity's where it has one (the
+    robot's events, as its STATUSTEXT says them), else its kind's."""
+    if severity is not None and severity in SEVERITY_LEVELS:
+        return SEVERITY_LEVELS[severity]
+    return EVENT_LEVELS.get(kind, 2)
+
+
+def event_payload(kind: str, fields_json: bytes, log_ns: int, level: int = 2) -> bytes:
     """A ``foxglove.Log`` message for an event (``fields_json``: its fields' JSON object)."""
     text = fields_json.decode()
-    head = to_json({"timestamp": stamp(log_ns), "level": EVENT_LEVELS.get(kind, 2),
+    head = to_json({"timestamp": stamp(log_ns), "level": level,
                     "message": f"{kind} {text}", "name": kind, "file": "", "line": 0})
     return head[:-1] + b',"fields":' + fields_json + b"}"
 

@@ -197,7 +197,8 @@ class Recorder:
         encode_name(kind)
         log_ns = self._log_ns(t_us)
         self._message(self._channel(EVENT_CHANNEL, ("event",)), t_us, log_ns,
-                      fmt.event_payload(kind, to_json(fields), log_ns))
+                      fmt.event_payload(kind, to_json(fields), log_ns,
+                                        fmt.event_level(kind, fields.get("severity"))))
 
     def poll(self, t_us: int) -> None:
         """Flush, sync and rotate as due at ``t_us``; call it every loop iteration. A time
