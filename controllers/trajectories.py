@@ -155,8 +155,10 @@ class SinePath:
 
 
 def waypoint_pieces(x0: float, y0: float, points: Sequence[Sequence[float]], radius_m: float,
-                    ) -> tuple[float, list[tuple[float, float]]]:
-    """(start heading, pieces) of straight legs through ``points`` with rounded corners."""
+                    ) -> tuple[float, list[tuple[float, float]], list[float]]:
+    """(start heading, pieces, marks) of straight legs through ``points`` with rounded corners;
+    ``marks[i]``: the arc length at which the path passes point i (the middle of its corner;
+    the last point: the path's end)."""
     pts = [(float(x0), float(y0))] + [(float(p[0]), float(p[1])) for p in points]
     legs = []
     for (ax, ay), (bx, by) in zip(pts[:-1], pts[1:]):
@@ -167,6 +169,8 @@ def waypoint_pieces(x0: float, y0: float, points: Sequence[Sequence[float]], rad
     turns = [wrap_angle(b[1] - a[1]) for a, b in zip(legs[:-1], legs[1:])]
     cut = [radius_m * math.tan(abs(t) / 2.0) for t in turns]   # straight taken by each corner
     pieces: list[tuple[float, float]] = []
+    marks: list[float] = []
+    s_m = 0.0
     for i, (length, _) in enumerate(legs):
         before = cut[i - 1] if i > 0 else 0.0
         after = cut[i] if i < len(turns) else 0.0
@@ -178,9 +182,13 @@ def waypoint_pieces(x0: float, y0: float, points: Sequence[Sequence[float]], rad
                 f"or lower radius_m")
         if straight > 1e-9:
             pieces.append((straight, 0.0))
-        if i < len(turns) and abs(turns[i]) > 1e-12:
-            pieces.append((radius_m * abs(turns[i]), math.copysign(1.0 / radius_m, turns[i])))
-    return legs[0][1], pieces
+            s_m += straight
+        arc = radius_m * abs(turns[i]) if i < len(turns) else 0.0
+        if arc > 1e-12:
+            pieces.append((arc, math.copysign(1.0 / radius_m, turns[i])))
+        marks.append(s_m + 0.5 * arc)
+        s_m += arc
+    return legs[0][1], pieces, marks
 
 
 @dataclass(frozen=True)
@@ -248,7 +256,7 @@ def build(kind: str, x0: float, y0: float, heading_rad: float, speed_mps: float,
     elif kind == "waypoints":
         if len(waypoints) < 1:
             raise ValueError("trajectory 'waypoints' needs at least one point in waypoints = [[x_m, y_m], ...]")
-        th0, pieces = waypoint_pieces(x0, y0, waypoints, radius_m)
+        th0, pieces, _ = waypoint_pieces(x0, y0, waypoints, radius_m)
         path = SegmentPath(x0, y0, th0, pieces)
         profile = SpeedProfile(speed_mps, path.length_m, stop_decel_mps2)
     else:

@@ -48,6 +48,19 @@ controller = "sdre"
     return path
 
 
+def runtime_and_mavproxy(tmp_path: Path, scenario_file: Path, result: Path, port: int):
+    """The HIL runtime of ``scenario_file`` in real time (tlogs in ``tmp_path / "tlogs"``) and
+    MAVProxy, headless, on its base-station link at ``port``."""
+    runtime = subprocess.Popen([sys.executable, "-m", "firmware_py", "sim", str(scenario_file), "--result", str(result),
+                                "--realtime", "--tlogs", str(tmp_path / "tlogs"), "--no-progress"],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    gcs = subprocess.Popen([str(BIN / "mavproxy.py"), f"--master=udpin:127.0.0.1:{port}", "--target-system=2",
+                            "--no-state", "--nowait"],
+                           stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                           cwd=tmp_path)
+    return runtime, gcs
+
+
 class Lines:
     """A child's stdout, line by line, waited on with a deadline."""
 
@@ -84,13 +97,7 @@ def test_mavproxy_lists_sets_and_switches_mode_and_mavlogdump_reads_the_tlog(tmp
     shipped = {name: float(value) for name, value in shipped.items()}
     assert set(shipped) == set(registry.names())
     result = tmp_path / "result.json"
-    runtime = subprocess.Popen([sys.executable, "-m", "firmware_py", "sim", str(scenario_file), "--result", str(result),
-                                "--realtime", "--tlogs", str(tmp_path / "tlogs"), "--no-progress"],
-                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    gcs = subprocess.Popen([str(BIN / "mavproxy.py"), f"--master=udpin:127.0.0.1:{port}", "--target-system=2",
-                            "--no-state", "--nowait"],
-                           stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                           cwd=tmp_path)
+    runtime, gcs = runtime_and_mavproxy(tmp_path, scenario_file, result, port)
     try:
         out = Lines(gcs)
         out.wait_for(r"Detected vehicle 2:1", 20)
@@ -240,13 +247,7 @@ def test_mavproxy_sees_gps_home_and_no_false_alarm_and_the_tlog_gives_the_track(
     path = tmp_path / "gps.toml"
     path.write_text(tomli_w.dumps(raw))
     result = tmp_path / "result.json"
-    runtime = subprocess.Popen([sys.executable, "-m", "firmware_py", "sim", str(path), "--result", str(result),
-                                "--realtime", "--tlogs", str(tmp_path / "tlogs"), "--no-progress"],
-                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    gcs = subprocess.Popen([str(BIN / "mavproxy.py"), f"--master=udpin:127.0.0.1:{port}", "--target-system=2",
-                            "--no-state", "--nowait"],
-                           stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                           cwd=tmp_path)
+    runtime, gcs = runtime_and_mavproxy(tmp_path, path, result, port)
     try:
         out = Lines(gcs)
         out.wait_for(r"Received \d+ parameters", 40)
@@ -283,3 +284,63 @@ def test_mavproxy_sees_gps_home_and_no_false_alarm_and_the_tlog_gives_the_track(
     track = Path(str(tlog) + ".gpx")
     assert gpx.returncode == 0 and track.exists(), gpx.stdout + gpx.stderr
     assert track.read_text().count("<trkpt") > 10
+
+
+def test_a_mission_loaded_with_mavproxy_is_read_back_flown_by_the_leader_and_followed(tmp_path):
+    """MAVProxy's ``wp load`` of a three-waypoint mission (QGC WPL 110, item 0 the home) to the
+    leader, ``wp list`` reads it back; the leader, stopped at the end of its configured route,
+    flies it from where it stands (MISSION_ITEM_REACHED 1, 2, 3 in its tlog) and f1 follows."""
+    from firmware_py.kernel import geodesy
+    from firmware_py.onboard.robot import ORIGIN
+    port = free_udp_port()
+    path = tmp_path / "mission.toml"
+    path.write_text(f"""
+name = "mission"
+duration_s = 32.0
+[leader]
+trajectory = "waypoints"
+waypoints = [[20.0, 0.0]]
+speed_mps = 8.0
+radius_m = 5.0
+stop_decel_mps2 = 3.0
+[gcs]
+url = "udpout:127.0.0.1:{port}"
+[[followers]]
+name = "f1"
+controller = "sdre"
+""")
+    lines = ["QGC WPL 110"]
+    for i, (x, y) in enumerate([(0.0, 0.0), (50.0, 0.0), (50.0, 25.0), (20.0, 25.0)]):
+        lat, lon, _ = geodesy.enu2geodetic(x, y, 0.0, *ORIGIN)
+        lines.append(f"{i}\t{int(i == 0)}\t{0 if i == 0 else 3}\t16\t0\t0\t0\t0\t{lat:.8f}\t{lon:.8f}\t0\t1")
+    (tmp_path / "route.txt").write_text("\n".join(lines) + "\n")
+    result = tmp_path / "result.json"
+    runtime, gcs = runtime_and_mavproxy(tmp_path, path, result, port)
+    try:
+        out = Lines(gcs)
+        out.wait_for(r"Received \d+ parameters", 30)
+        for line in ("set target_system 1", "wp load route.txt"):
+            gcs.stdin.write(line + "\n")
+            gcs.stdin.flush()
+        out.wait_for(r"Sent all 4 waypoints", 15)
+        gcs.stdin.write("wp list\n")
+        gcs.stdin.flush()
+        out.wait_for(r"Requesting 4 waypoints", 15)
+        out.wait_for(r"^16 3 ", 10)                                  # the items, as MAVProxy lists them
+        out.wait_for(r"^waypoint 3$", 25)                           # MISSION_ITEM_REACHED, as MAVProxy says it
+        gcs.stdin.write("exit\n")
+        gcs.stdin.flush()
+        assert runtime.wait(timeout=60) == 0, runtime.stdout.read()
+    finally:
+        for proc in (gcs, runtime):
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    dump = subprocess.run([str(BIN / "mavlogdump.py"), "--types", "MISSION_ITEM_REACHED,MISSION_ACK",
+                           str(tmp_path / "tlogs" / "leader.gcs.tlog")], capture_output=True, text=True, timeout=60)
+    assert dump.returncode == 0, dump.stderr
+    reached = [int(m) for m in re.findall(r"MISSION_ITEM_REACHED \{seq : (\d+)\}", dump.stdout)]
+    assert reached == [1, 2, 3], dump.stdout
+    assert re.search(r"MISSION_ACK \{target_system : 255, target_component : \d+, type : 0", dump.stdout)
+    follower = next(f for f in json.loads(result.read_text())["followers"] if f["name"] == "f1")
+    assert follower["separation_error_rms_last_quarter_m"] < 0.5, follower

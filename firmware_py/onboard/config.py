@@ -158,6 +158,7 @@ class RecorderTable:
 @dataclass(frozen=True)
 class ParamsTable:
     file: str = "/var/lib/firmware_py/params.toml"     # "": changes are not persisted
+    mission_file: str = "/var/lib/firmware_py/mission.json"   # the leader's uploaded mission, loaded at start; "": not kept
 
 
 @dataclass(frozen=True)
@@ -209,7 +210,9 @@ class RobotConfig:
             leader_rate_hz=self.link.broadcast_rate_hz, timesync_rate_hz=self.link.timesync_rate_hz,
             telemetry=self.link.telemetry, telemetry_budget_bytes_per_s=self.link.telemetry_budget_bytes_per_s,
             signing_key=self.signing_key(),
-            params_file=Path(self.params.file) if self.params.file else None, start_mode=r.start_mode,
+            params_file=Path(self.params.file) if self.params.file else None,
+            mission_file=Path(self.params.mission_file) if self.params.mission_file else None,
+            route_spec=self.leader if r.role == "leader" else None, start_mode=r.start_mode,
             start_armed=r.start_armed, failsafe=self.failsafe, commissioning=self.commissioning)
         return dataclasses.replace(spec, **overrides)
 

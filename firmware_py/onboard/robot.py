@@ -30,6 +30,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import functools
+import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,10 +40,12 @@ import numpy as np
 
 from firmware_py.controllers import FORMATION_CONTROLLERS, PARAM_PREFIXES, leader as leader_law
 from firmware_py.controllers.api import FollowerParams
-from firmware_py.kernel import thesis_robot
+from firmware_py.kernel import geodesy, thesis_robot
+from firmware_py.kernel.files import write_atomic
 from firmware_py.controllers import geometry
 from firmware_py.controllers.geometry import formation_errors, leashed_setpoint
-from firmware_py.controllers.trajectories import Trajectory
+from firmware_py.controllers import trajectories
+from firmware_py.controllers.trajectories import Trajectory, TrajectorySpec
 from firmware_py.controllers.vehicle import VehicleModel, predict_state
 from firmware_py.drivers.radio.mavlink import MAV
 from firmware_py.drivers.radio.stats import LinkStats
@@ -56,6 +59,7 @@ from firmware_py.onboard import robot_params
 from firmware_py.onboard.params import ParamRegistry
 from firmware_py.onboard.link import commands as cmd
 from firmware_py.onboard.link import telemetry as tm
+from firmware_py.onboard.link.mission import MissionItem, MissionProtocol
 from firmware_py.onboard.link.session import LinkSession
 from firmware_py.onboard.modes import MODES, DeviceHealth, FailsafeConfig, Mode, Supervisor, mode_named
 from firmware_py.onboard.safety import SAFE_STOP, guard_command
@@ -97,6 +101,8 @@ class RobotSpec:
     predictor: leader_predictor.PredictorConfig | None = None
     # leader
     trajectory: Trajectory | None = None
+    route_spec: TrajectorySpec | None = None     # a mission's legs take its speed, corner radius and stop
+    mission_file: Path | None = None             # where an uploaded mission is kept (None: not kept)
     leader_gains: leader_law.LeaderGains = leader_law.LeaderGains()
     # links
     leader_rate_hz: float = 20.0
@@ -133,6 +139,8 @@ class LeaderTerms:
     distance_m: float | None = None             # followers with an own state: to ``state``
 
 
+GLOBAL_FRAMES = (MAV.MAV_FRAME_GLOBAL, MAV.MAV_FRAME_GLOBAL_RELATIVE_ALT, MAV.MAV_FRAME_GLOBAL_INT,
+                 MAV.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)     # a mission waypoint's frames (its altitude unused)
 # the most any field of a robot's state may be (a state beyond: no robot's, taken as none)
 PLAUSIBLE = (("x_m", 1e7), ("y_m", 1e7), ("heading_rad", 1e6), ("speed_mps", 1e3), ("steer_rad", math.pi / 2),
              ("yaw_rate_radps", 1e3))
@@ -209,6 +217,13 @@ class Robot:
         for name in FORMATION_CONTROLLERS:             # a gain a law cannot run with is refused before it is stored
             self.params.add_rule(PARAM_PREFIXES[name],
                                  lambda param, value, name=name: self._gains_refusal(name, param, value))
+        # the leader's route as a mission (``link.mission``): waypoints to fly from where AUTO next
+        # runs; the route's arc lengths at each waypoint and the next to reach
+        self._route: tuple[tuple[tuple[float, float], ...], tuple[int, ...]] | None = None
+        self._route_pending = False
+        self._route_marks: list[float] = []
+        self._route_next = 0
+        self.session.mission = MissionProtocol(spec.system_id, self._accept_mission, self._load_mission())
 
     # -- parameters ---------------------------------------------------------------------------
 
@@ -382,6 +397,87 @@ class Robot:
         self.session.home_changed = home
         self.event(f"home {home[0]:.7f} {home[1]:.7f}")
 
+    # -- the leader's route as a mission ---------------------------------------------------------
+
+    def _accept_mission(self, items: tuple[MissionItem, ...], persist: bool = True) -> int:
+        """A mission uploaded (or loaded at start): the leader flies its waypoints from where it
+        stands when AUTO next runs (at once when it runs now). Item 0 is the home (as on a
+        Rover) and is kept, not flown; every other item must be a NAV_WAYPOINT in a global
+        frame. The MAV_MISSION_RESULT; a refusal says why as a STATUSTEXT."""
+        def refuse(result: int, why: str) -> int:
+            self.event(f"mission refused: {why}", MAV.MAV_SEVERITY_WARNING)
+            return result
+        if self.spec.role != "leader":
+            return refuse(MAV.MAV_MISSION_DENIED, "a follower flies its formation")
+        points, seqs = [], []
+        for item in items[1:]:
+            if item.command != MAV.MAV_CMD_NAV_WAYPOINT:
+                return refuse(MAV.MAV_MISSION_UNSUPPORTED, f"item {item.seq}: command {item.command}")
+            if item.frame not in GLOBAL_FRAMES:
+                return refuse(MAV.MAV_MISSION_UNSUPPORTED_FRAME, f"item {item.seq}: frame {item.frame}")
+            e, n, _ = geodesy.geodetic2enu(item.x * 1e-7, item.y * 1e-7, 0.0, *self.spec.origin)
+            points.append((float(e), float(n)))
+            seqs.append(item.seq)
+        route = self.spec.route_spec or TrajectorySpec()
+        if points:
+            x0, y0 = (self.own.x_m, self.own.y_m) if self.own is not None else points[0]
+            try:
+                trajectories.waypoint_pieces(x0, y0, points if self.own is not None else points[1:] or points,
+                                             route.radius_m)
+            except ValueError as exc:
+                return refuse(MAV.MAV_MISSION_INVALID, str(exc))
+        if persist and self.spec.mission_file is not None:
+            try:
+                write_atomic(self.spec.mission_file, json.dumps([i.as_dict() for i in items]) + "\n")
+            except OSError as exc:
+                self.event(f"mission not saved: {exc.strerror or exc}", MAV.MAV_SEVERITY_WARNING)
+        self._route = (tuple(points), tuple(seqs)) if points else None
+        self._route_pending = bool(points)
+        self._route_marks, self._route_next = [], 0
+        if not points and self._configured_trajectory is not None:       # cleared: the configured route again
+            self.spec = dataclasses.replace(self.spec, trajectory=self._configured_trajectory)
+            self._trajectory_us = 0
+        self.event(f"mission: {len(points)} waypoints" if points else "mission cleared")
+        return MAV.MAV_MISSION_ACCEPTED
+
+    def _load_mission(self) -> tuple[MissionItem, ...]:
+        """The mission kept from an earlier upload (none: ()); a file that cannot be read is an
+        event, not a failed start."""
+        self._configured_trajectory = self.spec.trajectory
+        path = self.spec.mission_file
+        if path is None or not path.is_file():
+            return ()
+        try:
+            items = tuple(MissionItem.from_dict(d) for d in json.loads(path.read_text()))
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            self.event(f"mission {path} not loaded: {exc}", MAV.MAV_SEVERITY_WARNING)
+            return ()
+        return items if self._accept_mission(items, persist=False) == MAV.MAV_MISSION_ACCEPTED else ()
+
+    def _fly_route(self) -> None:
+        """The pending route from where the robot stands: its rear axle, along the first leg."""
+        points, _ = self._route
+        route = self.spec.route_spec or TrajectorySpec()
+        own, d = self.own, 0.5 * self.spec.model.length_m
+        rx, ry = own.x_m - d * math.cos(own.heading_rad), own.y_m - d * math.sin(own.heading_rad)
+        try:
+            traj = trajectories.build("waypoints", rx, ry, own.heading_rad, route.speed_mps, route.radius_m,
+                                      waypoints=points, stop_decel_mps2=route.stop_decel_mps2)
+            _, _, marks = trajectories.waypoint_pieces(rx, ry, points, route.radius_m)
+        except ValueError as exc:
+            self.event(f"mission not flown: {exc}", MAV.MAV_SEVERITY_WARNING)
+            self._route, self._route_pending = None, False
+            return
+        self.spec = dataclasses.replace(self.spec, trajectory=traj)
+        self._trajectory_us, self._route_marks, self._route_next, self._route_pending = 0, marks, 0, False
+
+    def mission_current(self) -> tuple[int, int] | None:
+        """(the seq of the waypoint flown to, the mission's item count) for MISSION_CURRENT."""
+        if self._route is None:
+            return None
+        seqs = self._route[1]
+        return seqs[min(self._route_next, len(seqs) - 1)], len(self.session.mission.items)
+
     def hear_direct(self, followed: LeaderState | None) -> None:
         """The followed robot's state without a radio (HIL's ideal link)."""
         self._direct = self._finite(followed)
@@ -487,9 +583,16 @@ class Robot:
         self._trajectory_last_us = None
 
     def track_trajectory(self, t_us: int) -> DriveCommand:
+        if self._route_pending and self.own is not None:
+            self._fly_route()
         self._trajectory_us += t_us - self._trajectory_last_us
         self._trajectory_last_us = t_us
         ref = self.spec.trajectory.reference(self._trajectory_us * 1e-6, self.spec.model.steer_tau_s)
+        if self._route is not None and not self._route_pending:
+            s_m = self.spec.trajectory.profile.at(self._trajectory_us * 1e-6)[0]
+            while self._route_next < len(self._route_marks) and s_m >= self._route_marks[self._route_next] - 1e-6:
+                self.session.outbox.append(MAV.MAVLink_mission_item_reached_message(self._route[1][self._route_next]))
+                self._route_next += 1
         out = leader_law.step(self.own, ref, self.spec.law_model, self.leader_gains, self._leader_memory,
                               nominal_dt_s=1.0 / self.spec.control_rate_hz)
         self._leader_memory = out.memory
@@ -740,7 +843,7 @@ class Robot:
         return tm.Status(t_us, decision.mode, self.armed, state,
                          sensors, sensors, healthy, state=own, formation=formation, command=self.command,
                          internal=self.internals.get("w_norm", math.nan), leader_link=link, gps=self.gps,
-                         gps_ok=gps_ok)
+                         gps_ok=gps_ok, mission=self.mission_current())
 
     def _sensor_bits(self) -> tuple[int, int]:
         """SYS_STATUS's present (= enabled) and healthy bits: each device as the supervisor was

@@ -95,7 +95,7 @@ def robot_config(scenario: Scenario, name: str, system_id: int, urls: dict[str, 
         # as deploy/robot.toml: no faster than the MNAV's accelerometers (+-2 g) can follow
         "failsafe": {"max_accel_mps2": MAX_ACCEL_MPS2, **own.get("failsafe", {})},
         "recorder": {"enabled": record_dir is not None, "directory": str(record_dir or ""), "flush_interval_s": 1.0},
-        "params": {"file": ""},
+        "params": {"file": "", "mission_file": ""},
         "commissioning": {**own.get("commissioning", {}), "fragment": ""},
     }
     if follower is not None:

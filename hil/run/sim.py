@@ -129,7 +129,7 @@ def robot_specs(scenario: Scenario, traj: trajectories.Trajectory) -> list[Robot
     noisy = scenario.sensors.noise_fraction > 0.0 and scenario.sensors.mode == "truth"   # the thesis's test
     followed = {f.follows for f in scenario.followers}
     rate = {name: (scenario.robot.broadcast_rate_hz() if scenario.radio and name in followed else 0.0) for name in ids}
-    specs = [RobotSpec("leader", 1, "leader", trajectory=traj, leader_gains=scenario.leader.gains,
+    specs = [RobotSpec("leader", 1, "leader", trajectory=traj, route_spec=scenario.leader, leader_gains=scenario.leader.gains,
                        leader_rate_hz=rate["leader"], **common)]
     for i, f in enumerate(scenario.followers):
         specs.append(RobotSpec(

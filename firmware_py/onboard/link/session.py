@@ -14,6 +14,8 @@ apart from the base station's link):
 | COMMAND_LONG, SET_MODE | to this system | the typed request (``link.commands``) to ``Application.request``, its result as COMMAND_ACK; AUTOPILOT_VERSION and HOME_POSITION (``Application.home``) answered here, HOME_POSITION after a DO_SET_HOME too |
 | TIMESYNC request (``tc1 = 0``) | to this system, or broadcast | answered at once on the port it came by: ``tc1`` = our clock (ns), ``ts1`` echoed |
 | TIMESYNC answer | the system we sync with | if its ``ts1`` is one of our pending requests: a sample for the clock-offset estimate (``estimator.time_sync``) |
+| MISSION_* | to this system | the mission protocol (``link.mission``), its answers sent at once |
+| REQUEST_DATA_STREAM | to this system | the streams' rates (``SR0_`` parameters), within the telemetry budget |
 | FILE_TRANSFER_PROTOCOL | | refused |
 
 Out: the robot's own state as FOLLOW_TARGET on the radio port (``broadcast``, on absolute
@@ -45,6 +47,7 @@ from firmware_py.kernel.messages import LeaderState, VehicleState
 from firmware_py.onboard.link import commands as cmd
 from firmware_py.onboard.link import leader as leader_msgs
 from firmware_py.onboard.link import telemetry as tm
+from firmware_py.onboard.link.mission import MissionProtocol
 from firmware_py.onboard.link.params import ParamProtocol
 from firmware_py.onboard.params import ParamRegistry
 
@@ -118,6 +121,8 @@ class LinkSession:
         params.subscribe(lambda name, value: self.schedule.set_rate(tm.param_stream(name), value), tm.RATE_PARAM_PREFIX)
         self.events: deque[tuple[int, str]] = deque()   # (severity, text) to go out as STATUSTEXT
         self.home_changed: tuple[float, float, float] | None = None   # a new home to announce (HOME_POSITION)
+        self.outbox: deque = deque()                   # messages for the base station at the next report
+        self.mission: MissionProtocol | None = None    # the mission protocol, when the application keeps one
         self.unencodable: dict[str, int] = {}          # messages dropped: a field out of its type's range
         self._length_m = length_m
         self._gpi = leader_msgs.GlobalPositionTracker(origin, length_m)
@@ -154,6 +159,10 @@ class LinkSession:
             return
         if kind.startswith("PARAM_"):
             for reply in self.param_protocol.handle(msg):
+                self._send(port, reply, unix_us)
+            return
+        if kind.startswith("MISSION_") and self.mission is not None:
+            for reply in self.mission.handle(msg):
                 self._send(port, reply, unix_us)
             return
         if kind == "REQUEST_DATA_STREAM":
@@ -338,6 +347,8 @@ class LinkSession:
         if self.home_changed is not None:
             self._send(port, tm.home_position(t_us, self.home_changed, self.origin), unix_us)
             self.home_changed = None
+        while self.outbox:
+            self._send(port, self.outbox.popleft(), unix_us)
         while self.events:
             severity, text = self.events.popleft()
             self._send(port, tm.statustext(text, severity), unix_us)

@@ -9,7 +9,7 @@ measured in HIL):
 | stream | messages | Hz |
 |---|---|---:|
 | heartbeat | HEARTBEAT (ground rover; Rover's mode numbers; armed flag; MAV_STATE) | 1 |
-| sys_status | SYS_STATUS (sensors present / enabled / healthy, loop load, link drop rate) | 1 |
+| sys_status | SYS_STATUS (sensors present / enabled / healthy, loop load, link drop rate); MISSION_CURRENT while a mission is flown | 1 |
 | attitude | ATTITUDE (level; yaw and yaw rate in NED) | 1 |
 | position | GLOBAL_POSITION_INT (the fleet's origin + the local estimate) | 2 |
 | gps_raw | GPS_RAW_INT (the receiver's last fix as the MNAV reports it: position, velocity; 3D while fixes come within the GPS timeout, else no fix; satellites and accuracy unknown: the MNAV does not report them) | 1 |
@@ -98,12 +98,14 @@ class Status:
     leader_link: tuple[float, float, float] | None = None   # age s, rate Hz, loss %
     gps: GpsFix | None = None           # the receiver's last fix
     gps_ok: bool = False                # ... and whether fixes still come (within the GPS timeout)
+    mission: tuple[int, int] | None = None   # the waypoint flown to, the mission's item count (MISSION_CURRENT)
 
 
 STREAMS: tuple[str, ...] = tuple(f.name for f in fields(TelemetryRates))
 # each stream's messages (id, how many a time): what SET_MESSAGE_INTERVAL names, what it costs
 STREAM_MESSAGES: dict[str, tuple[tuple[int, int], ...]] = {
-    "heartbeat": ((MAV.MAVLINK_MSG_ID_HEARTBEAT, 1),), "sys_status": ((MAV.MAVLINK_MSG_ID_SYS_STATUS, 1),),
+    "heartbeat": ((MAV.MAVLINK_MSG_ID_HEARTBEAT, 1),),
+    "sys_status": ((MAV.MAVLINK_MSG_ID_SYS_STATUS, 1), (MAV.MAVLINK_MSG_ID_MISSION_CURRENT, 1)),
     "attitude": ((MAV.MAVLINK_MSG_ID_ATTITUDE, 1),), "position": ((MAV.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 1),),
     "gps_raw": ((MAV.MAVLINK_MSG_ID_GPS_RAW_INT, 1),), "local_position": ((MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1),),
     "formation": ((MAV.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT, 2),), "body_errors": ((MAV.MAVLINK_MSG_ID_DEBUG_VECT, 1),),
@@ -218,7 +220,8 @@ def messages(stream: str, status: Status, origin: tuple[float, float, float]) ->
     if stream == "heartbeat":
         return [heartbeat(status)]
     if stream == "sys_status":
-        return [MAV.MAVLink_sys_status_message(status.sensors_present, status.sensors_enabled, status.sensors_healthy,
+        current = [] if status.mission is None else [MAV.MAVLink_mission_current_message(*status.mission)]
+        return current + [MAV.MAVLink_sys_status_message(status.sensors_present, status.sensors_enabled, status.sensors_healthy,
                                                min(status.load_permille, 1000), 65535, -1, -1,
                                                min(status.drop_rate_permille, 10000), min(status.comm_errors, 65535),
                                                0, 0, 0, 0)]
