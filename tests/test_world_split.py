@@ -77,10 +77,12 @@ def truth_world(raw: dict) -> dict:
 
 
 def truth_specs(raw: dict) -> dict[str, dict]:
-    """The truth-mode robot cores' specs (less the leader's trajectory: the scenario's path)."""
+    """The truth-mode robot cores' specs (less the leader's trajectory and the table of its
+    route: the scenario's path, not its world)."""
     import dataclasses
     sc = scenario.from_dict(truth_world(raw), "truth")
-    return {spec.name: {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec) if f.name != "trajectory"}
+    return {spec.name: {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)
+                        if f.name not in ("trajectory", "route_spec")}
             for spec in sim.robot_specs(sc, sim.build_trajectory(sc))}
 
 
