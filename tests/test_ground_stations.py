@@ -73,6 +73,7 @@ def test_autopilot_version_says_mavlink2_float_parameters_no_ftp_and_the_package
     assert v.capabilities & mav2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     assert v.capabilities & mav2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
     assert not v.capabilities & mav2.MAV_PROTOCOL_CAPABILITY_FTP       # parameters by PARAM_REQUEST_LIST
+    assert v.capabilities & mav2.MAV_PROTOCOL_CAPABILITY_MISSION_INT   # the leader's route, as a Rover's mission
     sw = v.flight_sw_version
     assert f"{sw >> 24}.{sw >> 16 & 0xFF}.{sw >> 8 & 0xFF}" == __version__
     assert sw & 0xFF == mav2.FIRMWARE_VERSION_TYPE_OFFICIAL

@@ -308,6 +308,13 @@ def test_gps_raw_int_and_the_home_from_the_first_fix_and_on_request():
     assert [a.result for a in gcs.of("COMMAND_ACK")][-2:] == [MAV.MAV_RESULT_ACCEPTED] * 2
     homes = gcs.of("HOME_POSITION")
     assert len(homes) == 3 and homes[-1].latitude == 305000000 and robot.home == pytest.approx((30.5, -96.3, 90.0), abs=1e-5)
+    gcs.send(MAV.MAVLink_command_int_message(2, 1, MAV.MAV_FRAME_GLOBAL, MAV.MAV_CMD_DO_SET_HOME, 0, 0, 0, 0, 0, 0,
+                                             305123457, -963123457, 91.0))     # COMMAND_INT: to 1e-7 deg
+    gcs.send(MAV.MAVLink_command_int_message(2, 1, MAV.MAV_FRAME_GLOBAL, MAV.MAV_CMD_NAV_WAYPOINT, 0, 0, 0, 0, 0, 0,
+                                             0, 0, 0.0))
+    tick(robot, net, 1_040_000)
+    assert [a.result for a in gcs.of("COMMAND_ACK")][-2:] == [MAV.MAV_RESULT_ACCEPTED, MAV.MAV_RESULT_UNSUPPORTED]
+    assert gcs.of("HOME_POSITION")[-1].latitude == 305123457 and robot.home == pytest.approx((30.5123457, -96.3123457, 91.0), abs=1e-9)
 
 
 def test_message_rates_are_set_within_the_telemetry_budget():

@@ -119,6 +119,16 @@ def decode(msg, system_id: int, component_id: int = 1) -> Request | None:
         if msg.target_system != system_id:
             return None
         return _mode(msg.custom_mode)
+    if kind == "COMMAND_INT":
+        # the commands whose position wants more than a float32: DO_SET_HOME (x, y: deg x 1e7)
+        if not for_us(msg, system_id, component_id) or msg.command != MAV.MAV_CMD_DO_SET_HOME:
+            return None
+        if msg.param1 >= 0.5:
+            return SetHome(True)
+        lat, lon = msg.x * 1e-7, msg.y * 1e-7
+        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and math.isfinite(msg.z)):
+            return Invalid(f"home {lat:g}, {lon:g}, {msg.z:g}")
+        return SetHome(False, lat, lon, float(msg.z))
     if kind != "COMMAND_LONG" or not for_us(msg, system_id, component_id):
         return None
     c, p1, p2 = msg.command, msg.param1, msg.param2
@@ -168,8 +178,8 @@ def _mode(number: float) -> SetMode | Invalid:
 
 
 def ack(msg, result: int):
-    """COMMAND_ACK for a COMMAND_LONG (None for SET_MODE, which has no ack)."""
-    if msg.get_type() != "COMMAND_LONG":
+    """COMMAND_ACK for a COMMAND_LONG or COMMAND_INT (None for SET_MODE, which has no ack)."""
+    if msg.get_type() not in ("COMMAND_LONG", "COMMAND_INT"):
         return None
     return MAV.MAVLink_command_ack_message(msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
 
@@ -182,9 +192,11 @@ def software_version(version: str = __version__) -> int:
 
 
 def autopilot_version():
-    """AUTOPILOT_VERSION: MAVLink 2 and parameters as floats (no mission, no FTP: a ground
-    station then lists the parameters with PARAM_REQUEST_LIST); the package's version."""
-    caps = MAV.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | MAV.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    """AUTOPILOT_VERSION: MAVLink 2, parameters as floats, the mission protocol with
+    MISSION_ITEM_INT and COMMAND_INT (DO_SET_HOME), the message-interval commands; no FTP (a
+    ground station then lists the parameters with PARAM_REQUEST_LIST); the package's version."""
+    caps = (MAV.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | MAV.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+            | MAV.MAV_PROTOCOL_CAPABILITY_MISSION_INT | MAV.MAV_PROTOCOL_CAPABILITY_COMMAND_INT)
     return MAV.MAVLink_autopilot_version_message(caps, software_version(), 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
                                                  0, 0, 0)
 

@@ -11,7 +11,7 @@ apart from the base station's link):
 |---|---|---|
 | FOLLOW_TARGET, GLOBAL_POSITION_INT | the followed system (``Application.follows``) | its state to ``Application.leader_heard`` (``leader_unusable`` if it cannot be used); once a FOLLOW_TARGET was heard, GLOBAL_POSITION_INT is not used (our robots send both) |
 | PARAM_* | anyone | the parameter protocol (``link.params``), its answers sent at once |
-| COMMAND_LONG, SET_MODE | to this system | the typed request (``link.commands``) to ``Application.request``, its result as COMMAND_ACK; AUTOPILOT_VERSION and HOME_POSITION (``Application.home``) answered here, HOME_POSITION after a DO_SET_HOME too |
+| COMMAND_LONG, COMMAND_INT (DO_SET_HOME), SET_MODE | to this system | the typed request (``link.commands``) to ``Application.request``, its result as COMMAND_ACK; AUTOPILOT_VERSION and HOME_POSITION (``Application.home``) answered here, HOME_POSITION after a DO_SET_HOME too |
 | TIMESYNC request (``tc1 = 0``) | to this system, or broadcast | answered at once on the port it came by: ``tc1`` = our clock (ns), ``ts1`` echoed |
 | TIMESYNC answer | the system we sync with | if its ``ts1`` is one of our pending requests: a sample for the clock-offset estimate (``estimator.time_sync``) |
 | MISSION_* | to this system | the mission protocol (``link.mission``), its answers sent at once |
@@ -173,7 +173,7 @@ class LinkSession:
             if reply is not None:
                 self._send(port, reply, unix_us)
             return
-        if kind in ("COMMAND_LONG", "SET_MODE"):
+        if kind in ("COMMAND_LONG", "COMMAND_INT", "SET_MODE"):
             self._command(port, msg, t_us, unix_us, app)
             return
         if kind == "TIMESYNC":
@@ -266,7 +266,7 @@ class LinkSession:
     def _command(self, port: str, msg, t_us: int, unix_us: int, app: Application) -> None:
         request = cmd.decode(msg, self.system_id)
         if request is None:
-            if msg.get_type() == "COMMAND_LONG" and cmd.for_us(msg, self.system_id):
+            if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT") and cmd.for_us(msg, self.system_id):
                 self._send(port, cmd.ack(msg, MAV.MAV_RESULT_UNSUPPORTED), unix_us)
             return
         if isinstance(request, cmd.RequestVersion):
