@@ -480,7 +480,7 @@ class Robot:
 
     def hear_direct(self, followed: LeaderState | None) -> None:
         """The followed robot's state without a radio (HIL's ideal link)."""
-        self._direct = self._finite(followed)
+        self._direct = self._plausible(followed)
 
     def leader_heard(self, state: LeaderState, t_us: int) -> None:
         """The followed robot's state from the link, arrived at ``t_us``: to the predictor."""
@@ -513,10 +513,10 @@ class Robot:
         """This robot's estimate, and a fresh GPS ground speed if there is one: the speed
         limit's second opinion, independent of the filter (which a long run of bad wheel or
         IMU data can fool). A state no robot can be in (``PLAUSIBLE``) is counted and taken as none."""
-        self.own = self._finite(own)
+        self.own = self._plausible(own)
         self.ground_speed_mps = ground_speed_mps if ground_speed_mps is None or math.isfinite(ground_speed_mps) else None
 
-    def _finite(self, state: VehicleState | None) -> VehicleState | None:
+    def _plausible(self, state: VehicleState | None) -> VehicleState | None:
         if state is None or all(abs(getattr(state, key)) <= bound for key, bound in PLAUSIBLE):   # (NaN fails too)
             return state
         self.nonfinite_states += 1

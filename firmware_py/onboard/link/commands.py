@@ -123,12 +123,7 @@ def decode(msg, system_id: int, component_id: int = 1) -> Request | None:
         # the commands whose position wants more than a float32: DO_SET_HOME (x, y: deg x 1e7)
         if not for_us(msg, system_id, component_id) or msg.command != MAV.MAV_CMD_DO_SET_HOME:
             return None
-        if msg.param1 >= 0.5:
-            return SetHome(True)
-        lat, lon = msg.x * 1e-7, msg.y * 1e-7
-        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and math.isfinite(msg.z)):
-            return Invalid(f"home {lat:g}, {lon:g}, {msg.z:g}")
-        return SetHome(False, lat, lon, float(msg.z))
+        return _home(msg.param1, msg.x * 1e-7, msg.y * 1e-7, msg.z)
     if kind != "COMMAND_LONG" or not for_us(msg, system_id, component_id):
         return None
     c, p1, p2 = msg.command, msg.param1, msg.param2
@@ -163,13 +158,17 @@ def decode(msg, system_id: int, component_id: int = 1) -> Request | None:
             c == MAV.MAV_CMD_REQUEST_MESSAGE and int(p1) == MAV.MAVLINK_MSG_ID_HOME_POSITION):
         return RequestHome()
     if c == MAV.MAV_CMD_DO_SET_HOME:
-        if p1 >= 0.5:
-            return SetHome(True)
-        lat, lon, alt = msg.param5, msg.param6, msg.param7
-        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and math.isfinite(alt)):
-            return Invalid(f"home {lat:g}, {lon:g}, {alt:g}")
-        return SetHome(False, float(lat), float(lon), float(alt))
+        return _home(p1, msg.param5, msg.param6, msg.param7)
     return None
+
+
+def _home(use_current: float, lat: float, lon: float, alt: float) -> SetHome | Invalid:
+    """MAV_CMD_DO_SET_HOME's request (param1 = 1: where the robot stands)."""
+    if use_current >= 0.5:
+        return SetHome(True)
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and math.isfinite(alt)):
+        return Invalid(f"home {lat:g}, {lon:g}, {alt:g}")
+    return SetHome(False, float(lat), float(lon), float(alt))
 
 
 def _mode(number: float) -> SetMode | Invalid:
