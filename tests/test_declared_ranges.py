@@ -354,3 +354,53 @@ def test_a_formation_command_outside_the_setpoints_range_is_denied_and_changes_n
     assert [m.result for m in heard if m.get_type() == "COMMAND_ACK"] == [MAV.MAV_RESULT_DENIED]
     assert any("out of range" in m.text for m in heard if m.get_type() == "STATUSTEXT"), heard
     assert (robot.params.get("FORM_SEP_M"), robot.params.get("FORM_BEAR_DEG")) == before
+
+
+# -- the MAVLink, --param and gcs doors: every parameter, generated values outside its range ---
+
+def _robot_params():
+    from firmware_py.controllers.vehicle import VehicleModel
+    from firmware_py.onboard.robot import Robot, RobotSpec
+    return Robot(RobotSpec("f1", 2, "follower", VehicleModel(), follows_system_id=1)).params
+
+
+PARAM_NAMES = list(_robot_params().names())
+
+
+@settings(max_examples=200, deadline=None)
+@given(data=st.data())
+def test_a_parameter_outside_its_range_is_refused_over_mavlink_and_on_replays_param(data):
+    """PARAM_SET of any of the robot's parameters (its own registry, with the robot's rules)
+    at a value outside its declared range: PARAM_VALUE of the value in force and a STATUSTEXT
+    naming the parameter, nothing stored; the registry ``replay --param`` sets refuses the same
+    value naming it."""
+    from pymavlink.dialects.v20 import ardupilotmega as mav2
+    from firmware_py.onboard.link.params import ParamProtocol
+    from firmware_py.onboard.params import ParamError
+    params = _robot_params()
+    name = data.draw(st.sampled_from(PARAM_NAMES))
+    spec = params.spec(name)
+    value = data.draw(st.one_of(st.floats(max_value=spec.min - max(1.0, abs(spec.min) * 1e-3), min_value=-3e38),
+                                st.floats(min_value=spec.max + max(1.0, abs(spec.max) * 1e-3), max_value=3e38)))
+    before = params.get(name)
+    reply = ParamProtocol(params, system_id=2).handle(
+        mav2.MAVLink_param_set_message(2, 1, name.encode(), value, mav2.MAV_PARAM_TYPE_REAL32))
+    assert [m.get_type() for m in reply] == ["PARAM_VALUE", "STATUSTEXT"], reply
+    assert reply[0].param_value == pytest.approx(before, rel=1e-6, abs=1e-30) and params.get(name) == before
+    assert reply[1].text.startswith(f"PARAM_SET {name} refused"[:50]), reply[1].text
+    with pytest.raises(ParamError, match=name):
+        params.set(name, value)
+
+
+@settings(max_examples=50, deadline=None)
+@given(separation=st.floats(allow_nan=True), bearing=st.floats(allow_nan=True))
+def test_gcs_formation_outside_the_setpoints_range_is_refused_naming_it(separation, bearing):
+    from firmware_py.kernel.messages import FormationSetpoint
+    from firmware_py.tools.basestation import actions
+    (s_lo, s_hi), (b_lo, b_hi) = FormationSetpoint.SEPARATION_RANGE_M, FormationSetpoint.BEARING_RANGE_DEG
+    text = f"2:{separation!r},{bearing!r}"
+    if s_lo <= separation <= s_hi and b_lo <= bearing <= b_hi:
+        assert actions.parse_action("--formation", text).params[:2] == (separation, bearing)
+        return
+    with pytest.raises(actions.ActionSyntaxError, match=r"--formation"):
+        actions.parse_action("--formation", text)
