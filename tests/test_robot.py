@@ -406,3 +406,15 @@ def test_a_mission_uploaded_is_flown_reported_read_back_and_kept(tmp_path):
     fgcs.send(MAV.MAVLink_mission_count_message(2, 1, 0, MISSION_TYPE))
     tick(f, fnet, 0)
     assert [a.type for a in fgcs.of("MISSION_ACK")] == [MAV.MAV_MISSION_DENIED]
+
+
+def test_a_one_waypoint_mission_is_taken_before_the_robot_has_an_estimate():
+    """At start (no estimate yet, as when a kept mission loads) a route of one waypoint has no
+    leg to check: it is taken, and flown from where the robot stands once it knows."""
+    from firmware_py.onboard.link.mission import MissionItem
+    robot = Robot(RobotSpec("leader", 1, "leader", MODEL, trajectory=build("line", 0.0, 0.0, 0.0, 5.0)))
+    home = MissionItem(0, MAV.MAV_FRAME_GLOBAL, MAV.MAV_CMD_NAV_WAYPOINT, 1, 1, (0.0,) * 4,
+                       int(ORIGIN[0] * 1e7), int(ORIGIN[1] * 1e7), 0.0)
+    wp = dataclasses.replace(home, seq=1, current=0, x=int((ORIGIN[0] + 0.001) * 1e7))
+    assert robot.own is None and robot._accept_mission((home, wp), persist=False) == MAV.MAV_MISSION_ACCEPTED
+    assert robot._route_pending

@@ -40,7 +40,7 @@ import numpy as np
 
 from firmware_py.controllers import FORMATION_CONTROLLERS, PARAM_PREFIXES, leader as leader_law
 from firmware_py.controllers.api import FollowerParams
-from firmware_py.kernel import geodesy, thesis_robot
+from firmware_py.kernel import geodesy
 from firmware_py.kernel.files import write_atomic
 from firmware_py.controllers import geometry
 from firmware_py.controllers.geometry import formation_errors, leashed_setpoint
@@ -419,11 +419,13 @@ class Robot:
             points.append((float(e), float(n)))
             seqs.append(item.seq)
         route = self.spec.route_spec or TrajectorySpec()
-        if points:
-            x0, y0 = (self.own.x_m, self.own.y_m) if self.own is not None else points[0]
+        # the legs that can be checked now: from where the robot stands, or (no estimate yet, as
+        # at start) from the first waypoint; the first leg is checked again when it is flown
+        x0, y0 = (self.own.x_m, self.own.y_m) if self.own is not None else points[0] if points else (0.0, 0.0)
+        legs = points if self.own is not None else points[1:]
+        if legs:
             try:
-                trajectories.waypoint_pieces(x0, y0, points if self.own is not None else points[1:] or points,
-                                             route.radius_m)
+                trajectories.waypoint_pieces(x0, y0, legs, route.radius_m)
             except ValueError as exc:
                 return refuse(MAV.MAV_MISSION_INVALID, str(exc))
         if persist and self.spec.mission_file is not None:
